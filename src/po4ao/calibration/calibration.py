@@ -1,0 +1,180 @@
+"""The calibration of one bench: KL basis, interaction matrix, reconstructor; cached on disk as FITS.
+
+The cache file is keyed by a hash of the configuration values that determine the calibration
+(pupil, DM geometry and calibration registration, sensor optics and signal, KL and reconstructor
+settings, turbulence statistics). A file whose key, shapes or values do not check out is rebuilt.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from astropy.io import fits
+
+from ..config import Config
+from ..optics import Bench
+from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
+from .kl import kl_basis
+
+CACHE_VERSION = 1
+
+
+@dataclass
+class Calibration:
+    """Everything the controllers need from calibration, as plain arrays."""
+
+    kl_modes: np.ndarray
+    """(n_act, n_modes) pupil-orthonormal KL command vectors (piston excluded)."""
+    kl_variances: np.ndarray
+    n_controlled: int
+    """Number of leading KL modes the reconstructor and the PO4AO policy act on."""
+    gram: np.ndarray
+    """(n_act, n_act) pupil inner products of the influence functions."""
+    interaction_matrix: np.ndarray
+    """(n_signals, n_modes) modal or (n_signals, n_act) zonal, signal per metre."""
+    reconstructor: np.ndarray
+    """(n_act, n_signals) float32: signal -> command (m)."""
+    active: np.ndarray
+    """(n*n,) boolean mask of active actuators on the grid."""
+    key: str
+
+    @property
+    def n_actuators(self) -> int:
+        return int(self.active.sum())
+
+    @property
+    def controlled_modes(self) -> np.ndarray:
+        return self.kl_modes[:, : self.n_controlled]
+
+    def projection_factors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Two thin float32 factors (L, R) with ``P x = (x @ L) @ R`` the pupil-orthogonal projection of a
+        command row vector onto the controlled KL modes (``B^+ B`` of the paper); never a dense n_act^2 matrix."""
+        k = self.controlled_modes
+        left = (self.gram @ k).astype(np.float32)
+        right = k.T.astype(np.float32)
+        return left, right
+
+
+def calibration_key(cfg: Config) -> str:
+    """Hash of the configuration values that determine the calibration."""
+    parts = {
+        "version": CACHE_VERSION,
+        "telescope": asdict(cfg.telescope),
+        "dm": {k: v for k, v in asdict(cfg.dm).items() if k not in ("misregistration", "stroke_m")},
+        "wfs": {k: v for k, v in asdict(cfg.wfs).items()
+                if k not in ("magnitude", "photons_per_frame_0mag", "photon_noise", "read_noise_e")},
+        "loop": {k: getattr(cfg.loop, k) for k in ("kl_fraction", "reconstructor", "tikhonov_alpha",
+                                                    "poke_amplitude_m")},
+        "atmosphere": {"r0_m": cfg.atmosphere.r0_m, "r0_wavelength_m": cfg.atmosphere.r0_wavelength_m,
+                       "L0_m": cfg.atmosphere.L0_m},
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def build_calibration(cfg: Config, bench: Bench, progress: bool = False) -> Calibration:
+    """Measure the calibration on the bench (noiseless, no turbulence, calibration registration)."""
+    fit = bench.dm_calibration.fit()
+    gram = fit.gram
+    piston = fit(np.ones(bench.pupil.grid.size))
+    kl = kl_basis(gram, piston.astype(np.float64), bench.actuator_positions, cfg.atmosphere.r0_m, cfg.atmosphere.L0_m)
+    n_modes = kl.modes.shape[1]
+    n_controlled = max(1, int(round(cfg.loop.kl_fraction * n_modes)))
+    amp = cfg.loop.poke_amplitude_m
+    if cfg.loop.reconstructor == "modal":
+        im = push_pull(bench.calibration_signal, kl.modes, amp, progress, desc="interaction matrix (KL)")
+        rec = modal_reconstructor(im, kl.modes, n_controlled)
+    else:
+        eye = np.eye(bench.n_actuators)
+        im = push_pull(bench.calibration_signal, eye, amp, progress, desc="interaction matrix (zonal)")
+        rec = tikhonov_reconstructor(im, cfg.loop.tikhonov_alpha)
+    return Calibration(kl_modes=kl.modes, kl_variances=kl.variances, n_controlled=n_controlled, gram=gram,
+                       interaction_matrix=im, reconstructor=rec, active=bench.active.copy(),
+                       key=calibration_key(cfg))
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("PO4AO_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "po4ao"
+
+
+def cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Path:
+    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    return d / f"calibration-{cfg.preset}-{calibration_key(cfg)}.fits"
+
+
+def save_calibration(cal: Calibration, path: Path) -> None:
+    """Write atomically (temporary file, then rename): a crash leaves no half-written cache."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    hdr = fits.Header()
+    hdr["PO4AOKEY"] = cal.key
+    hdr["PO4AOVER"] = CACHE_VERSION
+    hdr["NCTRL"] = cal.n_controlled
+    hdus = fits.HDUList([
+        fits.PrimaryHDU(header=hdr),
+        fits.ImageHDU(cal.kl_modes, name="KLMODES"),
+        fits.ImageHDU(cal.kl_variances, name="KLVAR"),
+        fits.ImageHDU(cal.gram, name="GRAM"),
+        fits.ImageHDU(cal.interaction_matrix, name="IM"),
+        fits.ImageHDU(cal.reconstructor, name="REC"),
+        fits.ImageHDU(cal.active.astype(np.uint8), name="ACTIVE"),
+    ])
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".fits.tmp")
+    os.close(fd)
+    try:
+        hdus.writeto(tmp, overwrite=True)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+class CacheError(ValueError):
+    """A calibration file is unreadable, stale or inconsistent."""
+
+
+def load_calibration(path: Path, expected_key: str, n_actuators: int) -> Calibration:
+    try:
+        with fits.open(path, memmap=False) as hdul:
+            hdr = hdul[0].header
+            data = {h.name: np.array(h.data) for h in hdul[1:]}
+    except Exception as exc:  # astropy raises many types for a corrupt file
+        raise CacheError(f"{path}: unreadable FITS ({exc})") from None
+    if hdr.get("PO4AOKEY") != expected_key or hdr.get("PO4AOVER") != CACHE_VERSION:
+        raise CacheError(f"{path}: stale (key {hdr.get('PO4AOKEY')} != {expected_key})")
+    need = ("KLMODES", "KLVAR", "GRAM", "IM", "REC", "ACTIVE")
+    missing = [n for n in need if n not in data]
+    if missing:
+        raise CacheError(f"{path}: missing extensions {missing}")
+    cal = Calibration(kl_modes=data["KLMODES"], kl_variances=data["KLVAR"], n_controlled=int(hdr["NCTRL"]),
+                      gram=data["GRAM"], interaction_matrix=data["IM"], reconstructor=data["REC"].astype(np.float32),
+                      active=data["ACTIVE"].astype(bool), key=expected_key)
+    if (cal.kl_modes.shape[0] != n_actuators or cal.reconstructor.shape[0] != n_actuators
+            or cal.gram.shape != (n_actuators, n_actuators) or int(cal.active.sum()) != n_actuators):
+        raise CacheError(f"{path}: shapes do not match this bench")
+    for name, arr in (("KLMODES", cal.kl_modes), ("REC", cal.reconstructor), ("GRAM", cal.gram)):
+        if not np.all(np.isfinite(arr)):
+            raise CacheError(f"{path}: non-finite values in {name}")
+    return cal
+
+
+def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = None, progress: bool = False,
+                    use_cache: bool = True) -> Calibration:
+    """Load the cached calibration, or build (and cache) it when missing, stale or corrupt."""
+    path = cache_path(cfg, cache_dir)
+    key = calibration_key(cfg)
+    if use_cache and path.exists():
+        try:
+            return load_calibration(path, key, bench.n_actuators)
+        except CacheError as exc:
+            warnings.warn(f"rebuilding calibration: {exc}", stacklevel=2)
+    cal = build_calibration(cfg, bench, progress)
+    if use_cache:
+        save_calibration(cal, path)
+    return cal

@@ -1,0 +1,215 @@
+"""Command line: ``po4ao presets | calibrate | run | train | evaluate``.
+
+Bad input (config values, files, checkpoints) prints one line naming the field or file and exits 2.
+Run folders are written to a temporary sibling and renamed into place at the end, so an interrupted
+or failed command leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="small", help="built-in preset (see `po4ao presets`); default: small")
+    p.add_argument("--config", default=None, metavar="FILE.yaml", help="YAML file of overrides, by section")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one field (repeatable), e.g. --set wfs.magnitude=9")
+    p.add_argument("--cache-dir", default=None, help="calibration cache folder (default: $PO4AO_CACHE or "
+                                                     "~/.cache/po4ao)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="po4ao", description="Policy Optimization for Adaptive Optics")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("presets", help="list the built-in presets")
+
+    p = sub.add_parser("calibrate", help="build (or check) the cached calibration of a bench")
+    _common(p)
+
+    p = sub.add_parser("run", help="run one classical controller on the bench")
+    _common(p)
+    p.add_argument("--controller", choices=("integrator", "ideal"), default="integrator")
+    p.add_argument("--gain", default="auto", help="integrator gain, or 'auto' for the gain search (default)")
+    p.add_argument("--frames", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="run folder (default runs/{preset}__{controller}__{seed}__{time})")
+
+    p = sub.add_parser("train", help="train PO4AO and compare it with the well-tuned integrator")
+    _common(p)
+    p.add_argument("--frames", type=int, default=None,
+                   help="training frames including warm-up (default: 10 episodes after warm-up)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
+    p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+
+    p = sub.add_parser("evaluate", help="re-run the final evaluation of a saved PO4AO checkpoint")
+    p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--out", default=None)
+    p.add_argument("--cache-dir", default=None)
+    p.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise CLIError(f"--{name}: must be >= 1, got {value}")
+
+
+@contextmanager
+def staged_dir(target: Path, allow_existing: bool = False) -> Iterator[Path]:
+    """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed."""
+    if target.exists() and any(target.iterdir()) and not allow_existing:
+        raise CLIError(f"--out {target}: exists and is not empty; choose another folder")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if target.exists():
+        shutil.rmtree(target)
+    os.replace(tmp, target)
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    from .config import list_presets
+
+    for name, desc in list_presets().items():
+        print(f"{name:8s} {desc}")
+    return 0
+
+
+def _load_cfg(args: argparse.Namespace):
+    from .config import load_config
+
+    return load_config(args.preset, args.config, args.overrides)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibration import cache_path, get_calibration
+    from .optics import Bench
+
+    cfg = _load_cfg(args)
+    bench = Bench(cfg, with_science=False)
+    cal = get_calibration(cfg, bench, args.cache_dir, progress=not args.quiet)
+    print(f"{cfg.preset}: {cal.n_actuators} active actuators, {cal.kl_modes.shape[1]} KL modes, "
+          f"{cal.n_controlled} controlled, {cal.reconstructor.shape[1]} sensor signals")
+    print(f"calibration: {cache_path(cfg, args.cache_dir)}")
+    return 0
+
+
+def _write_summary(path: Path, summary: dict) -> None:
+    path.write_text(json.dumps(summary, indent=2, allow_nan=True))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .config import dump_config
+    from .control import Integrator, InstantaneousReference
+    from .env import AOEnv
+    from .report import run_figures
+    from .runner import gain_search, run_controller, run_dir
+
+    _positive("frames", args.frames)
+    cfg = _load_cfg(args)
+    gain: float | None = None
+    if args.gain != "auto":
+        try:
+            gain = float(args.gain)
+        except ValueError:
+            raise CLIError(f"--gain: expected a number or 'auto', got {args.gain!r}") from None
+        if not 0 < gain <= 2:
+            raise CLIError(f"--gain: must be in (0, 2], got {gain}")
+    target = run_dir(args.out, cfg.preset, args.controller, args.seed)
+    with staged_dir(target) as tmp:
+        env = AOEnv(cfg, cache_dir=args.cache_dir)
+        scores = None
+        if args.controller == "integrator":
+            if gain is None:
+                gain, scores = gain_search(env, args.seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames,
+                                           progress=not args.quiet)
+            controller = Integrator(gain)
+        else:
+            controller = InstantaneousReference()
+        tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
+        summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
+                   "gain": gain, "gain_search": scores, **summ, **_bench_facts(env)}
+        (tmp / "config.yaml").write_text(dump_config(cfg))
+        np.savez_compressed(tmp / "telemetry.npz", **tel.arrays(""))
+        _write_summary(tmp / "summary.json", summary)
+        run_figures(tmp)
+    print(f"{args.controller} on {cfg.preset}: residual {summary['residual_rms_nm']:.1f} nm RMS, "
+          f"Strehl {summary['strehl']:.3f} at {cfg.science.wavelength_m * 1e6:.2f} um"
+          + (f", gain {gain:.2f}" if gain is not None else ""))
+    print(f"report: {target}")
+    return 0
+
+
+def _bench_facts(env) -> dict:
+    sci = env.bench.science
+    return {"n_actuators": env.bench.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
+            "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
+            "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
+            "frame_rate_hz": env.cfg.loop.frame_rate_hz}
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .runner_po4ao import train_command
+
+    _positive("frames", args.frames)
+    return train_command(args)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .runner_po4ao import evaluate_command
+
+    _positive("frames", args.frames)
+    return evaluate_command(args)
+
+
+COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, "train": cmd_train,
+            "evaluate": cmd_evaluate}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .calibration import CacheError
+    from .config import ConfigError
+
+    args = build_parser().parse_args(argv)
+    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError)
+    try:
+        from .control.po4ao.checkpoint import CheckpointError
+
+        user_errors = user_errors + (CheckpointError,)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        return COMMANDS[args.command](args)
+    except user_errors as exc:
+        print(f"po4ao: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("po4ao: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

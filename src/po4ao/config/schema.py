@@ -1,0 +1,349 @@
+"""Typed, frozen configuration of the bench, the loop and PO4AO.
+
+Every value of the paper's Table 1 is a named field with its unit in the name
+(``_m`` metres, ``_deg`` degrees, ``_hz`` hertz, ``_mps`` metres per second,
+``_lambda_over_d`` in units of the diffraction angle at the named wavelength).
+Each section validates itself in ``__post_init__`` and raises
+:class:`ConfigError` naming ``section.field`` and the allowed range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or out of range."""
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"{name}: {msg}")
+
+
+@dataclass(frozen=True)
+class TelescopeConfig:
+    """Telescope pupil."""
+
+    diameter_m: float = 2.0
+    """Telescope diameter (m)."""
+    obstruction_ratio: float = 0.14
+    """Central obstruction diameter as a fraction of the pupil diameter (0 to <1)."""
+    pupil_pixels: int = 64
+    """Simulation samples across the pupil (the optical-path grid)."""
+
+    def __post_init__(self) -> None:
+        _check(self.diameter_m > 0, "telescope.diameter_m", f"must be > 0 m, got {self.diameter_m}")
+        _check(0 <= self.obstruction_ratio < 1, "telescope.obstruction_ratio",
+               f"must be in [0, 1), got {self.obstruction_ratio}")
+        _check(self.pupil_pixels >= 8, "telescope.pupil_pixels", f"must be >= 8, got {self.pupil_pixels}")
+
+
+@dataclass(frozen=True)
+class AtmosphereConfig:
+    """Multi-layer frozen-flow von Karman turbulence (defined as optical path)."""
+
+    r0_m: float = 0.16
+    """Fried parameter of the whole profile at ``r0_wavelength_m`` (m)."""
+    r0_wavelength_m: float = 500e-9
+    """Wavelength at which ``r0_m`` is given (m)."""
+    L0_m: float = 30.0
+    """Outer scale, the same for every layer (m)."""
+    heights_m: tuple[float, ...] = (0.0, 4000.0, 10000.0)
+    """Layer altitudes (m)."""
+    cn2_fractions: tuple[float, ...] = (0.5, 0.35, 0.15)
+    """Share of the integrated Cn^2 in each layer (sums to 1)."""
+    wind_speeds_mps: tuple[float, ...] = (10.0, 26.0, 35.0)
+    """Wind speed of each layer (m/s)."""
+    wind_directions_deg: tuple[float, ...] = (0.0, 45.0, 180.0)
+    """Wind direction of each layer (degrees from +x towards +y)."""
+
+    def __post_init__(self) -> None:
+        _check(self.r0_m > 0, "atmosphere.r0_m", f"must be > 0 m, got {self.r0_m}")
+        _check(self.r0_wavelength_m > 0, "atmosphere.r0_wavelength_m", "must be > 0 m")
+        _check(self.L0_m > 0, "atmosphere.L0_m", f"must be > 0 m, got {self.L0_m}")
+        n = len(self.heights_m)
+        _check(n >= 1, "atmosphere.heights_m", "needs at least one layer")
+        for name in ("cn2_fractions", "wind_speeds_mps", "wind_directions_deg"):
+            _check(len(getattr(self, name)) == n, f"atmosphere.{name}",
+                   f"needs one value per layer ({n}), got {len(getattr(self, name))}")
+        _check(all(f >= 0 for f in self.cn2_fractions) and abs(sum(self.cn2_fractions) - 1) < 1e-6,
+               "atmosphere.cn2_fractions", f"must be >= 0 and sum to 1, got {self.cn2_fractions}")
+        _check(all(v >= 0 for v in self.wind_speeds_mps), "atmosphere.wind_speeds_mps", "must be >= 0 m/s")
+
+
+@dataclass(frozen=True)
+class MisregistrationConfig:
+    """Geometric misregistration of the DM with respect to the pupil and sensor."""
+
+    shift_x_pitch: float = 0.0
+    """Shift along x in actuator pitches."""
+    shift_y_pitch: float = 0.0
+    """Shift along y in actuator pitches."""
+    rotation_deg: float = 0.0
+    """Rotation about the pupil centre (degrees)."""
+    magnification: float = 1.0
+    """Scale of the actuator pattern (1 = nominal)."""
+
+    def __post_init__(self) -> None:
+        _check(0.5 < self.magnification < 2, "dm.*misregistration.magnification",
+               f"must be in (0.5, 2), got {self.magnification}")
+
+    @property
+    def is_identity(self) -> bool:
+        return (self.shift_x_pitch, self.shift_y_pitch, self.rotation_deg, self.magnification) == (0, 0, 0, 1)
+
+
+@dataclass(frozen=True)
+class DMConfig:
+    """Deformable mirror with Gaussian influence functions on a square grid."""
+
+    actuators_across: int = 17
+    """Actuators across the square grid."""
+    pitch_m: float = 0.125
+    """Actuator pitch projected on the primary (m)."""
+    coupling: float = 0.3
+    """Influence of an actuator at its neighbour's position (0 to 1)."""
+    active_threshold: float = 0.5
+    """Minimum share of an influence function's energy inside the pupil for the actuator to be active."""
+    stroke_m: float = 4e-6
+    """Maximum absolute command per actuator, as optical path (m); commands are clipped to it."""
+    misregistration: MisregistrationConfig = field(default_factory=MisregistrationConfig)
+    """Misregistration during operation."""
+    calibration_misregistration: MisregistrationConfig = field(default_factory=MisregistrationConfig)
+    """Misregistration while the interaction matrix is measured."""
+
+    def __post_init__(self) -> None:
+        _check(self.actuators_across >= 3, "dm.actuators_across", f"must be >= 3, got {self.actuators_across}")
+        _check(self.pitch_m > 0, "dm.pitch_m", f"must be > 0 m, got {self.pitch_m}")
+        _check(0 < self.coupling < 1, "dm.coupling", f"must be in (0, 1), got {self.coupling}")
+        _check(0 < self.active_threshold <= 1, "dm.active_threshold", "must be in (0, 1]")
+        _check(self.stroke_m > 0, "dm.stroke_m", "must be > 0 m")
+
+
+@dataclass(frozen=True)
+class WFSConfig:
+    """Wavefront sensor: pyramid (modulated or not) or ideal."""
+
+    kind: str = "pyramid"
+    """``pyramid`` or ``ideal`` (noiseless least-squares projection of the residual onto the DM)."""
+    subapertures: int = 16
+    """Pyramid pupil images are binned to this many pixels across."""
+    modulation_lambda_over_d: float = 2.0
+    """Modulation radius (lambda/D at the WFS wavelength); 0 = non-modulated."""
+    modulation_steps: int = 12
+    """Tip-tilt positions per modulation cycle."""
+    signal: str = "slopes"
+    """``slopes`` (two normalised differences) or ``pixels`` (normalised valid pixels)."""
+    wavelength_m: float = 0.85e-6
+    """Sensing wavelength (m)."""
+    magnitude: float = 0.0
+    """Guide-star magnitude."""
+    photons_per_frame_0mag: float = 7.7e6
+    """Photons per frame collected by the whole aperture from a 0 mag star."""
+    photon_noise: bool = True
+    """Poisson noise on the detector."""
+    read_noise_e: float = 0.0
+    """Gaussian read noise per detector pixel (electrons RMS)."""
+
+    def __post_init__(self) -> None:
+        _check(self.kind in ("pyramid", "ideal"), "wfs.kind", f"must be 'pyramid' or 'ideal', got {self.kind!r}")
+        _check(self.subapertures >= 4, "wfs.subapertures", f"must be >= 4, got {self.subapertures}")
+        _check(self.modulation_lambda_over_d >= 0, "wfs.modulation_lambda_over_d", "must be >= 0")
+        _check(self.modulation_steps >= 1, "wfs.modulation_steps", "must be >= 1")
+        _check(self.signal in ("slopes", "pixels"), "wfs.signal", f"must be 'slopes' or 'pixels', got {self.signal!r}")
+        _check(self.wavelength_m > 0, "wfs.wavelength_m", "must be > 0 m")
+        _check(self.photons_per_frame_0mag > 0, "wfs.photons_per_frame_0mag", "must be > 0")
+        _check(self.read_noise_e >= 0, "wfs.read_noise_e", "must be >= 0")
+
+    @property
+    def photons_per_frame(self) -> float:
+        return self.photons_per_frame_0mag * 10 ** (-0.4 * self.magnitude)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop timing, calibration and the integrator."""
+
+    frame_rate_hz: float = 1000.0
+    """Loop frame rate (Hz)."""
+    delay_frames: int = 2
+    """Total delay: the command computed from frame t's measurement first acts on frame t+delay."""
+    gain: float = 0.5
+    """Integrator gain used when no gain search is run."""
+    leak: float = 1.0
+    """Leak factor of the command update v_t = leak * v_{t-1} + a_t (1 = no leak)."""
+    kl_fraction: float = 0.85
+    """Share of the (non-piston) KL modes that are controlled."""
+    reconstructor: str = "modal"
+    """``modal`` (C = (D P_m)^+ in the KL basis) or ``tikhonov`` (zonal, (D^T D + alpha I)^-1 D^T)."""
+    tikhonov_alpha: float = 1e-2
+    """Tikhonov regularisation relative to the largest eigenvalue of D^T D."""
+    poke_amplitude_m: float = 10e-9
+    """Push-pull amplitude of each calibration mode, as optical path RMS over the pupil (m)."""
+
+    def __post_init__(self) -> None:
+        _check(self.frame_rate_hz > 0, "loop.frame_rate_hz", "must be > 0 Hz")
+        _check(isinstance(self.delay_frames, int) and self.delay_frames >= 1, "loop.delay_frames",
+               f"must be an integer >= 1, got {self.delay_frames}")
+        _check(0 < self.gain <= 2, "loop.gain", f"must be in (0, 2], got {self.gain}")
+        _check(0 < self.leak <= 1, "loop.leak", f"must be in (0, 1], got {self.leak}")
+        _check(0 < self.kl_fraction <= 1, "loop.kl_fraction", f"must be in (0, 1], got {self.kl_fraction}")
+        _check(self.reconstructor in ("modal", "tikhonov"), "loop.reconstructor",
+               f"must be 'modal' or 'tikhonov', got {self.reconstructor!r}")
+        _check(self.tikhonov_alpha >= 0, "loop.tikhonov_alpha", "must be >= 0")
+        _check(self.poke_amplitude_m > 0, "loop.poke_amplitude_m", "must be > 0 m")
+
+
+@dataclass(frozen=True)
+class ScienceConfig:
+    """Science path: PSF, Strehl and coronagraph."""
+
+    wavelength_m: float = 1.65e-6
+    """Science wavelength (m)."""
+    coronagraph: str = "perfect"
+    """``perfect`` (Cavarroc et al. 2006) or ``lyot``."""
+    lyot_mask_radius_lambda_over_d: float = 2.5
+    """Radius of the Lyot focal-plane mask (lambda/D at the science wavelength)."""
+    lyot_stop_fraction: float = 0.95
+    """Lyot stop diameter as a fraction of the pupil diameter."""
+    focal_sampling: int = 4
+    """Focal-plane pixels per lambda/D."""
+    field_radius_lambda_over_d: float = 0.0
+    """Half-width of the science image (lambda/D); 0 picks 1.5x the DM control radius."""
+    strehl_every: int = 10
+    """During training, the science path runs every this many frames to give the Strehl curve."""
+
+    def __post_init__(self) -> None:
+        _check(self.wavelength_m > 0, "science.wavelength_m", "must be > 0 m")
+        _check(self.coronagraph in ("perfect", "lyot"), "science.coronagraph",
+               f"must be 'perfect' or 'lyot', got {self.coronagraph!r}")
+        _check(self.lyot_mask_radius_lambda_over_d > 0, "science.lyot_mask_radius_lambda_over_d", "must be > 0")
+        _check(0 < self.lyot_stop_fraction <= 1, "science.lyot_stop_fraction", "must be in (0, 1]")
+        _check(self.focal_sampling >= 2, "science.focal_sampling", "must be >= 2")
+        _check(self.field_radius_lambda_over_d >= 0, "science.field_radius_lambda_over_d", "must be >= 0")
+        _check(self.strehl_every >= 1, "science.strehl_every", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class PO4AOConfig:
+    """PO4AO hyper-parameters (paper Tables 1 and 2, section 6.2)."""
+
+    history_obs: int = 15
+    """k: past observations in the state."""
+    history_act: int = 15
+    """m: past actions in the state."""
+    ensemble_size: int = 5
+    """Dynamics models in the ensemble."""
+    filters: int = 32
+    """Convolution filters per hidden layer."""
+    layers: int = 3
+    """Convolution layers (3x3, padding 1)."""
+    leaky_slope: float = 0.01
+    """Negative slope of the Leaky ReLU."""
+    planning_horizon: int = 4
+    """H: model steps the policy is optimised over."""
+    episode_frames: int = 500
+    """T: frames per episode."""
+    warmup_episodes: int = 10
+    """Episodes of integrator plus binary noise before the policy takes over."""
+    warmup_noise_nm: float = 20.0
+    """Binary exploration noise in the first warm-up episode (optical path nm per actuator, before projection);
+    it falls linearly to zero in the last warm-up episode."""
+    dynamics_iterations: int = 15
+    """Adam steps on the dynamics per episode."""
+    policy_iterations: int = 10
+    """Adam steps on the policy per episode."""
+    handover_dynamics_iterations: int = 300
+    """Extra Adam steps on the dynamics after the last warm-up episode, before the policy takes over."""
+    handover_policy_iterations: int = 150
+    """Extra Adam steps on the policy after the last warm-up episode."""
+    batch_size: int = 32
+    """Mini-batch size."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip of the dynamics updates (0 = off)."""
+    dynamics_lr: float = 1e-3
+    """Adam learning rate of the dynamics."""
+    policy_lr: float = 1e-3
+    """Adam learning rate of the policy."""
+    action_penalty: float = 0.0
+    """Weight of ||a||^2 in the policy loss (0 = off, as in the paper)."""
+    capacity_episodes: int = 0
+    """Keep only this many newest episodes in the data set (0 = keep everything)."""
+    torch_threads: int = 0
+    """Threads for torch on the CPU (0 = leave torch's default)."""
+
+    def __post_init__(self) -> None:
+        for name in ("history_obs", "history_act", "ensemble_size", "filters", "layers", "planning_horizon",
+                     "episode_frames", "dynamics_iterations", "policy_iterations", "batch_size"):
+            _check(int(getattr(self, name)) >= 1, f"po4ao.{name}", f"must be >= 1, got {getattr(self, name)}")
+        _check(self.layers >= 2, "po4ao.layers", "must be >= 2")
+        _check(self.warmup_episodes >= 0, "po4ao.warmup_episodes", "must be >= 0")
+        _check(self.warmup_noise_nm >= 0, "po4ao.warmup_noise_nm", "must be >= 0")
+        _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
+               "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")
+        _check(self.dynamics_lr > 0, "po4ao.dynamics_lr", "must be > 0")
+        _check(self.policy_lr > 0, "po4ao.policy_lr", "must be > 0")
+        _check(self.action_penalty >= 0, "po4ao.action_penalty", "must be >= 0")
+        _check(self.grad_clip >= 0, "po4ao.grad_clip", "must be >= 0")
+        _check(self.handover_dynamics_iterations >= 0, "po4ao.handover_dynamics_iterations", "must be >= 0")
+        _check(self.handover_policy_iterations >= 0, "po4ao.handover_policy_iterations", "must be >= 0")
+        _check(self.capacity_episodes >= 0, "po4ao.capacity_episodes", "must be >= 0")
+        _check(self.torch_threads >= 0, "po4ao.torch_threads", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation and the integrator gain search."""
+
+    frames: int = 1000
+    """Frames of each final evaluation (science path on)."""
+    settle_frames: int = 200
+    """Frames of integrator control before every evaluation, so each controller starts from a closed loop."""
+    gain_candidates: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+    """Integrator gains tried by the gain search."""
+    gain_search_frames: int = 300
+    """Frames per candidate gain (the first third is discarded as transient)."""
+    seed_offset: int = 1000
+    """The evaluation turbulence uses seed + seed_offset, the same for every controller."""
+
+    def __post_init__(self) -> None:
+        _check(self.frames >= 1, "eval.frames", "must be >= 1")
+        _check(self.settle_frames >= 0, "eval.settle_frames", "must be >= 0")
+        _check(len(self.gain_candidates) >= 1 and all(0 < g <= 2 for g in self.gain_candidates),
+               "eval.gain_candidates", "must be a non-empty list of gains in (0, 2]")
+        _check(self.gain_search_frames >= 10, "eval.gain_search_frames", "must be >= 10")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration tree."""
+
+    preset: str = "small"
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    dm: DMConfig = field(default_factory=DMConfig)
+    wfs: WFSConfig = field(default_factory=WFSConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    science: ScienceConfig = field(default_factory=ScienceConfig)
+    po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        # Cross-section checks: the DM grid must cover the pupil.
+        dm_extent = (self.dm.actuators_across - 1) * self.dm.pitch_m
+        _check(dm_extent >= 0.95 * self.telescope.diameter_m - 1e-9, "dm.actuators_across",
+               f"the {self.dm.actuators_across}x{self.dm.actuators_across} grid at {self.dm.pitch_m} m pitch spans "
+               f"{dm_extent:.3f} m and does not cover the {self.telescope.diameter_m} m pupil")
+        _check(dm_extent <= 2.0 * self.telescope.diameter_m, "dm.pitch_m",
+               f"the DM grid spans {dm_extent:.3f} m, more than twice the pupil; check dm.pitch_m")
+        if self.wfs.kind == "pyramid":
+            _check(self.telescope.pupil_pixels % self.wfs.subapertures == 0, "wfs.subapertures",
+                   f"telescope.pupil_pixels ({self.telescope.pupil_pixels}) must be a multiple of it "
+                   f"({self.wfs.subapertures})")
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)

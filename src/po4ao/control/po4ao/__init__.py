@@ -1,0 +1,23 @@
+"""PO4AO: model-based policy optimisation for adaptive optics (Nousiainen et al. 2022).
+
+* :mod:`.models`: the batched dynamics ensemble, the policy and its KL projection.
+* :mod:`.buffer`: the episode data set (windows never cross episodes, per-member bootstrap).
+* :mod:`.trainer`: dynamics fitting and the policy objective through the frozen model.
+* :mod:`.agent`: the controller that runs at frame rate.
+* :mod:`.checkpoint`: safe save and load.
+
+Algorithm 1's outer loop (run an episode, fit, improve) is :func:`po4ao.runner_po4ao.train_po4ao`.
+"""
+
+from .agent import HistoryRing, PO4AOAgent, RealTimePipeline
+from .buffer import Batch, EpisodeBuffer
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .models import DynamicsEnsemble, EnsembleConv, KLProjection, Policy
+from .trainer import ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
+from .warmup import NoisyIntegrator, warmup_sigma
+
+__all__ = [
+    "Batch", "CheckpointError", "DynamicsEnsemble", "EnsembleConv", "EpisodeBuffer", "HistoryRing",
+    "KLProjection", "ModelRolloutLoss", "PO4AOAgent", "PO4AOLearner", "Policy", "RealTimePipeline", "RoundStats",
+    "NoisyIntegrator", "load_checkpoint", "save_checkpoint", "shift_state", "warmup_sigma",
+]

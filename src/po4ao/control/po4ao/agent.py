@@ -1,0 +1,107 @@
+"""The PO4AO controller in the loop: history ring buffers, preallocated tensors, inference mode."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .models import Policy
+
+
+class HistoryRing:
+    """Last ``depth`` images, readable oldest to newest as one contiguous view without copying.
+
+    Each push writes the image twice (at ``p`` and ``p + depth``), so ``data[p:p + depth]`` is always
+    the ordered window: no roll, no concatenation, no allocation per step.
+    """
+
+    def __init__(self, depth: int, shape: tuple[int, int], device: torch.device) -> None:
+        self.depth = depth
+        self.data = torch.zeros((2 * depth, *shape), dtype=torch.float32, device=device)
+        self.p = 0
+
+    def push(self, img: torch.Tensor) -> None:
+        self.data[self.p].copy_(img)
+        self.data[self.p + self.depth].copy_(img)
+        self.p = (self.p + 1) % self.depth
+
+    def window(self) -> torch.Tensor:
+        return self.data[self.p:self.p + self.depth]
+
+    def clear(self) -> None:
+        self.data.zero_()
+        self.p = 0
+
+
+class PO4AOAgent:
+    """Runs the policy at frame rate. Implements :class:`~po4ao.control.Controller`.
+
+    ``act(o_t)`` pushes ``o_t`` into the observation history, evaluates ``pi(s_t)`` and pushes the action.
+    ``record(o_t, a_t)`` keeps the history up to date while another controller drives the loop
+    (warm-up, settling), so the policy can take over at any frame.
+    """
+
+    def __init__(self, policy: Policy, scale: float, grid_shape: tuple[int, int],
+                 device: str | torch.device = "cpu") -> None:
+        self.name = "po4ao"
+        self.policy = policy
+        self.scale = float(scale)
+        self.device = torch.device(device)
+        self.k, self.m = policy.k, policy.m
+        self.obs_ring = HistoryRing(self.k, grid_shape, self.device)
+        self.act_ring = HistoryRing(self.m, grid_shape, self.device)
+        self._input = torch.zeros((1, self.k + self.m, *grid_shape), dtype=torch.float32, device=self.device)
+        self._staging = torch.zeros(grid_shape, dtype=torch.float32, device=self.device)
+
+    def reset(self) -> None:
+        self.obs_ring.clear()
+        self.act_ring.clear()
+
+    def _push_np(self, ring: HistoryRing, img: np.ndarray) -> None:
+        self._staging.copy_(torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32)))
+        self._staging.div_(self.scale)
+        ring.push(self._staging)
+
+    def record(self, obs: np.ndarray, action: np.ndarray) -> None:
+        self._push_np(self.obs_ring, obs)
+        self._push_np(self.act_ring, action)
+
+    @torch.inference_mode()
+    def step_normalised(self, obs: torch.Tensor) -> torch.Tensor:
+        """Device-side step on a normalised observation image; returns the normalised action."""
+        self.obs_ring.push(obs)
+        self._input[0, :self.k].copy_(self.obs_ring.window())
+        self._input[0, self.k:].copy_(self.act_ring.window())
+        a = self.policy(self._input)[0]
+        self.act_ring.push(a)
+        return a
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self._staging.copy_(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
+        self._staging.div_(self.scale)
+        a = self.step_normalised(self._staging)
+        out = (a * self.scale).cpu().numpy()
+        if not np.all(np.isfinite(out)):
+            raise FloatingPointError("po4ao: the policy produced NaN or infinite commands")
+        return out
+
+
+class RealTimePipeline:
+    """Signal vector -> reconstruction -> grid image -> policy -> KL projection -> command image, all on one
+    device with preallocated tensors: what a real-time computer would run each frame (used by the
+    latency benchmark)."""
+
+    def __init__(self, agent: PO4AOAgent, reconstructor: np.ndarray, active_mask: np.ndarray) -> None:
+        self.agent = agent
+        dev = agent.device
+        self.rec = torch.as_tensor(reconstructor / (agent.scale * 1e-9), dtype=torch.float32, device=dev)
+        self.index = torch.as_tensor(np.flatnonzero(active_mask.ravel()), device=dev)
+        self.n = active_mask.shape[0]
+        self._obs = torch.zeros(self.n * self.n, dtype=torch.float32, device=dev)
+        self._vec = torch.zeros(self.rec.shape[0], dtype=torch.float32, device=dev)
+
+    @torch.inference_mode()
+    def __call__(self, signal: torch.Tensor) -> torch.Tensor:
+        torch.mv(self.rec, signal, out=self._vec)
+        self._obs.index_copy_(0, self.index, self._vec)
+        return self.agent.step_normalised(self._obs.view(self.n, self.n))

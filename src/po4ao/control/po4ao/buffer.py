@@ -1,0 +1,128 @@
+"""Episode data set: windows sampled inside one episode, never across a boundary; per-member bootstrap."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Batch(NamedTuple):
+    """A mini-batch of transitions (numpy, float32, raw units)."""
+
+    state: np.ndarray
+    """(..., k+m, n, n): observations o_{t-k+1..t} then actions a_{t-m..t-1}, oldest first in each block."""
+    action: np.ndarray
+    """(..., n, n): a_t."""
+    next_obs: np.ndarray
+    """(..., n, n): o_{t+1}."""
+
+
+class EpisodeBuffer:
+    """Stores whole episodes: ``obs`` (T+1, n, n) = o_0..o_T and ``act`` (T, n, n) = a_0..a_{T-1}.
+
+    A window at time t needs ``t >= max(k-1, m)`` (history inside the episode) and ``t <= T-1`` (a next
+    observation). Each ensemble member draws its own bootstrap sample (with replacement) of every new
+    episode's windows, so each member sees a different subset of the data.
+    """
+
+    def __init__(self, k: int, m: int, members: int, capacity_episodes: int = 0, seed: int = 0) -> None:
+        self.k, self.m, self.members = k, m, members
+        self.capacity = capacity_episodes
+        self.rng = np.random.default_rng(seed)
+        self.obs: list[np.ndarray] = []
+        self.act: list[np.ndarray] = []
+        self.ids: list[int] = []
+        self._next_id = 0
+        self._boot: list[list[np.ndarray]] = [[] for _ in range(members)]
+
+    @property
+    def t_min(self) -> int:
+        return max(self.k - 1, self.m)
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    @property
+    def n_windows(self) -> int:
+        return sum(o.shape[0] - 1 - self.t_min for o in self.obs)
+
+    def add_episode(self, obs: np.ndarray, act: np.ndarray) -> None:
+        obs = np.asarray(obs, dtype=np.float32)
+        act = np.asarray(act, dtype=np.float32)
+        if obs.shape[0] != act.shape[0] + 1:
+            raise ValueError(f"episode: need T+1 observations for T actions, got {obs.shape[0]} and {act.shape[0]}")
+        if obs.shape[0] - 1 <= self.t_min:
+            raise ValueError(f"episode: {act.shape[0]} frames is too short for k={self.k}, m={self.m}")
+        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(act))):
+            raise ValueError("episode: contains NaN or infinite values")
+        eid = self._next_id
+        self._next_id += 1
+        self.obs.append(obs)
+        self.act.append(act)
+        self.ids.append(eid)
+        ts = np.arange(self.t_min, act.shape[0])
+        for e in range(self.members):
+            pick = self.rng.choice(ts, size=ts.size, replace=True)
+            self._boot[e].append(np.stack([np.full(ts.size, eid), pick], axis=1))
+        if self.capacity and len(self.obs) > self.capacity:
+            self.obs.pop(0)
+            self.act.pop(0)
+            self.ids.pop(0)
+            for e in range(self.members):
+                self._boot[e].pop(0)
+
+    def _window(self, eid: int, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        i = self.ids.index(eid)
+        o, a = self.obs[i], self.act[i]
+        state = np.concatenate([o[t - self.k + 1:t + 1], a[t - self.m:t]], axis=0)
+        return state, a[t], o[t + 1]
+
+    def windows(self, pairs: np.ndarray) -> Batch:
+        """Gather windows for an array of (episode_id, t) pairs."""
+        parts = [self._window(int(e), int(t)) for e, t in pairs.reshape(-1, 2)]
+        s, a, o = (np.stack(x) for x in zip(*parts))
+        return Batch(s, a, o)
+
+    def all_pairs(self) -> np.ndarray:
+        return np.concatenate([np.stack([np.full(o.shape[0] - 1 - self.t_min, eid),
+                                         np.arange(self.t_min, o.shape[0] - 1)], axis=1)
+                               for eid, o in zip(self.ids, self.obs)])
+
+    def sample_members(self, batch_size: int) -> Batch:
+        """One batch per member from its bootstrap sample: arrays shaped (B, E, ...)."""
+        pairs = []
+        for e in range(self.members):
+            boot = np.concatenate(self._boot[e])
+            pairs.append(boot[self.rng.integers(0, len(boot), batch_size)])
+        stacked = np.stack(pairs, axis=1)  # (B, E, 2)
+        flat = self.windows(stacked)
+        b, e = batch_size, self.members
+        return Batch(*(x.reshape(b, e, *x.shape[1:]) for x in flat))
+
+    def sample_states(self, batch_size: int) -> np.ndarray:
+        """Initial states for policy optimisation, uniformly over all windows: (B, k+m, n, n)."""
+        pairs = self.all_pairs()
+        return self.windows(pairs[self.rng.integers(0, len(pairs), batch_size)]).state
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays for saving (no pickles)."""
+        out: dict[str, np.ndarray] = {"ids": np.asarray(self.ids, dtype=np.int64),
+                                      "next_id": np.asarray(self._next_id)}
+        for i, eid in enumerate(self.ids):
+            out[f"obs_{eid}"] = self.obs[i]
+            out[f"act_{eid}"] = self.act[i]
+            for e in range(self.members):
+                out[f"boot_{eid}_{e}"] = self._boot[e][i]
+        return out
+
+    def load_arrays(self, data: dict[str, np.ndarray]) -> None:
+        self.obs, self.act, self.ids = [], [], []
+        self._boot = [[] for _ in range(self.members)]
+        for eid in data["ids"].tolist():
+            self.obs.append(np.asarray(data[f"obs_{eid}"], dtype=np.float32))
+            self.act.append(np.asarray(data[f"act_{eid}"], dtype=np.float32))
+            self.ids.append(int(eid))
+            for e in range(self.members):
+                self._boot[e].append(np.asarray(data[f"boot_{eid}_{e}"]))
+        self._next_id = int(data["next_id"])

@@ -1,0 +1,112 @@
+"""PO4AO networks: a batched ensemble of convolutional dynamics models and the KL-projected policy.
+
+Tensors are ``(batch, channels, n, n)`` images on the actuator grid. The state channels are the last
+``k`` observations then the last ``m`` actions, each block ordered oldest to newest.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class EnsembleConv(nn.Module):
+    """``E`` independent fully convolutional nets run as one grouped convolution stack.
+
+    Member ``e`` reads channels ``[e*C_in, (e+1)*C_in)`` of the input and writes output channel ``e``.
+    Every layer is a 3x3 convolution with padding 1; Leaky ReLU between layers.
+    """
+
+    def __init__(self, members: int, in_channels: int, filters: int, layers: int, leaky_slope: float) -> None:
+        super().__init__()
+        self.members, self.in_channels = members, in_channels
+        widths = [in_channels] + [filters] * (layers - 1) + [1]
+        self.convs = nn.ModuleList(
+            nn.Conv2d(members * a, members * b, 3, padding=1, groups=members) for a, b in zip(widths[:-1], widths[1:])
+        )
+        self.act = nn.LeakyReLU(leaky_slope)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: (B, E*C_in, n, n) -> (B, E, n, n)."""
+        for i, conv in enumerate(self.convs):
+            x = conv(x)
+            if i < len(self.convs) - 1:
+                x = self.act(x)
+        return x
+
+    def member_forward(self, e: int, x: torch.Tensor) -> torch.Tensor:
+        """Member ``e`` alone on (B, C_in, n, n), using its slice of the grouped weights (for tests)."""
+        for i, conv in enumerate(self.convs):
+            out_per = conv.out_channels // self.members
+            w = conv.weight[e * out_per:(e + 1) * out_per]
+            b = conv.bias[e * out_per:(e + 1) * out_per]
+            x = nn.functional.conv2d(x, w, b, padding=1)
+            if i < len(self.convs) - 1:
+                x = self.act(x)
+        return x
+
+
+class DynamicsEnsemble(nn.Module):
+    """Predicts ``o_{t+1}`` from ``(s_t, a_t)``; output masked to the active actuators."""
+
+    def __init__(self, members: int, k: int, m: int, filters: int, layers: int, leaky_slope: float,
+                 mask: torch.Tensor) -> None:
+        super().__init__()
+        self.members, self.k, self.m = members, k, m
+        self.net = EnsembleConv(members, k + m + 1, filters, layers, leaky_slope)
+        self.register_buffer("mask", mask.to(torch.float32).reshape(1, 1, *mask.shape[-2:]))
+
+    def forward_members(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Each member on its own input: ``state`` (B, E, k+m, n, n), ``action`` (B, E, n, n) -> (B, E, n, n)."""
+        b, e, c, h, w = state.shape
+        x = torch.cat([state, action.unsqueeze(2)], dim=2).reshape(b, e * (c + 1), h, w)
+        return self.net(x) * self.mask
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """All members on the same input, averaged: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, n, n)."""
+        x = torch.cat([state, action.unsqueeze(1)], dim=1)
+        x = x.repeat(1, self.members, 1, 1)
+        return (self.net(x) * self.mask).mean(dim=1)
+
+
+class KLProjection(nn.Module):
+    """Pupil-orthogonal projection onto the controlled KL modes, ``B^+ B``, as two thin products.
+
+    ``P x = (x @ L) @ R`` with ``L = G K_c`` (n_act x n_c) and ``R = K_c^T`` (n_c x n_act).
+    """
+
+    def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: int) -> None:
+        super().__init__()
+        self.register_buffer("left", left.to(torch.float32))
+        self.register_buffer("right", right.to(torch.float32))
+        self.register_buffer("active_index", active_index.to(torch.long))
+        self.grid = grid
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        """(B, n, n) -> (B, n, n), projected and zero off the active actuators."""
+        b = img.shape[0]
+        flat = img.reshape(b, -1)
+        vec = flat.index_select(1, self.active_index)
+        proj = (vec @ self.left) @ self.right
+        out = torch.zeros_like(flat)
+        out.index_copy_(1, self.active_index, proj)
+        return out.reshape(b, self.grid, self.grid)
+
+
+class Policy(nn.Module):
+    """``pi(s_t) = B^+ B F(s_t)``: the convolutional trunk, then the KL projection (masked)."""
+
+    def __init__(self, k: int, m: int, filters: int, layers: int, leaky_slope: float,
+                 projection: KLProjection) -> None:
+        super().__init__()
+        self.k, self.m = k, m
+        self.net = EnsembleConv(1, k + m, filters, layers, leaky_slope)
+        self.projection = projection
+        # Start near zero action so the first policy rollouts are gentle.
+        with torch.no_grad():
+            self.net.convs[-1].weight.mul_(0.1)
+            self.net.convs[-1].bias.zero_()
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        """(B, k+m, n, n) -> (B, n, n)."""
+        return self.projection(self.net(state)[:, 0])

@@ -1,0 +1,41 @@
+"""Warm-up behaviour (paper section 6.2): the integrator plus binary noise ``sigma x``, ``x in {-1, 1}``,
+projected on the controlled KL modes, with sigma falling linearly to zero in the last warm-up episode."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:
+    """Noise amplitude of warm-up episode ``episode`` (0-based): ``sigma0`` first, 0 in the last."""
+    if episode >= warmup_episodes:
+        return 0.0
+    if warmup_episodes == 1:
+        return sigma0
+    return sigma0 * (1.0 - episode / (warmup_episodes - 1))
+
+
+class NoisyIntegrator:
+    """``a_t = g o_t + sigma P x_t``. Implements :class:`~po4ao.control.Controller`."""
+
+    def __init__(self, gain: float, sigma_nm: float, projection: tuple[np.ndarray, np.ndarray],
+                 active_mask: np.ndarray, rng: np.random.Generator) -> None:
+        self.name = "noisy integrator"
+        self.gain, self.sigma = float(gain), float(sigma_nm)
+        self.left, self.right = projection
+        self.index = np.flatnonzero(active_mask.ravel())
+        self.shape = active_mask.shape
+        self.rng = rng
+
+    def reset(self) -> None:
+        pass
+
+    def noise(self) -> np.ndarray:
+        x = self.rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.index.size)
+        img = np.zeros(self.shape[0] * self.shape[1], dtype=np.float32)
+        img[self.index] = (x @ self.left) @ self.right
+        return self.sigma * img.reshape(self.shape)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        a = (self.gain * np.asarray(obs)).astype(np.float32)
+        return a + self.noise() if self.sigma > 0 else a

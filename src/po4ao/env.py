@@ -1,0 +1,147 @@
+"""``AOEnv``: one AO loop frame per step, as a Gymnasium environment.
+
+Units and conventions
+---------------------
+* Observations and actions are images on the ``n x n`` actuator grid, in **nanometres of optical path**,
+  zero off the active actuators.
+* Observation ``o_t = C w_t``: the reconstructed residual of frame t (the command that reproduces it).
+* Action ``a_t``: the differential command, applied as ``v_t = leak * v_{t-1} + a_t`` and clipped to the
+  stroke. The integrator's action is ``g * o_t``.
+* Delay: the command computed from the measurement of frame t first acts on frame ``t + delay_frames``.
+* Reward of ``step(a_t)``: ``-||o_{t+1}||^2`` (nm^2).
+* ``reset(seed=S)`` fixes the turbulence and the noise: the photon noise of frame t is drawn from a
+  generator seeded by ``(S, t)``, so two controllers run with the same seed see the same turbulence and,
+  frame by frame, the same noise draws.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .calibration import Calibration, get_calibration
+from .config import Config
+from .optics import Bench, ScienceFrame
+
+NM = 1e-9
+
+
+class AOEnv(gym.Env):
+    """Closed-loop AO bench: delay line, noise and reward around a :class:`~po4ao.optics.Bench`."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cfg: Config, bench: Bench | None = None, calibration: Calibration | None = None,
+                 cache_dir: str | Path | None = None, science_every: int = 0) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.bench = bench if bench is not None else Bench(cfg)
+        self.calibration = calibration if calibration is not None else get_calibration(cfg, self.bench, cache_dir)
+        self.grid_shape = self.bench.grid_shape
+        self.active_mask = self.bench.active.reshape(self.grid_shape)
+        self._active_flat = np.flatnonzero(self.bench.active)
+        n = self.bench.n_actuators
+        stroke_nm = cfg.dm.stroke_m / NM
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=self.grid_shape, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-stroke_nm, stroke_nm, shape=self.grid_shape, dtype=np.float32)
+        self.science_every = science_every
+        """Run the science path every this many frames (0 = never); its result is ``info['science']``."""
+        self._rec = self.calibration.reconstructor
+        self._v = np.zeros(n)
+        self._delay: deque[np.ndarray] = deque()
+        self._t = 0
+        self._seed = 0
+        self._residual = np.zeros(self.bench.pupil.grid.size)
+
+    # -- conversions -------------------------------------------------------------------------------
+    def to_grid(self, vec: np.ndarray) -> np.ndarray:
+        """Active-actuator vector -> grid image (float32)."""
+        img = np.zeros(self.grid_shape[0] * self.grid_shape[1], dtype=np.float32)
+        img[self._active_flat] = vec
+        return img.reshape(self.grid_shape)
+
+    def from_grid(self, img: np.ndarray) -> np.ndarray:
+        """Grid image -> active-actuator vector."""
+        return np.asarray(img).reshape(-1)[self._active_flat]
+
+    # -- loop ---------------------------------------------------------------------------------------
+    @property
+    def frame(self) -> int:
+        return self._t
+
+    @property
+    def command(self) -> np.ndarray:
+        """Current command ``v_t`` over the active actuators (m)."""
+        return self._v.copy()
+
+    @property
+    def residual_opd(self) -> np.ndarray:
+        """Residual optical path of the current frame on the pupil grid (m)."""
+        return self._residual
+
+    def _noise_rng(self) -> np.random.Generator:
+        return np.random.default_rng([self._seed, self._t])
+
+    def _observe(self, noisy: bool = True) -> np.ndarray:
+        w = self.bench.measure(self._residual, self._noise_rng() if noisy else None)
+        return (self._rec @ w) / NM
+
+    def _info(self) -> dict[str, Any]:
+        info: dict[str, Any] = {"frame": self._t, "residual_rms_nm": self.bench.rms_nm(self._residual)}
+        if self.science_every and self._t % self.science_every == 0:
+            frame: ScienceFrame = self.bench.expose(self._residual)
+            info["science"] = frame
+            info["strehl"] = frame.strehl
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
+        self.bench.reset(self._seed)
+        self._t = 0
+        self._v = np.zeros(self.bench.n_actuators)
+        self._delay = deque(np.zeros(self.bench.n_actuators) for _ in range(self.cfg.loop.delay_frames - 1))
+        self._residual = self.bench.residual_opd(self._v)
+        obs = self.to_grid(self._observe())
+        return obs, self._info()
+
+    def step(self, action: np.ndarray):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.grid_shape:
+            raise ValueError(f"action: expected shape {self.grid_shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action: contains NaN or infinite values (a diverged controller?)")
+        stroke = self.cfg.dm.stroke_m
+        self._v = np.clip(self.cfg.loop.leak * self._v + self.from_grid(a) * NM, -stroke, stroke)
+        self._delay.append(self._v.copy())
+        applied = self._delay.popleft()
+        self._t += 1
+        self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
+        self._residual = self.bench.residual_opd(applied)
+        o = self._observe()
+        reward = -float(np.dot(o, o))
+        return self.to_grid(o), reward, False, False, self._info()
+
+    def step_instantaneous(self, iterations: int | None = None):
+        """The 'no noise, no temporal error' reference frame.
+
+        Advance the turbulence, then correct *this* frame with the noiseless sensor: ``iterations`` rounds
+        of ``v <- v + C w(residual)`` on the same frozen turbulence (1 for the ideal sensor, where one
+        round is the exact projection; 3 for the pyramid). Limited by fitting error, and for the pyramid
+        also by aliasing and the filtered modes. Returns the same five values as :meth:`step`.
+        """
+        if iterations is None:
+            iterations = 1 if self.cfg.wfs.kind == "ideal" else 3
+        self._t += 1
+        self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
+        turb = self.bench.turbulence_opd()
+        for _ in range(iterations):
+            res = turb - self.bench.dm.opd(self._v)
+            self._v = self._v + self._rec @ self.bench.measure(res, None)
+        self._residual = turb - self.bench.dm.opd(self._v)
+        o = self._observe(noisy=False)
+        return self.to_grid(o), -float(np.dot(o, o)), False, False, self._info()

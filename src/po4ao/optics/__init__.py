@@ -1,0 +1,14 @@
+"""The physical bench. This package is the only one that imports hcipy."""
+
+from .atmosphere import Atmosphere, von_karman_phase_covariance, von_karman_structure_function
+from .bench import Bench
+from .dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
+from .pupil import Pupil, make_pupil
+from .science import ScienceCamera, ScienceFrame
+from .wfs import IdealSensor, PyramidSensor
+
+__all__ = [
+    "Atmosphere", "Bench", "DeformableMirror", "IdealSensor", "LeastSquaresFit", "Pupil", "PyramidSensor",
+    "ScienceCamera", "ScienceFrame", "active_actuators", "actuator_grid_positions", "make_pupil",
+    "von_karman_phase_covariance", "von_karman_structure_function",
+]

@@ -1,0 +1,83 @@
+"""The simulated bench: pupil, atmosphere, DM (operation and calibration registration), sensor, science camera.
+
+Sign convention (used everywhere in the package): the residual optical path is
+``turbulence - dm_opd(command)``. The interaction matrix is the sensor's response to the mirror's own
+shape (as if that shape were turbulence), so the reconstructed observation ``o = C w`` is the command
+that reproduces the residual, and *adding* it to the mirror cancels the residual.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import Config
+from .atmosphere import Atmosphere
+from .dm import DeformableMirror, active_actuators, actuator_grid_positions
+from .pupil import make_pupil
+from .science import ScienceCamera, ScienceFrame
+from .wfs import IdealSensor, PyramidSensor
+
+
+class Bench:
+    """One physical AO bench, advanced frame by frame with :meth:`evolve_until`."""
+
+    def __init__(self, cfg: Config, seed: int = 0, with_science: bool = True) -> None:
+        self.cfg = cfg
+        self.pupil = make_pupil(cfg.telescope)
+        self.active = active_actuators(cfg.dm, self.pupil)
+        n = cfg.dm.actuators_across
+        self.grid_shape = (n, n)
+        self.actuator_positions = actuator_grid_positions(n, cfg.dm.pitch_m)[self.active]
+        self.dm = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.misregistration)
+        if cfg.dm.calibration_misregistration == cfg.dm.misregistration:
+            self.dm_calibration = self.dm
+        else:
+            self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
+        self.fit = self.dm.fit()
+        self.wfs: PyramidSensor | IdealSensor
+        if cfg.wfs.kind == "pyramid":
+            self.wfs = PyramidSensor(cfg.wfs, self.pupil)
+        else:
+            self.wfs = IdealSensor(self.fit)
+        self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
+        self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
+        self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
+        self._mask = self.pupil.mask
+        self._w = np.asarray(self.pupil.aperture, dtype=float)[self._mask]
+        self._w = self._w / self._w.sum()
+
+    @property
+    def n_actuators(self) -> int:
+        return int(self.active.sum())
+
+    def reset(self, seed: int) -> None:
+        self.atmosphere.reset(seed)
+
+    def evolve_until(self, t: float) -> None:
+        self.atmosphere.evolve_until(t)
+
+    def turbulence_opd(self) -> np.ndarray:
+        return self.atmosphere.opd()
+
+    def residual_opd(self, command: np.ndarray) -> np.ndarray:
+        """Turbulence minus the mirror's optical path (m) for a command over the active actuators (m)."""
+        return self.turbulence_opd() - self.dm.opd(command)
+
+    def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Sensor signal for a residual path (noiseless when ``rng`` is None)."""
+        return self.wfs.measure(opd, rng)
+
+    def calibration_signal(self, command: np.ndarray) -> np.ndarray:
+        """Noiseless signal of the calibration-registration mirror shape alone (no turbulence)."""
+        return self.wfs.measure(self.dm_calibration.opd(command), None)
+
+    def rms_nm(self, opd: np.ndarray) -> float:
+        """Piston-removed RMS of a pupil optical path (nm), from the path itself (never from a wrapped phase)."""
+        x = np.asarray(opd)[self._mask]
+        mean = float(np.dot(self._w, x))
+        return float(np.sqrt(np.dot(self._w, (x - mean) ** 2))) * 1e9
+
+    def expose(self, opd: np.ndarray) -> ScienceFrame:
+        if self.science is None:
+            raise RuntimeError("this bench was built without the science path")
+        return self.science.expose(opd)

@@ -1,0 +1,105 @@
+"""Wavefront sensors: the pyramid (optics + estimator) and the ideal sensor.
+
+Both take the residual optical path on the pupil grid (m) and return a float32 signal vector.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import hcipy
+
+from ..config import WFSConfig
+from .dm import LeastSquaresFit
+from .pupil import Pupil
+
+
+class PyramidSensor:
+    """Pyramid WFS: optics (hcipy, modulated or not), detector (photon and read noise) and estimator.
+
+    The four pupil images are binned to ``subapertures`` pixels across. The estimator returns either the
+    two normalised differences (``slopes``) or the valid pixels (``pixels``), both divided by the mean
+    intensity per valid pixel (global normalisation) and with the flat-wavefront reference subtracted.
+    """
+
+    def __init__(self, cfg: WFSConfig, pupil: Pupil) -> None:
+        self.cfg = cfg
+        self.pupil = pupil
+        d = pupil.diameter_m
+        n_sub = cfg.subapertures
+        self._bin = 2
+        out_grid = hcipy.make_pupil_grid(2 * n_sub * self._bin, 2 * d)
+        self._optics_plain = hcipy.PyramidWavefrontSensorOptics(
+            pupil.grid, out_grid, separation=d, pupil_diameter=d, wavelength_0=cfg.wavelength_m)
+        if cfg.modulation_lambda_over_d > 0:
+            self._optics = hcipy.ModulatedPyramidWavefrontSensorOptics(
+                self._optics_plain, cfg.modulation_lambda_over_d * cfg.wavelength_m / d,
+                num_steps=cfg.modulation_steps, fast_modulation_method=True)
+        else:
+            self._optics = self._optics_plain
+        self._amplitude = np.asarray(pupil.aperture, dtype=complex)
+        # hcipy's Wavefront.power is |E|^2 times the pixel area: normalise so the detector receives
+        # exactly photons_per_frame photons for a flat wavefront (before the pyramid's spatial filter).
+        self._norm = 1.0 / np.sqrt(np.sum(np.abs(self._amplitude) ** 2 * np.asarray(pupil.grid.weights)))
+        self.n_sub = n_sub
+        ref = self.image(np.zeros(pupil.grid.size), rng=None)
+        quads = self._quadrants(ref)
+        total = quads.sum(axis=0)
+        self.valid = total > 0.3 * total.max()
+        self.reference = self._estimate(ref, subtract=False)
+
+    def image(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Binned detector image (photons) for a residual path ``opd`` (m); noise when ``rng`` is given."""
+        k = 2 * np.pi / self.cfg.wavelength_m
+        field = self._amplitude * np.exp(1j * k * np.asarray(opd)) * self._norm * np.sqrt(self.cfg.photons_per_frame)
+        wf = hcipy.Wavefront(hcipy.Field(field, self.pupil.grid), self.cfg.wavelength_m)
+        out = self._optics.forward(wf)
+        if isinstance(out, list):
+            power = sum(np.asarray(w.power) for w in out) / len(out)
+        else:
+            power = np.asarray(out.power)
+        n = 2 * self.n_sub
+        img = power.reshape(n * self._bin, n * self._bin).reshape(n, self._bin, n, self._bin).sum(axis=(1, 3))
+        if rng is not None:
+            if self.cfg.photon_noise:
+                img = rng.poisson(np.maximum(img, 0)).astype(float)
+            if self.cfg.read_noise_e > 0:
+                img = img + rng.normal(0.0, self.cfg.read_noise_e, img.shape)
+        return img
+
+    def _quadrants(self, img: np.ndarray) -> np.ndarray:
+        s = self.n_sub
+        return np.stack([img[:s, :s], img[:s, s:], img[s:, :s], img[s:, s:]])
+
+    def _estimate(self, img: np.ndarray, subtract: bool = True) -> np.ndarray:
+        q = self._quadrants(img)[:, self.valid]
+        norm = q.sum() / q.shape[1]
+        if norm <= 0:
+            norm = 1.0
+        if self.cfg.signal == "slopes":
+            sx = (q[0] + q[2] - q[1] - q[3]) / norm
+            sy = (q[0] + q[1] - q[2] - q[3]) / norm
+            sig = np.concatenate([sx, sy])
+        else:
+            sig = q.ravel() / norm
+        sig = sig.astype(np.float32)
+        return sig - self.reference if subtract else sig
+
+    @property
+    def n_signals(self) -> int:
+        return int(self.reference.size)
+
+    def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Reference-subtracted, globally normalised signal for residual path ``opd`` (m)."""
+        return self._estimate(self.image(opd, rng))
+
+
+class IdealSensor:
+    """Noiseless least-squares projection of the residual path onto the DM influence functions."""
+
+    def __init__(self, fit: LeastSquaresFit) -> None:
+        self._fit = fit
+        self.n_signals = fit.gram.shape[0]
+
+    def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        return self._fit(opd)

@@ -1,0 +1,129 @@
+"""Figures from saved runs (``telemetry.npz`` and ``summary.json``); nothing here re-simulates."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = {"integrator": "tab:blue", "po4ao": "tab:red", "ideal": "black"}
+STYLES = {"integrator": "-", "po4ao": "-", "ideal": "--"}
+LABELS = {"integrator": "integrator", "po4ao": "PO4AO", "ideal": "no noise, no temporal error"}
+
+
+def _load(run: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    summary = json.loads((run / "summary.json").read_text())
+    with np.load(run / "telemetry.npz", allow_pickle=False) as z:
+        tel = {k: z[k] for k in z.files}
+    return summary, tel
+
+
+def _contrast_axes(ax, profiles: dict[str, dict], control_radius: float | None) -> None:
+    for name, prof in profiles.items():
+        ax.semilogy(prof["separation_lambda_over_d"], prof["raw_contrast"], STYLES.get(name, "-"),
+                    color=COLORS.get(name), label=LABELS.get(name, name))
+    cr = control_radius
+    if cr:
+        ax.axvline(cr, color="grey", lw=0.8, ls=":", label="control radius")
+    ax.set_xlabel("separation (lambda/D)")
+    ax.set_ylabel("raw contrast")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+
+
+def _image(ax, img: np.ndarray, extent: float, title: str, vmin: float, vmax: float):
+    im = ax.imshow(np.log10(np.maximum(img, 1e-12)), origin="lower", cmap="inferno", vmin=vmin, vmax=vmax,
+                   extent=(-extent, extent, -extent, extent))
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("lambda/D")
+    return im
+
+
+def run_figures(run: str | Path) -> list[Path]:
+    """Figures of a single-controller ``po4ao run``: time series, contrast profile and 2-D contrast."""
+    run = Path(run)
+    summary, tel = _load(run)
+    name = summary["controller"]
+    out = []
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    t = np.arange(len(tel["residual_rms_nm"])) / summary.get("frame_rate_hz", 1000.0)
+    axes[0].semilogy(t, tel["residual_rms_nm"], color=COLORS.get(name))
+    axes[0].set_ylabel("residual RMS (nm)")
+    st = tel["strehl"]
+    ok = np.isfinite(st)
+    axes[1].plot(t[ok], st[ok], ".", ms=2, color=COLORS.get(name))
+    axes[1].set_ylabel("Strehl")
+    axes[1].set_xlabel("time (s)")
+    fig.suptitle(f"{summary['preset']}: {LABELS.get(name, name)}")
+    fig.tight_layout()
+    out.append(run / "timeseries.png")
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+    if "raw_contrast" in tel:
+        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+        _contrast_axes(ax[0], {name: summary["contrast_profile"]}, summary.get("control_radius_lambda_over_d"))
+        ext = summary["field_radius_lambda_over_d"]
+        im = _image(ax[1], tel["raw_contrast"], ext, "raw contrast (log10)", -7, -2)
+        fig.colorbar(im, ax=ax[1])
+        fig.tight_layout()
+        out.append(run / "contrast.png")
+        fig.savefig(out[-1], dpi=110)
+        plt.close(fig)
+    return out
+
+
+def training_figures(run: str | Path) -> list[Path]:
+    """Figures of ``po4ao train``: the paper-style training curve and the final contrast comparison."""
+    run = Path(run)
+    summary, tel = _load(run)
+    out = []
+    ep = summary["episode_frames"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name in ("integrator", "po4ao"):
+        r = tel.get(f"train_{name}_episode_reward")
+        s = tel.get(f"train_{name}_episode_strehl")
+        if r is None:
+            continue
+        frames = (np.arange(len(r)) + 1) * ep
+        axes[0].plot(frames, r, "-o", ms=3, color=COLORS[name], label=LABELS[name])
+        if s is not None and np.isfinite(s).any():
+            axes[1].plot(frames, s, "-o", ms=3, color=COLORS[name], label=LABELS[name])
+    warm = summary.get("warmup_episodes", 0) * ep
+    for ax, lab in zip(axes, ("reward per frame (nm^2)", "Strehl")):
+        if warm:
+            ax.axvline(warm, color="grey", ls="--", label="end of warm-up")
+        ax.set_xlabel("frames")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{summary['preset']}: training (seed {summary['seed']})")
+    fig.tight_layout()
+    out.append(run / "training.png")
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+
+    names = [n for n in ("integrator", "po4ao", "ideal") if f"eval_{n}_raw_contrast" in tel]
+    if names:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        _contrast_axes(ax, {n: summary["evaluation"][n]["contrast_profile"] for n in names},
+                       summary.get("control_radius_lambda_over_d"))
+        ax.set_title(f"raw contrast, {summary['eval_frames']} frames")
+        fig.tight_layout()
+        out.append(run / "contrast_profile.png")
+        fig.savefig(out[-1], dpi=110)
+        plt.close(fig)
+        fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6))
+        axes = np.atleast_1d(axes)
+        ext = summary["field_radius_lambda_over_d"]
+        for ax, name in zip(axes, names):
+            im = _image(ax, tel[f"eval_{name}_raw_contrast"], ext, LABELS[name], -7, -2)
+        fig.colorbar(im, ax=list(axes), label="log10 raw contrast")
+        out.append(run / "contrast_images.png")
+        fig.savefig(out[-1], dpi=110)
+        plt.close(fig)
+    return out

@@ -1,0 +1,189 @@
+"""Episodes, the gain search, evaluations and the PO4AO training loop (Algorithm 1).
+
+Everything here talks to the bench through :class:`~po4ao.env.AOEnv` and to controllers through
+:class:`~po4ao.control.Controller`, so the integrator, the reference and PO4AO are run alike.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import Config
+from .control import Controller, Integrator
+from .env import AOEnv
+
+StepHook = Callable[[np.ndarray, np.ndarray, float, np.ndarray], None]
+"""Called after each frame with (obs, action, reward, next_obs)."""
+
+
+@dataclass
+class Telemetry:
+    """Per-frame loop telemetry and accumulated science images."""
+
+    residual_rms_nm: list[float] = field(default_factory=list)
+    reward: list[float] = field(default_factory=list)
+    strehl: list[float] = field(default_factory=list)
+    n_science: int = 0
+    psf_sum: np.ndarray | None = None
+    coro_sum: np.ndarray | None = None
+    coro_sq_sum: np.ndarray | None = None
+
+    def add_science(self, frame) -> None:
+        if self.psf_sum is None:
+            self.psf_sum = np.zeros_like(frame.psf)
+            self.coro_sum = np.zeros_like(frame.coronagraphic)
+            self.coro_sq_sum = np.zeros_like(frame.coronagraphic)
+        self.psf_sum += frame.psf
+        self.coro_sum += frame.coronagraphic
+        self.coro_sq_sum += frame.coronagraphic**2
+        self.n_science += 1
+
+    @property
+    def mean_psf(self) -> np.ndarray | None:
+        return None if self.psf_sum is None else self.psf_sum / self.n_science
+
+    @property
+    def raw_contrast(self) -> np.ndarray | None:
+        """Mean coronagraphic image over the science frames, over the unaberrated non-coronagraphic peak."""
+        return None if self.coro_sum is None else self.coro_sum / self.n_science
+
+    @property
+    def speckle_variance(self) -> np.ndarray | None:
+        """Temporal variance of the coronagraphic image (in raw-contrast units squared)."""
+        if self.coro_sum is None:
+            return None
+        m = self.coro_sum / self.n_science
+        return np.maximum(self.coro_sq_sum / self.n_science - m**2, 0.0)
+
+    def arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        out = {f"{prefix}residual_rms_nm": np.asarray(self.residual_rms_nm),
+               f"{prefix}reward": np.asarray(self.reward), f"{prefix}strehl": np.asarray(self.strehl)}
+        if self.coro_sum is not None:
+            out[f"{prefix}raw_contrast"] = self.raw_contrast
+            out[f"{prefix}speckle_variance"] = self.speckle_variance
+            out[f"{prefix}psf"] = self.mean_psf
+        return out
+
+
+def rollout(env: AOEnv, controller: Controller, frames: int, obs: np.ndarray, *, science: bool = False,
+            telemetry: Telemetry | None = None, hook: StepHook | None = None, progress: bool = False,
+            desc: str = "") -> tuple[Telemetry, np.ndarray]:
+    """Run ``frames`` loop frames from observation ``obs``; returns the telemetry and the last observation.
+
+    ``science`` runs the science path every ``env.science_every`` frames (every frame if that is 0).
+    """
+    tel = telemetry if telemetry is not None else Telemetry()
+    saved = env.science_every
+    env.science_every = (saved or 1) if science else 0
+    instantaneous = bool(getattr(controller, "instantaneous", False))
+    try:
+        for _ in tqdm(range(frames), desc=desc, disable=not progress, leave=False, mininterval=0.5):
+            if instantaneous:
+                nxt, reward, _, _, info = env.step_instantaneous()
+                action = np.zeros_like(obs)
+            else:
+                action = controller.act(obs)
+                nxt, reward, _, _, info = env.step(action)
+            if hook is not None:
+                hook(obs, action, reward, nxt)
+            tel.residual_rms_nm.append(info["residual_rms_nm"])
+            tel.reward.append(reward)
+            tel.strehl.append(info.get("strehl", np.nan))
+            if "science" in info:
+                tel.add_science(info["science"])
+            obs = nxt
+    finally:
+        env.science_every = saved
+    return tel, obs
+
+
+def gain_search(env: AOEnv, seed: int, candidates: tuple[float, ...], frames: int,
+                progress: bool = False) -> tuple[float, dict[float, float]]:
+    """Run the integrator at each gain on the same turbulence and noise; return the gain with the lowest
+    mean residual RMS over the last two thirds of the run (the first third is the closing transient)."""
+    scores: dict[float, float] = {}
+    skip = frames // 3
+    for g in tqdm(candidates, desc="gain search", disable=not progress, leave=False):
+        obs, _ = env.reset(seed=seed)
+        tel, _ = rollout(env, Integrator(g), frames, obs)
+        rms = np.asarray(tel.residual_rms_nm[skip:])
+        scores[float(g)] = float(np.mean(rms)) if np.all(np.isfinite(rms)) else float("inf")
+    best = min(scores, key=lambda k: scores[k])
+    return best, scores
+
+
+def evaluate(env: AOEnv, controller: Controller, seed: int, frames: int, settle_frames: int, settle_gain: float,
+             progress: bool = False) -> Telemetry:
+    """Reset to ``seed``, close the loop with the integrator for ``settle_frames``, then run ``controller``
+    for ``frames`` with the science path on every frame. Every controller gets the same start."""
+    obs, _ = env.reset(seed=seed)
+    controller.reset()
+    if settle_frames:
+        settler = Integrator(settle_gain)
+        hook = _history_hook(controller)
+        _, obs = rollout(env, settler, settle_frames, obs, hook=hook)
+    tel, _ = rollout(env, controller, frames, obs, science=True, progress=progress, desc=f"evaluate {controller.name}")
+    return tel
+
+
+def _history_hook(controller: Controller) -> StepHook | None:
+    """Controllers with a history (PO4AO) are told of the frames run by the settling integrator."""
+    record = getattr(controller, "record", None)
+    if record is None:
+        return None
+
+    def hook(obs: np.ndarray, action: np.ndarray, reward: float, nxt: np.ndarray) -> None:
+        record(obs, action)
+
+    return hook
+
+
+def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
+    """Scalar summary and the contrast profile of a telemetry record."""
+    from .metrics import radial_profile
+
+    window = window or slice(None)
+    rms = np.asarray(tel.residual_rms_nm)[window]
+    rew = np.asarray(tel.reward)[window]
+    st = np.asarray(tel.strehl)[window]
+    out: dict = {
+        "residual_rms_nm": float(np.mean(rms)),
+        "strehl": float(np.nanmean(st)) if np.isfinite(st).any() else None,
+        "reward_mean": float(np.mean(rew)),
+    }
+    if tel.raw_contrast is not None and env.bench.science is not None:
+        sci = env.bench.science
+        sep, prof = radial_profile(tel.raw_contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
+        _, var = radial_profile(tel.speckle_variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
+        out["contrast_profile"] = {"separation_lambda_over_d": sep.tolist(), "raw_contrast": prof.tolist(),
+                                   "speckle_variance": var.tolist()}
+    return out
+
+
+def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> Path:
+    """``out`` if given, else ``runs/{preset}__{controller}__{seed}__{time}``."""
+    if out is not None:
+        return Path(out)
+    return Path("runs") / f"{preset}__{controller}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def science_window(frames: int, eval_frames: int) -> slice:
+    """The frames a ``run`` summarises: the last ``eval_frames`` but at most the second half of the run."""
+    return slice(frames - min(eval_frames, max(frames // 2, 1)), frames)
+
+
+def run_controller(cfg: Config, env: AOEnv, controller: Controller, frames: int, seed: int,
+                   progress: bool = False) -> tuple[Telemetry, dict]:
+    """One closed-loop run from open loop; the science path runs in the summarised window only."""
+    obs, _ = env.reset(seed=seed)
+    win = science_window(frames, cfg.eval.frames)
+    tel, obs = rollout(env, controller, win.start, obs, progress=progress, desc=f"{controller.name} (closing)")
+    tel, _ = rollout(env, controller, frames - win.start, obs, science=True, telemetry=tel, progress=progress,
+                     desc=f"{controller.name} (science)")
+    return tel, summarise(tel, env, win)
