@@ -1,0 +1,30 @@
+import os
+
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _calibration_cache(tmp_path_factory):
+    """Every test uses one private calibration cache."""
+    path = tmp_path_factory.mktemp("po4ao-cache")
+    old = os.environ.get("PO4AO_CACHE")
+    os.environ["PO4AO_CACHE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("PO4AO_CACHE", None)
+    else:
+        os.environ["PO4AO_CACHE"] = old
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg():
+    from po4ao.config import load_config
+
+    return load_config("tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_env(tiny_cfg, _calibration_cache):
+    from po4ao.env import AOEnv
+
+    return AOEnv(tiny_cfg)

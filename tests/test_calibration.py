@@ -1,0 +1,76 @@
+import warnings
+
+import numpy as np
+import pytest
+
+from po4ao.calibration import (CacheError, cache_path, get_calibration, load_calibration, save_calibration)
+from po4ao.config import load_config
+from po4ao.env import AOEnv
+from po4ao.control import Integrator
+from po4ao.runner import rollout
+
+
+def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
+    cal, bench = tiny_env.calibration, tiny_env.bench
+    k = cal.kl_modes
+    np.testing.assert_allclose(k.T @ cal.gram @ k, np.eye(k.shape[1]), atol=1e-8)
+    w = bench.pupil.weights
+    for i in range(k.shape[1]):
+        opd = bench.dm.opd(k[:, i])
+        assert abs(np.dot(w, opd)) < 1e-6  # no piston
+    # variances decrease: low orders first
+    assert np.all(np.diff(cal.kl_variances) <= 1e-12)
+
+
+def test_cache_round_trip_and_rebuild(tiny_cfg, tiny_env, tmp_path):
+    cal = tiny_env.calibration
+    path = tmp_path / "cal.fits"
+    save_calibration(cal, path)
+    back = load_calibration(path, cal.key, cal.n_actuators)
+    np.testing.assert_array_equal(back.reconstructor, cal.reconstructor)
+    np.testing.assert_array_equal(back.kl_modes, cal.kl_modes)
+    with pytest.raises(CacheError, match="stale"):
+        load_calibration(path, "0" * 16, cal.n_actuators)
+    path.write_bytes(b"SIMPLE  = garbage")
+    with pytest.raises(CacheError, match="unreadable"):
+        load_calibration(path, cal.key, cal.n_actuators)
+
+
+def test_corrupt_cache_is_rebuilt(tiny_cfg, tiny_env, tmp_path):
+    path = cache_path(tiny_cfg, tmp_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"not a fits file")
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        cal = get_calibration(tiny_cfg, tiny_env.bench, tmp_path)
+    assert any("rebuilding calibration" in str(r.message) for r in rec)
+    np.testing.assert_allclose(cal.reconstructor, tiny_env.calibration.reconstructor, rtol=1e-5, atol=1e-6)
+    assert load_calibration(path, cal.key, cal.n_actuators).n_controlled == cal.n_controlled
+
+
+def test_key_changes_with_what_determines_calibration(tiny_cfg):
+    from po4ao.calibration import calibration_key
+
+    base = calibration_key(tiny_cfg)
+    assert calibration_key(load_config("tiny", overrides=["wfs.magnitude=9"])) == base
+    assert calibration_key(load_config("tiny", overrides=["loop.kl_fraction=0.5"])) != base
+    assert calibration_key(load_config("tiny", overrides=["dm.calibration_misregistration.shift_x_pitch=0.2"])) != base
+
+
+def test_tikhonov_reconstructor_closes_the_loop():
+    env = AOEnv(load_config("tiny", overrides=["loop.reconstructor=tikhonov", "loop.tikhonov_alpha=0.01"]))
+    obs, info = env.reset(seed=1)
+    tel, _ = rollout(env, Integrator(0.4), 200, obs)
+    assert np.mean(tel.residual_rms_nm[-80:]) < 0.3 * info["residual_rms_nm"]
+
+
+def test_misregistration_degrades_but_loop_still_closes():
+    good = AOEnv(load_config("tiny"))
+    bad = AOEnv(load_config("tiny", overrides=["dm.misregistration.shift_x_pitch=0.3",
+                                               "dm.misregistration.rotation_deg=3"]))
+    out = []
+    for env in (good, bad):
+        obs, _ = env.reset(seed=1)
+        tel, _ = rollout(env, Integrator(0.4), 200, obs)
+        out.append(np.mean(tel.residual_rms_nm[-80:]))
+    assert out[1] > out[0]

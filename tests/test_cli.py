@@ -1,0 +1,121 @@
+"""The CLI end to end on `tiny`, and every kind of bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.cli import main
+
+
+def test_presets(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    for name in ("tiny", "small", "lab", "vlt", "elt"):
+        assert name in out
+
+
+def test_run_integrator_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--preset", "tiny", "--frames", "120", "--seed", "0", "--out", str(out), "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("controller", "preset", "frames", "seed", "residual_rms_nm", "strehl", "reward_mean", "gain"):
+        assert key in s
+    assert s["controller"] == "integrator" and s["frames"] == 120 and s["gain_search"]
+    prof = s["contrast_profile"]
+    assert len(prof["separation_lambda_over_d"]) == len(prof["raw_contrast"]) > 4
+    for f in ("config.yaml", "telemetry.npz", "timeseries.png", "contrast.png"):
+        assert (out / f).is_file()
+    assert "report:" in capsys.readouterr().out
+
+
+def test_run_reference(tmp_path):
+    out = tmp_path / "ideal"
+    assert main(["run", "--preset", "tiny", "--controller", "ideal", "--frames", "60", "--out", str(out),
+                 "--quiet"]) == 0
+    assert json.loads((out / "summary.json").read_text())["controller"] == "ideal"
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--preset", "nope"], "preset"),
+    (["--set", "atmosphere.r0_m=-1"], "atmosphere.r0_m"),
+    (["--set", "loop.delay_frames=0"], "loop.delay_frames"),
+    (["--set", "dm.actuators_across=4"], "dm.actuators_across"),
+    (["--set", "wfs.bogus=1"], "wfs.bogus"),
+    (["--config", "/nonexistent/file.yaml"], "/nonexistent/file.yaml"),
+    (["--gain", "-3"], "--gain"),
+    (["--frames", "0"], "--frames"),
+])
+def test_bad_input_one_line_exit_2(tmp_path, capsys, args, needle):
+    out = tmp_path / "never"
+    argv = ["run", "--preset", "tiny", "--frames", "50", "--out", str(out), "--quiet"]
+    # later options win in argparse
+    code = main(argv + args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and needle in err[0] and err[0].startswith("po4ao: error:")
+    assert not out.exists()
+
+
+def test_bad_input_no_traceback_in_a_real_process(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "po4ao", "run", "--set", "atmosphere.r0_m=-1",
+                           "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "atmosphere.r0_m" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    code = main(["train", "--preset", "tiny", "--frames", "2400", "--seed", "1", "--out", str(out), "--quiet"])
+    assert code == 0
+    return out
+
+
+def test_po4ao_beats_integrator_on_same_realisation(trained):
+    """Learning against the baseline: same turbulence and noise seeds, final evaluation on a shared seed."""
+    s = json.loads((trained / "summary.json").read_text())
+    assert s["residual_rms_nm"] < s["residual_rms_nm_integrator"]
+    assert s["reward_ratio"] > 1.2
+    assert s["strehl_po4ao"] > s["strehl_integrator"]
+    assert s["frames_to_beat_integrator"] is not None
+    assert s["strehl_ideal"] >= s["strehl_po4ao"] - 0.01
+    for key in ("contrast_gain", "train_seconds_per_episode", "evaluation"):
+        assert key in s
+    for f in ("training.png", "contrast_profile.png", "contrast_images.png", "telemetry.npz", "config.yaml"):
+        assert (trained / f).is_file()
+    z = np.load(trained / "telemetry.npz")
+    assert len(z["train_po4ao_episode_reward"]) == len(z["train_integrator_episode_reward"]) == 12
+
+
+def test_evaluate_and_resume(trained, tmp_path):
+    ev = tmp_path / "ev"
+    assert main(["evaluate", "--checkpoint", str(trained), "--frames", "60", "--out", str(ev), "--quiet"]) == 0
+    assert json.loads((ev / "summary.json").read_text())["eval_frames"] == 60
+    res = tmp_path / "resumed"
+    assert main(["train", "--resume", str(trained), "--frames", "200", "--out", str(res), "--quiet",
+                 "--no-eval"]) == 0
+    s = json.loads((res / "summary.json").read_text())
+    assert s["episodes"] == 13
+    meta = json.loads((res / "checkpoint" / "meta.json").read_text())
+    assert meta["episodes_done"] == 13 and meta["segments"] == 2
+
+
+class _Payload:
+    def __reduce__(self):
+        return (print, ("payload ran",))
+
+
+def test_crafted_checkpoint_refused_by_cli(trained, tmp_path, capsys):
+    import shutil
+
+    ck = tmp_path / "ck"
+    shutil.copytree(trained / "checkpoint", ck)
+    torch.save({"policy": _Payload()}, ck / "weights.pt")
+    assert main(["evaluate", "--checkpoint", str(ck), "--out", str(tmp_path / "e"), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert "payload ran" not in captured.out
+    assert "weights.pt" in captured.err and "refused" in captured.err

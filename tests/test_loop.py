@@ -1,0 +1,104 @@
+"""The closed loop: delay, determinism, Gymnasium contract, integrator on three benches, gain search."""
+
+import numpy as np
+import pytest
+
+from po4ao.config import load_config
+from po4ao.control import Integrator, InstantaneousReference
+from po4ao.env import AOEnv
+from po4ao.runner import gain_search, rollout
+
+
+def test_check_env(tiny_cfg):
+    from gymnasium.utils.env_checker import check_env
+
+    env = AOEnv(tiny_cfg)
+    check_env(env, skip_render_check=True)
+
+
+def test_same_seed_same_numbers(tiny_env):
+    runs = []
+    for seed in (4, 4, 5):
+        obs, _ = tiny_env.reset(seed=seed)
+        tel, _ = rollout(tiny_env, Integrator(0.5), 30, obs)
+        runs.append(np.asarray(tel.reward))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.allclose(runs[0], runs[2])
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_delay_semantics(tiny_cfg, delay):
+    """The command computed from frame t's measurement first acts on frame t + delay."""
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny_cfg, loop=dataclasses.replace(tiny_cfg.loop, delay_frames=delay))
+    env = AOEnv(cfg)
+    poke = np.zeros(env.grid_shape, dtype=np.float32)
+    poke[env.active_mask] = 50.0
+    seqs = []
+    for first in (np.zeros_like(poke), poke):
+        env.reset(seed=2)
+        res = []
+        for t in range(delay + 2):
+            env.step(first if t == 0 else np.zeros_like(poke))
+            res.append(env.residual_opd.copy())
+        seqs.append(res)
+    for t in range(delay + 2):
+        frame = t + 1
+        same = np.allclose(seqs[0][t], seqs[1][t])
+        assert same == (frame < delay), f"frame {frame}"
+
+
+def test_bad_actions_are_refused(tiny_env):
+    tiny_env.reset(seed=0)
+    bad = np.zeros(tiny_env.grid_shape, dtype=np.float32)
+    bad[4, 4] = np.nan
+    with pytest.raises(ValueError, match="action"):
+        tiny_env.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        tiny_env.step(np.zeros(3))
+
+
+def _close(env, frames=300, gain=0.4):
+    obs, info = env.reset(seed=7)
+    open_loop = info["residual_rms_nm"]
+    tel, _ = rollout(env, Integrator(gain), frames, obs)
+    return open_loop, float(np.mean(tel.residual_rms_nm[-100:]))
+
+
+@pytest.mark.parametrize("preset", ["tiny", "small", "lab"])
+def test_integrator_closes_the_loop(preset, tiny_env):
+    env = tiny_env if preset == "tiny" else AOEnv(load_config(preset))
+    open_loop, closed = _close(env)
+    assert closed < 0.3 * open_loop, (open_loop, closed)
+
+
+def test_reference_beats_integrator(tiny_env):
+    _, closed = _close(tiny_env)
+    obs, _ = tiny_env.reset(seed=7)
+    tel, _ = rollout(tiny_env, InstantaneousReference(), 150, obs)
+    assert np.mean(tel.residual_rms_nm[-100:]) < 0.8 * closed
+
+
+def test_gain_search_finds_interior_optimum(tiny_env):
+    cands = (0.05, 0.3, 0.6, 0.9, 1.4)
+    best, scores = gain_search(tiny_env, 3, cands, 150)
+    assert best not in (cands[0], cands[-1])
+    assert scores[best] < scores[cands[0]] and scores[best] < scores[cands[-1]]
+
+
+def test_leak_and_stroke(tiny_cfg):
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny_cfg, loop=dataclasses.replace(tiny_cfg.loop, leak=0.5),
+                              dm=dataclasses.replace(tiny_cfg.dm, stroke_m=100e-9))
+    env = AOEnv(cfg)
+    env.reset(seed=0)
+    a = np.zeros(env.grid_shape, dtype=np.float32)
+    a[env.active_mask] = 80.0
+    env.step(a)
+    np.testing.assert_allclose(env.command, 80e-9)
+    env.step(a)
+    np.testing.assert_allclose(env.command, 100e-9)  # 0.5 * 80 + 80 = 120 nm, clipped to the stroke
+    env.step(np.zeros_like(a))
+    np.testing.assert_allclose(env.command, 50e-9)

@@ -1,0 +1,201 @@
+"""PO4AO components: shapes and masks, projection, batched ensemble, frozen model, data windows, warm-up,
+history, checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.config import PO4AOConfig
+from po4ao.control.po4ao import (CheckpointError, DynamicsEnsemble, EpisodeBuffer, HistoryRing, PO4AOAgent,
+                                 PO4AOLearner, load_checkpoint, save_checkpoint, shift_state, warmup_sigma)
+
+
+def _learner(env, **kw):
+    cfg = PO4AOConfig(history_obs=3, history_act=3, ensemble_size=3, filters=8, episode_frames=40, **kw)
+    return PO4AOLearner(cfg, env.active_mask, env.calibration.projection_factors(), seed=0)
+
+
+def test_batched_ensemble_equals_members():
+    torch.manual_seed(0)
+    mask = torch.ones(7, 7)
+    dyn = DynamicsEnsemble(4, 3, 2, 8, 3, 0.01, mask)
+    state = torch.randn(5, 4, 5, 7, 7)
+    action = torch.randn(5, 4, 7, 7)
+    out = dyn.forward_members(state, action)
+    for e in range(4):
+        x = torch.cat([state[:, e], action[:, e].unsqueeze(1)], dim=1)
+        torch.testing.assert_close(out[:, e:e + 1], dyn.net.member_forward(e, x), rtol=1e-5, atol=1e-5)
+    shared = dyn(state[:, 0], action[:, 0])
+    members = torch.stack([dyn.net.member_forward(e, torch.cat([state[:, 0], action[:, 0, None]], 1))[:, 0]
+                           for e in range(4)], 1).mean(1)
+    torch.testing.assert_close(shared, members, rtol=1e-5, atol=1e-5)
+
+
+def test_shapes_and_masks(tiny_env):
+    learner = _learner(tiny_env)
+    n = tiny_env.grid_shape[0]
+    s = torch.randn(6, 6, n, n)
+    a = learner.policy(s)
+    o = learner.dynamics(s, a)
+    assert a.shape == (6, n, n) and o.shape == (6, n, n)
+    off = ~torch.as_tensor(tiny_env.active_mask)
+    assert torch.all(a[:, off] == 0) and torch.all(o[:, off] == 0)
+
+
+def test_projection_is_idempotent_and_filters_modes(tiny_env):
+    learner = _learner(tiny_env)
+    proj = learner.policy.projection
+    cal = tiny_env.calibration
+    x = torch.randn(4, *tiny_env.grid_shape)
+    px = proj(x)
+    torch.testing.assert_close(proj(px), px, rtol=1e-4, atol=1e-4)
+
+    def as_img(vec):
+        return torch.as_tensor(np.stack([tiny_env.to_grid(v) for v in vec.T]))
+
+    filtered = as_img(cal.kl_modes[:, cal.n_controlled:])
+    kept = as_img(cal.kl_modes[:, :cal.n_controlled])
+    assert proj(filtered).abs().max() < 1e-4 * filtered.abs().max()
+    torch.testing.assert_close(proj(kept), kept, rtol=1e-3, atol=1e-4)
+    assert proj.left.shape == (cal.n_actuators, cal.n_controlled)  # thin factors, no n_act^2 matrix
+
+
+def _filled_buffer(members=3, k=3, m=3, episodes=3, T=30, n=5):
+    buf = EpisodeBuffer(k, m, members, seed=0)
+    for e in range(episodes):
+        obs = np.full((T + 1, n, n), float(e), dtype=np.float32) + np.arange(T + 1)[:, None, None] * 1e-3
+        act = np.full((T, n, n), float(e), dtype=np.float32)
+        buf.add_episode(obs, act)
+    return buf
+
+
+def test_windows_never_cross_episodes():
+    buf = _filled_buffer()
+    batch = buf.sample_members(200)
+    assert batch.state.shape == (200, 3, 6, 5, 5)
+    for arr in (batch.state, batch.action[:, :, None], batch.next_obs[:, :, None]):
+        ep = np.floor(arr[..., 0, 0] + 1e-6)  # the episode id is the integer part
+        assert np.all(ep == ep[..., :1])
+    ids = np.floor(batch.state[..., 0, 0, 0])
+    np.testing.assert_array_equal(np.floor(batch.next_obs[..., 0, 0]), ids)
+    # time ordering inside a window: observations increase by one frame per channel
+    frac = batch.state[..., :3, 0, 0] - np.floor(batch.state[..., :3, 0, 0])
+    np.testing.assert_allclose(np.diff(frac, axis=-1), 1e-3, atol=1e-4)
+    states = buf.sample_states(100)
+    assert np.all(np.floor(states[:, :, 0, 0]) == np.floor(states[:, :1, 0, 0]))
+
+
+def test_bootstrap_differs_per_member_and_capacity():
+    buf = _filled_buffer(members=3)
+    assert not np.array_equal(buf._boot[0][0], buf._boot[1][0])
+    small = EpisodeBuffer(3, 3, 2, capacity_episodes=2, seed=0)
+    for e in range(4):
+        small.add_episode(np.full((31, 5, 5), e, np.float32), np.full((30, 5, 5), e, np.float32))
+    assert len(small) == 2 and small.ids == [2, 3]
+    assert set(np.unique(small.sample_states(50)[:, 0, 0, 0])) <= {2.0, 3.0}
+
+
+def test_buffer_refuses_bad_episodes():
+    buf = EpisodeBuffer(3, 3, 2)
+    with pytest.raises(ValueError, match="T\\+1"):
+        buf.add_episode(np.zeros((10, 5, 5)), np.zeros((10, 5, 5)))
+    bad = np.zeros((31, 5, 5))
+    bad[3, 1, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        buf.add_episode(bad, np.zeros((30, 5, 5)))
+
+
+def test_warmup_schedule():
+    sig = [warmup_sigma(e, 10, 2.0) for e in range(12)]
+    assert sig[0] == 2.0 and sig[9] == 0.0 and sig[10] == 0.0
+    np.testing.assert_allclose(np.diff(sig[:10]), -2.0 / 9)
+
+
+def test_history_ring_order():
+    ring = HistoryRing(3, (2, 2), torch.device("cpu"))
+    for v in range(5):
+        ring.push(torch.full((2, 2), float(v)))
+    np.testing.assert_array_equal(ring.window()[:, 0, 0].numpy(), [2.0, 3.0, 4.0])
+
+
+def test_shift_state():
+    s = torch.arange(6.0).reshape(1, 6, 1, 1).expand(1, 6, 2, 2).clone()
+    out = shift_state(s, torch.full((1, 2, 2), 9.0), torch.full((1, 2, 2), 7.0), 3)
+    np.testing.assert_array_equal(out[0, :, 0, 0].numpy(), [1, 2, 9, 4, 5, 7])
+
+
+def _trained(env):
+    learner = _learner(env)
+    rng = np.random.default_rng(0)
+    buf = EpisodeBuffer(3, 3, 3, seed=0)
+    n = env.grid_shape[0]
+    mask = env.active_mask
+    for _ in range(2):
+        buf.add_episode(rng.normal(size=(41, n, n)).astype(np.float32) * mask,
+                        rng.normal(size=(40, n, n)).astype(np.float32) * mask)
+    learner.set_scale(buf.obs[0])
+    return learner, buf
+
+
+def test_policy_step_changes_no_dynamics_weight(tiny_env):
+    learner, buf = _trained(tiny_env)
+    learner.fit_dynamics(buf, 3)
+    before = [p.detach().clone() for p in learner.dynamics.parameters()]
+    pol_before = [p.detach().clone() for p in learner.policy.parameters()]
+    learner.improve_policy(buf, 3)
+    for a, b in zip(before, learner.dynamics.parameters()):
+        assert torch.equal(a, b)
+    assert any(not torch.equal(a, b) for a, b in zip(pol_before, learner.policy.parameters()))
+    assert all(p.requires_grad for p in learner.dynamics.parameters())
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tiny_env, tmp_path):
+    learner, buf = _trained(tiny_env)
+    learner.fit_dynamics(buf, 2)
+    learner.improve_policy(buf, 2)
+    tensors = {"policy": learner.policy.state_dict(), "dynamics": learner.dynamics.state_dict(),
+               "policy_optimizer": learner.pol_opt.state_dict()}
+    save_checkpoint(tmp_path / "ck", tensors, {"scale_nm": learner.scale}, buf.to_arrays())
+    t, meta, data = load_checkpoint(tmp_path / "ck")
+    other = _learner(tiny_env)
+    other.policy.load_state_dict(t["policy"])
+    other.dynamics.load_state_dict(t["dynamics"])
+    other.pol_opt.load_state_dict(t["policy_optimizer"])
+    buf2 = EpisodeBuffer(3, 3, 3)
+    buf2.load_arrays(data)
+    np.testing.assert_array_equal(buf2.obs[1], buf.obs[1])
+    agents = [PO4AOAgent(lr.policy, meta["scale_nm"] if lr is other else learner.scale, tiny_env.grid_shape)
+              for lr in (learner, other)]
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        o = rng.normal(size=tiny_env.grid_shape).astype(np.float32) * 50 * tiny_env.active_mask
+        np.testing.assert_array_equal(agents[0].act(o), agents[1].act(o))
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_crafted_pickle_checkpoint_is_refused(tmp_path):
+    ck = tmp_path / "ck"
+    save_checkpoint(ck, {"policy": {}}, {"x": 1})
+    marker = tmp_path / "pwned"
+    torch.save({"policy": _Payload(marker)}, ck / "weights.pt")
+    with pytest.raises(CheckpointError, match="refused"):
+        load_checkpoint(ck)
+    assert not marker.exists()
+    np.savez(ck / "buffer.npz", evil=np.array([_Payload(marker)], dtype=object))
+    torch.save({"policy": {}}, ck / "weights.pt")
+    with pytest.raises(CheckpointError, match="buffer.npz"):
+        load_checkpoint(ck)
+    assert not marker.exists()
+
+
+def test_missing_checkpoint(tmp_path):
+    with pytest.raises(CheckpointError, match="missing"):
+        load_checkpoint(tmp_path)
