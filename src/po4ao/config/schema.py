@@ -248,7 +248,7 @@ class PO4AOConfig:
     """T: frames per episode."""
     warmup_episodes: int = 10
     """Episodes of integrator plus binary noise before the policy takes over."""
-    warmup_noise_nm: float = 20.0
+    warmup_noise_nm: float = 40.0
     """Binary exploration noise in the first warm-up episode (optical path nm per actuator, before projection);
     it falls linearly to zero in the last warm-up episode."""
     dynamics_iterations: int = 15
