@@ -126,4 +126,27 @@ def training_figures(run: str | Path) -> list[Path]:
         out.append(run / "contrast_images.png")
         fig.savefig(out[-1], dpi=110)
         plt.close(fig)
+        if summary.get("coronagraph") == "lyot":
+            out.append(_speckle_variance_figure(run, summary, names))
     return out
+
+
+def _speckle_variance_figure(run: Path, summary: dict, names: list[str]) -> Path:
+    """Temporal speckle variance behind the Lyot coronagraph (the paper's MagAO-X comparison)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in names:
+        prof = summary["evaluation"][name]["contrast_profile"]
+        ax.semilogy(prof["separation_lambda_over_d"], prof["speckle_variance"], STYLES.get(name, "-"),
+                    color=COLORS.get(name), label=LABELS.get(name, name))
+    iwa = summary.get("lyot_mask_radius_lambda_over_d")
+    if iwa:
+        ax.axvline(iwa, color="grey", lw=0.8, label="coronagraph IWA")
+    ax.set_xlabel("separation (lambda/D)")
+    ax.set_ylabel("temporal speckle variance")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = run / "speckle_variance.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -265,6 +265,8 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
         "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
         "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
         "frame_rate_hz": cfg.loop.frame_rate_hz, "eval_frames": eval_frames,
+        "coronagraph": cfg.science.coronagraph,
+        "lyot_mask_radius_lambda_over_d": cfg.science.lyot_mask_radius_lambda_over_d,
         "last_episode": {"po4ao_residual_rms_nm": log.po4ao_rms_nm[-1] if log.po4ao_rms_nm else None,
                          "integrator_residual_rms_nm": log.integrator_rms_nm[-1] if log.integrator_rms_nm else None},
     }

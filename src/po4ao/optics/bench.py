@@ -33,12 +33,11 @@ class Bench:
             self.dm_calibration = self.dm
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
-        self.fit = self.dm.fit()
         self.wfs: PyramidSensor | IdealSensor
         if cfg.wfs.kind == "pyramid":
             self.wfs = PyramidSensor(cfg.wfs, self.pupil)
         else:
-            self.wfs = IdealSensor(self.fit)
+            self.wfs = IdealSensor(self.dm.fit())
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
