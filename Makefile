@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/po4ao train --preset small --seed 0
+	$(VENV)/bin/po4ao train --preset small --seed 0 --frames 7500
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest

@@ -199,3 +199,14 @@ def test_crafted_pickle_checkpoint_is_refused(tmp_path):
 def test_missing_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match="missing"):
         load_checkpoint(tmp_path)
+
+
+def test_training_is_deterministic_with_a_seed(tiny_env):
+    params = []
+    for _ in range(2):
+        learner, buf = _trained(tiny_env)
+        learner.fit_dynamics(buf, 3)
+        learner.improve_policy(buf, 3)
+        params.append([p.detach().clone() for p in learner.policy.parameters()])
+    for a, b in zip(*params):
+        assert torch.equal(a, b)

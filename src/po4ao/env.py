@@ -103,11 +103,20 @@ class AOEnv(gym.Env):
         self._seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         self.bench.reset(self._seed)
         self._t = 0
-        self._v = np.zeros(self.bench.n_actuators)
-        self._delay = deque(np.zeros(self.bench.n_actuators) for _ in range(self.cfg.loop.delay_frames - 1))
+        self._v = self._bootstrap_command()
+        self._delay = deque(self._v.copy() for _ in range(self.cfg.loop.delay_frames - 1))
         self._residual = self.bench.residual_opd(self._v)
         obs = self.to_grid(self._observe())
         return obs, self._info()
+
+    def _bootstrap_command(self) -> np.ndarray:
+        """The starting command: flat, or (``loop.bootstrap = fit``) the fit of the turbulence on the
+        controlled modes, i.e. a loop that was already closed when the run begins."""
+        if self.cfg.loop.bootstrap == "none":
+            return np.zeros(self.bench.n_actuators)
+        fit = self.bench.fit(self.bench.turbulence_opd()).astype(np.float64)
+        k = self.calibration.controlled_modes
+        return k @ (k.T @ (self.calibration.gram @ fit))
 
     def step(self, action: np.ndarray):
         a = np.asarray(action, dtype=np.float64)

@@ -313,7 +313,11 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
         "train_seconds": np.asarray(log.train_seconds),
     })
     _atomic_write(out / "config.yaml", lambda p: Path(p).write_text(dump_config(state.cfg)))
-    _atomic_write(out / "telemetry.npz", lambda p: np.savez_compressed(open(p, "wb"), **arrays))
+    def write_npz(p: str) -> None:
+        with open(p, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    _atomic_write(out / "telemetry.npz", write_npz)
     _atomic_write(out / "summary.json", lambda p: Path(p).write_text(json.dumps(summary, indent=2)))
     training_figures(out)
 

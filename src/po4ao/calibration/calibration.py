@@ -23,7 +23,7 @@ from ..optics import Bench
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
 from .kl import kl_basis
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass
@@ -139,7 +139,7 @@ class CacheError(ValueError):
     """A calibration file is unreadable, stale or inconsistent."""
 
 
-def load_calibration(path: Path, expected_key: str, n_actuators: int) -> Calibration:
+def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals: int | None = None) -> Calibration:
     try:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header
@@ -158,6 +158,8 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int) -> Calibra
     if (cal.kl_modes.shape[0] != n_actuators or cal.reconstructor.shape[0] != n_actuators
             or cal.gram.shape != (n_actuators, n_actuators) or int(cal.active.sum()) != n_actuators):
         raise CacheError(f"{path}: shapes do not match this bench")
+    if n_signals is not None and cal.reconstructor.shape[1] != n_signals:
+        raise CacheError(f"{path}: {cal.reconstructor.shape[1]} sensor signals, this bench has {n_signals}")
     for name, arr in (("KLMODES", cal.kl_modes), ("REC", cal.reconstructor), ("GRAM", cal.gram)):
         if not np.all(np.isfinite(arr)):
             raise CacheError(f"{path}: non-finite values in {name}")
@@ -171,7 +173,7 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     key = calibration_key(cfg)
     if use_cache and path.exists():
         try:
-            return load_calibration(path, key, bench.n_actuators)
+            return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals)
         except CacheError as exc:
             warnings.warn(f"rebuilding calibration: {exc}", stacklevel=2)
     cal = build_calibration(cfg, bench, progress)

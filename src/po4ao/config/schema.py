@@ -134,6 +134,8 @@ class WFSConfig:
     """Modulation radius (lambda/D at the WFS wavelength); 0 = non-modulated."""
     modulation_steps: int = 12
     """Tip-tilt positions per modulation cycle."""
+    focal_sampling: int = 2
+    """Pixels per lambda/D on the pyramid's focal plane (its apex and facets)."""
     signal: str = "slopes"
     """``slopes`` (two normalised differences) or ``pixels`` (normalised valid pixels)."""
     wavelength_m: float = 0.85e-6
@@ -152,6 +154,7 @@ class WFSConfig:
         _check(self.subapertures >= 4, "wfs.subapertures", f"must be >= 4, got {self.subapertures}")
         _check(self.modulation_lambda_over_d >= 0, "wfs.modulation_lambda_over_d", "must be >= 0")
         _check(self.modulation_steps >= 1, "wfs.modulation_steps", "must be >= 1")
+        _check(self.focal_sampling >= 2, "wfs.focal_sampling", "must be >= 2")
         _check(self.signal in ("slopes", "pixels"), "wfs.signal", f"must be 'slopes' or 'pixels', got {self.signal!r}")
         _check(self.wavelength_m > 0, "wfs.wavelength_m", "must be > 0 m")
         _check(self.photons_per_frame_0mag > 0, "wfs.photons_per_frame_0mag", "must be > 0")
@@ -182,6 +185,10 @@ class LoopConfig:
     """Tikhonov regularisation relative to the largest eigenvalue of D^T D."""
     poke_amplitude_m: float = 10e-9
     """Push-pull amplitude of each calibration mode, as optical path RMS over the pupil (m)."""
+    bootstrap: str = "none"
+    """How a run starts: ``none`` (open loop, flat mirror) or ``fit`` (the mirror starts at the least-squares
+    fit of the turbulence on the controlled modes, as if the loop had been closed before, e.g. with
+    modulation; needed by a non-modulated pyramid that cannot close from open loop)."""
 
     def __post_init__(self) -> None:
         _check(self.frame_rate_hz > 0, "loop.frame_rate_hz", "must be > 0 Hz")
@@ -194,6 +201,7 @@ class LoopConfig:
                f"must be 'modal' or 'tikhonov', got {self.reconstructor!r}")
         _check(self.tikhonov_alpha >= 0, "loop.tikhonov_alpha", "must be >= 0")
         _check(self.poke_amplitude_m > 0, "loop.poke_amplitude_m", "must be > 0 m")
+        _check(self.bootstrap in ("none", "fit"), "loop.bootstrap", f"must be 'none' or 'fit', got {self.bootstrap!r}")
 
 
 @dataclass(frozen=True)

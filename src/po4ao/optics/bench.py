@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import Config
 from .atmosphere import Atmosphere
-from .dm import DeformableMirror, active_actuators, actuator_grid_positions
+from .dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
 from .pupil import make_pupil
 from .science import ScienceCamera, ScienceFrame
 from .wfs import IdealSensor, PyramidSensor
@@ -33,17 +33,25 @@ class Bench:
             self.dm_calibration = self.dm
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
+        self._fit: LeastSquaresFit | None = None
         self.wfs: PyramidSensor | IdealSensor
         if cfg.wfs.kind == "pyramid":
             self.wfs = PyramidSensor(cfg.wfs, self.pupil)
         else:
-            self.wfs = IdealSensor(self.dm.fit())
+            self.wfs = IdealSensor(self.fit)
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
         self._mask = self.pupil.mask
         self._w = np.asarray(self.pupil.aperture, dtype=float)[self._mask]
         self._w = self._w / self._w.sum()
+
+    @property
+    def fit(self) -> LeastSquaresFit:
+        """Least-squares projection onto the operating mirror (built on first use: dense at ELT scale)."""
+        if self._fit is None:
+            self._fit = self.dm.fit()
+        return self._fit
 
     @property
     def n_actuators(self) -> int:

@@ -30,7 +30,8 @@ class PyramidSensor:
         self._bin = 2
         out_grid = hcipy.make_pupil_grid(2 * n_sub * self._bin, 2 * d)
         self._optics_plain = hcipy.PyramidWavefrontSensorOptics(
-            pupil.grid, out_grid, separation=d, pupil_diameter=d, wavelength_0=cfg.wavelength_m)
+            pupil.grid, out_grid, separation=d, pupil_diameter=d, wavelength_0=cfg.wavelength_m,
+            q=cfg.focal_sampling)
         if cfg.modulation_lambda_over_d > 0:
             self._optics = hcipy.ModulatedPyramidWavefrontSensorOptics(
                 self._optics_plain, cfg.modulation_lambda_over_d * cfg.wavelength_m / d,
@@ -42,10 +43,13 @@ class PyramidSensor:
         # exactly photons_per_frame photons for a flat wavefront (before the pyramid's spatial filter).
         self._norm = 1.0 / np.sqrt(np.sum(np.abs(self._amplitude) ** 2 * np.asarray(pupil.grid.weights)))
         self.n_sub = n_sub
+        # Valid subapertures from the pupil geometry (each pupil image is the pupil at one pixel per
+        # subaperture): at least half illuminated. Selecting by intensity would drop the dim edge of the
+        # unevenly lit pupil images of a non-modulated pyramid.
+        f = pupil.grid.shape[0] // n_sub
+        fraction = np.asarray(pupil.aperture, dtype=float).reshape(n_sub, f, n_sub, f).mean(axis=(1, 3))
+        self.valid = fraction >= 0.5
         ref = self.image(np.zeros(pupil.grid.size), rng=None)
-        quads = self._quadrants(ref)
-        total = quads.sum(axis=0)
-        self.valid = total > 0.3 * total.max()
         self.reference = self._estimate(ref, subtract=False)
 
     def image(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:

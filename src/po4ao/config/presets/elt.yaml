@@ -5,6 +5,6 @@ atmosphere: {r0_m: 0.16, L0_m: 30.0, heights_m: [0, 4000, 10000], cn2_fractions:
 dm: {actuators_across: 121, pitch_m: 0.3333333333333333, coupling: 0.3, active_threshold: 0.14}
 wfs: {kind: pyramid, subapertures: 121, modulation_lambda_over_d: 2.0, modulation_steps: 8,
       wavelength_m: 0.85e-6, magnitude: 0, photons_per_frame_0mag: 2.7e9}
-loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.4, kl_fraction: 0.85}
+loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.4, kl_fraction: 0.85, bootstrap: fit}
 science: {wavelength_m: 1.65e-6, coronagraph: perfect}
 po4ao: {history_obs: 15, history_act: 15, episode_frames: 500, warmup_episodes: 10}
