@@ -17,11 +17,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, timeit, write_json  # noqa: E402
+from _common import machine, timeit, write_json
 
-from po4ao.config import load_config  # noqa: E402
-from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline  # noqa: E402
-from po4ao.optics import active_actuators, make_pupil  # noqa: E402
+from po4ao.config import load_config
+from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline
+from po4ao.optics import active_actuators, make_pupil
 
 
 def geometry(preset: str) -> dict:
@@ -41,10 +41,13 @@ def geometry(preset: str) -> dict:
 def run_case(g: dict, device: torch.device, repeats: int) -> dict:
     rng = np.random.default_rng(0)
     n_act, n_c = g["n_actuators"], g["n_controlled"]
-    left = torch.as_tensor(rng.normal(size=(n_act, n_c)).astype(np.float32) / np.sqrt(n_act))
-    right = torch.as_tensor(rng.normal(size=(n_c, n_act)).astype(np.float32) / np.sqrt(n_c))
+    # the cheaper of the two equal forms, as Calibration.projection_factors picks it
+    complement = (n_act - n_c) < n_c
+    width = n_act - n_c if complement else n_c
+    left = torch.as_tensor(rng.normal(size=(n_act, width)).astype(np.float32) / np.sqrt(n_act))
+    right = torch.as_tensor(rng.normal(size=(width, n_act)).astype(np.float32) / np.sqrt(width))
     idx = torch.as_tensor(np.flatnonzero(g["active"].ravel()))
-    proj = KLProjection(left, right, idx, g["grid"])
+    proj = KLProjection(left, right, idx, g["grid"], complement)
     policy = Policy(g["k"], g["m"], g["filters"], 3, 0.01, proj).to(device).eval()
     agent = PO4AOAgent(policy, 1.0, (g["grid"], g["grid"]), device)
     rec = (rng.normal(size=(n_act, g["n_signals"])) / np.sqrt(g["n_signals"]) * 1e-9).astype(np.float32)
@@ -62,6 +65,8 @@ def run_case(g: dict, device: torch.device, repeats: int) -> dict:
 
     with torch.inference_mode():
         out = {k: v for k, v in g.items() if k != "active"}
+        out["projection_form"] = "complement" if complement else "direct"
+        out["projection_width"] = width
         out["full_step"] = timeit(sync(lambda: pipe(w)), repeats, warmup=20)
         out["reconstruction_only"] = timeit(sync(lambda: torch.mv(pipe.rec, w)), repeats, warmup=20)
         out["policy_network_only"] = timeit(sync(lambda: policy.net(x)), repeats, warmup=20)

@@ -18,11 +18,12 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, write_json  # noqa: E402
-from control_latency import geometry  # noqa: E402
+from _common import machine, write_json
+from control_latency import geometry
 
-from po4ao.config import load_config  # noqa: E402
-from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner  # noqa: E402
+from po4ao.config import load_config
+from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner
+from po4ao.types import ProjectionFactors
 
 
 def main() -> None:
@@ -38,8 +39,8 @@ def main() -> None:
         active = g["active"]
         rng = np.random.default_rng(0)
         n_act, n_c = g["n_actuators"], g["n_controlled"]
-        proj = (rng.normal(size=(n_act, n_c)).astype(np.float32) / np.sqrt(n_act),
-                rng.normal(size=(n_c, n_act)).astype(np.float32) / np.sqrt(n_c))
+        proj = ProjectionFactors(rng.normal(size=(n_act, n_c)).astype(np.float32) / np.sqrt(n_act),
+                                 rng.normal(size=(n_c, n_act)).astype(np.float32) / np.sqrt(n_c), False)
         learner = PO4AOLearner(cfg, active, proj, seed=0, device=args.device)
         buf = EpisodeBuffer(cfg.history_obs, cfg.history_act, cfg.ensemble_size, seed=0)
         T, n = cfg.episode_frames, g["grid"]

@@ -3,10 +3,10 @@ import warnings
 import numpy as np
 import pytest
 
-from po4ao.calibration import (CacheError, cache_path, get_calibration, load_calibration, save_calibration)
+from po4ao.calibration import CacheError, cache_path, get_calibration, load_calibration, save_calibration
 from po4ao.config import load_config
-from po4ao.env import AOEnv
 from po4ao.control import Integrator
+from po4ao.env import AOEnv
 from po4ao.runner import rollout
 
 

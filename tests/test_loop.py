@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from po4ao.config import load_config
-from po4ao.control import Integrator, InstantaneousReference
+from po4ao.control import InstantaneousReference, Integrator
 from po4ao.env import AOEnv
 from po4ao.runner import gain_search, rollout
 

@@ -6,8 +6,18 @@ import pytest
 import torch
 
 from po4ao.config import PO4AOConfig
-from po4ao.control.po4ao import (CheckpointError, DynamicsEnsemble, EpisodeBuffer, HistoryRing, PO4AOAgent,
-                                 PO4AOLearner, load_checkpoint, save_checkpoint, shift_state, warmup_sigma)
+from po4ao.control.po4ao import (
+    CheckpointError,
+    DynamicsEnsemble,
+    EpisodeBuffer,
+    HistoryRing,
+    PO4AOAgent,
+    PO4AOLearner,
+    load_checkpoint,
+    save_checkpoint,
+    shift_state,
+    warmup_sigma,
+)
 
 
 def _learner(env, **kw):
@@ -57,7 +67,8 @@ def test_projection_is_idempotent_and_filters_modes(tiny_env):
     kept = as_img(cal.kl_modes[:, :cal.n_controlled])
     assert proj(filtered).abs().max() < 1e-4 * filtered.abs().max()
     torch.testing.assert_close(proj(kept), kept, rtol=1e-3, atol=1e-4)
-    assert proj.left.shape == (cal.n_actuators, cal.n_controlled)  # thin factors, no n_act^2 matrix
+    width = min(cal.n_controlled, cal.kl_modes.shape[1] - cal.n_controlled + 1)
+    assert proj.left.shape == (cal.n_actuators, width)  # thin factors, no n_act^2 matrix
 
 
 def _filled_buffer(members=3, k=3, m=3, episodes=3, T=30, n=5):
@@ -210,3 +221,18 @@ def test_training_is_deterministic_with_a_seed(tiny_env):
         params.append([p.detach().clone() for p in learner.policy.parameters()])
     for a, b in zip(*params):
         assert torch.equal(a, b)
+
+
+def test_projection_forms_agree(tiny_env):
+    """The direct (K_c K_c^T G) and complement (I - K_r K_r^T G) forms are the same projection."""
+    from po4ao.types import ProjectionFactors
+
+    cal = tiny_env.calibration
+    k = cal.controlled_modes
+    direct = ProjectionFactors(cal.gram @ k, k.T, False)
+    p = cal.piston / np.sqrt(cal.piston @ cal.gram @ cal.piston)
+    rest = np.concatenate([cal.kl_modes[:, cal.n_controlled:], p[:, None]], axis=1)
+    compl = ProjectionFactors(cal.gram @ rest, rest.T, True)
+    x = np.random.default_rng(0).normal(size=(5, cal.n_actuators))
+    np.testing.assert_allclose(direct.apply(x), compl.apply(x), atol=1e-8)
+    assert cal.projection_factors().complement  # tiny keeps 85 % of its modes: the complement is thinner

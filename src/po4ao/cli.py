@@ -13,9 +13,9 @@ import os
 import shutil
 import sys
 import tempfile
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -123,7 +123,7 @@ def _write_summary(path: Path, summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
-    from .control import Integrator, InstantaneousReference
+    from .control import InstantaneousReference, Integrator
     from .env import AOEnv
     from .report import run_figures
     from .runner import gain_search, run_controller, run_dir

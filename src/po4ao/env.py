@@ -33,7 +33,7 @@ NM = 1e-9
 class AOEnv(gym.Env):
     """Closed-loop AO bench: delay line, noise and reward around a :class:`~po4ao.optics.Bench`."""
 
-    metadata = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's class attribute)
 
     def __init__(self, cfg: Config, bench: Bench | None = None, calibration: Calibration | None = None,
                  cache_dir: str | Path | None = None, science_every: int = 0) -> None:

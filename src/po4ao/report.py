@@ -8,8 +8,8 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 COLORS = {"integrator": "tab:blue", "po4ao": "tab:red", "ideal": "black"}
 STYLES = {"integrator": "-", "po4ao": "-", "ideal": "--"}

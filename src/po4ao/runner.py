@@ -7,9 +7,9 @@ Everything here talks to the bench through :class:`~po4ao.env.AOEnv` and to cont
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from tqdm import tqdm

@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from .config import Config, config_from_dict, dump_config, load_config
-from .control import Integrator, InstantaneousReference
+from .control import InstantaneousReference, Integrator
 from .control.po4ao import (
     CheckpointError,
     EpisodeBuffer,
@@ -42,7 +42,7 @@ from .control.po4ao import (
     warmup_sigma,
 )
 from .env import AOEnv
-from .metrics import episode_means, median_in_range
+from .metrics import median_in_range
 from .runner import Telemetry, evaluate, gain_search, rollout, run_dir, summarise
 
 SEGMENT_STRIDE = 100_003
@@ -66,7 +66,7 @@ class TrainingLog:
         return {k: [float(x) for x in v] for k, v in self.__dict__.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, list[float]]) -> "TrainingLog":
+    def from_dict(cls, d: dict[str, list[float]]) -> TrainingLog:
         return cls(**{k: list(v) for k, v in d.items()})
 
 
@@ -89,6 +89,19 @@ def _mean_episode(tel: Telemetry, start: int, frames: int) -> tuple[float, float
     rms = np.asarray(tel.residual_rms_nm[start:start + frames])
     st = float(np.nanmean(s)) if np.isfinite(s).any() else float("nan")
     return float(r.mean()), st, float(rms.mean())
+
+
+def _episode_recorder(obs_ep: list[np.ndarray], act_ep: list[np.ndarray], history: PO4AOAgent | None):
+    """Hook that appends each frame to the episode lists and, while another controller drives the loop,
+    keeps the agent's history up to date."""
+
+    def hook(o: np.ndarray, a: np.ndarray, r: float, nxt: np.ndarray) -> None:
+        if history is not None:
+            history.record(o, a)
+        act_ep.append(a)
+        obs_ep.append(nxt)
+
+    return hook
 
 
 def new_state(cfg: Config, env: AOEnv, seed: int, progress: bool) -> TrainingState:
@@ -132,16 +145,10 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         warm = ep < pc.warmup_episodes
         behaviour = (NoisyIntegrator(state.gain, warmup_sigma(ep, pc.warmup_episodes, pc.warmup_noise_nm),
                                      projection, env.active_mask, noise_rng) if warm else agent)
-        obs_ep = [obs]
-        act_ep = []
-
-        def hook(o: np.ndarray, a: np.ndarray, r: float, nxt: np.ndarray) -> None:
-            if warm:
-                agent.record(o, a)
-            act_ep.append(a)
-            obs_ep.append(nxt)
-
-        tel, obs = rollout(env, behaviour, T, obs, science=True, hook=hook)
+        obs_ep: list[np.ndarray] = [obs]
+        act_ep: list[np.ndarray] = []
+        tel, obs = rollout(env, behaviour, T, obs, science=True,
+                           hook=_episode_recorder(obs_ep, act_ep, agent if warm else None))
         r, s, rms = _mean_episode(tel, 0, T)
         state.log.po4ao_reward.append(r)
         state.log.po4ao_strehl.append(s)

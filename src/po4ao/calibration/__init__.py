@@ -1,5 +1,6 @@
 """Calibration: KL basis, interaction matrix, reconstructors and their FITS cache."""
 
+from ..types import ProjectionFactors
 from .calibration import (
     CacheError,
     Calibration,
@@ -15,7 +16,19 @@ from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
 from .kl import KLBasis, kl_basis
 
 __all__ = [
-    "CacheError", "Calibration", "KLBasis", "build_calibration", "cache_path", "calibration_key",
-    "default_cache_dir", "get_calibration", "kl_basis", "load_calibration", "modal_reconstructor", "push_pull",
-    "save_calibration", "tikhonov_reconstructor",
+    "CacheError",
+    "Calibration",
+    "KLBasis",
+    "ProjectionFactors",
+    "build_calibration",
+    "cache_path",
+    "calibration_key",
+    "default_cache_dir",
+    "get_calibration",
+    "kl_basis",
+    "load_calibration",
+    "modal_reconstructor",
+    "push_pull",
+    "save_calibration",
+    "tikhonov_reconstructor",
 ]

@@ -20,10 +20,11 @@ from astropy.io import fits
 
 from ..config import Config
 from ..optics import Bench
+from ..types import ProjectionFactors
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
 from .kl import kl_basis
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 
 @dataclass
@@ -43,6 +44,8 @@ class Calibration:
     """(n_act, n_signals) float32: signal -> command (m)."""
     active: np.ndarray
     """(n*n,) boolean mask of active actuators on the grid."""
+    piston: np.ndarray
+    """(n_act,) command of a uniform 1 m piston over the pupil (least-squares)."""
     key: str
 
     @property
@@ -53,13 +56,22 @@ class Calibration:
     def controlled_modes(self) -> np.ndarray:
         return self.kl_modes[:, : self.n_controlled]
 
-    def projection_factors(self) -> tuple[np.ndarray, np.ndarray]:
-        """Two thin float32 factors (L, R) with ``P x = (x @ L) @ R`` the pupil-orthogonal projection of a
-        command row vector onto the controlled KL modes (``B^+ B`` of the paper); never a dense n_act^2 matrix."""
+    def projection_factors(self) -> ProjectionFactors:
+        """The pupil-orthogonal projection of a command onto the controlled KL modes (``B^+ B`` of the paper)
+        as two thin float32 factors, never a dense n_act^2 matrix.
+
+        ``P = K_c K_c^T G``. When more than half the modes are kept and the KL set spans every mirror
+        shape but piston, the cheaper, equal form ``P = I - K_r K_r^T G`` is used, with ``K_r`` the
+        filtered modes plus the pupil-normalised piston.
+        """
+        n_act, n_modes = self.kl_modes.shape
+        n_rest = n_modes - self.n_controlled + 1
+        if n_modes == n_act - 1 and n_rest < self.n_controlled:
+            p = self.piston / np.sqrt(self.piston @ self.gram @ self.piston)
+            k = np.concatenate([self.kl_modes[:, self.n_controlled:], p[:, None]], axis=1)
+            return ProjectionFactors((self.gram @ k).astype(np.float32), k.T.astype(np.float32), True)
         k = self.controlled_modes
-        left = (self.gram @ k).astype(np.float32)
-        right = k.T.astype(np.float32)
-        return left, right
+        return ProjectionFactors((self.gram @ k).astype(np.float32), k.T.astype(np.float32), False)
 
 
 def calibration_key(cfg: Config) -> str:
@@ -96,7 +108,7 @@ def build_calibration(cfg: Config, bench: Bench, progress: bool = False) -> Cali
         rec = tikhonov_reconstructor(im, cfg.loop.tikhonov_alpha)
     return Calibration(kl_modes=kl.modes, kl_variances=kl.variances, n_controlled=n_controlled, gram=gram,
                        interaction_matrix=im, reconstructor=rec, active=bench.active.copy(),
-                       key=calibration_key(cfg))
+                       piston=piston.astype(np.float64), key=calibration_key(cfg))
 
 
 def default_cache_dir() -> Path:
@@ -124,6 +136,7 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         fits.ImageHDU(cal.interaction_matrix, name="IM"),
         fits.ImageHDU(cal.reconstructor, name="REC"),
         fits.ImageHDU(cal.active.astype(np.uint8), name="ACTIVE"),
+        fits.ImageHDU(cal.piston, name="PISTON"),
     ])
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".fits.tmp")
     os.close(fd)
@@ -148,13 +161,13 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
         raise CacheError(f"{path}: unreadable FITS ({exc})") from None
     if hdr.get("PO4AOKEY") != expected_key or hdr.get("PO4AOVER") != CACHE_VERSION:
         raise CacheError(f"{path}: stale (key {hdr.get('PO4AOKEY')} != {expected_key})")
-    need = ("KLMODES", "KLVAR", "GRAM", "IM", "REC", "ACTIVE")
+    need = ("KLMODES", "KLVAR", "GRAM", "IM", "REC", "ACTIVE", "PISTON")
     missing = [n for n in need if n not in data]
     if missing:
         raise CacheError(f"{path}: missing extensions {missing}")
     cal = Calibration(kl_modes=data["KLMODES"], kl_variances=data["KLVAR"], n_controlled=int(hdr["NCTRL"]),
                       gram=data["GRAM"], interaction_matrix=data["IM"], reconstructor=data["REC"].astype(np.float32),
-                      active=data["ACTIVE"].astype(bool), key=expected_key)
+                      active=data["ACTIVE"].astype(bool), piston=data["PISTON"], key=expected_key)
     if (cal.kl_modes.shape[0] != n_actuators or cal.reconstructor.shape[0] != n_actuators
             or cal.gram.shape != (n_actuators, n_actuators) or int(cal.active.sum()) != n_actuators):
         raise CacheError(f"{path}: shapes do not match this bench")

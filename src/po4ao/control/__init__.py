@@ -4,4 +4,4 @@ from .base import Controller
 from .ideal import InstantaneousReference
 from .integrator import Integrator
 
-__all__ = ["Controller", "Integrator", "InstantaneousReference"]
+__all__ = ["Controller", "InstantaneousReference", "Integrator"]

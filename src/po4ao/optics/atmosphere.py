@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import hcipy
 import numpy as np
 from scipy.special import gamma, kv
-
-import hcipy
 
 from ..config import AtmosphereConfig
 from .pupil import Pupil

@@ -6,10 +6,9 @@ Commands are optical path (m) contributed by the mirror to the reflected wavefro
 
 from __future__ import annotations
 
+import hcipy
 import numpy as np
 import scipy.sparse as sp
-
-import hcipy
 
 from ..config import DMConfig, MisregistrationConfig
 from .pupil import Pupil
@@ -86,7 +85,7 @@ class DeformableMirror:
         self._dm.actuators = 0.5 * np.asarray(command, dtype=float)
         return np.asarray(self._dm.opd)
 
-    def fit(self) -> "LeastSquaresFit":
+    def fit(self) -> LeastSquaresFit:
         return LeastSquaresFit(self._influence_csr, self.pupil.aperture)
 
 

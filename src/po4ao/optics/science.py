@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
-
 import hcipy
+import numpy as np
 
 from ..config import ScienceConfig
 from .pupil import Pupil

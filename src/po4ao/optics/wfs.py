@@ -5,9 +5,8 @@ Both take the residual optical path on the pupil grid (m) and return a float32 s
 
 from __future__ import annotations
 
-import numpy as np
-
 import hcipy
+import numpy as np
 
 from ..config import WFSConfig
 from .dm import LeastSquaresFit

@@ -17,7 +17,22 @@ from .trainer import ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
 from .warmup import NoisyIntegrator, warmup_sigma
 
 __all__ = [
-    "Batch", "CheckpointError", "DynamicsEnsemble", "EnsembleConv", "EpisodeBuffer", "HistoryRing",
-    "KLProjection", "ModelRolloutLoss", "PO4AOAgent", "PO4AOLearner", "Policy", "RealTimePipeline", "RoundStats",
-    "NoisyIntegrator", "load_checkpoint", "save_checkpoint", "shift_state", "warmup_sigma",
+    "Batch",
+    "CheckpointError",
+    "DynamicsEnsemble",
+    "EnsembleConv",
+    "EpisodeBuffer",
+    "HistoryRing",
+    "KLProjection",
+    "ModelRolloutLoss",
+    "NoisyIntegrator",
+    "PO4AOAgent",
+    "PO4AOLearner",
+    "Policy",
+    "RealTimePipeline",
+    "RoundStats",
+    "load_checkpoint",
+    "save_checkpoint",
+    "shift_state",
+    "warmup_sigma",
 ]

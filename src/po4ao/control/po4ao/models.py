@@ -72,11 +72,14 @@ class DynamicsEnsemble(nn.Module):
 class KLProjection(nn.Module):
     """Pupil-orthogonal projection onto the controlled KL modes, ``B^+ B``, as two thin products.
 
-    ``P x = (x @ L) @ R`` with ``L = G K_c`` (n_act x n_c) and ``R = K_c^T`` (n_c x n_act).
+    ``P x = (x @ L) @ R`` with ``L = G K_c`` (n_act x n_c) and ``R = K_c^T`` (n_c x n_act), or, with
+    ``complement``, ``P x = x - (x @ L) @ R`` with the filtered modes (and piston) in ``L`` and ``R``.
     """
 
-    def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: int) -> None:
+    def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: int,
+                 complement: bool = False) -> None:
         super().__init__()
+        self.complement = complement
         self.register_buffer("left", left.to(torch.float32))
         self.register_buffer("right", right.to(torch.float32))
         self.register_buffer("active_index", active_index.to(torch.long))
@@ -88,6 +91,8 @@ class KLProjection(nn.Module):
         flat = img.reshape(b, -1)
         vec = flat.index_select(1, self.active_index)
         proj = (vec @ self.left) @ self.right
+        if self.complement:
+            proj = vec - proj
         out = torch.zeros_like(flat)
         out.index_copy_(1, self.active_index, proj)
         return out.reshape(b, self.grid, self.grid)

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from ...config import PO4AOConfig
+from ...types import ProjectionFactors
 from .buffer import EpisodeBuffer
 from .models import DynamicsEnsemble, KLProjection, Policy
 
@@ -56,7 +57,7 @@ class RoundStats:
 class PO4AOLearner:
     """The two learned models, their optimisers and the two training phases of Algorithm 1."""
 
-    def __init__(self, cfg: PO4AOConfig, active_mask: np.ndarray, projection: tuple[np.ndarray, np.ndarray],
+    def __init__(self, cfg: PO4AOConfig, active_mask: np.ndarray, projection: ProjectionFactors,
                  seed: int = 0, device: str | torch.device = "cpu") -> None:
         self.cfg = cfg
         self.device = torch.device(device)
@@ -66,8 +67,8 @@ class PO4AOLearner:
         self.n_active = int(active_mask.sum())
         self.dynamics = DynamicsEnsemble(cfg.ensemble_size, cfg.history_obs, cfg.history_act, cfg.filters,
                                          cfg.layers, cfg.leaky_slope, mask).to(self.device)
-        proj = KLProjection(torch.as_tensor(projection[0]), torch.as_tensor(projection[1]),
-                            torch.as_tensor(np.flatnonzero(active_mask.ravel())), n)
+        proj = KLProjection(torch.as_tensor(projection.left), torch.as_tensor(projection.right),
+                            torch.as_tensor(np.flatnonzero(active_mask.ravel())), n, projection.complement)
         self.policy = Policy(cfg.history_obs, cfg.history_act, cfg.filters, cfg.layers, cfg.leaky_slope,
                              proj).to(self.device)
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.dynamics_lr)

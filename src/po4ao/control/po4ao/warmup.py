@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...types import ProjectionFactors
+
 
 def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:
     """Noise amplitude of warm-up episode ``episode`` (0-based): ``sigma0`` first, 0 in the last."""
@@ -18,11 +20,11 @@ def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:
 class NoisyIntegrator:
     """``a_t = g o_t + sigma P x_t``. Implements :class:`~po4ao.control.Controller`."""
 
-    def __init__(self, gain: float, sigma_nm: float, projection: tuple[np.ndarray, np.ndarray],
+    def __init__(self, gain: float, sigma_nm: float, projection: ProjectionFactors,
                  active_mask: np.ndarray, rng: np.random.Generator) -> None:
         self.name = "noisy integrator"
         self.gain, self.sigma = float(gain), float(sigma_nm)
-        self.left, self.right = projection
+        self.projection = projection
         self.index = np.flatnonzero(active_mask.ravel())
         self.shape = active_mask.shape
         self.rng = rng
@@ -33,7 +35,7 @@ class NoisyIntegrator:
     def noise(self) -> np.ndarray:
         x = self.rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.index.size)
         img = np.zeros(self.shape[0] * self.shape[1], dtype=np.float32)
-        img[self.index] = (x @ self.left) @ self.right
+        img[self.index] = self.projection.apply(x)
         return self.sigma * img.reshape(self.shape)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
