@@ -126,7 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .control import InstantaneousReference, Integrator
     from .env import AOEnv
     from .report import run_figures
-    from .runner import gain_search, run_controller, run_dir
+    from .runner import bench_facts, gain_search, run_controller, run_dir
 
     _positive("frames", args.frames)
     cfg = _load_cfg(args)
@@ -151,7 +151,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             controller = InstantaneousReference()
         tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
-                   "gain": gain, "gain_search": scores, **summ, **_bench_facts(env)}
+                   "gain": gain, "gain_search": scores, **summ, **bench_facts(env)}
         (tmp / "config.yaml").write_text(dump_config(cfg))
         np.savez_compressed(tmp / "telemetry.npz", **tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
@@ -161,14 +161,6 @@ def cmd_run(args: argparse.Namespace) -> int:
           + (f", gain {gain:.2f}" if gain is not None else ""))
     print(f"report: {target}")
     return 0
-
-
-def _bench_facts(env) -> dict:
-    sci = env.bench.science
-    return {"n_actuators": env.bench.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
-            "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
-            "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
-            "frame_rate_hz": env.cfg.loop.frame_rate_hz}
 
 
 def cmd_train(args: argparse.Namespace) -> int:

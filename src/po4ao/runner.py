@@ -166,6 +166,15 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
     return out
 
 
+def bench_facts(env: AOEnv) -> dict:
+    """The bench's geometry and timing facts that every ``summary.json`` carries."""
+    sci = env.bench.science
+    return {"n_actuators": env.bench.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
+            "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
+            "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
+            "frame_rate_hz": env.cfg.loop.frame_rate_hz}
+
+
 def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> Path:
     """``out`` if given, else ``runs/{preset}__{controller}__{seed}__{time}``."""
     if out is not None:

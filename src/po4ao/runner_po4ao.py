@@ -43,7 +43,7 @@ from .control.po4ao import (
 )
 from .env import AOEnv
 from .metrics import median_in_range
-from .runner import Telemetry, evaluate, gain_search, rollout, run_dir, summarise
+from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, run_dir, summarise
 
 SEGMENT_STRIDE = 100_003
 
@@ -261,17 +261,13 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
     cfg, log = state.cfg, state.log
     W, T = cfg.po4ao.warmup_episodes, cfg.po4ao.episode_frames
     beat = next((e for e in range(W, len(log.po4ao_reward)) if log.po4ao_reward[e] > log.integrator_reward[e]), None)
-    sci = env.bench.science
     summary: dict[str, Any] = {
         "controller": "po4ao", "preset": cfg.preset, "frames": state.episodes_done * T, "seed": state.seed,
         "episode_frames": T, "warmup_episodes": W, "episodes": state.episodes_done, "gain": state.gain,
         "gain_search": {str(k): v for k, v in state.gain_scores.items()},
         "frames_to_beat_integrator": None if beat is None else (beat + 1) * T,
         "train_seconds_per_episode": float(np.mean(log.train_seconds)) if log.train_seconds else None,
-        "n_actuators": env.bench.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
-        "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
-        "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
-        "frame_rate_hz": cfg.loop.frame_rate_hz, "eval_frames": eval_frames,
+        **bench_facts(env), "eval_frames": eval_frames,
         "coronagraph": cfg.science.coronagraph,
         "lyot_mask_radius_lambda_over_d": cfg.science.lyot_mask_radius_lambda_over_d,
         "last_episode": {"po4ao_residual_rms_nm": log.po4ao_rms_nm[-1] if log.po4ao_rms_nm else None,
