@@ -19,8 +19,9 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/po4ao train --preset small --seed 0 --frames 7500
 
+# one BLAS/OpenMP thread: the simulation's small products only wait on threads (measured 1,267 s -> 68 s)
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV)/bin/python -m pytest
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/frame_cost.py

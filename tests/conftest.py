@@ -1,6 +1,9 @@
 import os
 
 import pytest
+from threadpoolctl import threadpool_limits
+
+threadpool_limits(limits=1)  # as `make test` and CI: one BLAS thread (the simulation's products are small)
 
 
 @pytest.fixture(scope="session", autouse=True)

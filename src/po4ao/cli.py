@@ -59,6 +59,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
 
+    p = sub.add_parser("experiment", help="run an experiment (a grid of trainings); --list to see them")
+    _common(p)
+    p.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
+    p.add_argument("--list", action="store_true", help="list the experiments")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--frames", type=int, default=None,
+                   help="training frames per run including warm-up (default: warm-up + 5 episodes)")
+    p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
+    p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
+    p.add_argument("--out", default=None, help="results folder (default runs/{preset}__{experiment}); re-running "
+                                               "skips the runs already done there")
+
     p = sub.add_parser("evaluate", help="re-run the final evaluation of a saved PO4AO checkpoint")
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
     p.add_argument("--frames", type=int, default=None)
@@ -100,8 +112,11 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 def _load_cfg(args: argparse.Namespace):
     from .config import load_config
+    from .threads import apply_threads
 
-    return load_config(args.preset, args.config, args.overrides)
+    cfg = load_config(args.preset, args.config, args.overrides)
+    apply_threads(cfg.threads)
+    return cfg
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -177,8 +192,38 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return evaluate_command(args)
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS
+
+    if args.list or args.name is None:
+        for name, desc in EXPERIMENTS.items():
+            print(f"{name:12s} {desc}")
+        return 0
+    if args.name not in EXPERIMENTS:
+        raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
+    _positive("frames", args.frames)
+    _positive("workers", args.workers)
+    if any(s < 0 for s in args.seeds):
+        raise CLIError(f"--seeds: must be >= 0, got {args.seeds}")
+    cfg = _load_cfg(args)
+    pc = cfg.po4ao
+    frames = args.frames if args.frames is not None else (pc.warmup_episodes + 5) * pc.episode_frames
+    episodes = frames // pc.episode_frames
+    if episodes < 1:
+        raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
+    from .experiments.robustness import run_robustness
+
+    out = Path(args.out) if args.out else Path("runs") / f"{cfg.preset}__{args.name}"
+    only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
+    run_robustness(args.preset, list(args.seeds), episodes, out, args.workers, only, tuple(args.overrides),
+                   args.cache_dir, progress=not args.quiet, config_file=args.config)
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
 COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, "train": cmd_train,
-            "evaluate": cmd_evaluate}
+            "evaluate": cmd_evaluate,
+            "experiment": cmd_experiment}
 
 
 def main(argv: list[str] | None = None) -> int:

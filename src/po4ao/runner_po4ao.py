@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from .config import Config, config_from_dict, dump_config, load_config
@@ -41,16 +40,18 @@ from .control.po4ao import (
     save_checkpoint,
     warmup_sigma,
 )
-from .env import AOEnv
+from .control.supervisor import Supervisor
+from .env import NM, AOEnv
 from .metrics import median_in_range
 from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, run_dir, summarise
+from .threads import apply_threads
 
 SEGMENT_STRIDE = 100_003
 
 
 @dataclass
 class TrainingLog:
-    """Per-episode curves of both controllers (means over each episode)."""
+    """Per-episode curves of both controllers (means over each episode) and of the learning."""
 
     po4ao_reward: list[float] = field(default_factory=list)
     po4ao_strehl: list[float] = field(default_factory=list)
@@ -60,14 +61,26 @@ class TrainingLog:
     integrator_rms_nm: list[float] = field(default_factory=list)
     dynamics_loss: list[float] = field(default_factory=list)
     policy_loss: list[float] = field(default_factory=list)
+    validation_loss: list[float] = field(default_factory=list)
+    """Mean over the members of the held-out dynamics loss after each round."""
+    handover_ratio: list[float] = field(default_factory=list)
+    """Predicted residual power of the policy over the integrator's (held-out windows; nan: no check)."""
+    policy_version: list[float] = field(default_factory=list)
+    fallback_frames: list[float] = field(default_factory=list)
+    """Frames of each episode the integrator drove (all of them during warm-up)."""
+    trips: list[float] = field(default_factory=list)
+    """Supervisor trips in each episode."""
     train_seconds: list[float] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
+    """Trips, hand-overs, rollbacks: ``{"episode", "frame", "event"}``."""
 
-    def to_dict(self) -> dict[str, list[float]]:
-        return {k: [float(x) for x in v] for k, v in self.__dict__.items()}
+    def to_dict(self) -> dict[str, list]:
+        return {k: (list(v) if k == "events" else [float(x) for x in v]) for k, v in self.__dict__.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, list[float]]) -> TrainingLog:
-        return cls(**{k: list(v) for k, v in d.items()})
+    def from_dict(cls, d: dict[str, list]) -> TrainingLog:
+        names = set(cls.__dataclass_fields__)
+        return cls(**{k: list(v) for k, v in d.items() if k in names})
 
 
 @dataclass
@@ -81,6 +94,10 @@ class TrainingState:
     log: TrainingLog
     episodes_done: int = 0
     segments: int = 0
+    handed_over: bool = False
+    """The policy has earned the loop at least once (passed its check and its probation)."""
+    integrator_level_nm2: float | None = None
+    """The supervisor's last measured integrator level (mean ||o_t||^2), carried to evaluations."""
 
 
 def _mean_episode(tel: Telemetry, start: int, frames: int) -> tuple[float, float, float]:
@@ -91,13 +108,10 @@ def _mean_episode(tel: Telemetry, start: int, frames: int) -> tuple[float, float
     return float(r.mean()), st, float(rms.mean())
 
 
-def _episode_recorder(obs_ep: list[np.ndarray], act_ep: list[np.ndarray], history: PO4AOAgent | None):
-    """Hook that appends each frame to the episode lists and, while another controller drives the loop,
-    keeps the agent's history up to date."""
+def _episode_recorder(obs_ep: list[np.ndarray], act_ep: list[np.ndarray]):
+    """Hook that appends each frame to the episode lists."""
 
     def hook(o: np.ndarray, a: np.ndarray, r: float, nxt: np.ndarray) -> None:
-        if history is not None:
-            history.record(o, a)
         act_ep.append(a)
         obs_ep.append(nxt)
 
@@ -105,13 +119,21 @@ def _episode_recorder(obs_ep: list[np.ndarray], act_ep: list[np.ndarray], histor
 
 
 def new_state(cfg: Config, env: AOEnv, seed: int, progress: bool) -> TrainingState:
-    if cfg.po4ao.torch_threads:
-        torch.set_num_threads(cfg.po4ao.torch_threads)
     gain, scores = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
-    learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed)
+    learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed,
+                           base_gain=gain)
     buffer = EpisodeBuffer(cfg.po4ao.history_obs, cfg.po4ao.history_act, cfg.po4ao.ensemble_size,
-                           cfg.po4ao.capacity_episodes, seed=seed + 1)
+                           cfg.po4ao.capacity_episodes, seed=seed + 1,
+                           validation_fraction=cfg.po4ao.validation_fraction)
     return TrainingState(cfg, seed, gain, scores, learner, buffer, TrainingLog())
+
+
+def make_supervisor(state: TrainingState, env: AOEnv, agent: PO4AOAgent) -> Supervisor:
+    """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
+    cfg = state.cfg
+    sup = Supervisor(agent, Integrator(state.gain), cfg.supervisor, cfg.dm.stroke_m / NM, cfg.loop.leak)
+    sup.accepted_once = state.handed_over
+    return sup
 
 
 def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool = False,
@@ -138,32 +160,49 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         state.log.integrator_rms_nm.append(rms)
 
     obs, _ = env.reset(seed=seg_seed)
-    agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device)
+    agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device, learner.version)
+    sup = make_supervisor(state, env, agent)
+    sup.reset(command_nm=env.to_grid(env.command / NM))
+    if state.handed_over:
+        sup.offer(learner.snapshot())  # drives again once the integrator has closed this segment's loop
     bar = tqdm(range(episodes), desc="PO4AO episodes", disable=not progress)
     for _ in bar:
         ep = state.episodes_done
-        warm = ep < pc.warmup_episodes
-        behaviour = (NoisyIntegrator(state.gain, warmup_sigma(ep, pc.warmup_episodes, pc.warmup_noise_nm),
-                                     projection, env.active_mask, noise_rng) if warm else agent)
+        sigma = warmup_sigma(ep, pc.warmup_episodes, pc.warmup_noise_nm)
+        fallback = (NoisyIntegrator(state.gain, sigma, projection, env.active_mask, noise_rng) if sigma > 0
+                    else Integrator(state.gain))
+        sup.set_fallback(fallback, clean=sigma == 0)
         obs_ep: list[np.ndarray] = [obs]
         act_ep: list[np.ndarray] = []
-        tel, obs = rollout(env, behaviour, T, obs, science=True,
-                           hook=_episode_recorder(obs_ep, act_ep, agent if warm else None))
+        first_frame, first_trip, first_event = sup.frame, len(sup.trips), len(sup.events)
+        tel, obs = rollout(env, sup, T, obs, science=True, hook=_episode_recorder(obs_ep, act_ep))
         r, s, rms = _mean_episode(tel, 0, T)
-        state.log.po4ao_reward.append(r)
-        state.log.po4ao_strehl.append(s)
-        state.log.po4ao_rms_nm.append(rms)
+        log = state.log
+        log.po4ao_reward.append(r)
+        log.po4ao_strehl.append(s)
+        log.po4ao_rms_nm.append(rms)
+        log.fallback_frames.append(float(np.sum(sup.fallback_frames[first_frame:])))
+        log.trips.append(float(len(sup.trips) - first_trip))
         buffer.add_episode(np.stack(obs_ep), np.stack(act_ep))
         if learner.scale == 0.0:
             learner.set_scale(np.stack(obs_ep))
-            agent.scale = learner.scale
         stats = learner.train_round(buffer, handover=(ep == pc.warmup_episodes - 1))
-        state.log.dynamics_loss.append(stats.dynamics_loss)
-        state.log.policy_loss.append(stats.policy_loss)
-        state.log.train_seconds.append(stats.seconds)
+        log.dynamics_loss.append(stats.dynamics_loss)
+        log.policy_loss.append(stats.policy_loss)
+        log.validation_loss.append(float(np.mean(stats.validation_loss)) if stats.validation_loss else float("nan"))
+        log.handover_ratio.append(stats.check.ratio if stats.check else float("nan"))
+        log.policy_version.append(float(stats.version))
+        log.train_seconds.append(stats.seconds)
+        if ep >= pc.warmup_episodes - 1 and stats.check is not None and stats.check.passed \
+                and stats.version != agent.version:
+            sup.offer(learner.snapshot())
+        events = [(f, e) for f, e in sup.events[first_event:]] + [(sup.frame, e) for e in stats.events]
+        log.events.extend({"episode": ep, "frame": int(f), "event": e} for f, e in events)
+        state.handed_over = sup.accepted_once
+        state.integrator_level_nm2 = sup.reference if sup.reference is not None else state.integrator_level_nm2
         state.episodes_done += 1
-        bar.set_postfix(rms=f"{rms:.1f}nm", int_rms=f"{state.log.integrator_rms_nm[len(state.log.po4ao_rms_nm) - 1]:.1f}nm",
-                        train=f"{stats.seconds:.1f}s")
+        bar.set_postfix(rms=f"{rms:.1f}nm", int_rms=f"{log.integrator_rms_nm[len(log.po4ao_rms_nm) - 1]:.1f}nm",
+                        fallback=int(log.fallback_frames[-1]), train=f"{stats.seconds:.1f}s")
         if checkpoint_dir is not None:
             write_checkpoint(state, checkpoint_dir)
     state.segments += 1
@@ -179,6 +218,8 @@ def write_checkpoint(state: TrainingState, path: Path) -> None:
     meta = {"config": state.cfg.to_dict(), "seed": state.seed, "gain": state.gain,
             "gain_scores": {str(k): v for k, v in state.gain_scores.items()}, "scale_nm": state.learner.scale,
             "episodes_done": state.episodes_done, "segments": state.segments, "log": state.log.to_dict(),
+            "policy_version": state.learner.version, "handed_over": state.handed_over,
+            "integrator_level_nm2": state.integrator_level_nm2,
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
                         "episode_ids": list(state.buffer.ids)}}
     save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
@@ -209,7 +250,8 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
     """Rebuild the networks for ``env`` and load the checkpoint's weights, optimisers and data set."""
     cfg, meta, t = saved.cfg, saved.meta, saved.tensors
     seed = int(meta["seed"])
-    learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed)
+    learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed,
+                           base_gain=float(meta["gain"]))
     try:
         learner.policy.load_state_dict(t["policy"])
         learner.dynamics.load_state_dict(t["dynamics"])
@@ -218,9 +260,12 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
     except (KeyError, RuntimeError, ValueError, TypeError) as exc:
         raise CheckpointError(f"weights do not fit this bench ({str(exc).splitlines()[0][:160]})") from None
     learner.scale = float(meta["scale_nm"])
+    learner.version = int(meta.get("policy_version", 0))
+    learner.mark_good()
     segments = int(meta["segments"])
     buffer = EpisodeBuffer(cfg.po4ao.history_obs, cfg.po4ao.history_act, cfg.po4ao.ensemble_size,
-                           cfg.po4ao.capacity_episodes, seed=seed + 1 + segments)
+                           cfg.po4ao.capacity_episodes, seed=seed + 1 + segments,
+                           validation_fraction=cfg.po4ao.validation_fraction)
     if saved.data is not None:
         try:
             buffer.load_arrays(saved.data)
@@ -228,20 +273,32 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
             raise CheckpointError(f"buffer.npz lacks {exc}") from None
     return TrainingState(cfg, seed, float(meta["gain"]), {float(k): v for k, v in meta["gain_scores"].items()},
                          learner, buffer, TrainingLog.from_dict(meta["log"]),
-                         episodes_done=int(meta["episodes_done"]), segments=segments)
+                         episodes_done=int(meta["episodes_done"]), segments=segments,
+                         handed_over=bool(meta.get("handed_over", False)),
+                         integrator_level_nm2=meta.get("integrator_level_nm2"))
 
 
 def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bool) -> tuple[dict, dict]:
-    """Integrator, PO4AO and the reference on the evaluation seed; same settling for all."""
+    """Integrator, PO4AO (under its supervisor, as it would be deployed) and the reference on the
+    evaluation seed; same settling for all. The supervisor starts from the integrator level measured in
+    training; its trips and fallback frames are reported with PO4AO's result."""
     cfg = state.cfg
     seed = state.seed + cfg.eval.seed_offset
-    agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device)
-    state.learner.policy.eval()
+    agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
+                       state.learner.version)
+    sup = make_supervisor(state, env, agent)
+    sup.primed_level = state.integrator_level_nm2
+    env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
+    sup.initial_command_nm = env.to_grid(env.command / NM)
+    if state.handed_over:
+        sup.offer(state.learner.snapshot())
     results, arrays = {}, {}
-    for ctrl in (Integrator(state.gain), agent, InstantaneousReference()):
+    for ctrl in (Integrator(state.gain), sup, InstantaneousReference()):
         tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
         results[ctrl.name] = summarise(tel, env)
         arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
+    results["po4ao"]["supervisor"] = sup.summary()
+    results["po4ao"]["supervisor"]["fallback_frames"] = int(np.sum(sup.fallback_frames[-frames:]))
     return results, arrays
 
 
@@ -261,6 +318,7 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
     cfg, log = state.cfg, state.log
     W, T = cfg.po4ao.warmup_episodes, cfg.po4ao.episode_frames
     beat = next((e for e in range(W, len(log.po4ao_reward)) if log.po4ao_reward[e] > log.integrator_reward[e]), None)
+    ratios = [p / i for p, i in zip(log.po4ao_rms_nm[W:], log.integrator_rms_nm[W:])]
     summary: dict[str, Any] = {
         "controller": "po4ao", "preset": cfg.preset, "frames": state.episodes_done * T, "seed": state.seed,
         "episode_frames": T, "warmup_episodes": W, "episodes": state.episodes_done, "gain": state.gain,
@@ -272,6 +330,15 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
         "lyot_mask_radius_lambda_over_d": cfg.science.lyot_mask_radius_lambda_over_d,
         "last_episode": {"po4ao_residual_rms_nm": log.po4ao_rms_nm[-1] if log.po4ao_rms_nm else None,
                          "integrator_residual_rms_nm": log.integrator_rms_nm[-1] if log.integrator_rms_nm else None},
+        "worst_episode_rms_ratio": max(ratios) if ratios else None,
+        "supervisor": {
+            "handed_over": state.handed_over,
+            "first_policy_episode": next((e for e in range(W, len(log.fallback_frames))
+                                          if log.fallback_frames[e] < T), None),
+            "trips": int(sum(log.trips)), "fallback_frames_after_warmup": int(sum(log.fallback_frames[W:])),
+            "rollbacks": sum("rolled back" in ev["event"] for ev in log.events),
+            "events": log.events,
+        },
     }
     if evaluation is not None:
         po, it, ideal = evaluation["po4ao"], evaluation["integrator"], evaluation["ideal"]
@@ -314,6 +381,9 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
         "train_integrator_episode_rms_nm": np.asarray(log.integrator_rms_nm),
         "train_dynamics_loss": np.asarray(log.dynamics_loss), "train_policy_loss": np.asarray(log.policy_loss),
         "train_seconds": np.asarray(log.train_seconds),
+        "train_validation_loss": np.asarray(log.validation_loss),
+        "train_handover_ratio": np.asarray(log.handover_ratio),
+        "train_fallback_frames": np.asarray(log.fallback_frames), "train_trips": np.asarray(log.trips),
     })
     _atomic_write(out / "config.yaml", lambda p: Path(p).write_text(dump_config(state.cfg)))
     def write_npz(p: str) -> None:
@@ -341,27 +411,33 @@ def train_command(args: Namespace) -> int:
         out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
         if out.exists() and any(out.iterdir()):
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
+    apply_threads(cfg.threads)
     pc = cfg.po4ao
     frames = args.frames if args.frames is not None else (
         (pc.warmup_episodes + 10) * pc.episode_frames if not args.resume else 10 * pc.episode_frames)
     episodes = frames // pc.episode_frames
     if episodes < 1:
         raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
-    t0 = time.perf_counter()
-    env = AOEnv(cfg, cache_dir=args.cache_dir)
-    if saved is not None:
-        state = resume_state(saved, env)
-    else:
-        state = new_state(cfg, env, args.seed, progress)
-    out.mkdir(parents=True, exist_ok=True)
-    train_po4ao(state, env, episodes, progress, checkpoint_dir=out / "checkpoint")
-    evaluation, arrays = (None, {}) if args.no_eval else final_evaluation(state, env, cfg.eval.frames, progress)
-    summary = build_summary(state, env, evaluation, cfg.eval.frames)
-    summary["wall_seconds"] = time.perf_counter() - t0
-    write_outputs(out, state, summary, arrays)
+    summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
     _print_summary(summary)
     print(f"report: {out}")
     return 0
+
+
+def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
+                 progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True) -> dict:
+    """One ``po4ao train``: build (or resume) the state, run ``episodes`` of Algorithm 1 with checkpoints in
+    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary."""
+    t0 = time.perf_counter()
+    env = AOEnv(cfg, cache_dir=cache_dir)
+    state = resume_state(saved, env) if saved is not None else new_state(cfg, env, seed, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    train_po4ao(state, env, episodes, progress, checkpoint_dir=out / "checkpoint")
+    evaluation, arrays = final_evaluation(state, env, cfg.eval.frames, progress) if evaluate else (None, {})
+    summary = build_summary(state, env, evaluation, cfg.eval.frames)
+    summary["wall_seconds"] = time.perf_counter() - t0
+    write_outputs(out, state, summary, arrays)
+    return summary
 
 
 def _print_summary(s: dict) -> None:
@@ -375,6 +451,11 @@ def _print_summary(s: dict) -> None:
               f"reference {s['strehl_ideal']:.4f}")
         print(f"  reward ratio (integrator/PO4AO residual power) {s['reward_ratio']:.2f}; contrast gain "
               + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
+    sv = s["supervisor"]
+    print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
+          f"warm-up, {sv['rollbacks']} rollbacks; worst episode after warm-up "
+          f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
+          f"the integrator's residual")
     print(f"  first episode beating the integrator: "
           f"{'none' if s['frames_to_beat_integrator'] is None else str(s['frames_to_beat_integrator']) + ' frames'}")
 
@@ -384,6 +465,7 @@ def evaluate_command(args: Namespace) -> int:
 
     saved = read_training(args.checkpoint)
     cfg = saved.cfg
+    apply_threads(cfg.threads)
     env = AOEnv(cfg, cache_dir=args.cache_dir)
     state = resume_state(saved, env)
     frames = args.frames or cfg.eval.frames

@@ -11,12 +11,14 @@ from .schema import (
     MisregistrationConfig,
     PO4AOConfig,
     ScienceConfig,
+    SupervisorConfig,
     TelescopeConfig,
+    ThreadsConfig,
     WFSConfig,
 )
 
 __all__ = [
     "AtmosphereConfig", "Config", "ConfigError", "DMConfig", "EvalConfig", "LoopConfig", "MisregistrationConfig",
-    "PO4AOConfig", "ScienceConfig", "TelescopeConfig", "WFSConfig", "config_from_dict", "dump_config",
+    "PO4AOConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig", "ThreadsConfig", "WFSConfig", "config_from_dict", "dump_config",
     "list_presets", "load_config", "parse_override", "read_yaml_file",
 ]

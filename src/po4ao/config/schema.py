@@ -279,8 +279,18 @@ class PO4AOConfig:
     """Weight of ||a||^2 in the policy loss (0 = off, as in the paper)."""
     capacity_episodes: int = 0
     """Keep only this many newest episodes in the data set (0 = keep everything)."""
-    torch_threads: int = 0
-    """Threads for torch on the CPU (0 = leave torch's default)."""
+    policy_base: str = "integrator"
+    """``integrator``: the policy is the tuned integrator plus a learned, KL-projected correction,
+    ``pi(s) = P(g o_t + F(s))`` with ``F`` starting at zero, so an untrained policy is the integrator;
+    ``none``: ``pi(s) = P F(s)`` from scratch, as written in the paper."""
+    disagreement_penalty: float = 1.0
+    """Weight of the ensemble's disagreement (variance across members of the predicted ``o_{t+1}``) in the
+    policy loss; it keeps the policy where the models agree, i.e. near the data (0 = off)."""
+    validation_fraction: float = 0.1
+    """Share of each episode's windows held out from fitting: the validation loss and the hand-over check."""
+    handover_margin: float = 0.02
+    """A policy version is offered to the loop only if its predicted residual power over the planning horizon,
+    on held-out windows, is below ``(1 - margin)`` times the integrator's through the same models."""
 
     def __post_init__(self) -> None:
         for name in ("history_obs", "history_act", "ensemble_size", "filters", "layers", "planning_horizon",
@@ -298,7 +308,57 @@ class PO4AOConfig:
         _check(self.handover_dynamics_iterations >= 0, "po4ao.handover_dynamics_iterations", "must be >= 0")
         _check(self.handover_policy_iterations >= 0, "po4ao.handover_policy_iterations", "must be >= 0")
         _check(self.capacity_episodes >= 0, "po4ao.capacity_episodes", "must be >= 0")
-        _check(self.torch_threads >= 0, "po4ao.torch_threads", "must be >= 0")
+        _check(self.policy_base in ("integrator", "none"), "po4ao.policy_base",
+               f"must be 'integrator' or 'none', got {self.policy_base!r}")
+        _check(self.disagreement_penalty >= 0, "po4ao.disagreement_penalty", "must be >= 0")
+        _check(0 < self.validation_fraction < 0.5, "po4ao.validation_fraction", "must be in (0, 0.5)")
+        _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """The safety supervisor between a learned controller and the mirror: it watches every frame and hands
+    the loop to the integrator, in the same frame, when the learned controller misbehaves."""
+
+    enabled: bool = True
+    """Arm the supervisor (off: the policy drives unchecked once offered, as in the paper)."""
+    reference_frames: int = 300
+    """Integrator level: mean observed residual power ``||o_t||^2`` over the last this many frames the plain
+    integrator drove."""
+    ema_frames: int = 20
+    """Time constant (frames) of the running residual power compared with the integrator level."""
+    trip_ratio: float = 2.0
+    """Trip when the running residual power exceeds this multiple of the integrator level."""
+    spike_ratio: float = 25.0
+    """Trip when one frame's residual power exceeds this multiple of the integrator level."""
+    action_ratio: float = 5.0
+    """Trip when a proposed action's RMS exceeds this multiple of the integrator level's RMS."""
+    stroke_fraction: float = 0.9
+    """Trip when a proposed command would take an actuator beyond this share of the stroke."""
+    command_ratio: float = 2.0
+    """Trip when the command's RMS exceeds this multiple of its RMS while the integrator drove. This catches
+    a command walking off in a direction the sensor sees poorly (a pyramid's optical gain collapses at large
+    residuals, so the observed power alone can stay low while the true residual grows). On the stroke trip
+    (a saturated mirror the integrator may not recover) the mirror is put back on the last command the
+    integrator left it at; every other trip hands over bumpless."""
+    probation_frames: int = 100
+    """A newly offered policy drives this many frames on probation before it is accepted."""
+    probation_ratio: float = 1.05
+    """Probation passes if the policy's mean residual power is at most this multiple of the integrator level."""
+    holdoff_frames: int = 250
+    """After a trip of an accepted policy, the integrator drives at least this long (doubling with every
+    further trip of the same version) before the policy is given back, unless a new version is offered."""
+
+    def __post_init__(self) -> None:
+        for name in ("reference_frames", "ema_frames", "probation_frames", "holdoff_frames"):
+            _check(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, f"supervisor.{name}",
+                   f"must be an integer >= 1, got {getattr(self, name)}")
+        _check(self.trip_ratio > 1, "supervisor.trip_ratio", f"must be > 1, got {self.trip_ratio}")
+        _check(self.spike_ratio >= self.trip_ratio, "supervisor.spike_ratio", "must be >= supervisor.trip_ratio")
+        _check(self.action_ratio > 0, "supervisor.action_ratio", "must be > 0")
+        _check(0 < self.stroke_fraction <= 1, "supervisor.stroke_fraction", "must be in (0, 1]")
+        _check(self.command_ratio > 1, "supervisor.command_ratio", "must be > 1")
+        _check(self.probation_ratio > 0, "supervisor.probation_ratio", "must be > 0")
 
 
 @dataclass(frozen=True)
@@ -325,6 +385,26 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class ThreadsConfig:
+    """Thread pools of a process, set when a command (or a worker it starts) begins.
+
+    The simulation's matrix products are small: a multi-threaded BLAS only waits on descheduled threads when
+    another process shares the cores (measured: a 300-frame ``small`` run took 76 s with the default pools
+    beside another busy process, 6 s with one BLAS thread). Training's convolutions do gain from threads."""
+
+    simulation: int = 1
+    """BLAS / OpenMP threads (numpy, scipy, hcipy)."""
+    training: int = 0
+    """torch threads on the CPU (0 = one per core)."""
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.simulation, int) and 1 <= self.simulation <= 256, "threads.simulation",
+               f"must be an integer in [1, 256], got {self.simulation}")
+        _check(isinstance(self.training, int) and 0 <= self.training <= 256, "threads.training",
+               f"must be an integer in [0, 256], got {self.training}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration tree."""
 
@@ -336,7 +416,9 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    threads: ThreadsConfig = field(default_factory=ThreadsConfig)
 
     def __post_init__(self) -> None:
         # Cross-section checks: the DM grid must cover the pupil.

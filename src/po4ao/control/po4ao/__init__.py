@@ -9,11 +9,11 @@
 Algorithm 1's outer loop (run an episode, fit, improve) is :func:`po4ao.runner_po4ao.train_po4ao`.
 """
 
-from .agent import HistoryRing, PO4AOAgent, RealTimePipeline
+from .agent import HistoryRing, PO4AOAgent, PolicySnapshot, RealTimePipeline
 from .buffer import Batch, EpisodeBuffer
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .models import DynamicsEnsemble, EnsembleConv, KLProjection, Policy
-from .trainer import ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
+from .trainer import HandoverCheck, ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
 from .warmup import NoisyIntegrator, warmup_sigma
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "DynamicsEnsemble",
     "EnsembleConv",
     "EpisodeBuffer",
+    "HandoverCheck",
     "HistoryRing",
     "KLProjection",
     "ModelRolloutLoss",
@@ -29,6 +30,7 @@ __all__ = [
     "PO4AOAgent",
     "PO4AOLearner",
     "Policy",
+    "PolicySnapshot",
     "RealTimePipeline",
     "RoundStats",
     "load_checkpoint",

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -33,25 +36,50 @@ class HistoryRing:
         self.p = 0
 
 
+@dataclass(frozen=True)
+class PolicySnapshot:
+    """One policy version as the learner hands it to the loop: weights (copied), scale (nm) and version.
+
+    This is all that crosses from training to control, so a learner in another process (or on another
+    machine) can hand over a policy the same way."""
+
+    weights: dict[str, torch.Tensor]
+    scale: float
+    version: int
+
+
 class PO4AOAgent:
-    """Runs the policy at frame rate. Implements :class:`~po4ao.control.Controller`.
+    """Runs the policy at frame rate, on its own copy of the network. Implements
+    :class:`~po4ao.control.Controller` and the supervisor's :class:`~po4ao.control.supervisor.Supervisable`.
 
     ``act(o_t)`` pushes ``o_t`` into the observation history, evaluates ``pi(s_t)`` and pushes the action.
+    ``propose(o_t)`` / ``commit(a_t)`` split that step, so a supervisor can apply another action instead.
     ``record(o_t, a_t)`` keeps the history up to date while another controller drives the loop
-    (warm-up, settling), so the policy can take over at any frame.
+    (warm-up, settling, fallback), so the policy can take over at any frame.
     """
 
     def __init__(self, policy: Policy, scale: float, grid_shape: tuple[int, int],
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", version: int = 0) -> None:
         self.name = "po4ao"
-        self.policy = policy
-        self.scale = float(scale)
         self.device = torch.device(device)
+        self.policy = copy.deepcopy(policy).to(self.device).eval()
+        self.scale = float(scale)
+        self.version = int(version)
         self.k, self.m = policy.k, policy.m
         self.obs_ring = HistoryRing(self.k, grid_shape, self.device)
         self.act_ring = HistoryRing(self.m, grid_shape, self.device)
         self._input = torch.zeros((1, self.k + self.m, *grid_shape), dtype=torch.float32, device=self.device)
         self._staging = torch.zeros(grid_shape, dtype=torch.float32, device=self.device)
+
+    def load(self, snapshot: PolicySnapshot) -> None:
+        """Take a new policy version (the history is kept: it is in the bench's units)."""
+        if snapshot.scale != self.scale:
+            # the rings hold normalised images: re-express them in the new scale
+            for ring in (self.obs_ring, self.act_ring):
+                ring.data.mul_(self.scale / snapshot.scale)
+        self.policy.load_state_dict(snapshot.weights)
+        self.scale = float(snapshot.scale)
+        self.version = int(snapshot.version)
 
     def reset(self) -> None:
         self.obs_ring.clear()
@@ -67,22 +95,33 @@ class PO4AOAgent:
         self._push_np(self.act_ring, action)
 
     @torch.inference_mode()
+    def _evaluate(self) -> torch.Tensor:
+        self._input[0, :self.k].copy_(self.obs_ring.window())
+        self._input[0, self.k:].copy_(self.act_ring.window())
+        return self.policy(self._input)[0]
+
+    @torch.inference_mode()
     def step_normalised(self, obs: torch.Tensor) -> torch.Tensor:
         """Device-side step on a normalised observation image; returns the normalised action."""
         self.obs_ring.push(obs)
-        self._input[0, :self.k].copy_(self.obs_ring.window())
-        self._input[0, self.k:].copy_(self.act_ring.window())
-        a = self.policy(self._input)[0]
+        a = self._evaluate()
         self.act_ring.push(a)
         return a
 
+    def propose(self, obs: np.ndarray) -> np.ndarray:
+        """``pi(s_t)`` in nm; ``o_t`` enters the history, the action waits for :meth:`commit`."""
+        self._push_np(self.obs_ring, obs)
+        return (self._evaluate() * self.scale).cpu().numpy()
+
+    def commit(self, action: np.ndarray) -> None:
+        """The action applied for the last proposal (the proposal itself or a fallback's)."""
+        self._push_np(self.act_ring, action)
+
     def act(self, obs: np.ndarray) -> np.ndarray:
-        self._staging.copy_(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
-        self._staging.div_(self.scale)
-        a = self.step_normalised(self._staging)
-        out = (a * self.scale).cpu().numpy()
+        out = self.propose(obs)
         if not np.all(np.isfinite(out)):
             raise FloatingPointError("po4ao: the policy produced NaN or infinite commands")
+        self.commit(out)
         return out
 
 

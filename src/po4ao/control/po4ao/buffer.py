@@ -22,19 +22,24 @@ class EpisodeBuffer:
     """Stores whole episodes: ``obs`` (T+1, n, n) = o_0..o_T and ``act`` (T, n, n) = a_0..a_{T-1}.
 
     A window at time t needs ``t >= max(k-1, m)`` (history inside the episode) and ``t <= T-1`` (a next
-    observation). Each ensemble member draws its own bootstrap sample (with replacement) of every new
-    episode's windows, so each member sees a different subset of the data.
+    observation). A share ``validation_fraction`` of every episode's windows is held out (the validation
+    loss and the hand-over check use them; no fit does). Each ensemble member draws its own bootstrap sample
+    (with replacement) of every new episode's other windows, so each member sees a different subset.
     """
 
-    def __init__(self, k: int, m: int, members: int, capacity_episodes: int = 0, seed: int = 0) -> None:
+    def __init__(self, k: int, m: int, members: int, capacity_episodes: int = 0, seed: int = 0,
+                 validation_fraction: float = 0.0) -> None:
         self.k, self.m, self.members = k, m, members
         self.capacity = capacity_episodes
+        self.validation_fraction = validation_fraction
         self.rng = np.random.default_rng(seed)
         self.obs: list[np.ndarray] = []
         self.act: list[np.ndarray] = []
         self.ids: list[int] = []
         self._next_id = 0
         self._boot: list[list[np.ndarray]] = [[] for _ in range(members)]
+        self._val: list[np.ndarray] = []
+        """Per episode: the held-out window times."""
 
     @property
     def t_min(self) -> int:
@@ -62,6 +67,11 @@ class EpisodeBuffer:
         self.act.append(act)
         self.ids.append(eid)
         ts = np.arange(self.t_min, act.shape[0])
+        held = self.rng.random(ts.size) < self.validation_fraction
+        if self.validation_fraction and not held.any():
+            held[self.rng.integers(ts.size)] = True
+        self._val.append(ts[held])
+        ts = ts[~held]
         for e in range(self.members):
             pick = self.rng.choice(ts, size=ts.size, replace=True)
             self._boot[e].append(np.stack([np.full(ts.size, eid), pick], axis=1))
@@ -69,6 +79,7 @@ class EpisodeBuffer:
             self.obs.pop(0)
             self.act.pop(0)
             self.ids.pop(0)
+            self._val.pop(0)
             for e in range(self.members):
                 self._boot[e].pop(0)
 
@@ -85,9 +96,18 @@ class EpisodeBuffer:
         return Batch(s, a, o)
 
     def all_pairs(self) -> np.ndarray:
-        return np.concatenate([np.stack([np.full(o.shape[0] - 1 - self.t_min, eid),
-                                         np.arange(self.t_min, o.shape[0] - 1)], axis=1)
-                               for eid, o in zip(self.ids, self.obs)])
+        """Every (episode_id, t) that is not held out."""
+        out = []
+        for eid, o, val in zip(self.ids, self.obs, self._val):
+            ts = np.setdiff1d(np.arange(self.t_min, o.shape[0] - 1), val)
+            out.append(np.stack([np.full(ts.size, eid), ts], axis=1))
+        return np.concatenate(out)
+
+    def validation_pairs(self, last_episodes: int = 0) -> np.ndarray:
+        """The held-out (episode_id, t) of all episodes, or of the ``last_episodes`` newest; (0, 2) if none."""
+        eps = list(zip(self.ids, self._val))[-last_episodes:] if last_episodes else list(zip(self.ids, self._val))
+        parts = [np.stack([np.full(v.size, eid), v], axis=1) for eid, v in eps if v.size]
+        return np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.int64)
 
     def sample_members(self, batch_size: int) -> Batch:
         """One batch per member from its bootstrap sample: arrays shaped (B, E, ...)."""
@@ -112,6 +132,7 @@ class EpisodeBuffer:
         for i, eid in enumerate(self.ids):
             out[f"obs_{eid}"] = self.obs[i]
             out[f"act_{eid}"] = self.act[i]
+            out[f"val_{eid}"] = self._val[i]
             for e in range(self.members):
                 out[f"boot_{eid}_{e}"] = self._boot[e][i]
         return out
@@ -119,10 +140,12 @@ class EpisodeBuffer:
     def load_arrays(self, data: dict[str, np.ndarray]) -> None:
         self.obs, self.act, self.ids = [], [], []
         self._boot = [[] for _ in range(self.members)]
+        self._val = []
         for eid in data["ids"].tolist():
             self.obs.append(np.asarray(data[f"obs_{eid}"], dtype=np.float32))
             self.act.append(np.asarray(data[f"act_{eid}"], dtype=np.float32))
             self.ids.append(int(eid))
+            self._val.append(np.asarray(data[f"val_{eid}"], dtype=np.int64))
             for e in range(self.members):
                 self._boot[e].append(np.asarray(data[f"boot_{eid}_{e}"]))
         self._next_id = int(data["next_id"])

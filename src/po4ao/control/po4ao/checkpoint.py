@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the policy carries its integrator base gain; the data set its held-out windows."""
 WEIGHTS, META, DATA = "weights.pt", "meta.json", "buffer.npz"
 
 

@@ -62,11 +62,15 @@ class DynamicsEnsemble(nn.Module):
         x = torch.cat([state, action.unsqueeze(2)], dim=2).reshape(b, e * (c + 1), h, w)
         return self.net(x) * self.mask
 
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """All members on the same input, averaged: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, n, n)."""
+    def members_on(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """All members on the same input: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, E, n, n)."""
         x = torch.cat([state, action.unsqueeze(1)], dim=1)
         x = x.repeat(1, self.members, 1, 1)
-        return (self.net(x) * self.mask).mean(dim=1)
+        return self.net(x) * self.mask
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """All members on the same input, averaged: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, n, n)."""
+        return self.members_on(state, action).mean(dim=1)
 
 
 class KLProjection(nn.Module):
@@ -99,19 +103,28 @@ class KLProjection(nn.Module):
 
 
 class Policy(nn.Module):
-    """``pi(s_t) = B^+ B F(s_t)``: the convolutional trunk, then the KL projection (masked)."""
+    """``pi(s_t) = B^+ B (g o_t + F(s_t))``: the integrator's action on the newest observation plus the
+    convolutional trunk's correction, projected on the controlled KL modes (masked).
+
+    ``base_gain`` ``g`` is the tuned integrator gain (0 gives the paper's ``B^+ B F(s_t)``). The last layer
+    of ``F`` starts at zero, so an untrained policy *is* the integrator: the hand-over starts on the data
+    the models were fitted on, and learning moves the policy away from it one gradient step at a time.
+    """
 
     def __init__(self, k: int, m: int, filters: int, layers: int, leaky_slope: float,
-                 projection: KLProjection) -> None:
+                 projection: KLProjection, base_gain: float = 0.0) -> None:
         super().__init__()
         self.k, self.m = k, m
         self.net = EnsembleConv(1, k + m, filters, layers, leaky_slope)
         self.projection = projection
-        # Start near zero action so the first policy rollouts are gentle.
+        self.register_buffer("base_gain", torch.tensor(float(base_gain)))
         with torch.no_grad():
-            self.net.convs[-1].weight.mul_(0.1)
+            if base_gain:
+                self.net.convs[-1].weight.zero_()
+            else:  # from scratch: start near zero action so the first rollouts are gentle
+                self.net.convs[-1].weight.mul_(0.1)
             self.net.convs[-1].bias.zero_()
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """(B, k+m, n, n) -> (B, n, n)."""
-        return self.projection(self.net(state)[:, 0])
+        return self.projection(self.net(state)[:, 0] + self.base_gain * state[:, self.k - 1])

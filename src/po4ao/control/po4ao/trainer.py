@@ -6,13 +6,17 @@ so the networks see numbers of order one whatever the bench.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from ...config import PO4AOConfig
 from ...types import ProjectionFactors
+from .agent import PolicySnapshot
 from .buffer import EpisodeBuffer
 from .models import DynamicsEnsemble, KLProjection, Policy
 
@@ -26,25 +30,55 @@ def shift_state(state: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, k:
 
 class ModelRolloutLoss:
     """Policy objective: roll the frozen ensemble ``H`` steps with the policy's own actions from sampled
-    states (next state from the ensemble mean) and sum the predicted residual power ``||o_{t+1}||^2``.
+    states (next state from the ensemble mean) and sum the predicted residual power ``||o_{t+1}||^2``,
+    plus ``disagreement_penalty`` times the members' variance of that prediction (large where the models
+    have seen no data, so the policy is not rewarded for exploiting their errors there).
     Gradients reach the policy only; the dynamics parameters are frozen for the duration."""
 
     def __init__(self, dynamics: DynamicsEnsemble, policy: Policy, horizon: int, action_penalty: float,
-                 n_active: int) -> None:
+                 n_active: int, disagreement_penalty: float = 0.0) -> None:
         self.dynamics, self.policy = dynamics, policy
         self.horizon, self.action_penalty, self.n_active = horizon, action_penalty, n_active
+        self.disagreement_penalty = disagreement_penalty
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
+        return self.rollout(state, self.policy)[0]
+
+    def rollout(self, state: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor]
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss, predicted residual power per step and sample (H, B)) of ``policy`` from ``state``."""
         k = self.policy.k
         total = state.new_zeros(())
+        powers = []
         for _ in range(self.horizon):
-            a = self.policy(state)
-            o = self.dynamics(state, a)
-            total = total + (o**2).sum(dim=(1, 2)).mean() / self.n_active
+            a = policy(state)
+            members = self.dynamics.members_on(state, a)
+            o = members.mean(dim=1)
+            power = (o**2).sum(dim=(1, 2)) / self.n_active
+            powers.append(power)
+            total = total + power.mean()
+            if self.disagreement_penalty and members.shape[1] > 1:
+                spread = members.var(dim=1).sum(dim=(1, 2)) / self.n_active
+                total = total + self.disagreement_penalty * spread.mean()
             if self.action_penalty:
                 total = total + self.action_penalty * (a**2).sum(dim=(1, 2)).mean() / self.n_active
             state = shift_state(state, o, a, k)
-        return total
+        return total, torch.stack(powers)
+
+
+@dataclass
+class HandoverCheck:
+    """The model's verdict on a policy version, on held-out windows."""
+
+    policy_power: float
+    """Predicted residual power (normalised units), mean over the horizon and the windows, under the policy."""
+    integrator_power: float
+    """The same under the integrator ``a = g o_t`` through the same models."""
+    passed: bool
+
+    @property
+    def ratio(self) -> float:
+        return self.policy_power / self.integrator_power if self.integrator_power > 0 else float("inf")
 
 
 @dataclass
@@ -52,13 +86,26 @@ class RoundStats:
     dynamics_loss: float
     policy_loss: float
     seconds: float
+    validation_loss: list[float] = field(default_factory=list)
+    """Held-out loss of each ensemble member after the fit."""
+    events: list[str] = field(default_factory=list)
+    """Rollbacks and other things that went wrong, with their reasons."""
+    check: HandoverCheck | None = None
+    version: int = 0
+    """The policy version after this round."""
 
 
 class PO4AOLearner:
-    """The two learned models, their optimisers and the two training phases of Algorithm 1."""
+    """The two learned models, their optimisers and the two training phases of Algorithm 1.
+
+    Robustness: every round starts from a saved copy of the last good state; a non-finite loss or weight
+    restores it (for the model that failed) and the round carries on with the other phase, the reason in
+    :attr:`RoundStats.events`. Each successful policy update makes a new *version*, checked against the
+    integrator on held-out windows before the loop is offered it (:meth:`check_handover`).
+    """
 
     def __init__(self, cfg: PO4AOConfig, active_mask: np.ndarray, projection: ProjectionFactors,
-                 seed: int = 0, device: str | torch.device = "cpu") -> None:
+                 seed: int = 0, device: str | torch.device = "cpu", base_gain: float = 0.0) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
         torch.manual_seed(seed)
@@ -69,18 +116,48 @@ class PO4AOLearner:
                                          cfg.layers, cfg.leaky_slope, mask).to(self.device)
         proj = KLProjection(torch.as_tensor(projection.left), torch.as_tensor(projection.right),
                             torch.as_tensor(np.flatnonzero(active_mask.ravel())), n, projection.complement)
+        self.base_gain = float(base_gain)
         self.policy = Policy(cfg.history_obs, cfg.history_act, cfg.filters, cfg.layers, cfg.leaky_slope,
-                             proj).to(self.device)
+                             proj, base_gain=self.base_gain if cfg.policy_base == "integrator" else 0.0
+                             ).to(self.device)
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.dynamics_lr)
         self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
         self.loss = ModelRolloutLoss(self.dynamics, self.policy, cfg.planning_horizon, cfg.action_penalty,
-                                     self.n_active)
+                                     self.n_active, cfg.disagreement_penalty)
         self.scale = 0.0
         """Normalisation (nm) of every network input and output; set from the first episode."""
+        self.version = 0
+        """Policy version: incremented by every successful policy update."""
+        self._good_dynamics = self._save(self.dynamics, self.dyn_opt)
+        self._good_policy = self._save(self.policy, self.pol_opt)
+
+    # -- state ------------------------------------------------------------------------------------------
+    @staticmethod
+    def _save(model: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+        return copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict())
+
+    @staticmethod
+    def _restore(model: torch.nn.Module, opt: torch.optim.Optimizer, saved: tuple[dict, dict]) -> None:
+        model.load_state_dict(saved[0])
+        opt.load_state_dict(copy.deepcopy(saved[1]))
+
+    @staticmethod
+    def _finite(model: torch.nn.Module) -> bool:
+        return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+    def mark_good(self) -> None:
+        """Make the current weights the state a later failure rolls back to (also after loading)."""
+        self._good_dynamics = self._save(self.dynamics, self.dyn_opt)
+        self._good_policy = self._save(self.policy, self.pol_opt)
+
+    def snapshot(self) -> PolicySnapshot:
+        """The current policy version, copied, for an agent (possibly in another process)."""
+        weights = {k: v.detach().clone().cpu() for k, v in self.policy.state_dict().items()}
+        return PolicySnapshot(weights, self.scale, self.version)
 
     def set_scale(self, observations: np.ndarray) -> None:
         mask = self.dynamics.mask[0, 0].cpu().numpy() > 0
-        rms = float(np.sqrt(np.mean(np.asarray(observations)[:, mask] ** 2)))
+        rms = float(np.sqrt(np.mean(np.asarray(observations, dtype=np.float64)[:, mask] ** 2)))
         if not np.isfinite(rms) or rms <= 0:
             raise ValueError("observations: cannot set the PO4AO scale from non-finite or all-zero data")
         self.scale = rms
@@ -88,20 +165,29 @@ class PO4AOLearner:
     def _t(self, x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x / self.scale, dtype=torch.float32, device=self.device)
 
+    # -- the two phases ---------------------------------------------------------------------------------
+    def _dynamics_loss(self, state: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> torch.Tensor:
+        """Per-member mean over the batch of the normalised squared error: ``(E,)``."""
+        pred = self.dynamics.forward_members(self._t(state), self._t(action))
+        err = (pred - self._t(next_obs) * self.dynamics.mask) ** 2
+        return err.sum(dim=(2, 3)).mean(dim=0) / self.n_active
+
     def fit_dynamics(self, buffer: EpisodeBuffer, iterations: int | None = None) -> float:
         """Adam steps on the MSE of the predicted next observation, each member on its own bootstrap batch."""
         losses = []
         for _ in range(iterations or self.cfg.dynamics_iterations):
             b = buffer.sample_members(self.cfg.batch_size)
-            pred = self.dynamics.forward_members(self._t(b.state), self._t(b.action))
-            err = (pred - self._t(b.next_obs) * self.dynamics.mask) ** 2
-            loss = err.sum(dim=(2, 3)).mean(dim=0).sum() / self.n_active
+            loss = self._dynamics_loss(b.state, b.action, b.next_obs).sum()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"the dynamics loss is not finite ({loss.item()})")
             self.dyn_opt.zero_grad(set_to_none=True)
             loss.backward()
             if self.cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.dynamics.parameters(), self.cfg.grad_clip)
             self.dyn_opt.step()
             losses.append(loss.item() / self.cfg.ensemble_size)
+        if not self._finite(self.dynamics):
+            raise FloatingPointError("the dynamics weights are not finite")
         return float(np.mean(losses))
 
     def improve_policy(self, buffer: EpisodeBuffer, iterations: int | None = None) -> float:
@@ -116,7 +202,7 @@ class PO4AOLearner:
                 state = self._t(buffer.sample_states(self.cfg.batch_size))
                 loss = self.loss(state)
                 if not torch.isfinite(loss):
-                    raise FloatingPointError("po4ao: the policy loss is not finite (diverging model or policy)")
+                    raise FloatingPointError(f"the policy loss is not finite ({loss.item()})")
                 self.pol_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.pol_opt.step()
@@ -124,17 +210,60 @@ class PO4AOLearner:
         finally:
             for p, f in zip(params, flags):
                 p.requires_grad_(f)
+        if not self._finite(self.policy):
+            raise FloatingPointError("the policy weights are not finite")
         return float(np.mean(losses))
 
-    def train_round(self, buffer: EpisodeBuffer, handover: bool = False) -> RoundStats:
-        """After an episode: fit the dynamics, then improve the policy. ``handover`` adds the longer
-        round run once, after the last warm-up episode, before the policy first drives the loop."""
-        import time
+    @torch.no_grad()
+    def validation_loss(self, buffer: EpisodeBuffer, max_windows: int = 256) -> list[float]:
+        """Held-out loss of each member on the newest episodes' validation windows (empty if none)."""
+        pairs = buffer.validation_pairs()[-max_windows:]
+        if not len(pairs):
+            return []
+        b = buffer.windows(pairs)
+        e = self.cfg.ensemble_size
+        rep = (lambda x: np.repeat(x[:, None], e, axis=1))
+        return [float(v) for v in self._dynamics_loss(rep(b.state), rep(b.action), rep(b.next_obs))]
 
+    @torch.no_grad()
+    def check_handover(self, buffer: EpisodeBuffer, max_windows: int = 256) -> HandoverCheck | None:
+        """Predicted residual power of the policy and of the integrator over the horizon from held-out
+        windows, through the same models; passed if the policy's is below ``(1 - handover_margin)`` times
+        the integrator's. None when there are no held-out windows or no integrator gain."""
+        pairs = buffer.validation_pairs()[-max_windows:]
+        if not len(pairs) or not self.base_gain:
+            return None
+        state = self._t(buffer.windows(pairs).state)
+        k, g = self.policy.k, self.base_gain
+        proj = self.policy.projection
+        pol = self.loss.rollout(state, self.policy)[1].mean().item()
+        integ = self.loss.rollout(state, lambda s: proj(g * s[:, k - 1]))[1].mean().item()
+        passed = bool(np.isfinite(pol) and pol < (1 - self.cfg.handover_margin) * integ)
+        return HandoverCheck(pol, integ, passed)
+
+    def train_round(self, buffer: EpisodeBuffer, handover: bool = False) -> RoundStats:
+        """After an episode: fit the dynamics, then improve the policy, each rolled back to its last good
+        state if it fails. ``handover`` adds the longer round run once, after the last warm-up episode."""
         t0 = time.perf_counter()
         self.dynamics.train()
+        events: list[str] = []
         extra_d = self.cfg.handover_dynamics_iterations if handover else 0
         extra_p = self.cfg.handover_policy_iterations if handover else 0
-        d = self.fit_dynamics(buffer, self.cfg.dynamics_iterations + extra_d)
-        p = self.improve_policy(buffer, self.cfg.policy_iterations + extra_p)
-        return RoundStats(d, p, time.perf_counter() - t0)
+        d = p = float("nan")
+        try:
+            d = self.fit_dynamics(buffer, self.cfg.dynamics_iterations + extra_d)
+            self._good_dynamics = self._save(self.dynamics, self.dyn_opt)
+        except FloatingPointError as exc:
+            self._restore(self.dynamics, self.dyn_opt, self._good_dynamics)
+            events.append(f"dynamics rolled back to the last good state: {exc}")
+        try:
+            p = self.improve_policy(buffer, self.cfg.policy_iterations + extra_p)
+            self._good_policy = self._save(self.policy, self.pol_opt)
+            self.version += 1
+        except FloatingPointError as exc:
+            self._restore(self.policy, self.pol_opt, self._good_policy)
+            events.append(f"policy rolled back to the last good state: {exc}")
+        stats = RoundStats(d, p, 0.0, self.validation_loss(buffer), events, self.check_handover(buffer),
+                           self.version)
+        stats.seconds = time.perf_counter() - t0
+        return stats

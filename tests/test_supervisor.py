@@ -1,0 +1,186 @@
+"""The safety supervisor on the real `tiny` loop: policies that return NaN, explode or slowly diverge never
+open the loop and never hand the environment a NaN; the learner rolls back a non-finite round."""
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.config import SupervisorConfig
+from po4ao.control import Integrator
+from po4ao.control.supervisor import Supervisor
+from po4ao.env import NM
+from po4ao.runner import gain_search, rollout
+
+
+class _BadPolicy:
+    """A stand-in for the PO4AO agent: the integrator's action, spoiled from frame ``start`` on."""
+
+    name = "bad"
+
+    def __init__(self, gain, mode, start=0):
+        self.gain, self.mode, self.start = gain, mode, start
+        self.version = 0
+        self.t = 0
+        self.recorded = 0
+
+    def reset(self):
+        self.t = 0
+
+    def load(self, snapshot):
+        self.version = snapshot
+
+    def propose(self, obs):
+        a = self.gain * obs
+        k = self.t - self.start
+        self.t += 1
+        if k < 0:
+            return a
+        if self.mode == "nan":
+            return np.full_like(obs, np.nan)
+        if self.mode == "explode":
+            return a * 1e4
+        if self.mode == "weak":  # close to open loop: worse than the tuned integrator
+            return 0.05 * obs
+        # slow divergence: the loop gain creeps up until the loop goes unstable (beyond about 1.2)
+        return a * (1 + 0.004 * k)
+
+    def commit(self, action):
+        pass
+
+    def record(self, obs, action):
+        self.recorded += 1
+
+
+@pytest.fixture(scope="module")
+def tiny_gain(tiny_env):
+    return gain_search(tiny_env, 0, (0.4, 0.8), 150)[0]
+
+
+def _run(env, gain, mode, frames=900, start=450, **cfg):
+    sup_cfg = SupervisorConfig(reference_frames=100, probation_frames=50, holdoff_frames=100, **cfg)
+    policy = _BadPolicy(gain, mode, start)
+    sup = Supervisor(policy, Integrator(gain), sup_cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak)
+    obs, _ = env.reset(seed=5)
+    sup.reset(command_nm=env.to_grid(env.command / NM))
+    sup.offer(1)
+    actions = []
+    tel, _ = rollout(env, sup, frames, obs, hook=lambda o, a, r, n: actions.append(a))
+    return sup, np.asarray(tel.residual_rms_nm), np.asarray(actions)
+
+
+@pytest.fixture(scope="module")
+def integrator_rms(tiny_env, tiny_gain):
+    obs, _ = tiny_env.reset(seed=5)
+    tel, _ = rollout(tiny_env, Integrator(tiny_gain), 900, obs)
+    return np.asarray(tel.residual_rms_nm)
+
+
+@pytest.mark.parametrize("mode, reasons", [("nan", {"non-finite action"}), ("explode", {"action size"}),
+                                           ("drift", {"residual power", "residual spike"})])
+def test_bad_policy_never_opens_the_loop(tiny_env, tiny_gain, integrator_rms, mode, reasons):
+    sup, rms, actions = _run(tiny_env, tiny_gain, mode)
+    assert np.all(np.isfinite(actions)), "the environment was handed a non-finite command"
+    assert sup.trips and sup.trips[0].reason in reasons
+    assert sup.trips[0].frame >= 450  # nothing tripped while the policy behaved
+    # it drove (probation passed) before it went bad, and the integrator drove after the trip
+    assert sup.accepted_once and any(not f for f in sup.fallback_frames) and sup.fallback_frames[-1]
+    # the loop stays closed: the whole run, spikes included, stays near the integrator's own run
+    assert rms[450:].max() < 3 * integrator_rms[450:].max()
+    assert rms[450:].mean() < 1.5 * integrator_rms[450:].mean()
+    summary = sup.summary()
+    assert summary["trips"][0]["reason"] in reasons and summary["fallback_frames"] > 0
+
+
+def test_holdoff_gives_the_policy_back_and_doubles(tiny_env, tiny_gain):
+    sup, _, _ = _run(tiny_env, tiny_gain, "nan", frames=900, start=300)
+    frames = [t.frame for t in sup.trips]
+    # 100, then 200 frames of hold-off (a NaN policy trips on its first frame back)
+    assert len(frames) == 3 and frames[1] - frames[0] == 100 and frames[2] - frames[1] == 200
+
+
+def test_no_handover_before_an_offer_or_a_reference(tiny_env, tiny_gain):
+    cfg = SupervisorConfig(reference_frames=100, probation_frames=50)
+    policy = _BadPolicy(tiny_gain, "nan")
+    sup = Supervisor(policy, Integrator(tiny_gain), cfg, 4000.0)
+    obs, _ = tiny_env.reset(seed=5)
+    sup.reset()
+    rollout(tiny_env, sup, 150, obs)  # no offer: the integrator drives, the policy's history is kept
+    assert all(sup.fallback_frames) and policy.recorded == 150 and not sup.trips
+    sup.offer(1)
+    obs, _ = tiny_env.reset(seed=5)
+    sup.reset()
+    rollout(tiny_env, sup, 150, obs)  # offered, but the integrator level is not measured yet
+    assert sup.reference is None and all(sup.fallback_frames[150:])
+
+
+def test_failed_probation_waits_for_a_new_version(tiny_env, tiny_gain):
+    sup, _, _ = _run(tiny_env, tiny_gain, "weak", frames=700, start=0)
+    assert len(sup.trips) == 1 and not sup.accepted_once and sup.trips[0].mode == "probation"
+    n = len(sup.trips)
+    obs = np.zeros(tiny_env.grid_shape, dtype=np.float32)
+    for _ in range(400):
+        sup.act(obs + 1.0)
+    assert len(sup.trips) == n  # no retry of the failed version...
+    sup.offer(2)
+    sup.act(obs + 1.0)
+    assert sup.driving == "probation"  # ...until a new one is offered
+
+
+def test_rollback_on_a_non_finite_loss(tiny_env):
+    from po4ao.config import PO4AOConfig
+    from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner
+
+    cfg = PO4AOConfig(history_obs=3, history_act=3, ensemble_size=3, filters=8, episode_frames=40)
+    learner = PO4AOLearner(cfg, tiny_env.active_mask, tiny_env.calibration.projection_factors(), base_gain=0.5)
+    rng = np.random.default_rng(0)
+    n = tiny_env.grid_shape[0]
+    buf = EpisodeBuffer(3, 3, 3, seed=0, validation_fraction=0.2)
+    for _ in range(2):
+        buf.add_episode(rng.normal(size=(41, n, n)).astype(np.float32) * tiny_env.active_mask,
+                        rng.normal(size=(40, n, n)).astype(np.float32) * tiny_env.active_mask)
+    learner.set_scale(buf.obs[0])
+    good = learner.train_round(buf)
+    assert not good.events and good.version == 1 and len(good.validation_loss) == 3
+    pol = [p.detach().clone() for p in learner.policy.parameters()]
+    dyn = [p.detach().clone() for p in learner.dynamics.parameters()]
+
+    real_rollout = learner.loss.rollout
+
+    def nan_rollout(state, policy):
+        loss, powers = real_rollout(state, policy)
+        return loss * float("nan"), powers
+
+    learner.loss.rollout = nan_rollout
+    real_dyn = learner._dynamics_loss
+    learner._dynamics_loss = lambda *a: real_dyn(*a) * float("inf")
+    bad = learner.train_round(buf)
+    assert len(bad.events) == 2 and "dynamics rolled back" in bad.events[0] and "policy rolled back" in bad.events[1]
+    assert bad.version == 1  # no new policy version
+    for a, b in zip(pol, learner.policy.parameters()):
+        assert torch.equal(a, b)
+    for a, b in zip(dyn, learner.dynamics.parameters()):
+        assert torch.equal(a, b)
+
+    learner.loss.rollout, learner._dynamics_loss = real_rollout, real_dyn
+    again = learner.train_round(buf)  # it carries on
+    assert not again.events and again.version == 2 and np.isfinite(again.policy_loss)
+
+
+def test_a_condition_that_opened_the_loop_now_stays_near_the_integrator(tmp_path):
+    """`tiny`, seed 3, winds 40/60 m/s: before the supervisor, the integrator-based policy and the ensemble
+    penalty, the policy opened the loop at the hand-over (117 -> 2470 -> 6247 nm while the integrator held
+    107-124 nm on the same turbulence). Now no episode after the warm-up is above 1.5x the integrator's."""
+    import json
+
+    from po4ao.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--preset", "tiny", "--seed", "3", "--frames", "2000", "--no-eval", "--quiet",
+                 "--set", "atmosphere.wind_speeds_mps=[40,60]", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    z = np.load(out / "telemetry.npz")
+    po, it = z["train_po4ao_episode_rms_nm"][5:], z["train_integrator_episode_rms_nm"][5:]
+    assert len(po) == len(it) == 5
+    assert np.all(po < 1.5 * it), (po, it)
+    assert s["worst_episode_rms_ratio"] < 1.5 and s["supervisor"]["handed_over"]
+    assert z["train_fallback_frames"][:5].tolist() == [200.0] * 5  # the integrator drove the warm-up
