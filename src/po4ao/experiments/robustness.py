@@ -169,15 +169,15 @@ def _fmt(v: Any, spec: str = ".2f") -> str:
 
 
 def _report(res: dict[str, Any]) -> str:
-    lines = [f"# Robustness grid on `{res['preset']}`", "",
-             f"PO4AO against the integrator tuned for each condition (gain search on that condition), same "
+    intro = (f"PO4AO against the integrator tuned for each condition (gain search on that condition), same "
              f"turbulence and noise. {res['episodes']} episodes per run, seeds {res['seeds']}; "
-             f"{res['date']}, {res['machine']}.", "",
-             f"Targets: no run aborts; worst episode after warm-up <= {TARGETS['worst_episode_rms_ratio']}x the "
-             f"integrator's residual; reward ratio >= {TARGETS['reward_ratio']} where the integrator holds the "
-             f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset.", "",
-             "| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | contrast gain 2-6 | "
-             "worst episode / int | trips | frames on int. after warm-up | first policy episode |",
+             f"{res['date']}, {res['machine']}.")
+    targets = (f"Targets: no run aborts; worst episode after warm-up <= {TARGETS['worst_episode_rms_ratio']}x the "
+               f"integrator's residual; reward ratio >= {TARGETS['reward_ratio']} where the integrator holds the "
+               f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset.")
+    header = ("| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | contrast gain 2-6 | "
+              "worst episode / int | trips | frames on int. after warm-up | first policy episode |")
+    lines = [f"# Robustness grid on `{res['preset']}`", "", intro, "", targets, "", header,
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         if r.get("aborted"):

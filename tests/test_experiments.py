@@ -1,0 +1,33 @@
+"""`po4ao experiment`: the robustness grid on one `tiny` point, its files, and a re-run that skips it."""
+
+import json
+
+from po4ao.cli import main
+
+
+def test_robustness_grid_point_and_resume(tmp_path, capsys):
+    out = tmp_path / "grid"
+    argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", "--frames", "1200",
+            "--conditions", "mag5", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    (run,) = res["runs"]
+    assert run["condition"] == "mag5" and run["seed"] == 0 and run["aborted"] is None
+    assert run["worst_episode_rms_ratio"] is not None and run["reward_ratio"] > 0
+    assert (out / "mag5__seed0" / "summary.json").is_file()
+    cfg = (out / "mag5__seed0" / "config.yaml").read_text()
+    assert "magnitude: 5" in cfg
+    assert "| mag5 | 0 |" in (out / "report.md").read_text()
+    before = (out / "mag5__seed0" / "summary.json").stat().st_mtime_ns
+    assert main(argv) == 0  # done: skipped, not re-run
+    assert (out / "mag5__seed0" / "summary.json").stat().st_mtime_ns == before
+    assert json.loads((out / "results.json").read_text())["runs"][0]["reward_ratio"] == run["reward_ratio"]
+
+
+def test_experiment_list_and_bad_names(capsys):
+    assert main(["experiment", "--list"]) == 0
+    assert "robustness" in capsys.readouterr().out
+    assert main(["experiment", "nope"]) == 2
+    assert main(["experiment", "robustness", "--conditions", "mars", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "experiment" in err[0] and "--conditions" in err[1]
