@@ -21,6 +21,8 @@ demo: $(STAMP)
 
 # one BLAS/OpenMP thread: the simulation's small products only wait on threads (measured 1,267 s -> 68 s)
 test: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/mypy src
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV)/bin/python -m pytest
 
 bench: $(STAMP)

@@ -33,7 +33,7 @@ def geometry(preset: str) -> dict:
     n_valid = int((binned > 0.3).sum())
     n_signals = 2 * n_valid if cfg.wfs.signal == "slopes" else 4 * n_valid
     return {"preset": preset, "grid": int(cfg.dm.actuators_across), "n_actuators": int(active.sum()),
-            "n_signals": n_signals, "n_controlled": int(round(cfg.loop.kl_fraction * (active.sum() - 1))),
+            "n_signals": n_signals, "n_controlled": round(cfg.loop.kl_fraction * (active.sum() - 1)),
             "k": cfg.po4ao.history_obs, "m": cfg.po4ao.history_act, "filters": cfg.po4ao.filters,
             "active": active}
 

@@ -62,7 +62,7 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, args, needle):
 
 def test_bad_input_no_traceback_in_a_real_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "po4ao", "run", "--set", "atmosphere.r0_m=-1",
-                           "--out", str(tmp_path / "x")], capture_output=True, text=True)
+                           "--out", str(tmp_path / "x")], capture_output=True, text=True, check=False)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "atmosphere.r0_m" in proc.stderr
 

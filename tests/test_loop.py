@@ -102,3 +102,25 @@ def test_leak_and_stroke(tiny_cfg):
     np.testing.assert_allclose(env.command, 100e-9)  # 0.5 * 80 + 80 = 120 nm, clipped to the stroke
     env.step(np.zeros_like(a))
     np.testing.assert_allclose(env.command, 50e-9)
+
+
+def test_evaluation_exposes_every_frame_after_training_cadence(tiny_env):
+    """The bug: `train` left the environment's science cadence at `strehl_every`, so the final evaluation
+    exposed every 5th frame. The cadence is now an argument of each rollout and never sticks."""
+    from po4ao.runner import evaluate
+
+    obs, _ = tiny_env.reset(seed=0)
+    tel, _ = rollout(tiny_env, Integrator(0.5), 20, obs, science_every=5)
+    assert tel.n_science == 4 and tiny_env.science_every == 0
+    tel = evaluate(tiny_env, Integrator(0.5), 0, 20, 5, 0.5)
+    assert tel.n_science == 20 and np.isfinite(tel.strehl).all()
+
+
+def test_contrast_gain_is_the_median_ratio_in_range():
+    from po4ao.metrics import contrast_gain
+
+    sep = [1.0, 2.5, 3.5, 4.5, 7.0]
+    ref = {"separation_lambda_over_d": sep, "raw_contrast": [1.0, 4.0, 6.0, 10.0, 1.0]}
+    cand = {"separation_lambda_over_d": sep, "raw_contrast": [1.0, 1.0, 2.0, 2.0, 1.0]}
+    assert contrast_gain(ref, cand, 2, 6) == 4.0  # median of 4, 3, 5
+    assert contrast_gain(ref, cand, 6, 5) is None and contrast_gain(ref, cand, 8, 9) is None

@@ -47,7 +47,7 @@ class _BadPolicy:
     def commit(self, action):
         pass
 
-    def record(self, obs, action):
+    def observe(self, obs, action):
         self.recorded += 1
 
 

@@ -9,15 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import sys
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
+from .control.registry import runnable
+from .io import save_npz, staged_dir
 
 
 class CLIError(Exception):
@@ -44,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one classical controller on the bench")
     _common(p)
-    p.add_argument("--controller", choices=("integrator", "ideal"), default="integrator")
+    p.add_argument("--controller", choices=runnable(), default="integrator")
     p.add_argument("--gain", default="auto", help="integrator gain, or 'auto' for the gain search (default)")
     p.add_argument("--frames", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
@@ -85,23 +81,6 @@ def _positive(name: str, value: int | None) -> None:
         raise CLIError(f"--{name}: must be >= 1, got {value}")
 
 
-@contextmanager
-def staged_dir(target: Path, allow_existing: bool = False) -> Iterator[Path]:
-    """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed."""
-    if target.exists() and any(target.iterdir()) and not allow_existing:
-        raise CLIError(f"--out {target}: exists and is not empty; choose another folder")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if target.exists():
-        shutil.rmtree(target)
-    os.replace(tmp, target)
-
-
 def cmd_presets(args: argparse.Namespace) -> int:
     from .config import list_presets
 
@@ -138,7 +117,7 @@ def _write_summary(path: Path, summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
-    from .control import InstantaneousReference, Integrator
+    from .control.registry import CONTROLLERS, make_controller
     from .env import AOEnv
     from .report import run_figures
     from .runner import bench_facts, gain_search, run_controller, run_dir
@@ -154,21 +133,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not 0 < gain <= 2:
             raise CLIError(f"--gain: must be in (0, 2], got {gain}")
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
-    with staged_dir(target) as tmp:
+    with staged_dir(target, error=CLIError) as tmp:
         env = AOEnv(cfg, cache_dir=args.cache_dir)
         scores = None
-        if args.controller == "integrator":
+        if CONTROLLERS[args.controller].needs_gain:
             if gain is None:
                 gain, scores = gain_search(env, args.seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames,
                                            progress=not args.quiet)
-            controller = Integrator(gain)
         else:
-            controller = InstantaneousReference()
+            gain = None
+        controller = make_controller(args.controller, gain if gain is not None else cfg.loop.gain)
         tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
                    "gain": gain, "gain_search": scores, **summ, **bench_facts(env)}
         (tmp / "config.yaml").write_text(dump_config(cfg))
-        np.savez_compressed(tmp / "telemetry.npz", **tel.arrays(""))
+        save_npz(tmp / "telemetry.npz", tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
         run_figures(tmp)
     print(f"{args.controller} on {cfg.preset}: residual {summary['residual_rms_nm']:.1f} nm RMS, "
@@ -179,17 +158,81 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .runner_po4ao import train_command
+    from .config import load_config
+    from .runner import run_dir
+    from .runner_po4ao import read_training, run_training
+    from .threads import apply_threads
 
     _positive("frames", args.frames)
-    return train_command(args)
+    progress = not args.quiet
+    saved = None
+    if args.resume:
+        saved = read_training(args.resume)
+        cfg = saved.cfg
+        out = Path(args.out) if args.out else Path(args.resume)
+        if out.name == "checkpoint":
+            out = out.parent
+    else:
+        cfg = load_config(args.preset, args.config, args.overrides)
+        out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
+        if out.exists() and any(out.iterdir()):
+            raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
+    apply_threads(cfg.threads)
+    pc = cfg.po4ao
+    frames = args.frames if args.frames is not None else (
+        (pc.warmup_episodes + 10) * pc.episode_frames if not args.resume else 10 * pc.episode_frames)
+    episodes = frames // pc.episode_frames
+    if episodes < 1:
+        raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
+    summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
+    _print_summary(summary)
+    print(f"report: {out}")
+    return 0
+
+
+def _print_summary(s: dict) -> None:
+    print(f"PO4AO on {s['preset']}: {s['episodes']} episodes ({s['frames']} frames), integrator gain {s['gain']:.2f}, "
+          f"{s['train_seconds_per_episode']:.2f} s training per episode")
+    if "reward_ratio" in s:
+        cg = s["contrast_gain"]
+        print(f"  residual RMS: integrator {s['residual_rms_nm_integrator']:.1f} nm, PO4AO {s['residual_rms_nm']:.1f} nm,"
+              f" reference {s['residual_rms_nm_ideal']:.1f} nm")
+        print(f"  Strehl: integrator {s['strehl_integrator']:.4f}, PO4AO {s['strehl_po4ao']:.4f}, "
+              f"reference {s['strehl_ideal']:.4f}")
+        print(f"  reward ratio (integrator/PO4AO residual power) {s['reward_ratio']:.2f}; contrast gain "
+              + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
+    sv = s["supervisor"]
+    print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
+          f"warm-up, {sv['rollbacks']} rollbacks; worst episode after warm-up "
+          f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
+          f"the integrator's residual")
+    print(f"  first episode beating the integrator: "
+          f"{'none' if s['frames_to_beat_integrator'] is None else str(s['frames_to_beat_integrator']) + ' frames'}")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .runner_po4ao import evaluate_command
+    from .env import AOEnv
+    from .runner_po4ao import build_summary, final_evaluation, read_training, resume_state, write_outputs
+    from .threads import apply_threads
 
     _positive("frames", args.frames)
-    return evaluate_command(args)
+    saved = read_training(args.checkpoint)
+    cfg = saved.cfg
+    apply_threads(cfg.threads)
+    env = AOEnv(cfg, cache_dir=args.cache_dir)
+    state = resume_state(saved, env)
+    frames = args.frames or cfg.eval.frames
+    src = Path(args.checkpoint)
+    if src.name == "checkpoint":
+        src = src.parent
+    target = Path(args.out) if args.out else src / "evaluation"
+    with staged_dir(target, allow_existing=args.out is None, error=CLIError) as tmp:
+        evaluation, arrays = final_evaluation(state, env, frames, not args.quiet)
+        summary = build_summary(state, env, evaluation, frames)
+        write_outputs(tmp, state, summary, arrays)
+    _print_summary(summary)
+    print(f"report: {target}")
+    return 0
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:

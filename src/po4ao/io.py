@@ -4,9 +4,13 @@ none, never half of one). Files get the permissions the user's umask gives a new
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
+
+import numpy as np
 
 
 def _umask() -> int:
@@ -30,4 +34,36 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> None:
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write(path, lambda p: Path(p).write_text(text))
+    def write(tmp: str) -> None:
+        Path(tmp).write_text(text)
+
+    atomic_write(path, write)
+
+
+@contextmanager
+def staged_dir(target: Path, allow_existing: bool = False,
+               error: type[Exception] = FileExistsError) -> Iterator[Path]:
+    """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed."""
+    if target.exists() and any(target.iterdir()) and not allow_existing:
+        raise error(f"--out {target}: exists and is not empty; choose another folder")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if target.exists():
+        shutil.rmtree(target)
+    os.replace(tmp, target)
+
+
+def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], compressed: bool = True) -> None:
+    """Plain arrays to ``.npz`` atomically (no pickles: object arrays are refused on load)."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            save = np.savez_compressed if compressed else np.savez
+            save(f, **arrays)  # type: ignore[arg-type]  # numpy's stub reads **kwds as allow_pickle
+
+    atomic_write(path, write)

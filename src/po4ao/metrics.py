@@ -29,14 +29,12 @@ def median_in_range(x: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float
     return float(np.median(y[sel])) if sel.any() else float("nan")
 
 
-def marechal_strehl(rms_rad: np.ndarray | float) -> np.ndarray | float:
-    """Extended Marechal approximation ``exp(-sigma^2)``."""
-    return np.exp(-np.asarray(rms_rad) ** 2)
-
-
-def episode_means(values: np.ndarray, episode_frames: int) -> np.ndarray:
-    """Mean of ``values`` over consecutive episodes (nan-aware); a trailing partial episode is dropped."""
-    n = len(values) // episode_frames
-    if n == 0:
-        return np.zeros(0)
-    return np.nanmean(np.asarray(values[: n * episode_frames], dtype=float).reshape(n, episode_frames), axis=1)
+def contrast_gain(reference: dict, candidate: dict, lo: float, hi: float) -> float | None:
+    """Median over ``lo..hi`` (lambda/D) of ``reference``'s raw-contrast profile over ``candidate``'s (each a
+    ``contrast_profile`` dict of a summary); None if the range is empty."""
+    if hi <= lo:
+        return None
+    sep = np.asarray(reference["separation_lambda_over_d"])
+    ratio = np.asarray(reference["raw_contrast"]) / np.asarray(candidate["raw_contrast"])
+    value = median_in_range(sep, ratio, lo, hi)
+    return None if not np.isfinite(value) else value

@@ -11,9 +11,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-COLORS = {"integrator": "tab:blue", "po4ao": "tab:red", "ideal": "black"}
-STYLES = {"integrator": "-", "po4ao": "-", "ideal": "--"}
-LABELS = {"integrator": "integrator", "po4ao": "PO4AO", "ideal": "no noise, no temporal error"}
+from .control.registry import CONTROLLERS
+
+COLORS = {name: spec.color for name, spec in CONTROLLERS.items()}
+STYLES = {name: spec.style for name, spec in CONTROLLERS.items()}
+LABELS = {name: spec.label for name, spec in CONTROLLERS.items()}
 
 
 def _load(run: Path) -> tuple[dict, dict[str, np.ndarray]]:

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import Config
-from .control import Controller, Integrator
+from .control import BenchDriver, Controller, Integrator
 from .env import AOEnv
 
 StepHook = Callable[[np.ndarray, np.ndarray, float, np.ndarray], None]
@@ -56,7 +56,7 @@ class Telemetry:
     @property
     def speckle_variance(self) -> np.ndarray | None:
         """Temporal variance of the coronagraphic image (in raw-contrast units squared)."""
-        if self.coro_sum is None:
+        if self.coro_sum is None or self.coro_sq_sum is None:
             return None
         m = self.coro_sum / self.n_science
         return np.maximum(self.coro_sq_sum / self.n_science - m**2, 0.0)
@@ -64,28 +64,26 @@ class Telemetry:
     def arrays(self, prefix: str) -> dict[str, np.ndarray]:
         out = {f"{prefix}residual_rms_nm": np.asarray(self.residual_rms_nm),
                f"{prefix}reward": np.asarray(self.reward), f"{prefix}strehl": np.asarray(self.strehl)}
-        if self.coro_sum is not None:
-            out[f"{prefix}raw_contrast"] = self.raw_contrast
-            out[f"{prefix}speckle_variance"] = self.speckle_variance
-            out[f"{prefix}psf"] = self.mean_psf
+        science = {"raw_contrast": self.raw_contrast, "speckle_variance": self.speckle_variance, "psf": self.mean_psf}
+        out.update({f"{prefix}{k}": v for k, v in science.items() if v is not None})
         return out
 
 
-def rollout(env: AOEnv, controller: Controller, frames: int, obs: np.ndarray, *, science: bool = False,
+def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: np.ndarray, *, science_every: int = 0,
             telemetry: Telemetry | None = None, hook: StepHook | None = None, progress: bool = False,
             desc: str = "") -> tuple[Telemetry, np.ndarray]:
     """Run ``frames`` loop frames from observation ``obs``; returns the telemetry and the last observation.
 
-    ``science`` runs the science path every ``env.science_every`` frames (every frame if that is 0).
+    ``science_every``: expose the science camera every this many frames (1 = every frame, 0 = never); the
+    environment's own cadence is restored afterwards.
     """
     tel = telemetry if telemetry is not None else Telemetry()
     saved = env.science_every
-    env.science_every = (saved or 1) if science else 0
-    instantaneous = bool(getattr(controller, "instantaneous", False))
+    env.science_every = science_every
     try:
         for _ in tqdm(range(frames), desc=desc, disable=not progress, leave=False, mininterval=0.5):
-            if instantaneous:
-                nxt, reward, _, _, info = env.step_instantaneous()
+            if isinstance(controller, BenchDriver):
+                nxt, reward, info = controller.drive(env)
                 action = np.zeros_like(obs)
             else:
                 action = controller.act(obs)
@@ -118,7 +116,7 @@ def gain_search(env: AOEnv, seed: int, candidates: tuple[float, ...], frames: in
     return best, scores
 
 
-def evaluate(env: AOEnv, controller: Controller, seed: int, frames: int, settle_frames: int, settle_gain: float,
+def evaluate(env: AOEnv, controller: Controller | BenchDriver, seed: int, frames: int, settle_frames: int, settle_gain: float,
              progress: bool = False) -> Telemetry:
     """Reset to ``seed``, close the loop with the integrator for ``settle_frames``, then run ``controller``
     for ``frames`` with the science path on every frame. Every controller gets the same start."""
@@ -126,22 +124,10 @@ def evaluate(env: AOEnv, controller: Controller, seed: int, frames: int, settle_
     controller.reset()
     if settle_frames:
         settler = Integrator(settle_gain)
-        hook = _history_hook(controller)
-        _, obs = rollout(env, settler, settle_frames, obs, hook=hook)
-    tel, _ = rollout(env, controller, frames, obs, science=True, progress=progress, desc=f"evaluate {controller.name}")
+        _, obs = rollout(env, settler, settle_frames, obs, hook=lambda o, a, r, n: controller.observe(o, a))
+    tel, _ = rollout(env, controller, frames, obs, science_every=1, progress=progress,
+                     desc=f"evaluate {controller.name}")
     return tel
-
-
-def _history_hook(controller: Controller) -> StepHook | None:
-    """Controllers with a history (PO4AO) are told of the frames run by the settling integrator."""
-    record = getattr(controller, "record", None)
-    if record is None:
-        return None
-
-    def hook(obs: np.ndarray, action: np.ndarray, reward: float, nxt: np.ndarray) -> None:
-        record(obs, action)
-
-    return hook
 
 
 def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
@@ -157,10 +143,11 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
         "strehl": float(np.nanmean(st)) if np.isfinite(st).any() else None,
         "reward_mean": float(np.mean(rew)),
     }
-    if tel.raw_contrast is not None and env.bench.science is not None:
+    contrast, variance = tel.raw_contrast, tel.speckle_variance
+    if contrast is not None and variance is not None and env.bench.science is not None:
         sci = env.bench.science
-        sep, prof = radial_profile(tel.raw_contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
-        _, var = radial_profile(tel.speckle_variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
+        sep, prof = radial_profile(contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
+        _, var = radial_profile(variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
         out["contrast_profile"] = {"separation_lambda_over_d": sep.tolist(), "raw_contrast": prof.tolist(),
                                    "speckle_variance": var.tolist()}
     return out
@@ -187,12 +174,12 @@ def science_window(frames: int, eval_frames: int) -> slice:
     return slice(frames - min(eval_frames, max(frames // 2, 1)), frames)
 
 
-def run_controller(cfg: Config, env: AOEnv, controller: Controller, frames: int, seed: int,
+def run_controller(cfg: Config, env: AOEnv, controller: Controller | BenchDriver, frames: int, seed: int,
                    progress: bool = False) -> tuple[Telemetry, dict]:
     """One closed-loop run from open loop; the science path runs in the summarised window only."""
     obs, _ = env.reset(seed=seed)
     win = science_window(frames, cfg.eval.frames)
     tel, obs = rollout(env, controller, win.start, obs, progress=progress, desc=f"{controller.name} (closing)")
-    tel, _ = rollout(env, controller, frames - win.start, obs, science=True, telemetry=tel, progress=progress,
+    tel, _ = rollout(env, controller, frames - win.start, obs, science_every=1, telemetry=tel, progress=progress,
                      desc=f"{controller.name} (science)")
     return tel, summarise(tel, env, win)

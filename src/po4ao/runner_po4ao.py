@@ -1,26 +1,15 @@
-"""PO4AO training (Algorithm 1 of the paper) against the well-tuned integrator on the same turbulence.
+"""PO4AO training runs: the integrator baseline, Algorithm 1 on the bench, checkpoints, the final evaluation.
 
-Algorithm 1, as run by :func:`train_po4ao`::
-
-    initialise policy and dynamics randomly                      PO4AOLearner(...)
-    while episodes remain:
-        run the behaviour for T frames, append to the data set   warm-up: NoisyIntegrator, then PO4AOAgent
-        fit the dynamics (Adam, bootstrap per member)            learner.fit_dynamics
-        improve the policy through the frozen model, H steps     learner.improve_policy
-
-The loop is continuous: the turbulence and the mirror carry on across episodes (training happens
-"between frames", as in the paper's simulations). Each ``train`` call is one *segment* on its own
-turbulence seed; ``--resume`` starts a new segment, and the integrator baseline is run on each segment's
-realisation so the comparison stays like for like.
+Algorithm 1 itself is :func:`po4ao.control.po4ao.algorithm.run_po4ao`; this module gives it the bench (one
+episode of the simulated loop at a time) and the per-episode logging and checkpoint callbacks. Each
+``train`` call is one *segment* on its own turbulence seed; ``--resume`` starts a new segment, and the
+integrator baseline is run on each segment's realisation so the comparison stays like for like.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
-from argparse import Namespace
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,23 +17,23 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .config import Config, config_from_dict, dump_config, load_config
+from .config import Config, config_from_dict, dump_config
 from .control import InstantaneousReference, Integrator
 from .control.po4ao import (
     CheckpointError,
     EpisodeBuffer,
-    NoisyIntegrator,
     PO4AOAgent,
     PO4AOLearner,
     load_checkpoint,
     save_checkpoint,
-    warmup_sigma,
 )
+from .control.po4ao.algorithm import Episode, run_po4ao
+from .control.po4ao.trainer import RoundStats
 from .control.supervisor import Supervisor
 from .env import NM, AOEnv
-from .metrics import median_in_range
-from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, run_dir, summarise
-from .threads import apply_threads
+from .io import atomic_write_text, save_npz
+from .metrics import contrast_gain
+from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, summarise
 
 SEGMENT_STRIDE = 100_003
 
@@ -120,12 +109,18 @@ def _episode_recorder(obs_ep: list[np.ndarray], act_ep: list[np.ndarray]):
 
 def new_state(cfg: Config, env: AOEnv, seed: int, progress: bool) -> TrainingState:
     gain, scores = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    learner, buffer = build_learner(cfg, env, seed, gain, segments=0)
+    return TrainingState(cfg, seed, gain, scores, learner, buffer, TrainingLog())
+
+
+def build_learner(cfg: Config, env: AOEnv, seed: int, gain: float, segments: int) -> tuple[PO4AOLearner, EpisodeBuffer]:
+    """The one way to make the learner and its data set (new training and resume alike)."""
     learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed,
                            base_gain=gain)
     buffer = EpisodeBuffer(cfg.po4ao.history_obs, cfg.po4ao.history_act, cfg.po4ao.ensemble_size,
-                           cfg.po4ao.capacity_episodes, seed=seed + 1,
+                           cfg.po4ao.capacity_episodes, seed=seed + 1 + segments,
                            validation_fraction=cfg.po4ao.validation_fraction)
-    return TrainingState(cfg, seed, gain, scores, learner, buffer, TrainingLog())
+    return learner, buffer
 
 
 def make_supervisor(state: TrainingState, env: AOEnv, agent: PO4AOAgent) -> Supervisor:
@@ -150,8 +145,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
 
     # Baseline first: the well-tuned integrator on this segment's realisation.
     obs, _ = env.reset(seed=seg_seed)
-    env.science_every = science_every
-    tel_int, _ = rollout(env, Integrator(state.gain), episodes * T, obs, science=True, progress=progress,
+    tel_int, _ = rollout(env, Integrator(state.gain), episodes * T, obs, science_every=science_every, progress=progress,
                          desc="integrator baseline")
     for e in range(episodes):
         r, s, rms = _mean_episode(tel_int, e * T, T)
@@ -165,17 +159,19 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     sup.reset(command_nm=env.to_grid(env.command / NM))
     if state.handed_over:
         sup.offer(learner.snapshot())  # drives again once the integrator has closed this segment's loop
-    bar = tqdm(range(episodes), desc="PO4AO episodes", disable=not progress)
-    for _ in bar:
-        ep = state.episodes_done
-        sigma = warmup_sigma(ep, pc.warmup_episodes, pc.warmup_noise_nm)
-        fallback = (NoisyIntegrator(state.gain, sigma, projection, env.active_mask, noise_rng) if sigma > 0
-                    else Integrator(state.gain))
-        sup.set_fallback(fallback, clean=sigma == 0)
-        obs_ep: list[np.ndarray] = [obs]
+    bar = tqdm(total=episodes, desc="PO4AO episodes", disable=not progress)
+    loop = {"obs": obs}
+
+    def run_episode(controller: Supervisor) -> Episode:
+        obs_ep: list[np.ndarray] = [loop["obs"]]
         act_ep: list[np.ndarray] = []
-        first_frame, first_trip, first_event = sup.frame, len(sup.trips), len(sup.events)
-        tel, obs = rollout(env, sup, T, obs, science=True, hook=_episode_recorder(obs_ep, act_ep))
+        marks = (sup.frame, len(sup.trips), len(sup.events))
+        tel, loop["obs"] = rollout(env, controller, T, loop["obs"], science_every=science_every,
+                                   hook=_episode_recorder(obs_ep, act_ep))
+        return Episode(np.stack(obs_ep), np.stack(act_ep), (tel, marks))
+
+    def log_episode(ep: int, data: Episode, stats: RoundStats) -> None:
+        tel, (first_frame, first_trip, first_event) = data.extra
         r, s, rms = _mean_episode(tel, 0, T)
         log = state.log
         log.po4ao_reward.append(r)
@@ -183,28 +179,26 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         log.po4ao_rms_nm.append(rms)
         log.fallback_frames.append(float(np.sum(sup.fallback_frames[first_frame:])))
         log.trips.append(float(len(sup.trips) - first_trip))
-        buffer.add_episode(np.stack(obs_ep), np.stack(act_ep))
-        if learner.scale == 0.0:
-            learner.set_scale(np.stack(obs_ep))
-        stats = learner.train_round(buffer, handover=(ep == pc.warmup_episodes - 1))
         log.dynamics_loss.append(stats.dynamics_loss)
         log.policy_loss.append(stats.policy_loss)
         log.validation_loss.append(float(np.mean(stats.validation_loss)) if stats.validation_loss else float("nan"))
         log.handover_ratio.append(stats.check.ratio if stats.check else float("nan"))
         log.policy_version.append(float(stats.version))
         log.train_seconds.append(stats.seconds)
-        if ep >= pc.warmup_episodes - 1 and stats.check is not None and stats.check.passed \
-                and stats.version != agent.version:
-            sup.offer(learner.snapshot())
         events = [(f, e) for f, e in sup.events[first_event:]] + [(sup.frame, e) for e in stats.events]
         log.events.extend({"episode": ep, "frame": int(f), "event": e} for f, e in events)
         state.handed_over = sup.accepted_once
         state.integrator_level_nm2 = sup.reference if sup.reference is not None else state.integrator_level_nm2
         state.episodes_done += 1
+        bar.update()
         bar.set_postfix(rms=f"{rms:.1f}nm", int_rms=f"{log.integrator_rms_nm[len(log.po4ao_rms_nm) - 1]:.1f}nm",
                         fallback=int(log.fallback_frames[-1]), train=f"{stats.seconds:.1f}s")
         if checkpoint_dir is not None:
             write_checkpoint(state, checkpoint_dir)
+
+    run_po4ao(learner, buffer, sup, run_episode, state.episodes_done, episodes, state.gain, projection,
+              env.active_mask, noise_rng, callbacks=(log_episode,))
+    bar.close()
     state.segments += 1
     if checkpoint_dir is not None:
         write_checkpoint(state, checkpoint_dir)
@@ -250,8 +244,8 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
     """Rebuild the networks for ``env`` and load the checkpoint's weights, optimisers and data set."""
     cfg, meta, t = saved.cfg, saved.meta, saved.tensors
     seed = int(meta["seed"])
-    learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed,
-                           base_gain=float(meta["gain"]))
+    segments = int(meta["segments"])
+    learner, buffer = build_learner(cfg, env, seed, float(meta["gain"]), segments)
     try:
         learner.policy.load_state_dict(t["policy"])
         learner.dynamics.load_state_dict(t["dynamics"])
@@ -262,10 +256,6 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
     learner.scale = float(meta["scale_nm"])
     learner.version = int(meta.get("policy_version", 0))
     learner.mark_good()
-    segments = int(meta["segments"])
-    buffer = EpisodeBuffer(cfg.po4ao.history_obs, cfg.po4ao.history_act, cfg.po4ao.ensemble_size,
-                           cfg.po4ao.capacity_episodes, seed=seed + 1 + segments,
-                           validation_fraction=cfg.po4ao.validation_fraction)
     if saved.data is not None:
         try:
             buffer.load_arrays(saved.data)
@@ -302,18 +292,6 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     return results, arrays
 
 
-def contrast_gain(evaluation: dict, lo: float, hi: float) -> float | None:
-    """Median over ``lo..hi`` (lambda/D) of integrator raw contrast over PO4AO's (None if the range is empty)."""
-    if hi <= lo:
-        return None
-    a = evaluation["integrator"]["contrast_profile"]
-    b = evaluation["po4ao"]["contrast_profile"]
-    sep = np.asarray(a["separation_lambda_over_d"])
-    ratio = np.asarray(a["raw_contrast"]) / np.asarray(b["raw_contrast"])
-    value = median_in_range(sep, ratio, lo, hi)
-    return None if not np.isfinite(value) else value
-
-
 def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eval_frames: int) -> dict:
     cfg, log = state.cfg, state.log
     W, T = cfg.po4ao.warmup_episodes, cfg.po4ao.episode_frames
@@ -347,24 +325,14 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
             "residual_rms_nm": po["residual_rms_nm"], "strehl": po["strehl"], "reward_mean": po["reward_mean"],
             "contrast_profile": po.get("contrast_profile"),
             "reward_ratio": it["reward_mean"] / po["reward_mean"],
-            "contrast_gain": {"2-6_lambda_over_d": contrast_gain(evaluation, 2.0, 6.0),
-                              f"6-{cr:g}_lambda_over_d": contrast_gain(evaluation, 6.0, cr)},
+            "contrast_gain": {"2-6_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"], 2, 6),
+                              f"6-{cr:g}_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"],
+                                                                       6, cr)},
             "strehl_integrator": it["strehl"], "strehl_po4ao": po["strehl"], "strehl_ideal": ideal["strehl"],
             "residual_rms_nm_integrator": it["residual_rms_nm"], "residual_rms_nm_ideal": ideal["residual_rms_nm"],
             "evaluation": evaluation,
         })
     return summary
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[str, np.ndarray]) -> None:
@@ -385,43 +353,10 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
         "train_handover_ratio": np.asarray(log.handover_ratio),
         "train_fallback_frames": np.asarray(log.fallback_frames), "train_trips": np.asarray(log.trips),
     })
-    _atomic_write(out / "config.yaml", lambda p: Path(p).write_text(dump_config(state.cfg)))
-    def write_npz(p: str) -> None:
-        with open(p, "wb") as f:
-            np.savez_compressed(f, **arrays)
-
-    _atomic_write(out / "telemetry.npz", write_npz)
-    _atomic_write(out / "summary.json", lambda p: Path(p).write_text(json.dumps(summary, indent=2)))
+    atomic_write_text(out / "config.yaml", dump_config(state.cfg))
+    save_npz(out / "telemetry.npz", arrays)
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     training_figures(out)
-
-
-def train_command(args: Namespace) -> int:
-    from .cli import CLIError
-
-    progress = not args.quiet
-    saved = None
-    if args.resume:
-        saved = read_training(args.resume)
-        cfg = saved.cfg
-        out = Path(args.out) if args.out else Path(args.resume)
-        if out.name == "checkpoint":
-            out = out.parent
-    else:
-        cfg = load_config(args.preset, args.config, args.overrides)
-        out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
-        if out.exists() and any(out.iterdir()):
-            raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
-    apply_threads(cfg.threads)
-    pc = cfg.po4ao
-    frames = args.frames if args.frames is not None else (
-        (pc.warmup_episodes + 10) * pc.episode_frames if not args.resume else 10 * pc.episode_frames)
-    episodes = frames // pc.episode_frames
-    if episodes < 1:
-        raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
-    summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
-    _print_summary(summary)
-    print(f"report: {out}")
-    return 0
 
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
@@ -438,45 +373,3 @@ def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: st
     summary["wall_seconds"] = time.perf_counter() - t0
     write_outputs(out, state, summary, arrays)
     return summary
-
-
-def _print_summary(s: dict) -> None:
-    print(f"PO4AO on {s['preset']}: {s['episodes']} episodes ({s['frames']} frames), integrator gain {s['gain']:.2f}, "
-          f"{s['train_seconds_per_episode']:.2f} s training per episode")
-    if "reward_ratio" in s:
-        cg = s["contrast_gain"]
-        print(f"  residual RMS: integrator {s['residual_rms_nm_integrator']:.1f} nm, PO4AO {s['residual_rms_nm']:.1f} nm,"
-              f" reference {s['residual_rms_nm_ideal']:.1f} nm")
-        print(f"  Strehl: integrator {s['strehl_integrator']:.4f}, PO4AO {s['strehl_po4ao']:.4f}, "
-              f"reference {s['strehl_ideal']:.4f}")
-        print(f"  reward ratio (integrator/PO4AO residual power) {s['reward_ratio']:.2f}; contrast gain "
-              + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
-    sv = s["supervisor"]
-    print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
-          f"warm-up, {sv['rollbacks']} rollbacks; worst episode after warm-up "
-          f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
-          f"the integrator's residual")
-    print(f"  first episode beating the integrator: "
-          f"{'none' if s['frames_to_beat_integrator'] is None else str(s['frames_to_beat_integrator']) + ' frames'}")
-
-
-def evaluate_command(args: Namespace) -> int:
-    from .cli import staged_dir
-
-    saved = read_training(args.checkpoint)
-    cfg = saved.cfg
-    apply_threads(cfg.threads)
-    env = AOEnv(cfg, cache_dir=args.cache_dir)
-    state = resume_state(saved, env)
-    frames = args.frames or cfg.eval.frames
-    src = Path(args.checkpoint)
-    if src.name == "checkpoint":
-        src = src.parent
-    target = Path(args.out) if args.out else src / "evaluation"
-    with staged_dir(target, allow_existing=args.out is None) as tmp:
-        evaluation, arrays = final_evaluation(state, env, frames, not args.quiet)
-        summary = build_summary(state, env, evaluation, frames)
-        write_outputs(tmp, state, summary, arrays)
-    _print_summary(summary)
-    print(f"report: {target}")
-    return 0

@@ -10,15 +10,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from astropy.io import fits
+from astropy.io.fits.verify import VerifyError
 
 from ..config import Config
+from ..io import atomic_write
 from ..optics import Bench
 from ..types import ProjectionFactors
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
@@ -97,7 +98,7 @@ def build_calibration(cfg: Config, bench: Bench, progress: bool = False) -> Cali
     piston = fit(np.ones(bench.pupil.grid.size))
     kl = kl_basis(gram, piston.astype(np.float64), bench.actuator_positions, cfg.atmosphere.r0_m, cfg.atmosphere.L0_m)
     n_modes = kl.modes.shape[1]
-    n_controlled = max(1, int(round(cfg.loop.kl_fraction * n_modes)))
+    n_controlled = max(1, round(cfg.loop.kl_fraction * n_modes))
     amp = cfg.loop.poke_amplitude_m
     if cfg.loop.reconstructor == "modal":
         im = push_pull(bench.calibration_signal, kl.modes, amp, progress, desc="interaction matrix (KL)")
@@ -138,14 +139,7 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         fits.ImageHDU(cal.active.astype(np.uint8), name="ACTIVE"),
         fits.ImageHDU(cal.piston, name="PISTON"),
     ])
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".fits.tmp")
-    os.close(fd)
-    try:
-        hdus.writeto(tmp, overwrite=True)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda tmp: hdus.writeto(tmp, overwrite=True))
 
 
 class CacheError(ValueError):
@@ -157,7 +151,7 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header
             data = {h.name: np.array(h.data) for h in hdul[1:]}
-    except Exception as exc:  # astropy raises many types for a corrupt file
+    except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:  # a corrupt file
         raise CacheError(f"{path}: unreadable FITS ({exc})") from None
     if hdr.get("PO4AOKEY") != expected_key or hdr.get("PO4AOVER") != CACHE_VERSION:
         raise CacheError(f"{path}: stale (key {hdr.get('PO4AOKEY')} != {expected_key})")

@@ -90,10 +90,6 @@ class MisregistrationConfig:
         _check(0.5 < self.magnification < 2, "dm.*misregistration.magnification",
                f"must be in (0.5, 2), got {self.magnification}")
 
-    @property
-    def is_identity(self) -> bool:
-        return (self.shift_x_pitch, self.shift_y_pitch, self.rotation_deg, self.magnification) == (0, 0, 0, 1)
-
 
 @dataclass(frozen=True)
 class DMConfig:

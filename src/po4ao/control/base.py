@@ -1,10 +1,13 @@
-"""The controller interface shared by the integrator, the reference and PO4AO."""
+"""The controller interfaces shared by the integrator, the reference, PO4AO and the supervisor."""
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:  # the environment is only named in a signature
+    from ..env import AOEnv
 
 
 @runtime_checkable
@@ -18,3 +21,23 @@ class Controller(Protocol):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Action for the observation of the current frame."""
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        """A frame another controller drove (``o_t`` and the ``a_t`` applied): controllers with a history
+        keep it up to date, so they can take over at any frame; the others ignore it."""
+
+
+@runtime_checkable
+class BenchDriver(Protocol):
+    """A reference that needs the simulator's truth and drives the bench itself (no real system could run
+    it): the runner calls :meth:`drive` instead of ``act`` + ``env.step``."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        """As :meth:`Controller.observe` (a reference without history ignores it)."""
+
+    def drive(self, env: AOEnv) -> tuple[np.ndarray, float, dict[str, Any]]:
+        """Advance the bench one frame; return (observation, reward, info) as ``env.step`` does."""

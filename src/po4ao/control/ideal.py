@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..env import AOEnv
 
 
 class InstantaneousReference:
-    """Marker controller: the runner corrects each frame instantaneously with the noiseless sensor
-    (:meth:`po4ao.env.AOEnv.step_instantaneous`). It needs the bench's truth, so it has no ``act``
-    that a real system could run; ``instantaneous = True`` tells the runner to use that path."""
-
-    instantaneous = True
+    """Corrects each frame instantaneously with the noiseless sensor (:meth:`po4ao.env.AOEnv.step_instantaneous`).
+    It needs the bench's truth, so it is a :class:`~po4ao.control.BenchDriver`, not a controller a real system
+    could run."""
 
     def __init__(self) -> None:
         self.name = "ideal"
@@ -18,5 +21,9 @@ class InstantaneousReference:
     def reset(self) -> None:
         pass
 
-    def act(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - never called by the runner
-        raise RuntimeError("the instantaneous reference is run through AOEnv.step_instantaneous")
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        pass  # no history: each frame is corrected from the truth
+
+    def drive(self, env: AOEnv) -> tuple[np.ndarray, float, dict[str, Any]]:
+        obs, reward, _, _, info = env.step_instantaneous()
+        return obs, reward, info

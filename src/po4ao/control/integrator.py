@@ -17,5 +17,8 @@ class Integrator:
     def reset(self) -> None:
         pass
 
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        pass
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         return (self.gain * np.asarray(obs)).astype(np.float32)

@@ -50,7 +50,7 @@ class Supervisable(Protocol):
     def commit(self, action: np.ndarray) -> None:
         """The action actually applied after :meth:`propose` (the proposal, or the fallback's)."""
 
-    def record(self, obs: np.ndarray, action: np.ndarray) -> None:
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (history only)."""
 
     def load(self, snapshot: Any) -> None:
@@ -195,9 +195,9 @@ class Supervisor:
                 return "command size"
         return None
 
-    def record(self, obs: np.ndarray, action: np.ndarray) -> None:
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (e.g. the evaluation's settling integrator)."""
-        self.primary.record(obs, action)
+        self.primary.observe(obs, action)
         if self._command is not None:
             self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
         self._since_reset += 1
@@ -218,7 +218,7 @@ class Supervisor:
             if reason is not None:
                 self._trip(reason)
                 fb = self.fallback.act(obs)
-                if reason == "stroke" and self._safe_command is not None:
+                if reason == "stroke" and self._safe_command is not None and self._command is not None:
                     # not bumpless on purpose: a saturated mirror goes back to the last command the integrator left
                     fb = (self._safe_command - self.leak * self._command).astype(np.float32)
                 self.primary.commit(fb)
@@ -231,7 +231,7 @@ class Supervisor:
                     self._probation_step(p, ref)
         if action is None:
             action = self.fallback.act(obs)
-            self.primary.record(obs, action)
+            self.primary.observe(obs, action)
             if self.fallback_clean:
                 self._refs.append(p)
         self.fallback_frames.append(by_fallback)

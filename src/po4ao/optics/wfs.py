@@ -58,7 +58,7 @@ class PyramidSensor:
         wf = hcipy.Wavefront(hcipy.Field(field, self.pupil.grid), self.cfg.wavelength_m)
         out = self._optics.forward(wf)
         if isinstance(out, list):
-            power = sum(np.asarray(w.power) for w in out) / len(out)
+            power = np.sum([np.asarray(w.power) for w in out], axis=0) / len(out)
         else:
             power = np.asarray(out.power)
         n = 2 * self.n_sub

@@ -5,8 +5,7 @@
 * :mod:`.trainer`: dynamics fitting and the policy objective through the frozen model.
 * :mod:`.agent`: the controller that runs at frame rate.
 * :mod:`.checkpoint`: safe save and load.
-
-Algorithm 1's outer loop (run an episode, fit, improve) is :func:`po4ao.runner_po4ao.train_po4ao`.
+* :mod:`.algorithm`: Algorithm 1 (run an episode, fit, improve, offer), with the safe hand-over.
 """
 
 from .agent import HistoryRing, PO4AOAgent, PolicySnapshot, RealTimePipeline

@@ -54,7 +54,7 @@ class PO4AOAgent:
 
     ``act(o_t)`` pushes ``o_t`` into the observation history, evaluates ``pi(s_t)`` and pushes the action.
     ``propose(o_t)`` / ``commit(a_t)`` split that step, so a supervisor can apply another action instead.
-    ``record(o_t, a_t)`` keeps the history up to date while another controller drives the loop
+    ``observe(o_t, a_t)`` keeps the history up to date while another controller drives the loop
     (warm-up, settling, fallback), so the policy can take over at any frame.
     """
 
@@ -90,7 +90,7 @@ class PO4AOAgent:
         self._staging.div_(self.scale)
         ring.push(self._staging)
 
-    def record(self, obs: np.ndarray, action: np.ndarray) -> None:
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         self._push_np(self.obs_ring, obs)
         self._push_np(self.act_ring, action)
 

@@ -9,13 +9,17 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from ...io import save_npz
 
 FORMAT_VERSION = 2
 """2: the policy carries its integrator base gain; the data set its held-out windows."""
@@ -35,7 +39,7 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
         torch.save(tensors, tmp / WEIGHTS)
         (tmp / META).write_text(json.dumps({"format_version": FORMAT_VERSION, **meta}, indent=2))
         if data is not None:
-            np.savez(tmp / DATA, **data)
+            save_npz(tmp / DATA, data, compressed=False)
         old = None
         if path.exists():
             old = path.with_name(f".{path.name}.old")
@@ -67,7 +71,8 @@ def load_checkpoint(path: str | Path, with_data: bool = True) -> tuple[dict[str,
         raise CheckpointError(f"{path / META}: unsupported format_version {meta.get('format_version')!r}")
     try:
         tensors = torch.load(path / WEIGHTS, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError...
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, TypeError, AttributeError,
+            KeyError, zipfile.BadZipFile) as exc:  # what torch.load raises for a refused or corrupt file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path / WEIGHTS}: refused, not a plain tensor file ({first[:160]})") from None
     data = None
@@ -75,6 +80,6 @@ def load_checkpoint(path: str | Path, with_data: bool = True) -> tuple[dict[str,
         try:
             with np.load(path / DATA, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except Exception as exc:
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
             raise CheckpointError(f"{path / DATA}: refused or corrupt ({str(exc)[:160]})") from None
     return tensors, meta, data

@@ -6,6 +6,8 @@ Tensors are ``(batch, channels, n, n)`` images on the actuator grid. The state c
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 
@@ -22,7 +24,7 @@ class EnsembleConv(nn.Module):
         self.members, self.in_channels = members, in_channels
         widths = [in_channels] + [filters] * (layers - 1) + [1]
         self.convs = nn.ModuleList(
-            nn.Conv2d(members * a, members * b, 3, padding=1, groups=members) for a, b in zip(widths[:-1], widths[1:])
+            nn.Conv2d(members * a, members * b, 3, padding=1, groups=members) for a, b in itertools.pairwise(widths)
         )
         self.act = nn.LeakyReLU(leaky_slope)
 
@@ -37,6 +39,7 @@ class EnsembleConv(nn.Module):
     def member_forward(self, e: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``e`` alone on (B, C_in, n, n), using its slice of the grouped weights (for tests)."""
         for i, conv in enumerate(self.convs):
+            assert isinstance(conv, nn.Conv2d) and conv.bias is not None
             out_per = conv.out_channels // self.members
             w = conv.weight[e * out_per:(e + 1) * out_per]
             b = conv.bias[e * out_per:(e + 1) * out_per]
@@ -48,6 +51,8 @@ class EnsembleConv(nn.Module):
 
 class DynamicsEnsemble(nn.Module):
     """Predicts ``o_{t+1}`` from ``(s_t, a_t)``; output masked to the active actuators."""
+
+    mask: torch.Tensor
 
     def __init__(self, members: int, k: int, m: int, filters: int, layers: int, leaky_slope: float,
                  mask: torch.Tensor) -> None:
@@ -80,6 +85,10 @@ class KLProjection(nn.Module):
     ``complement``, ``P x = x - (x @ L) @ R`` with the filtered modes (and piston) in ``L`` and ``R``.
     """
 
+    left: torch.Tensor
+    right: torch.Tensor
+    active_index: torch.Tensor
+
     def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: int,
                  complement: bool = False) -> None:
         super().__init__()
@@ -111,6 +120,8 @@ class Policy(nn.Module):
     the models were fitted on, and learning moves the policy away from it one gradient step at a time.
     """
 
+    base_gain: torch.Tensor
+
     def __init__(self, k: int, m: int, filters: int, layers: int, leaky_slope: float,
                  projection: KLProjection, base_gain: float = 0.0) -> None:
         super().__init__()
@@ -118,12 +129,14 @@ class Policy(nn.Module):
         self.net = EnsembleConv(1, k + m, filters, layers, leaky_slope)
         self.projection = projection
         self.register_buffer("base_gain", torch.tensor(float(base_gain)))
+        last = self.net.convs[-1]
+        assert isinstance(last, nn.Conv2d) and last.bias is not None
         with torch.no_grad():
             if base_gain:
-                self.net.convs[-1].weight.zero_()
+                last.weight.zero_()
             else:  # from scratch: start near zero action so the first rollouts are gentle
-                self.net.convs[-1].weight.mul_(0.1)
-            self.net.convs[-1].bias.zero_()
+                last.weight.mul_(0.1)
+            last.bias.zero_()
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """(B, k+m, n, n) -> (B, n, n)."""

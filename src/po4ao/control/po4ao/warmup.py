@@ -32,6 +32,9 @@ class NoisyIntegrator:
     def reset(self) -> None:
         pass
 
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        pass
+
     def noise(self) -> np.ndarray:
         x = self.rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.index.size)
         img = np.zeros(self.shape[0] * self.shape[1], dtype=np.float32)
