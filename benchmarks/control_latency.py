@@ -21,16 +21,14 @@ from _common import machine, timeit, write_json
 
 from po4ao.config import load_config
 from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline
-from po4ao.optics import active_actuators, make_pupil
+from po4ao.optics import active_actuators, make_pupil, valid_subapertures
 
 
 def geometry(preset: str) -> dict:
     cfg = load_config(preset)
     pupil = make_pupil(cfg.telescope)
     active = active_actuators(cfg.dm, pupil).reshape(cfg.dm.actuators_across, -1)
-    n_sub = cfg.wfs.subapertures
-    binned = np.asarray(pupil.aperture).reshape(n_sub, cfg.telescope.pupil_pixels // n_sub, n_sub, -1).mean(axis=(1, 3))
-    n_valid = int((binned > 0.3).sum())
+    n_valid = int(valid_subapertures(pupil, cfg.wfs.subapertures).sum())  # the sensor's own rule
     n_signals = 2 * n_valid if cfg.wfs.signal == "slopes" else 4 * n_valid
     return {"preset": preset, "grid": int(cfg.dm.actuators_across), "n_actuators": int(active.sum()),
             "n_signals": n_signals, "n_controlled": round(cfg.loop.kl_fraction * (active.sum() - 1)),

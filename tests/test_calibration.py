@@ -68,9 +68,11 @@ def test_misregistration_degrades_but_loop_still_closes():
     good = AOEnv(load_config("tiny"))
     bad = AOEnv(load_config("tiny", overrides=["dm.misregistration.shift_x_pitch=0.3",
                                                "dm.misregistration.rotation_deg=3"]))
-    out = []
+    out, opened = [], []
     for env in (good, bad):
-        obs, _ = env.reset(seed=1)
+        obs, info = env.reset(seed=1)
         tel, _ = rollout(env, Integrator(0.4), 200, obs)
         out.append(np.mean(tel.residual_rms_nm[-80:]))
+        opened.append(info["residual_rms_nm"])
     assert out[1] > out[0]
+    assert out[1] < 0.3 * opened[1]  # ...but the loop still closes

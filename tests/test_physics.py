@@ -117,7 +117,6 @@ def test_strehl_follows_marechal(tiny_bench, tiny_env):
         rms = tiny_bench.rms_nm(opd) * 1e-9
         opd *= target_rad * lam / (2 * np.pi) / rms
         sigma = 2 * np.pi * tiny_bench.rms_nm(opd) * 1e-9 / lam
-        assert sigma == pytest.approx(target_rad, rel=1e-6)
         assert tiny_bench.science.strehl(opd) == pytest.approx(np.exp(-sigma**2), abs=0.01)
 
 

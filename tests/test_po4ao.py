@@ -236,3 +236,38 @@ def test_projection_forms_agree(tiny_env):
     x = np.random.default_rng(0).normal(size=(5, cal.n_actuators))
     np.testing.assert_allclose(direct.apply(x), compl.apply(x), atol=1e-8)
     assert cal.projection_factors().complement  # tiny keeps 85 % of its modes: the complement is thinner
+
+
+def test_warmup_noise_lies_in_the_controlled_subspace(tiny_env):
+    """The binary exploration noise is projected on the controlled KL modes: no filtered mode, no piston,
+    nothing off the active actuators."""
+    from po4ao.control.po4ao import NoisyIntegrator
+
+    cal = tiny_env.calibration
+    noisy = NoisyIntegrator(0.5, 40.0, cal.projection_factors(), tiny_env.active_mask, np.random.default_rng(0))
+    for _ in range(3):
+        img = noisy.noise()
+        assert np.all(img[~tiny_env.active_mask] == 0)
+        x = tiny_env.from_grid(img).astype(np.float64)
+        coeffs = cal.kl_modes.T @ (cal.gram @ x)  # pupil-orthonormal KL coefficients
+        piston = cal.piston @ cal.gram @ x / np.sqrt(cal.piston @ cal.gram @ cal.piston)
+        kept = np.sum(coeffs[:cal.n_controlled] ** 2)
+        assert np.sum(coeffs[cal.n_controlled:] ** 2) < 1e-8 * kept and piston**2 < 1e-8 * kept
+        assert np.sqrt(kept) > 0
+
+
+def test_bootstrap_fit_starts_a_closed_loop():
+    """`loop.bootstrap: fit` starts the mirror at the fit of the turbulence on the controlled modes: the
+    first residual is far below open loop and the integrator holds it."""
+    from po4ao.config import load_config
+    from po4ao.control import Integrator
+    from po4ao.env import AOEnv
+    from po4ao.runner import rollout
+
+    open_env = AOEnv(load_config("tiny"))
+    fit_env = AOEnv(load_config("tiny", overrides=["loop.bootstrap=fit"]))
+    _, open_info = open_env.reset(seed=4)
+    obs, fit_info = fit_env.reset(seed=4)
+    assert fit_info["residual_rms_nm"] < 0.3 * open_info["residual_rms_nm"]
+    tel, _ = rollout(fit_env, Integrator(0.5), 60, obs)
+    assert max(tel.residual_rms_nm) < 3 * fit_info["residual_rms_nm"]

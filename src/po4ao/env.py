@@ -9,6 +9,9 @@ Units and conventions
   stroke. The integrator's action is ``g * o_t``.
 * Delay: the command computed from the measurement of frame t first acts on frame ``t + delay_frames``.
 * Reward of ``step(a_t)``: ``-||o_{t+1}||^2`` (nm^2).
+* ``info`` holds the frame number and the simulator's *diagnostics*: the true residual RMS
+  (``residual_rms_nm``) and, on science frames, ``science`` and ``strehl``. Controllers never see them (the
+  runner records them as telemetry only), so a hardware backend that has no truth can stand in.
 * ``reset(seed=S)`` fixes the turbulence and the noise: the photon noise of frame t is drawn from a
   generator seeded by ``(S, t)``, so two controllers run with the same seed see the same turbulence and,
   frame by frame, the same noise draws.
@@ -144,7 +147,7 @@ class AOEnv(gym.Env):
         also by aliasing and the filtered modes. Returns the same five values as :meth:`step`.
         """
         if iterations is None:
-            iterations = 1 if self.cfg.wfs.kind == "ideal" else 3
+            iterations = 1 if self.bench.wfs.linear else 3
         self._t += 1
         self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
         turb = self.bench.turbulence_opd()

@@ -90,7 +90,8 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
                 nxt, reward, _, _, info = env.step(action)
             if hook is not None:
                 hook(obs, action, reward, nxt)
-            tel.residual_rms_nm.append(info["residual_rms_nm"])
+            # simulator diagnostics (truth): a hardware backend leaves them out, and they are never fed back
+            tel.residual_rms_nm.append(info.get("residual_rms_nm", np.nan))
             tel.reward.append(reward)
             tel.strehl.append(info.get("strehl", np.nan))
             if "science" in info:

@@ -5,10 +5,11 @@ from .bench import Bench
 from .dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
 from .pupil import Pupil, make_pupil
 from .science import ScienceCamera, ScienceFrame
-from .wfs import IdealSensor, PyramidSensor
+from .wfs import IdealSensor, PyramidSensor, WavefrontSensor, make_sensor, valid_subapertures
 
 __all__ = [
     "Atmosphere", "Bench", "DeformableMirror", "IdealSensor", "LeastSquaresFit", "Pupil", "PyramidSensor",
-    "ScienceCamera", "ScienceFrame", "active_actuators", "actuator_grid_positions", "make_pupil",
-    "von_karman_phase_covariance", "von_karman_structure_function",
+    "ScienceCamera", "ScienceFrame", "WavefrontSensor", "active_actuators", "actuator_grid_positions", "make_pupil",
+    "make_sensor",
+    "valid_subapertures", "von_karman_phase_covariance", "von_karman_structure_function",
 ]

@@ -15,7 +15,7 @@ from .atmosphere import Atmosphere
 from .dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
 from .pupil import make_pupil
 from .science import ScienceCamera, ScienceFrame
-from .wfs import IdealSensor, PyramidSensor
+from .wfs import WavefrontSensor, make_sensor
 
 
 class Bench:
@@ -34,11 +34,7 @@ class Bench:
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
         self._fit: LeastSquaresFit | None = None
-        self.wfs: PyramidSensor | IdealSensor
-        if cfg.wfs.kind == "pyramid":
-            self.wfs = PyramidSensor(cfg.wfs, self.pupil)
-        else:
-            self.wfs = IdealSensor(self.fit)
+        self.wfs: WavefrontSensor = make_sensor(cfg.wfs, self.pupil, lambda: self.fit)
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None

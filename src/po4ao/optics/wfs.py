@@ -5,12 +5,38 @@ Both take the residual optical path on the pupil grid (m) and return a float32 s
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Protocol
+
 import hcipy
 import numpy as np
 
 from ..config import WFSConfig
 from .dm import LeastSquaresFit
 from .pupil import Pupil
+
+
+class WavefrontSensor(Protocol):
+    """What the bench, the calibration and the environment use of a sensor."""
+
+    @property
+    def n_signals(self) -> int: ...
+
+    linear: bool
+    """True when one reconstruction of a noiseless measurement is exact (the ideal sensor); False when the
+    response depends on the residual (the pyramid's optical gains), so references iterate."""
+
+    def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Signal for a residual optical path (m) on the pupil grid; noiseless when ``rng`` is None."""
+
+
+def valid_subapertures(pupil: Pupil, n_sub: int) -> np.ndarray:
+    """(n_sub, n_sub) mask of the valid subapertures, from the pupil geometry: at least half illuminated
+    (each pupil image is the pupil at one pixel per subaperture). Selecting by intensity would drop the dim
+    edge of the unevenly lit pupil images of a non-modulated pyramid."""
+    f = pupil.grid.shape[0] // n_sub
+    fraction = np.asarray(pupil.aperture, dtype=float).reshape(n_sub, f, n_sub, f).mean(axis=(1, 3))
+    return fraction >= 0.5
 
 
 class PyramidSensor:
@@ -20,6 +46,8 @@ class PyramidSensor:
     two normalised differences (``slopes``) or the valid pixels (``pixels``), both divided by the mean
     intensity per valid pixel (global normalisation) and with the flat-wavefront reference subtracted.
     """
+
+    linear = False
 
     def __init__(self, cfg: WFSConfig, pupil: Pupil) -> None:
         self.cfg = cfg
@@ -42,12 +70,7 @@ class PyramidSensor:
         # exactly photons_per_frame photons for a flat wavefront (before the pyramid's spatial filter).
         self._norm = 1.0 / np.sqrt(np.sum(np.abs(self._amplitude) ** 2 * np.asarray(pupil.grid.weights)))
         self.n_sub = n_sub
-        # Valid subapertures from the pupil geometry (each pupil image is the pupil at one pixel per
-        # subaperture): at least half illuminated. Selecting by intensity would drop the dim edge of the
-        # unevenly lit pupil images of a non-modulated pyramid.
-        f = pupil.grid.shape[0] // n_sub
-        fraction = np.asarray(pupil.aperture, dtype=float).reshape(n_sub, f, n_sub, f).mean(axis=(1, 3))
-        self.valid = fraction >= 0.5
+        self.valid = valid_subapertures(pupil, n_sub)
         ref = self.image(np.zeros(pupil.grid.size), rng=None)
         self.reference = self._estimate(ref, subtract=False)
 
@@ -100,9 +123,19 @@ class PyramidSensor:
 class IdealSensor:
     """Noiseless least-squares projection of the residual path onto the DM influence functions."""
 
+    linear = True
+
     def __init__(self, fit: LeastSquaresFit) -> None:
         self._fit = fit
         self.n_signals = fit.gram.shape[0]
 
     def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         return self._fit(opd)
+
+
+def make_sensor(cfg: WFSConfig, pupil: Pupil, fit: Callable[[], LeastSquaresFit]) -> WavefrontSensor:
+    """The sensor ``cfg.kind`` names; ``fit`` builds the mirror's least-squares fit (the ideal sensor's
+    optics) only when needed."""
+    if cfg.kind == "pyramid":
+        return PyramidSensor(cfg, pupil)
+    return IdealSensor(fit())
