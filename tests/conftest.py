@@ -28,6 +28,6 @@ def tiny_cfg():
 
 @pytest.fixture(scope="session")
 def tiny_env(tiny_cfg, _calibration_cache):
-    from po4ao.env import AOEnv
+    from po4ao.env import make_env
 
-    return AOEnv(tiny_cfg)
+    return make_env(tiny_cfg)

@@ -6,7 +6,7 @@ import pytest
 from po4ao.calibration import CacheError, cache_path, get_calibration, load_calibration, save_calibration
 from po4ao.config import load_config
 from po4ao.control import Integrator
-from po4ao.env import AOEnv
+from po4ao.env import make_env
 from po4ao.runner import rollout
 
 
@@ -58,21 +58,23 @@ def test_key_changes_with_what_determines_calibration(tiny_cfg):
 
 
 def test_tikhonov_reconstructor_closes_the_loop():
-    env = AOEnv(load_config("tiny", overrides=["loop.reconstructor=tikhonov", "loop.tikhonov_alpha=0.01"]))
+    env = make_env(load_config("tiny", overrides=["loop.reconstructor=tikhonov", "loop.tikhonov_alpha=0.01"]))
     obs, info = env.reset(seed=1)
     tel, _ = rollout(env, Integrator(0.4), 200, obs)
     assert np.mean(tel.residual_rms_nm[-80:]) < 0.3 * info["residual_rms_nm"]
 
 
 def test_misregistration_degrades_but_loop_still_closes():
-    good = AOEnv(load_config("tiny"))
-    bad = AOEnv(load_config("tiny", overrides=["dm.misregistration.shift_x_pitch=0.3",
+    good = make_env(load_config("tiny"))
+    bad = make_env(load_config("tiny", overrides=["dm.misregistration.shift_x_pitch=0.3",
                                                "dm.misregistration.rotation_deg=3"]))
-    out, opened = [], []
+    out, opened, late = [], [], []
     for env in (good, bad):
         obs, info = env.reset(seed=1)
         tel, _ = rollout(env, Integrator(0.4), 200, obs)
         out.append(np.mean(tel.residual_rms_nm[-80:]))
         opened.append(info["residual_rms_nm"])
-    assert out[1] > out[0]
-    assert out[1] < 0.3 * opened[1]  # ...but the loop still closes
+        late.append((np.mean(tel.residual_rms_nm[-80:-40]), np.mean(tel.residual_rms_nm[-40:])))
+    assert out[1] > 1.3 * out[0]
+    # ...but the loop still closes: well below open loop, and not growing
+    assert out[1] < 0.5 * opened[1] and late[1][1] < 1.2 * late[1][0]

@@ -5,14 +5,14 @@ import pytest
 
 from po4ao.config import load_config
 from po4ao.control import InstantaneousReference, Integrator
-from po4ao.env import AOEnv
+from po4ao.env import make_env
 from po4ao.runner import gain_search, rollout
 
 
 def test_check_env(tiny_cfg):
     from gymnasium.utils.env_checker import check_env
 
-    env = AOEnv(tiny_cfg)
+    env = make_env(tiny_cfg)
     check_env(env, skip_render_check=True)
 
 
@@ -32,7 +32,7 @@ def test_delay_semantics(tiny_cfg, delay):
     import dataclasses
 
     cfg = dataclasses.replace(tiny_cfg, loop=dataclasses.replace(tiny_cfg.loop, delay_frames=delay))
-    env = AOEnv(cfg)
+    env = make_env(cfg)
     poke = np.zeros(env.grid_shape, dtype=np.float32)
     poke[env.active_mask] = 50.0
     seqs = []
@@ -68,7 +68,7 @@ def _close(env, frames=300, gain=0.4):
 
 @pytest.mark.parametrize("preset", ["tiny", "small", "lab"])
 def test_integrator_closes_the_loop(preset, tiny_env):
-    env = tiny_env if preset == "tiny" else AOEnv(load_config(preset))
+    env = tiny_env if preset == "tiny" else make_env(load_config(preset))
     open_loop, closed = _close(env)
     assert closed < 0.3 * open_loop, (open_loop, closed)
 
@@ -92,7 +92,7 @@ def test_leak_and_stroke(tiny_cfg):
 
     cfg = dataclasses.replace(tiny_cfg, loop=dataclasses.replace(tiny_cfg.loop, leak=0.5),
                               dm=dataclasses.replace(tiny_cfg.dm, stroke_m=100e-9))
-    env = AOEnv(cfg)
+    env = make_env(cfg)
     env.reset(seed=0)
     a = np.zeros(env.grid_shape, dtype=np.float32)
     a[env.active_mask] = 80.0

@@ -261,11 +261,11 @@ def test_bootstrap_fit_starts_a_closed_loop():
     first residual is far below open loop and the integrator holds it."""
     from po4ao.config import load_config
     from po4ao.control import Integrator
-    from po4ao.env import AOEnv
+    from po4ao.env import make_env
     from po4ao.runner import rollout
 
-    open_env = AOEnv(load_config("tiny"))
-    fit_env = AOEnv(load_config("tiny", overrides=["loop.bootstrap=fit"]))
+    open_env = make_env(load_config("tiny"))
+    fit_env = make_env(load_config("tiny", overrides=["loop.bootstrap=fit"]))
     _, open_info = open_env.reset(seed=4)
     obs, fit_info = fit_env.reset(seed=4)
     assert fit_info["residual_rms_nm"] < 0.3 * open_info["residual_rms_nm"]

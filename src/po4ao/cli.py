@@ -118,7 +118,7 @@ def _write_summary(path: Path, summary: dict) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
     from .control.registry import CONTROLLERS, make_controller
-    from .env import AOEnv
+    from .env import make_env
     from .report import run_figures
     from .runner import bench_facts, gain_search, run_controller, run_dir
 
@@ -134,7 +134,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise CLIError(f"--gain: must be in (0, 2], got {gain}")
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
     with staged_dir(target, error=CLIError) as tmp:
-        env = AOEnv(cfg, cache_dir=args.cache_dir)
+        env = make_env(cfg, args.cache_dir)
         scores = None
         if CONTROLLERS[args.controller].needs_gain:
             if gain is None:
@@ -211,7 +211,7 @@ def _print_summary(s: dict) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .env import AOEnv
+    from .env import make_env
     from .runner_po4ao import build_summary, final_evaluation, read_training, resume_state, write_outputs
     from .threads import apply_threads
 
@@ -219,7 +219,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     saved = read_training(args.checkpoint)
     cfg = saved.cfg
     apply_threads(cfg.threads)
-    env = AOEnv(cfg, cache_dir=args.cache_dir)
+    env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env)
     frames = args.frames or cfg.eval.frames
     src = Path(args.checkpoint)

@@ -38,12 +38,11 @@ class AOEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's class attribute)
 
-    def __init__(self, cfg: Config, bench: Bench | None = None, calibration: Calibration | None = None,
-                 cache_dir: str | Path | None = None, science_every: int = 0) -> None:
+    def __init__(self, cfg: Config, bench: Bench, calibration: Calibration, science_every: int = 0) -> None:
         super().__init__()
         self.cfg = cfg
-        self.bench = bench if bench is not None else Bench(cfg)
-        self.calibration = calibration if calibration is not None else get_calibration(cfg, self.bench, cache_dir)
+        self.bench = bench
+        self.calibration = calibration
         self.grid_shape = self.bench.grid_shape
         self.active_mask = self.bench.active.reshape(self.grid_shape)
         self._active_flat = np.flatnonzero(self.bench.active)
@@ -157,3 +156,9 @@ class AOEnv(gym.Env):
         self._residual = turb - self.bench.dm.opd(self._v)
         o = self._observe(noisy=False)
         return self.to_grid(o), -float(np.dot(o, o)), False, False, self._info()
+
+
+def make_env(cfg: Config, cache_dir: str | Path | None = None, progress: bool = False) -> AOEnv:
+    """The simulated bench of ``cfg`` with its calibration (loaded from the cache, or measured and cached)."""
+    bench = Bench(cfg)
+    return AOEnv(cfg, bench, get_calibration(cfg, bench, cache_dir, progress=progress))

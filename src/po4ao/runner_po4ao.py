@@ -30,7 +30,7 @@ from .control.po4ao import (
 from .control.po4ao.algorithm import Episode, run_po4ao
 from .control.po4ao.trainer import RoundStats
 from .control.supervisor import Supervisor
-from .env import NM, AOEnv
+from .env import NM, AOEnv, make_env
 from .io import atomic_write_text, save_npz
 from .metrics import contrast_gain
 from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, summarise
@@ -364,7 +364,7 @@ def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: st
     """One ``po4ao train``: build (or resume) the state, run ``episodes`` of Algorithm 1 with checkpoints in
     ``out/checkpoint``, evaluate, and write the run folder. Returns the summary."""
     t0 = time.perf_counter()
-    env = AOEnv(cfg, cache_dir=cache_dir)
+    env = make_env(cfg, cache_dir)
     state = resume_state(saved, env) if saved is not None else new_state(cfg, env, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
     train_po4ao(state, env, episodes, progress, checkpoint_dir=out / "checkpoint")
