@@ -119,3 +119,28 @@ def test_crafted_checkpoint_refused_by_cli(trained, tmp_path, capsys):
     captured = capsys.readouterr()
     assert "payload ran" not in captured.out
     assert "weights.pt" in captured.err and "refused" in captured.err
+
+
+@pytest.mark.parametrize("command", ["run", "train"])
+def test_dangerous_or_impossible_out_is_refused_before_work(tmp_path, monkeypatch, capsys, command):
+    """`--out ""` once replaced (deleted) the current folder; a file, a path under a file and a symlink
+    are refused too, in one line, before any simulation."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.txt").write_text("mine")
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    for out in ("", ".", "afile", "afile/sub", "link"):
+        code = main([command, "--preset", "tiny", "--frames", "400", "--out", out, "--quiet"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("po4ao: error: --out"), (out, err)
+    assert (tmp_path / "keep.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "keep.txt", "link", "real"]
+
+
+def test_usage_errors_are_one_line(capsys):
+    for argv in (["run", "--frames", "ten"], ["run", "--seed", "-1"], ["train", "--seed", "x"], ["nope"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("po4ao: error:"), (argv, err)

@@ -11,9 +11,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from .control.registry import runnable
-from .io import save_npz, staged_dir
+from .io import check_output_dir, save_npz, staged_dir
 
 
 class CLIError(Exception):
@@ -30,9 +31,26 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``po4ao: error: ...``) and exit 2, like every other user error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"po4ao: error: {message}\n")
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**31:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="po4ao", description="Policy Optimization for Adaptive Optics")
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = _Parser(prog="po4ao", description="Policy Optimization for Adaptive Optics")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sub.add_parser("presets", help="list the built-in presets")
 
     p = sub.add_parser("calibrate", help="build (or check) the cached calibration of a bench")
@@ -43,14 +61,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=runnable(), default="integrator")
     p.add_argument("--gain", default="auto", help="integrator gain, or 'auto' for the gain search (default)")
     p.add_argument("--frames", type=int, default=2000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="run folder (default runs/{preset}__{controller}__{seed}__{time})")
 
     p = sub.add_parser("train", help="train PO4AO and compare it with the well-tuned integrator")
     _common(p)
     p.add_argument("--frames", type=int, default=None,
                    help="training frames including warm-up (default: 10 episodes after warm-up)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None)
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
@@ -59,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     p.add_argument("--list", action="store_true", help="list the experiments")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1])
     p.add_argument("--frames", type=int, default=None,
                    help="training frames per run including warm-up (default: warm-up + 5 episodes)")
     p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
@@ -175,8 +193,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = load_config(args.preset, args.config, args.overrides)
         out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
-        if out.exists() and any(out.iterdir()):
+        if out.is_dir() and not out.is_symlink() and any(out.iterdir()):
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
+    check_output_dir(out, allow_existing=True, error=CLIError)
     apply_threads(cfg.threads)
     pc = cfg.po4ao
     frames = args.frames if args.frames is not None else (
@@ -256,7 +275,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
     from .experiments.robustness import run_robustness
 
-    out = Path(args.out) if args.out else Path("runs") / f"{cfg.preset}__{args.name}"
+    out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"
+    check_output_dir(out, allow_existing=True, error=CLIError)  # a re-run completes the grid already there
     only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
     run_robustness(args.preset, list(args.seeds), episodes, out, args.workers, only, tuple(args.overrides),
                    args.cache_dir, progress=not args.quiet, config_file=args.config)

@@ -40,12 +40,30 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, write)
 
 
+def check_output_dir(target: Path, allow_existing: bool = False, error: type[Exception] = FileExistsError) -> None:
+    """Refuse an output folder that a run must not write into or replace (see :func:`staged_dir`)."""
+    text = str(target)
+    if not text.strip() or Path(os.path.abspath(target)) == Path.cwd() or target.name in ("", ".", ".."):
+        raise error(f"--out {text!r}: name a new folder, not the current one")
+    if target.is_symlink():
+        raise error(f"--out {target}: is a symbolic link; give the real folder")
+    if target.exists() and not target.is_dir():
+        raise error(f"--out {target}: exists and is not a folder")
+    for parent in target.parents:
+        if parent.exists() and not parent.is_dir():
+            raise error(f"--out {target}: {parent} is not a folder")
+    if target.is_dir() and any(target.iterdir()) and not allow_existing:
+        raise error(f"--out {target}: exists and is not empty; choose another folder")
+
+
 @contextmanager
 def staged_dir(target: Path, allow_existing: bool = False,
                error: type[Exception] = FileExistsError) -> Iterator[Path]:
-    """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed."""
-    if target.exists() and any(target.iterdir()) and not allow_existing:
-        raise error(f"--out {target}: exists and is not empty; choose another folder")
+    """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed.
+
+    Refused before any work (with ``error``): an empty path or the current folder (replacing it would delete
+    it), a symbolic link, an existing file, and a non-empty folder unless ``allow_existing``."""
+    check_output_dir(target, allow_existing, error)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
     try:

@@ -166,7 +166,7 @@ def bench_facts(env: AOEnv) -> dict:
 def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> Path:
     """``out`` if given, else ``runs/{preset}__{controller}__{seed}__{time}``."""
     if out is not None:
-        return Path(out)
+        return Path(out)  # checked by the caller (po4ao.io.check_output_dir)
     return Path("runs") / f"{preset}__{controller}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 
