@@ -18,8 +18,25 @@ def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
     for i in range(k.shape[1]):
         opd = bench.dm.opd(k[:, i])
         assert abs(np.dot(w, opd)) < 1e-6  # no piston
-    # variances decrease: low orders first
-    assert np.all(np.diff(cal.kl_variances) <= 1e-12)
+
+
+def test_kl_modes_diagonalise_the_turbulence(tiny_env):
+    """KL modes are the turbulence's own modes: the coefficients of independent von Karman screens (fitted on
+    the mirror) have variances ordered as ``kl_variances`` and are uncorrelated, within sampling noise."""
+    from scipy.stats import spearmanr
+
+    cal, bench = tiny_env.calibration, tiny_env.bench
+    n = 100
+    coeffs = []
+    for seed in range(n):
+        bench.reset(10_000 + seed)
+        coeffs.append(cal.kl_modes.T @ (cal.gram @ bench.fit(bench.turbulence_opd())))
+    c = np.asarray(coeffs)
+    assert spearmanr(c.var(axis=0), cal.kl_variances).statistic > 0.95
+    r = np.corrcoef(c.T)
+    off = np.abs(r[np.triu_indices_from(r, 1)])
+    assert off.mean() < 1.6 / np.sqrt(n)  # uncorrelated: |r| of order 1/sqrt(n)
+    tiny_env.reset(seed=0)  # leave the shared bench as other tests expect it
 
 
 def test_cache_round_trip_and_rebuild(tiny_cfg, tiny_env, tmp_path):
