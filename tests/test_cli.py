@@ -89,6 +89,11 @@ def test_po4ao_beats_integrator_on_same_realisation(trained):
         assert (trained / f).is_file()
     z = np.load(trained / "telemetry.npz")
     assert len(z["train_po4ao_episode_reward"]) == len(z["train_integrator_episode_reward"]) == 12
+    m = s["metrics"]  # namespaced scalars, the same numbers as the nested summary
+    assert m["eval/po4ao/strehl"] == s["strehl_po4ao"] and m["eval/integrator/strehl"] == s["strehl_integrator"]
+    assert m["train/trips"] == s["supervisor"]["trips"] and "train/validation_loss" in m
+    # the supervised PO4AO was evaluated: its supervisor's record is there
+    assert "trips" in s["evaluation"]["po4ao"]["supervisor"]
 
 
 def test_evaluate_and_resume(trained, tmp_path):

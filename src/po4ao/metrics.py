@@ -38,3 +38,27 @@ def contrast_gain(reference: dict, candidate: dict, lo: float, hi: float) -> flo
     ratio = np.asarray(reference["raw_contrast"]) / np.asarray(candidate["raw_contrast"])
     value = median_in_range(sep, ratio, lo, hi)
     return None if not np.isfinite(value) else value
+
+
+def mean_image(image_sum: np.ndarray, n: int) -> np.ndarray:
+    """Mean of ``n`` accumulated images (e.g. the raw contrast: coronagraphic images over the unaberrated
+    peak, averaged over the science frames)."""
+    return image_sum / n
+
+
+def temporal_variance(image_sum: np.ndarray, square_sum: np.ndarray, n: int) -> np.ndarray:
+    """Per-pixel variance over ``n`` frames from the sum and the sum of squares (the speckle variance)."""
+    m = image_sum / n
+    return np.maximum(square_sum / n - m**2, 0.0)
+
+
+def flat_metrics(summary: dict, prefix: str = "") -> dict[str, float]:
+    """Namespaced scalar metrics (``eval/po4ao/strehl``, ``train/...``) from nested summaries."""
+    out: dict[str, float] = {}
+    for key, value in summary.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flat_metrics(value, name + "/"))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[name] = float(value)
+    return out

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from .config import Config
 from .control import BenchDriver, Controller, Integrator
 from .env import AOEnv
+from .metrics import mean_image, temporal_variance
 
 StepHook = Callable[[np.ndarray, np.ndarray, float, np.ndarray], None]
 """Called after each frame with (obs, action, reward, next_obs)."""
@@ -46,20 +47,19 @@ class Telemetry:
 
     @property
     def mean_psf(self) -> np.ndarray | None:
-        return None if self.psf_sum is None else self.psf_sum / self.n_science
+        return None if self.psf_sum is None else mean_image(self.psf_sum, self.n_science)
 
     @property
     def raw_contrast(self) -> np.ndarray | None:
         """Mean coronagraphic image over the science frames, over the unaberrated non-coronagraphic peak."""
-        return None if self.coro_sum is None else self.coro_sum / self.n_science
+        return None if self.coro_sum is None else mean_image(self.coro_sum, self.n_science)
 
     @property
     def speckle_variance(self) -> np.ndarray | None:
         """Temporal variance of the coronagraphic image (in raw-contrast units squared)."""
         if self.coro_sum is None or self.coro_sq_sum is None:
             return None
-        m = self.coro_sum / self.n_science
-        return np.maximum(self.coro_sq_sum / self.n_science - m**2, 0.0)
+        return temporal_variance(self.coro_sum, self.coro_sq_sum, self.n_science)
 
     def arrays(self, prefix: str) -> dict[str, np.ndarray]:
         out = {f"{prefix}residual_rms_nm": np.asarray(self.residual_rms_nm),

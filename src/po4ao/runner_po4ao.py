@@ -32,7 +32,7 @@ from .control.po4ao.trainer import RoundStats
 from .control.supervisor import Supervisor
 from .env import NM, AOEnv, make_env
 from .io import atomic_write_text, save_npz
-from .metrics import contrast_gain
+from .metrics import contrast_gain, flat_metrics
 from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, summarise
 
 SEGMENT_STRIDE = 100_003
@@ -332,6 +332,13 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
             "residual_rms_nm_integrator": it["residual_rms_nm"], "residual_rms_nm_ideal": ideal["residual_rms_nm"],
             "evaluation": evaluation,
         })
+    train = {"dynamics_loss": log.dynamics_loss[-1] if log.dynamics_loss else None,
+             "validation_loss": log.validation_loss[-1] if log.validation_loss else None,
+             "policy_loss": log.policy_loss[-1] if log.policy_loss else None,
+             "seconds_per_episode": summary["train_seconds_per_episode"],
+             "trips": summary["supervisor"]["trips"], "rollbacks": summary["supervisor"]["rollbacks"]}
+    evals = {name: {k: v for k, v in e.items() if k != "contrast_profile"} for name, e in (evaluation or {}).items()}
+    summary["metrics"] = flat_metrics({"train": train, "eval": evals})
     return summary
 
 
