@@ -28,7 +28,7 @@ import numpy as np
 
 from .calibration import Calibration, get_calibration
 from .config import Config
-from .optics import Bench, ScienceFrame
+from .optics import Bench, ScienceCamera, ScienceFrame
 
 NM = 1e-9
 
@@ -69,6 +69,20 @@ class AOEnv(gym.Env):
     def from_grid(self, img: np.ndarray) -> np.ndarray:
         """Grid image -> active-actuator vector."""
         return np.asarray(img).reshape(-1)[self._active_flat]
+
+    # -- what the runner may know of the bench ------------------------------------------------------
+    @property
+    def science(self) -> ScienceCamera | None:
+        """The science camera (its geometry: separations, field radius), or None without one."""
+        return self.bench.science
+
+    @property
+    def control_radius_lambda_over_d(self) -> float:
+        return self.bench.control_radius_lambda_over_d
+
+    @property
+    def n_actuators(self) -> int:
+        return self.bench.n_actuators
 
     # -- loop ---------------------------------------------------------------------------------------
     @property

@@ -145,8 +145,8 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
         "reward_mean": float(np.mean(rew)),
     }
     contrast, variance = tel.raw_contrast, tel.speckle_variance
-    if contrast is not None and variance is not None and env.bench.science is not None:
-        sci = env.bench.science
+    sci = env.science
+    if contrast is not None and variance is not None and sci is not None:
         sep, prof = radial_profile(contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
         _, var = radial_profile(variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
         out["contrast_profile"] = {"separation_lambda_over_d": sep.tolist(), "raw_contrast": prof.tolist(),
@@ -156,9 +156,9 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
 
 def bench_facts(env: AOEnv) -> dict:
     """The bench's geometry and timing facts that every ``summary.json`` carries."""
-    sci = env.bench.science
-    return {"n_actuators": env.bench.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
-            "control_radius_lambda_over_d": env.bench.control_radius_lambda_over_d,
+    sci = env.science
+    return {"n_actuators": env.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
+            "control_radius_lambda_over_d": env.control_radius_lambda_over_d,
             "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
             "frame_rate_hz": env.cfg.loop.frame_rate_hz}
 

@@ -320,7 +320,7 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
     }
     if evaluation is not None:
         po, it, ideal = evaluation["po4ao"], evaluation["integrator"], evaluation["ideal"]
-        cr = env.bench.control_radius_lambda_over_d
+        cr = env.control_radius_lambda_over_d
         summary.update({
             "residual_rms_nm": po["residual_rms_nm"], "strehl": po["strehl"], "reward_mean": po["reward_mean"],
             "contrast_profile": po.get("contrast_profile"),

@@ -81,8 +81,7 @@ def calibration_key(cfg: Config) -> str:
         "version": CACHE_VERSION,
         "telescope": asdict(cfg.telescope),
         "dm": {k: v for k, v in asdict(cfg.dm).items() if k not in ("misregistration", "stroke_m")},
-        "wfs": {k: v for k, v in asdict(cfg.wfs).items()
-                if k not in ("magnitude", "photons_per_frame_0mag", "photon_noise", "read_noise_e")},
+        "wfs": cfg.wfs.calibration_fields(),
         "loop": {k: getattr(cfg.loop, k) for k in ("kl_fraction", "reconstructor", "tikhonov_alpha",
                                                     "poke_amplitude_m")},
         "atmosphere": {"r0_m": cfg.atmosphere.r0_m, "r0_wavelength_m": cfg.atmosphere.r0_wavelength_m,

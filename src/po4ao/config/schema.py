@@ -160,6 +160,15 @@ class WFSConfig:
     def photons_per_frame(self) -> float:
         return self.photons_per_frame_0mag * 10 ** (-0.4 * self.magnitude)
 
+    NOISE_FIELDS = ("magnitude", "photons_per_frame_0mag", "photon_noise", "read_noise_e")
+    """Fields that change the detector noise only: a calibration (noiseless) does not depend on them."""
+
+    def calibration_fields(self) -> dict[str, Any]:
+        """The fields that determine a (noiseless) calibration."""
+        from dataclasses import asdict
+
+        return {k: v for k, v in asdict(self).items() if k not in self.NOISE_FIELDS}
+
 
 @dataclass(frozen=True)
 class LoopConfig:
