@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import Config, config_from_dict, dump_config
-from .control import InstantaneousReference, Integrator
+from .control import Integrator
 from .control.po4ao import (
     CheckpointError,
     EpisodeBuffer,
@@ -29,6 +29,7 @@ from .control.po4ao import (
 )
 from .control.po4ao.algorithm import Episode, run_po4ao
 from .control.po4ao.trainer import RoundStats
+from .control.registry import make_controller
 from .control.supervisor import Supervisor
 from .env import NM, AOEnv, make_env
 from .io import atomic_write_text, save_npz
@@ -283,7 +284,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     if state.handed_over:
         sup.offer(state.learner.snapshot())
     results, arrays = {}, {}
-    for ctrl in (Integrator(state.gain), sup, InstantaneousReference()):
+    for ctrl in (make_controller("integrator", state.gain), sup, make_controller("ideal", state.gain)):
         tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
         results[ctrl.name] = summarise(tel, env)
         arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
