@@ -6,9 +6,13 @@ from po4ao.cli import main
 
 
 def test_robustness_grid_point_and_resume(tmp_path, capsys):
+    import torch
+
+    # as in the full suite: this process has already run torch's thread pools before the grid starts workers
+    torch.nn.functional.conv2d(torch.randn(8, 4, 32, 32), torch.randn(8, 4, 3, 3)).sum().item()
     out = tmp_path / "grid"
     argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", "--frames", "1200",
-            "--conditions", "mag5", "--out", str(out), "--quiet"]
+            "--conditions", "mag5", "--workers", "2", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     (run,) = res["runs"]

@@ -9,6 +9,7 @@ skipped on a re-run, and a run that fails is recorded with its error, not allowe
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import platform
 import time
@@ -124,7 +125,10 @@ def run_robustness(preset: str, seeds: list[int], episodes: int, out: Path, work
         print(f"robustness on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
               f"{len(todo)} to run on {workers} worker(s), {episodes} episodes each")
     os.environ.update(thread_environment(cfg.threads))  # the workers' BLAS pools, before they import numpy
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+    # spawn, not fork: a child forked from a process whose torch/OpenMP pools have run can hang on a lock it
+    # inherited (seen: the test suite's worker slept forever)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
         futures = [pool.submit(_run_one, preset, config_file, base_overrides, c, s, episodes, str(out),
                                cache_dir) for c, s in todo]
         for fut in as_completed(futures):
