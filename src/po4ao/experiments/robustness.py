@@ -180,7 +180,7 @@ def _report(res: dict[str, Any]) -> str:
                f"integrator's residual; reward ratio >= {TARGETS['reward_ratio']} where the integrator holds the "
                f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset.")
     header = ("| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | contrast gain 2-6 | "
-              "worst episode / int | trips | frames on int. after warm-up | first policy episode |")
+              "worst episode / int | trips | frames on int. after warm-up | first episode the policy drove |")
     lines = [f"# Robustness grid on `{res['preset']}`", "", intro, "", targets, "", header,
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
