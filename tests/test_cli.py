@@ -92,6 +92,9 @@ def test_po4ao_beats_integrator_on_same_realisation(trained):
     m = s["metrics"]  # namespaced scalars, the same numbers as the nested summary
     assert m["eval/po4ao/strehl"] == s["strehl_po4ao"] and m["eval/integrator/strehl"] == s["strehl_integrator"]
     assert m["train/trips"] == s["supervisor"]["trips"] and "train/validation_loss" in m
+    members = [m[f"train/validation_loss_member/{e}"] for e in range(3)]  # tiny: 3 members, each its own loss
+    assert np.mean(members) == pytest.approx(m["train/validation_loss"]) and len(set(members)) == 3
+    assert z["train_validation_loss_members"].shape == (12, 3)
     # the supervised PO4AO was evaluated: its supervisor's record is there
     assert "trips" in s["evaluation"]["po4ao"]["supervisor"]
 

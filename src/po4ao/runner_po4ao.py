@@ -53,6 +53,8 @@ class TrainingLog:
     policy_loss: list[float] = field(default_factory=list)
     validation_loss: list[float] = field(default_factory=list)
     """Mean over the members of the held-out dynamics loss after each round."""
+    validation_loss_members: list[list[float]] = field(default_factory=list)
+    """The held-out dynamics loss of each ensemble member after each round."""
     handover_ratio: list[float] = field(default_factory=list)
     """Predicted residual power of the policy over the integrator's (held-out windows; nan: no check)."""
     policy_version: list[float] = field(default_factory=list)
@@ -65,7 +67,8 @@ class TrainingLog:
     """Trips, hand-overs, rollbacks: ``{"episode", "frame", "event"}``."""
 
     def to_dict(self) -> dict[str, list]:
-        return {k: (list(v) if k == "events" else [float(x) for x in v]) for k, v in self.__dict__.items()}
+        nested = ("events", "validation_loss_members")
+        return {k: (list(v) if k in nested else [float(x) for x in v]) for k, v in self.__dict__.items()}
 
     @classmethod
     def from_dict(cls, d: dict[str, list]) -> TrainingLog:
@@ -183,6 +186,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         log.dynamics_loss.append(stats.dynamics_loss)
         log.policy_loss.append(stats.policy_loss)
         log.validation_loss.append(float(np.mean(stats.validation_loss)) if stats.validation_loss else float("nan"))
+        log.validation_loss_members.append([float(v) for v in stats.validation_loss])
         log.handover_ratio.append(stats.check.ratio if stats.check else float("nan"))
         log.policy_version.append(float(stats.version))
         log.train_seconds.append(stats.seconds)
@@ -337,7 +341,9 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
              "validation_loss": log.validation_loss[-1] if log.validation_loss else None,
              "policy_loss": log.policy_loss[-1] if log.policy_loss else None,
              "seconds_per_episode": summary["train_seconds_per_episode"],
-             "trips": summary["supervisor"]["trips"], "rollbacks": summary["supervisor"]["rollbacks"]}
+             "trips": summary["supervisor"]["trips"], "rollbacks": summary["supervisor"]["rollbacks"],
+             "validation_loss_member": {str(e): v for e, v in
+                                        enumerate(log.validation_loss_members[-1] if log.validation_loss_members else [])}}
     evals = {name: {k: v for k, v in e.items() if k != "contrast_profile"} for name, e in (evaluation or {}).items()}
     summary["metrics"] = flat_metrics({"train": train, "eval": evals})
     return summary
@@ -358,6 +364,7 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
         "train_dynamics_loss": np.asarray(log.dynamics_loss), "train_policy_loss": np.asarray(log.policy_loss),
         "train_seconds": np.asarray(log.train_seconds),
         "train_validation_loss": np.asarray(log.validation_loss),
+        "train_validation_loss_members": np.asarray([m for m in log.validation_loss_members if m] or np.zeros((0, 0))),
         "train_handover_ratio": np.asarray(log.handover_ratio),
         "train_fallback_frames": np.asarray(log.fallback_frames), "train_trips": np.asarray(log.trips),
     })
