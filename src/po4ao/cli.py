@@ -99,6 +99,14 @@ def _positive(name: str, value: int | None) -> None:
         raise CLIError(f"--{name}: must be >= 1, got {value}")
 
 
+def _episodes(frames: int | None, default_episodes: int, episode_frames: int) -> int:
+    """Whole episodes in ``--frames`` (``default_episodes`` when not given); at least one."""
+    frames = frames if frames is not None else default_episodes * episode_frames
+    if frames < episode_frames:
+        raise CLIError(f"--frames: {frames} is less than one episode ({episode_frames} frames)")
+    return frames // episode_frames
+
+
 def cmd_presets(args: argparse.Namespace) -> int:
     from .config import list_presets
 
@@ -198,11 +206,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_output_dir(out, allow_existing=True, error=CLIError)
     apply_threads(cfg.threads)
     pc = cfg.po4ao
-    frames = args.frames if args.frames is not None else (
-        (pc.warmup_episodes + 10) * pc.episode_frames if not args.resume else 10 * pc.episode_frames)
-    episodes = frames // pc.episode_frames
-    if episodes < 1:
-        raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
+    episodes = _episodes(args.frames, 10 if args.resume else pc.warmup_episodes + 10, pc.episode_frames)
     summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
     _print_summary(summary)
     print(f"report: {out}")
@@ -265,14 +269,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
     _positive("frames", args.frames)
     _positive("workers", args.workers)
-    if any(s < 0 for s in args.seeds):
-        raise CLIError(f"--seeds: must be >= 0, got {args.seeds}")
     cfg = _load_cfg(args)
-    pc = cfg.po4ao
-    frames = args.frames if args.frames is not None else (pc.warmup_episodes + 5) * pc.episode_frames
-    episodes = frames // pc.episode_frames
-    if episodes < 1:
-        raise CLIError(f"--frames: {frames} is less than one episode ({pc.episode_frames} frames)")
+    episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + 5, cfg.po4ao.episode_frames)
     from .experiments.robustness import run_robustness
 
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"

@@ -127,7 +127,7 @@ def build_learner(cfg: Config, env: AOEnv, seed: int, gain: float, segments: int
     return learner, buffer
 
 
-def make_supervisor(state: TrainingState, env: AOEnv, agent: PO4AOAgent) -> Supervisor:
+def make_supervisor(state: TrainingState, agent: PO4AOAgent) -> Supervisor:
     """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
     cfg = state.cfg
     sup = Supervisor(agent, Integrator(state.gain), cfg.supervisor, cfg.dm.stroke_m / NM, cfg.loop.leak)
@@ -159,7 +159,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
 
     obs, _ = env.reset(seed=seg_seed)
     agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device, learner.version)
-    sup = make_supervisor(state, env, agent)
+    sup = make_supervisor(state, agent)
     sup.reset(command_nm=env.to_grid(env.command / NM))
     if state.handed_over:
         sup.offer(learner.snapshot())  # drives again once the integrator has closed this segment's loop
@@ -190,7 +190,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         log.handover_ratio.append(stats.check.ratio if stats.check else float("nan"))
         log.policy_version.append(float(stats.version))
         log.train_seconds.append(stats.seconds)
-        events = [(f, e) for f, e in sup.events[first_event:]] + [(sup.frame, e) for e in stats.events]
+        events = sup.events[first_event:] + [(sup.frame, e) for e in stats.events]
         log.events.extend({"episode": ep, "frame": int(f), "event": e} for f, e in events)
         state.handed_over = sup.accepted_once
         state.integrator_level_nm2 = sup.reference if sup.reference is not None else state.integrator_level_nm2
@@ -281,7 +281,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     seed = state.seed + cfg.eval.seed_offset
     agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
                        state.learner.version)
-    sup = make_supervisor(state, env, agent)
+    sup = make_supervisor(state, agent)
     sup.primed_level = state.integrator_level_nm2
     env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
     sup.initial_command_nm = env.to_grid(env.command / NM)
@@ -292,8 +292,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
         tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
         results[ctrl.name] = summarise(tel, env)
         arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
-    results["po4ao"]["supervisor"] = sup.summary()
-    results["po4ao"]["supervisor"]["fallback_frames"] = int(np.sum(sup.fallback_frames[-frames:]))
+    results["po4ao"]["supervisor"] = sup.summary()  # it drove the evaluated frames only (settling is observed)
     return results, arrays
 
 

@@ -195,11 +195,15 @@ class Supervisor:
                 return "command size"
         return None
 
+    def _advance_command(self, action: np.ndarray) -> None:
+        """The command the mirror now holds (as the environment applies it: leak, then the stroke clip)."""
+        if self._command is not None:
+            self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
+
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (e.g. the evaluation's settling integrator)."""
         self.primary.observe(obs, action)
-        if self._command is not None:
-            self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
+        self._advance_command(action)
         self._since_reset += 1
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -235,12 +239,11 @@ class Supervisor:
             if self.fallback_clean:
                 self._refs.append(p)
         self.fallback_frames.append(by_fallback)
-        if self._command is not None:
-            self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
-            if by_fallback:
-                self._safe_command = self._command.copy()
-                if self.fallback_clean and self._since_reset >= self.cfg.reference_frames:
-                    self._cmd_refs.append(float(np.sum(np.square(self._command))))
+        self._advance_command(action)
+        if self._command is not None and by_fallback:
+            self._safe_command = self._command.copy()
+            if self.fallback_clean and self._since_reset >= self.cfg.reference_frames:
+                self._cmd_refs.append(float(np.sum(np.square(self._command))))
         self._since_reset += 1
         self.frame += 1
         return action

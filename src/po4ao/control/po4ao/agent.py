@@ -72,7 +72,7 @@ class PO4AOAgent:
         self._staging = torch.zeros(grid_shape, dtype=torch.float32, device=self.device)
 
     def load(self, snapshot: PolicySnapshot) -> None:
-        """Take a new policy version (the history is kept: it is in the bench's units)."""
+        """Take a new policy version; the history is kept (re-expressed if the scale changed)."""
         if snapshot.scale != self.scale:
             # the rings hold normalised images: re-express them in the new scale
             for ring in (self.obs_ring, self.act_ring):

@@ -103,10 +103,9 @@ class EpisodeBuffer:
             out.append(np.stack([np.full(ts.size, eid), ts], axis=1))
         return np.concatenate(out)
 
-    def validation_pairs(self, last_episodes: int = 0) -> np.ndarray:
-        """The held-out (episode_id, t) of all episodes, or of the ``last_episodes`` newest; (0, 2) if none."""
-        eps = list(zip(self.ids, self._val))[-last_episodes:] if last_episodes else list(zip(self.ids, self._val))
-        parts = [np.stack([np.full(v.size, eid), v], axis=1) for eid, v in eps if v.size]
+    def validation_pairs(self) -> np.ndarray:
+        """The held-out (episode_id, t) of all episodes, oldest first; (0, 2) if none."""
+        parts = [np.stack([np.full(v.size, eid), v], axis=1) for eid, v in zip(self.ids, self._val) if v.size]
         return np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.int64)
 
     def sample_members(self, batch_size: int) -> Batch:

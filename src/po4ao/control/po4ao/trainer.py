@@ -128,8 +128,7 @@ class PO4AOLearner:
         """Normalisation (nm) of every network input and output; set from the first episode."""
         self.version = 0
         """Policy version: incremented by every successful policy update."""
-        self._good_dynamics = self._save(self.dynamics, self.dyn_opt)
-        self._good_policy = self._save(self.policy, self.pol_opt)
+        self.mark_good()
 
     # -- state ------------------------------------------------------------------------------------------
     @staticmethod
