@@ -59,7 +59,7 @@ def test_bad_values_name_the_field(overrides, field):
 def test_bad_preset_and_files(tmp_path):
     with pytest.raises(ConfigError, match="unknown preset"):
         load_config("nope")
-    with pytest.raises(ConfigError, match="cannot be read"):
+    with pytest.raises(ConfigError, match="does not exist"):
         load_config("tiny", tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("wfs: [unclosed\n")

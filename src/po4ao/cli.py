@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from .control.registry import runnable
-from .io import check_output_dir, save_npz, staged_dir
+from .io import check_output_dir, remove_stale, save_npz, staged_dir
 
 
 class CLIError(Exception):
@@ -94,9 +94,42 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _positive(name: str, value: int | None) -> None:
-    if value is not None and value < 1:
-        raise CLIError(f"--{name}: must be >= 1, got {value}")
+MAX_FRAMES = 10**8
+"""The most frames one command runs (28 hours of a 1 kHz loop; days of simulation on a CPU)."""
+
+
+def _positive(name: str, value: int | None, high: int = MAX_FRAMES) -> None:
+    if value is not None and not 1 <= value <= high:
+        raise CLIError(f"--{name}: must be in [1, {high}], got {value}")
+
+
+def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ignore[no-untyped-def]
+    """What can be checked before any expensive step: memory for this bench and these frames, the cache folder."""
+    from .calibration import default_cache_dir
+    from .config.schema import check_memory
+
+    check_memory(cfg, frames)
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    flag = "--cache-dir" if cache_dir is not None else "calibration cache ($PO4AO_CACHE)"
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise CLIError(f"{flag} {folder}: {p} is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CLIError(f"{flag} {folder}: cannot be created ({exc.strerror or exc})") from None
+
+
+def _writable(out: Path) -> None:
+    """Create ``out`` (a folder written in place, as training's) and prove it writable, before any work."""
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise CLIError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
 
 
 def _episodes(frames: int | None, default_episodes: int, episode_frames: int) -> int:
@@ -129,6 +162,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .optics import Bench
 
     cfg = _load_cfg(args)
+    _preflight(cfg, args.cache_dir)
     bench = Bench(cfg, with_science=False)
     cal = get_calibration(cfg, bench, args.cache_dir, progress=not args.quiet)
     print(f"{cfg.preset}: {cal.n_actuators} active actuators, {cal.kl_modes.shape[1]} KL modes, "
@@ -158,6 +192,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise CLIError(f"--gain: expected a number or 'auto', got {args.gain!r}") from None
         if not 0 < gain <= 2:
             raise CLIError(f"--gain: must be in (0, 2], got {gain}")
+    _preflight(cfg, args.cache_dir)
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
     with staged_dir(target, error=CLIError) as tmp:
         env = make_env(cfg, args.cache_dir)
@@ -201,12 +236,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = load_config(args.preset, args.config, args.overrides)
         out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
+        check_output_dir(out, allow_existing=True, error=CLIError)
+        if out.is_dir() and not out.is_symlink():
+            remove_stale(out / "checkpoint")  # a run killed before its first checkpoint left only these
         if out.is_dir() and not out.is_symlink() and any(out.iterdir()):
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
     check_output_dir(out, allow_existing=True, error=CLIError)
     apply_threads(cfg.threads)
     pc = cfg.po4ao
     episodes = _episodes(args.frames, 10 if args.resume else pc.warmup_episodes + 10, pc.episode_frames)
+    _preflight(cfg, args.cache_dir, (episodes + (saved.meta["episodes_done"] if saved else 0)) * pc.episode_frames)
+    _writable(out)
     summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
     _print_summary(summary)
     print(f"report: {out}")
@@ -242,6 +282,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     saved = read_training(args.checkpoint)
     cfg = saved.cfg
     apply_threads(cfg.threads)
+    _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env)
     frames = args.frames or cfg.eval.frames
@@ -268,13 +309,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
     _positive("frames", args.frames)
-    _positive("workers", args.workers)
+    _positive("workers", args.workers, 64)
     cfg = _load_cfg(args)
     episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + 5, cfg.po4ao.episode_frames)
+    _preflight(cfg, args.cache_dir, episodes * cfg.po4ao.episode_frames)
     from .experiments.robustness import run_robustness
 
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"
     check_output_dir(out, allow_existing=True, error=CLIError)  # a re-run completes the grid already there
+    _writable(out)
     only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
     run_robustness(args.preset, list(args.seeds), episodes, out, args.workers, only, tuple(args.overrides),
                    args.cache_dir, progress=not args.quiet, config_file=args.config)
@@ -292,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     from .config import ConfigError
 
     args = build_parser().parse_args(argv)
+    previous = _terminate_cleanly()
     user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError)
     try:
         from .control.po4ao.checkpoint import CheckpointError
@@ -307,6 +351,31 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("po4ao: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("po4ao: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every staged folder and temporary file is cleaned up."""
+
+
+def _terminate_cleanly():  # type: ignore[no-untyped-def]
+    """Turn SIGTERM into :class:`Terminated`; returns the previous handler (None off the main thread)."""
+    import signal
+    import threading
+
+    def handler(signum: int, frame: object) -> None:
+        raise Terminated()
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, handler)
 
 
 if __name__ == "__main__":  # pragma: no cover

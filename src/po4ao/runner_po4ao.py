@@ -9,15 +9,17 @@ integrator baseline is run on each segment's realisation so the comparison stays
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
-from .config import Config, config_from_dict, dump_config
+from .config import Config, ConfigError, config_from_dict, dump_config
 from .control import Integrator
 from .control.po4ao import (
     CheckpointError,
@@ -142,20 +144,20 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     cfg, pc = state.cfg, state.cfg.po4ao
     T = pc.episode_frames
     seg_seed = state.seed + SEGMENT_STRIDE * state.segments
+    # The segment counts as begun: a checkpoint written during it resumes on a new realisation, never by
+    # replaying this one's turbulence again.
+    state.segments += 1
+    start = state.episodes_done
     science_every = cfg.science.strehl_every
     learner, buffer = state.learner, state.buffer
     projection = env.calibration.projection_factors()
     noise_rng = np.random.default_rng([seg_seed, 7])
 
-    # Baseline first: the well-tuned integrator on this segment's realisation.
+    # Baseline first: the well-tuned integrator on this segment's realisation. Each episode's baseline entry
+    # is logged together with the PO4AO episode on the same frames, so the record lines up at every checkpoint.
     obs, _ = env.reset(seed=seg_seed)
     tel_int, _ = rollout(env, Integrator(state.gain), episodes * T, obs, science_every=science_every, progress=progress,
                          desc="integrator baseline")
-    for e in range(episodes):
-        r, s, rms = _mean_episode(tel_int, e * T, T)
-        state.log.integrator_reward.append(r)
-        state.log.integrator_strehl.append(s)
-        state.log.integrator_rms_nm.append(rms)
 
     obs, _ = env.reset(seed=seg_seed)
     agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device, learner.version)
@@ -178,6 +180,10 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         tel, (first_frame, first_trip, first_event) = data.extra
         r, s, rms = _mean_episode(tel, 0, T)
         log = state.log
+        ri, si, rmsi = _mean_episode(tel_int, (ep - start) * T, T)
+        log.integrator_reward.append(ri)
+        log.integrator_strehl.append(si)
+        log.integrator_rms_nm.append(rmsi)
         log.po4ao_reward.append(r)
         log.po4ao_strehl.append(s)
         log.po4ao_rms_nm.append(rms)
@@ -204,9 +210,6 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     run_po4ao(learner, buffer, sup, run_episode, state.episodes_done, episodes, state.gain, projection,
               env.active_mask, noise_rng, callbacks=(log_episode,))
     bar.close()
-    state.segments += 1
-    if checkpoint_dir is not None:
-        write_checkpoint(state, checkpoint_dir)
     return state
 
 
@@ -234,15 +237,113 @@ class SavedTraining:
     data: dict[str, np.ndarray] | None
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite_number(v: Any) -> bool:
+    return _is_number(v) and math.isfinite(v)
+
+
+def validate_meta(meta: Any, where: str) -> None:
+    """Check a checkpoint's ``meta.json`` field by field (types, ranges, finiteness, lengths of the record);
+    raise :class:`CheckpointError` naming the first bad field."""
+
+    def bad(field_: str, why: str) -> CheckpointError:
+        return CheckpointError(f"{where}: {field_} {why}")
+
+    if not isinstance(meta, dict):
+        raise bad("meta.json", f"must hold a mapping, got {type(meta).__name__}")
+    for key in ("config", "seed", "gain", "gain_scores", "scale_nm", "episodes_done", "segments", "log"):
+        if key not in meta:
+            raise bad(key, "is missing")
+    if not isinstance(meta["config"], dict):
+        raise bad("config", "must be a mapping")
+    if not (_is_int(meta["seed"]) and 0 <= meta["seed"] < 2**31):
+        raise bad("seed", f"must be an integer in [0, 2^31), got {str(meta['seed'])[:40]!r}")
+    if not (_finite_number(meta["gain"]) and 0 < meta["gain"] <= 2):
+        raise bad("gain", f"must be a number in (0, 2], got {str(meta['gain'])[:40]!r}")
+    if not (_finite_number(meta["scale_nm"]) and meta["scale_nm"] > 0):
+        raise bad("scale_nm", f"must be a finite number > 0, got {str(meta['scale_nm'])[:40]!r}")
+    gs = meta["gain_scores"]
+    if not isinstance(gs, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in gs.values()):
+        raise bad("gain_scores", "must map gains to numbers")
+    try:
+        if not all(math.isfinite(float(k)) for k in gs):
+            raise ValueError
+    except ValueError:
+        raise bad("gain_scores", "keys must be gains") from None
+    for key, low in (("episodes_done", 0), ("segments", 0), ("policy_version", 0)):
+        v = meta.get(key, 0)
+        if not (_is_int(v) and low <= v <= 10**7):
+            raise bad(key, f"must be an integer in [{low}, 1e7], got {str(v)[:40]!r}")
+    if not isinstance(meta.get("handed_over", False), bool):
+        raise bad("handed_over", "must be true or false")
+    level = meta.get("integrator_level_nm2")
+    if level is not None and not (_finite_number(level) and level > 0):
+        raise bad("integrator_level_nm2", f"must be null or a finite number > 0, got {str(level)[:40]!r}")
+    log = meta["log"]
+    if not isinstance(log, dict):
+        raise bad("log", "must be a mapping of lists")
+    names = set(TrainingLog.__dataclass_fields__)
+    for key, values in log.items():
+        if key not in names:
+            raise bad(f"log.{str(key)[:40]}", "is not a field of the training record")
+        if not isinstance(values, list):
+            raise bad(f"log.{key}", "must be a list")
+        if key == "events":
+            if not all(isinstance(e, dict) for e in values):
+                raise bad("log.events", "must be a list of mappings")
+        elif key == "validation_loss_members":
+            if not all(isinstance(v, list) and all(_is_number(x) for x in v) for v in values):
+                raise bad(f"log.{key}", "must be a list of lists of numbers")
+        elif not all(_is_number(v) for v in values):
+            raise bad(f"log.{key}", "must be a list of numbers")
+    done = meta["episodes_done"]
+    per_episode = ["po4ao_reward", "po4ao_rms_nm", "po4ao_strehl"]
+    if meta.get("format_version") != 2:  # version 2 logged a segment's baseline up front (trimmed on resume)
+        per_episode += ["integrator_reward", "integrator_rms_nm", "integrator_strehl"]
+    for key in per_episode:
+        if len(log.get(key, [])) != done:
+            raise bad(f"log.{key}", f"has {len(log.get(key, []))} entries for {done} episodes done")
+
+
 def read_training(path: str | Path) -> SavedTraining:
     tensors, meta, data = load_checkpoint(path)
+    where = f"{path}/meta.json" if not str(path).endswith("meta.json") else str(path)
+    validate_meta(meta, where)
     try:
         cfg = config_from_dict(meta["config"])
-        for key in ("seed", "gain", "gain_scores", "scale_nm", "episodes_done", "segments", "log"):
-            meta[key]
-    except KeyError as exc:
-        raise CheckpointError(f"{path}: meta.json lacks {exc}") from None
+    except ConfigError as exc:
+        raise CheckpointError(f"{where}: config: {exc}") from None
+    for group in ("policy", "dynamics", "policy_optimizer", "dynamics_optimizer"):
+        if group not in tensors:
+            raise CheckpointError(f"{path}: weights.pt lacks {group!r}")
+    bad = _non_finite(tensors)
+    if bad:
+        raise CheckpointError(f"{path}: weights.pt: {bad} holds NaN or infinite values")
     return SavedTraining(cfg, meta, tensors, data)
+
+
+def _non_finite(obj: Any, name: str = "") -> str | None:
+    """The name of the first tensor in a nested state dict with a NaN or inf, else None."""
+    if isinstance(obj, torch.Tensor):
+        return name if obj.is_floating_point() and not bool(torch.isfinite(obj).all()) else None
+    if isinstance(obj, dict):
+        items: list[tuple[Any, Any]] = list(obj.items())
+    elif isinstance(obj, (list, tuple)):
+        items = list(enumerate(obj))
+    else:
+        return None
+    for k, v in items:
+        found = _non_finite(v, f"{name}.{k}" if name else str(k))
+        if found:
+            return found
+    return None
 
 
 def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
@@ -258,16 +359,28 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
         learner.dyn_opt.load_state_dict(t["dynamics_optimizer"])
     except (KeyError, RuntimeError, ValueError, TypeError) as exc:
         raise CheckpointError(f"weights do not fit this bench ({str(exc).splitlines()[0][:160]})") from None
+    policy_gain = float(learner.policy.base_gain)
+    if cfg.po4ao.policy_base == "integrator" and not math.isclose(policy_gain, float(meta["gain"]), rel_tol=1e-6):
+        raise CheckpointError(f"weights.pt: the policy's base gain {policy_gain:.4g} is not meta.json's gain "
+                              f"{float(meta['gain']):.4g}")
     learner.scale = float(meta["scale_nm"])
     learner.version = int(meta.get("policy_version", 0))
     learner.mark_good()
     if saved.data is not None:
         try:
-            buffer.load_arrays(saved.data)
+            buffer.load_arrays(saved.data, env.grid_shape)
         except KeyError as exc:
             raise CheckpointError(f"buffer.npz lacks {exc}") from None
+        except ValueError as exc:
+            raise CheckpointError(f"buffer.npz: {exc}") from None
+    log = TrainingLog.from_dict(meta["log"])
+    done = int(meta["episodes_done"])
+    if len(log.integrator_reward) > done:  # a version-2 checkpoint written inside a segment
+        for key in ("integrator_reward", "integrator_rms_nm", "integrator_strehl"):
+            setattr(log, key, getattr(log, key)[:done])
+        segments += 1  # that segment's turbulence is not replayed
     return TrainingState(cfg, seed, float(meta["gain"]), {float(k): v for k, v in meta["gain_scores"].items()},
-                         learner, buffer, TrainingLog.from_dict(meta["log"]),
+                         learner, buffer, log,
                          episodes_done=int(meta["episodes_done"]), segments=segments,
                          handed_over=bool(meta.get("handed_over", False)),
                          integrator_level_nm2=meta.get("integrator_level_nm2"))

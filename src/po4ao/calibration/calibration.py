@@ -145,7 +145,10 @@ class CacheError(ValueError):
     """A calibration file is unreadable, stale or inconsistent."""
 
 
-def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals: int | None = None) -> Calibration:
+def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals: int | None = None,
+                     active: np.ndarray | None = None, kl_fraction: float | None = None) -> Calibration:
+    """Read a cached calibration and check it field by field against this bench (key, shapes, finite values,
+    the active-actuator mask, the number of controlled modes); any mismatch is a :class:`CacheError`."""
     try:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header
@@ -158,7 +161,16 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
     missing = [n for n in need if n not in data]
     if missing:
         raise CacheError(f"{path}: missing extensions {missing}")
-    cal = Calibration(kl_modes=data["KLMODES"], kl_variances=data["KLVAR"], n_controlled=int(hdr["NCTRL"]),
+    nctrl = hdr.get("NCTRL")
+    n_modes = data["KLMODES"].shape[1] if data["KLMODES"].ndim == 2 else 0
+    if not isinstance(nctrl, int) or isinstance(nctrl, bool) or not 1 <= nctrl <= n_modes:
+        raise CacheError(f"{path}: NCTRL {nctrl!r} is not a mode count in [1, {n_modes}]")
+    if kl_fraction is not None and nctrl != max(1, round(kl_fraction * n_modes)):
+        raise CacheError(f"{path}: NCTRL {nctrl} does not follow loop.kl_fraction {kl_fraction}")
+    for name, ndim in (("KLMODES", 2), ("KLVAR", 1), ("GRAM", 2), ("IM", 2), ("REC", 2), ("ACTIVE", 1), ("PISTON", 1)):
+        if data[name].ndim != ndim or data[name].dtype.kind not in "fiub":
+            raise CacheError(f"{path}: {name} is not a {ndim}-d numeric array")
+    cal = Calibration(kl_modes=data["KLMODES"], kl_variances=data["KLVAR"], n_controlled=nctrl,
                       gram=data["GRAM"], interaction_matrix=data["IM"], reconstructor=data["REC"].astype(np.float32),
                       active=data["ACTIVE"].astype(bool), piston=data["PISTON"], key=expected_key)
     if (cal.kl_modes.shape[0] != n_actuators or cal.reconstructor.shape[0] != n_actuators
@@ -166,7 +178,13 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
         raise CacheError(f"{path}: shapes do not match this bench")
     if n_signals is not None and cal.reconstructor.shape[1] != n_signals:
         raise CacheError(f"{path}: {cal.reconstructor.shape[1]} sensor signals, this bench has {n_signals}")
-    for name, arr in (("KLMODES", cal.kl_modes), ("REC", cal.reconstructor), ("GRAM", cal.gram)):
+    if active is not None and (cal.active.shape != active.shape or not np.array_equal(cal.active, active)):
+        raise CacheError(f"{path}: ACTIVE is not this bench's active-actuator mask")
+    if cal.piston.shape != (n_actuators,) or cal.kl_variances.shape != (n_modes,) \
+            or cal.interaction_matrix.shape[0] != cal.reconstructor.shape[1]:
+        raise CacheError(f"{path}: PISTON, KLVAR or IM shapes do not match the other extensions")
+    for name, arr in (("KLMODES", cal.kl_modes), ("REC", cal.reconstructor), ("GRAM", cal.gram),
+                      ("IM", cal.interaction_matrix), ("PISTON", cal.piston), ("KLVAR", cal.kl_variances)):
         if not np.all(np.isfinite(arr)):
             raise CacheError(f"{path}: non-finite values in {name}")
     return cal
@@ -179,7 +197,8 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     key = calibration_key(cfg)
     if use_cache and path.exists():
         try:
-            return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals)
+            return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals, bench.active,
+                                    cfg.loop.kl_fraction)
         except CacheError as exc:
             warnings.warn(f"rebuilding calibration: {exc}", stacklevel=2)
     cal = build_calibration(cfg, bench, progress)

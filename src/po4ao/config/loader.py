@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Sequence
@@ -15,6 +16,48 @@ import yaml
 from .schema import Config, ConfigError
 
 PRESET_PACKAGE = "po4ao.config.presets"
+MAX_FILE_BYTES = 1 << 20
+"""A config file is a few hundred bytes; anything over 1 MiB is refused before it is parsed."""
+MAX_LIST = 64
+"""The longest list a field may hold."""
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """Safe YAML without aliases (a few hundred bytes of nested aliases expand to gigabytes) and without
+    duplicate keys (the later one would silently win)."""
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.MarkedYAMLError(None, None, "aliases (*name) are not allowed in a config", event.start_mark)
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node, deep=False):  # type: ignore[no-untyped-def]
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                raise yaml.MarkedYAMLError(None, None, f"duplicate key {str(key)[:40]!r}", key_node.start_mark)
+            seen.add(key) if isinstance(key, (str, int, float, bool)) else None
+        return super().construct_mapping(node, deep=deep)
+
+
+def _load_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line: the problem and where, e.g. ``duplicate key 'wfs' at line 3``."""
+    if isinstance(exc, yaml.MarkedYAMLError) and exc.problem:
+        mark = exc.problem_mark
+        return f"{exc.problem}{f' at line {mark.line + 1}' if mark is not None else ''}"[:200]
+    return str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr`` cut to ``limit`` characters, so a huge value never floods an error message."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def list_presets() -> dict[str, str]:
@@ -40,13 +83,26 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping; any problem is a :class:`ConfigError` naming the file."""
     p = Path(path)
     try:
-        text = p.read_text()
+        if not p.is_file():
+            raise ConfigError(f"config file {p}: {'is not a regular file' if p.exists() else 'does not exist'}")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"config file {p}: cannot be read ({exc.strerror or exc})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"config file {p}: larger than {MAX_FILE_BYTES >> 20} MiB; not a config")
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p}: not UTF-8 text (byte {exc.start})") from None
+    if "\x00" in text:
+        raise ConfigError(f"config file {p}: holds NUL bytes; not a text file")
+    try:
+        data = _load_yaml(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        raise ConfigError(f"config file {p}: not valid YAML ({_yaml_problem(exc)})") from None
+    except RecursionError:
+        raise ConfigError(f"config file {p}: nested too deeply") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -71,11 +127,15 @@ def parse_override(text: str) -> dict[str, Any]:
     key, raw = text.split("=", 1)
     parts = [p for p in key.strip().split(".") if p]
     if len(parts) < 2:
-        raise ConfigError(f"--set {text!r}: expected section.field=value")
+        raise ConfigError(f"--set {_short(text)}: expected section.field=value")
+    if parts[0] == "preset":
+        raise ConfigError("--set preset...: choose the preset with --preset")
+    if len(raw) > 10_000:
+        raise ConfigError(f"--set {key}: value longer than 10000 characters")
     try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise ConfigError(f"--set {key}: cannot read value {raw!r}") from None
+        value = _load_yaml(raw)
+    except (yaml.YAMLError, RecursionError):
+        raise ConfigError(f"--set {key}: cannot read value {_short(raw)}") from None
     node: dict[str, Any] = {parts[-1]: value}
     for part in reversed(parts[:-1]):
         node = {part: node}
@@ -86,24 +146,29 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ConfigError(f"{name}: expected a mapping, got {value!r}")
+            raise ConfigError(f"{name}: expected a mapping, got {_short(value)}")
         return _build(tp, value, name)
     if origin is tuple:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name}: expected a list, got {value!r}")
+            raise ConfigError(f"{name}: expected a list, got {_short(value)}")
+        if len(value) > MAX_LIST:
+            raise ConfigError(f"{name}: at most {MAX_LIST} values, got {len(value)}")
         (inner, _ellipsis) = typing.get_args(tp)
         return tuple(_coerce(v, inner, name) for v in value)
     if origin in (typing.Union, types.UnionType):
         raise ConfigError(f"{name}: unsupported type")  # not used by the schema
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+            raise ConfigError(f"{name}: expected true or false, got {_short(value)}")
         return value
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
-            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or float(value) != int(value):
+            raise ConfigError(f"{name}: expected an integer, got {_short(value)}")
+        if abs(int(value)) > 2**53:
+            raise ConfigError(f"{name}: {_short(value)} is out of range")
         return int(value)
     if tp is float:
         if isinstance(value, str):  # YAML 1.1 reads 1e6 (no dot) as a string
@@ -112,11 +177,19 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
             except ValueError:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name}: expected a number, got {value!r}")
-        return float(value)
+            raise ConfigError(f"{name}: expected a number, got {_short(value)}")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(f"{name}: {_short(value)} is out of range") from None
+        if not math.isfinite(number):
+            raise ConfigError(f"{name}: must be a finite number, got {_short(value)}")
+        return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{name}: expected a string, got {value!r}")
+            raise ConfigError(f"{name}: expected a string, got {_short(value)}")
+        if len(value) > 200:
+            raise ConfigError(f"{name}: longer than 200 characters")
         return value
     return value
 
@@ -128,7 +201,7 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
     for key, value in data.items():
         full = f"{prefix}.{key}" if prefix else str(key)
         if key not in names:
-            raise ConfigError(f"{full}: unknown field; known: {', '.join(sorted(names))}")
+            raise ConfigError(f"{full[:80]}: unknown field; known: {', '.join(sorted(names))}")
         kwargs[key] = _coerce(value, hints[key], full)
     try:
         return cls(**kwargs)
@@ -141,7 +214,10 @@ def load_config(preset: str = "small", config_file: str | Path | None = None,
     """Resolve preset, then file, then ``--set`` overrides, into a validated :class:`Config`."""
     data: dict[str, Any] = _read_preset(preset)
     if config_file is not None:
-        data = _merge(data, read_yaml_file(config_file))
+        extra = read_yaml_file(config_file)
+        if "preset" in extra:
+            raise ConfigError(f"config file {config_file}: 'preset' is chosen with --preset, not in the file")
+        data = _merge(data, extra)
     for text in overrides:
         data = _merge(data, parse_override(text))
     data["preset"] = preset

@@ -9,7 +9,8 @@ Each section validates itself in ``__post_init__`` and raises
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 
@@ -20,6 +21,27 @@ class ConfigError(ValueError):
 def _check(cond: bool, name: str, msg: str) -> None:
     if not cond:
         raise ConfigError(f"{name}: {msg}")
+
+
+def _finite(section: Any, prefix: str) -> None:
+    """Every number of a section (and of its tuples) is finite; ``nan``/``inf`` never reach the bench."""
+    for f in fields(section):
+        value = getattr(section, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{prefix}.{f.name}: must be a finite number, got {v}")
+
+
+def _within(value: float, low: float, high: float, name: str, unit: str = "") -> None:
+    def fmt(v: float) -> str:
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    _check(low <= value <= high, name, f"must be in [{fmt(low)}, {fmt(high)}]{unit}, got {fmt(value)}")
+
+
+MAX_LAYERS = 32
+"""Atmosphere layers (and other per-item lists) a config may hold."""
 
 
 @dataclass(frozen=True)
@@ -34,10 +56,11 @@ class TelescopeConfig:
     """Simulation samples across the pupil (the optical-path grid)."""
 
     def __post_init__(self) -> None:
-        _check(self.diameter_m > 0, "telescope.diameter_m", f"must be > 0 m, got {self.diameter_m}")
+        _finite(self, "telescope")
+        _check(0 < self.diameter_m <= 100, "telescope.diameter_m", f"must be in (0, 100] m, got {self.diameter_m}")
         _check(0 <= self.obstruction_ratio < 1, "telescope.obstruction_ratio",
                f"must be in [0, 1), got {self.obstruction_ratio}")
-        _check(self.pupil_pixels >= 8, "telescope.pupil_pixels", f"must be >= 8, got {self.pupil_pixels}")
+        _within(self.pupil_pixels, 8, 2048, "telescope.pupil_pixels")
 
 
 @dataclass(frozen=True)
@@ -60,17 +83,22 @@ class AtmosphereConfig:
     """Wind direction of each layer (degrees from +x towards +y)."""
 
     def __post_init__(self) -> None:
-        _check(self.r0_m > 0, "atmosphere.r0_m", f"must be > 0 m, got {self.r0_m}")
-        _check(self.r0_wavelength_m > 0, "atmosphere.r0_wavelength_m", "must be > 0 m")
-        _check(self.L0_m > 0, "atmosphere.L0_m", f"must be > 0 m, got {self.L0_m}")
+        _finite(self, "atmosphere")
+        _check(0 < self.r0_m <= 100, "atmosphere.r0_m", f"must be in (0, 100] m, got {self.r0_m}")
+        _check(1e-7 <= self.r0_wavelength_m <= 1e-4, "atmosphere.r0_wavelength_m", "must be in [1e-7, 1e-4] m")
+        _check(0 < self.L0_m <= 1e5, "atmosphere.L0_m", f"must be in (0, 1e5] m, got {self.L0_m}")
         n = len(self.heights_m)
-        _check(n >= 1, "atmosphere.heights_m", "needs at least one layer")
+        _check(1 <= n <= MAX_LAYERS, "atmosphere.heights_m", f"needs 1 to {MAX_LAYERS} layers, got {n}")
+        _check(all(0 <= h <= 1e5 for h in self.heights_m), "atmosphere.heights_m", "must be in [0, 1e5] m")
         for name in ("cn2_fractions", "wind_speeds_mps", "wind_directions_deg"):
             _check(len(getattr(self, name)) == n, f"atmosphere.{name}",
                    f"needs one value per layer ({n}), got {len(getattr(self, name))}")
         _check(all(f >= 0 for f in self.cn2_fractions) and abs(sum(self.cn2_fractions) - 1) < 1e-6,
                "atmosphere.cn2_fractions", f"must be >= 0 and sum to 1, got {self.cn2_fractions}")
-        _check(all(v >= 0 for v in self.wind_speeds_mps), "atmosphere.wind_speeds_mps", "must be >= 0 m/s")
+        _check(all(0 <= v <= 500 for v in self.wind_speeds_mps), "atmosphere.wind_speeds_mps",
+               "must be in [0, 500] m/s")
+        _check(all(-360 <= d <= 720 for d in self.wind_directions_deg), "atmosphere.wind_directions_deg",
+               "must be in [-360, 720] degrees")
 
 
 @dataclass(frozen=True)
@@ -87,6 +115,10 @@ class MisregistrationConfig:
     """Scale of the actuator pattern (1 = nominal)."""
 
     def __post_init__(self) -> None:
+        _finite(self, "dm.*misregistration")
+        for name in ("shift_x_pitch", "shift_y_pitch"):
+            _within(getattr(self, name), -10, 10, f"dm.*misregistration.{name}", " pitches")
+        _within(self.rotation_deg, -360, 360, "dm.*misregistration.rotation_deg", " degrees")
         _check(0.5 < self.magnification < 2, "dm.*misregistration.magnification",
                f"must be in (0.5, 2), got {self.magnification}")
 
@@ -111,11 +143,12 @@ class DMConfig:
     """Misregistration while the interaction matrix is measured."""
 
     def __post_init__(self) -> None:
-        _check(self.actuators_across >= 3, "dm.actuators_across", f"must be >= 3, got {self.actuators_across}")
-        _check(self.pitch_m > 0, "dm.pitch_m", f"must be > 0 m, got {self.pitch_m}")
+        _finite(self, "dm")
+        _within(self.actuators_across, 3, 256, "dm.actuators_across")
+        _check(0 < self.pitch_m <= 10, "dm.pitch_m", f"must be in (0, 10] m, got {self.pitch_m}")
         _check(0 < self.coupling < 1, "dm.coupling", f"must be in (0, 1), got {self.coupling}")
         _check(0 < self.active_threshold <= 1, "dm.active_threshold", "must be in (0, 1]")
-        _check(self.stroke_m > 0, "dm.stroke_m", "must be > 0 m")
+        _check(0 < self.stroke_m <= 1e-3, "dm.stroke_m", f"must be in (0, 1e-3] m, got {self.stroke_m}")
 
 
 @dataclass(frozen=True)
@@ -146,15 +179,18 @@ class WFSConfig:
     """Gaussian read noise per detector pixel (electrons RMS)."""
 
     def __post_init__(self) -> None:
-        _check(self.kind in ("pyramid", "ideal"), "wfs.kind", f"must be 'pyramid' or 'ideal', got {self.kind!r}")
-        _check(self.subapertures >= 4, "wfs.subapertures", f"must be >= 4, got {self.subapertures}")
-        _check(self.modulation_lambda_over_d >= 0, "wfs.modulation_lambda_over_d", "must be >= 0")
-        _check(self.modulation_steps >= 1, "wfs.modulation_steps", "must be >= 1")
-        _check(self.focal_sampling >= 2, "wfs.focal_sampling", "must be >= 2")
-        _check(self.signal in ("slopes", "pixels"), "wfs.signal", f"must be 'slopes' or 'pixels', got {self.signal!r}")
-        _check(self.wavelength_m > 0, "wfs.wavelength_m", "must be > 0 m")
-        _check(self.photons_per_frame_0mag > 0, "wfs.photons_per_frame_0mag", "must be > 0")
-        _check(self.read_noise_e >= 0, "wfs.read_noise_e", "must be >= 0")
+        _finite(self, "wfs")
+        _check(self.kind in ("pyramid", "ideal"), "wfs.kind", f"must be 'pyramid' or 'ideal', got {self.kind!r:.40}")
+        _within(self.subapertures, 4, 512, "wfs.subapertures")
+        _within(self.modulation_lambda_over_d, 0, 50, "wfs.modulation_lambda_over_d")
+        _within(self.modulation_steps, 1, 256, "wfs.modulation_steps")
+        _within(self.focal_sampling, 2, 16, "wfs.focal_sampling")
+        _check(self.signal in ("slopes", "pixels"), "wfs.signal",
+               f"must be 'slopes' or 'pixels', got {self.signal!r:.40}")
+        _within(self.wavelength_m, 1e-7, 1e-4, "wfs.wavelength_m", " m")
+        _within(self.magnitude, -10, 30, "wfs.magnitude")
+        _check(0 < self.photons_per_frame_0mag <= 1e15, "wfs.photons_per_frame_0mag", "must be in (0, 1e15]")
+        _within(self.read_noise_e, 0, 1e4, "wfs.read_noise_e", " electrons")
 
     @property
     def photons_per_frame(self) -> float:
@@ -196,16 +232,17 @@ class LoopConfig:
     modulation; needed by a non-modulated pyramid that cannot close from open loop)."""
 
     def __post_init__(self) -> None:
-        _check(self.frame_rate_hz > 0, "loop.frame_rate_hz", "must be > 0 Hz")
-        _check(isinstance(self.delay_frames, int) and self.delay_frames >= 1, "loop.delay_frames",
-               f"must be an integer >= 1, got {self.delay_frames}")
+        _finite(self, "loop")
+        _check(0 < self.frame_rate_hz <= 1e6, "loop.frame_rate_hz", "must be in (0, 1e6] Hz")
+        _check(isinstance(self.delay_frames, int) and 1 <= self.delay_frames <= 100, "loop.delay_frames",
+               f"must be an integer in [1, 100], got {self.delay_frames}")
         _check(0 < self.gain <= 2, "loop.gain", f"must be in (0, 2], got {self.gain}")
         _check(0 < self.leak <= 1, "loop.leak", f"must be in (0, 1], got {self.leak}")
         _check(0 < self.kl_fraction <= 1, "loop.kl_fraction", f"must be in (0, 1], got {self.kl_fraction}")
         _check(self.reconstructor in ("modal", "tikhonov"), "loop.reconstructor",
                f"must be 'modal' or 'tikhonov', got {self.reconstructor!r}")
-        _check(self.tikhonov_alpha >= 0, "loop.tikhonov_alpha", "must be >= 0")
-        _check(self.poke_amplitude_m > 0, "loop.poke_amplitude_m", "must be > 0 m")
+        _within(self.tikhonov_alpha, 0, 1e6, "loop.tikhonov_alpha")
+        _check(0 < self.poke_amplitude_m <= 1e-6, "loop.poke_amplitude_m", "must be in (0, 1e-6] m")
         _check(self.bootstrap in ("none", "fit"), "loop.bootstrap", f"must be 'none' or 'fit', got {self.bootstrap!r}")
 
 
@@ -229,14 +266,16 @@ class ScienceConfig:
     """During training, the science path runs every this many frames to give the Strehl curve."""
 
     def __post_init__(self) -> None:
-        _check(self.wavelength_m > 0, "science.wavelength_m", "must be > 0 m")
+        _finite(self, "science")
+        _within(self.wavelength_m, 1e-7, 1e-4, "science.wavelength_m", " m")
         _check(self.coronagraph in ("perfect", "lyot"), "science.coronagraph",
                f"must be 'perfect' or 'lyot', got {self.coronagraph!r}")
-        _check(self.lyot_mask_radius_lambda_over_d > 0, "science.lyot_mask_radius_lambda_over_d", "must be > 0")
+        _check(0 < self.lyot_mask_radius_lambda_over_d <= 50, "science.lyot_mask_radius_lambda_over_d",
+               "must be in (0, 50]")
         _check(0 < self.lyot_stop_fraction <= 1, "science.lyot_stop_fraction", "must be in (0, 1]")
-        _check(self.focal_sampling >= 2, "science.focal_sampling", "must be >= 2")
-        _check(self.field_radius_lambda_over_d >= 0, "science.field_radius_lambda_over_d", "must be >= 0")
-        _check(self.strehl_every >= 1, "science.strehl_every", "must be >= 1")
+        _within(self.focal_sampling, 2, 16, "science.focal_sampling")
+        _within(self.field_radius_lambda_over_d, 0, 200, "science.field_radius_lambda_over_d")
+        _within(self.strehl_every, 1, 10**6, "science.strehl_every")
 
 
 @dataclass(frozen=True)
@@ -298,24 +337,27 @@ class PO4AOConfig:
     on held-out windows, is below ``(1 - margin)`` times the integrator's through the same models."""
 
     def __post_init__(self) -> None:
-        for name in ("history_obs", "history_act", "ensemble_size", "filters", "layers", "planning_horizon",
-                     "episode_frames", "dynamics_iterations", "policy_iterations", "batch_size"):
-            _check(int(getattr(self, name)) >= 1, f"po4ao.{name}", f"must be >= 1, got {getattr(self, name)}")
+        _finite(self, "po4ao")
+        for name, high in (("history_obs", 256), ("history_act", 256), ("ensemble_size", 64), ("filters", 1024),
+                           ("layers", 32), ("planning_horizon", 64), ("episode_frames", 10**6),
+                           ("dynamics_iterations", 10**6), ("policy_iterations", 10**6), ("batch_size", 65536)):
+            _within(getattr(self, name), 1, high, f"po4ao.{name}")
         _check(self.layers >= 2, "po4ao.layers", "must be >= 2")
-        _check(self.warmup_episodes >= 0, "po4ao.warmup_episodes", "must be >= 0")
-        _check(self.warmup_noise_nm >= 0, "po4ao.warmup_noise_nm", "must be >= 0")
+        _within(self.warmup_episodes, 0, 10**4, "po4ao.warmup_episodes")
+        _within(self.warmup_noise_nm, 0, 1e4, "po4ao.warmup_noise_nm", " nm")
+        _within(self.leaky_slope, 0, 1, "po4ao.leaky_slope")
         _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
                "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")
-        _check(self.dynamics_lr > 0, "po4ao.dynamics_lr", "must be > 0")
-        _check(self.policy_lr > 0, "po4ao.policy_lr", "must be > 0")
-        _check(self.action_penalty >= 0, "po4ao.action_penalty", "must be >= 0")
-        _check(self.grad_clip >= 0, "po4ao.grad_clip", "must be >= 0")
-        _check(self.handover_dynamics_iterations >= 0, "po4ao.handover_dynamics_iterations", "must be >= 0")
-        _check(self.handover_policy_iterations >= 0, "po4ao.handover_policy_iterations", "must be >= 0")
-        _check(self.capacity_episodes >= 0, "po4ao.capacity_episodes", "must be >= 0")
+        _check(0 < self.dynamics_lr <= 10, "po4ao.dynamics_lr", "must be in (0, 10]")
+        _check(0 < self.policy_lr <= 10, "po4ao.policy_lr", "must be in (0, 10]")
+        _within(self.action_penalty, 0, 1e6, "po4ao.action_penalty")
+        _within(self.grad_clip, 0, 1e6, "po4ao.grad_clip")
+        _within(self.handover_dynamics_iterations, 0, 10**6, "po4ao.handover_dynamics_iterations")
+        _within(self.handover_policy_iterations, 0, 10**6, "po4ao.handover_policy_iterations")
+        _within(self.capacity_episodes, 0, 10**6, "po4ao.capacity_episodes")
         _check(self.policy_base in ("integrator", "none"), "po4ao.policy_base",
-               f"must be 'integrator' or 'none', got {self.policy_base!r}")
-        _check(self.disagreement_penalty >= 0, "po4ao.disagreement_penalty", "must be >= 0")
+               f"must be 'integrator' or 'none', got {self.policy_base!r:.40}")
+        _within(self.disagreement_penalty, 0, 1e6, "po4ao.disagreement_penalty")
         _check(0 < self.validation_fraction < 0.5, "po4ao.validation_fraction", "must be in (0, 0.5)")
         _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
 
@@ -355,10 +397,11 @@ class SupervisorConfig:
     further trip of the same version) before the policy is given back, unless a new version is offered."""
 
     def __post_init__(self) -> None:
+        _finite(self, "supervisor")
         for name in ("reference_frames", "ema_frames", "probation_frames", "holdoff_frames"):
-            _check(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, f"supervisor.{name}",
-                   f"must be an integer >= 1, got {getattr(self, name)}")
-        _check(self.trip_ratio > 1, "supervisor.trip_ratio", f"must be > 1, got {self.trip_ratio}")
+            _check(isinstance(getattr(self, name), int) and 1 <= getattr(self, name) <= 10**7, f"supervisor.{name}",
+                   f"must be an integer in [1, 1e7], got {getattr(self, name)}")
+        _check(1 < self.trip_ratio <= 1e6, "supervisor.trip_ratio", f"must be in (1, 1e6], got {self.trip_ratio}")
         _check(self.spike_ratio >= self.trip_ratio, "supervisor.spike_ratio", "must be >= supervisor.trip_ratio")
         _check(self.action_ratio > 0, "supervisor.action_ratio", "must be > 0")
         _check(0 < self.stroke_fraction <= 1, "supervisor.stroke_fraction", "must be in (0, 1]")
@@ -382,11 +425,13 @@ class EvalConfig:
     """The evaluation turbulence uses seed + seed_offset, the same for every controller."""
 
     def __post_init__(self) -> None:
-        _check(self.frames >= 1, "eval.frames", "must be >= 1")
-        _check(self.settle_frames >= 0, "eval.settle_frames", "must be >= 0")
-        _check(len(self.gain_candidates) >= 1 and all(0 < g <= 2 for g in self.gain_candidates),
-               "eval.gain_candidates", "must be a non-empty list of gains in (0, 2]")
-        _check(self.gain_search_frames >= 10, "eval.gain_search_frames", "must be >= 10")
+        _finite(self, "eval")
+        _within(self.frames, 1, 10**7, "eval.frames")
+        _within(self.settle_frames, 0, 10**7, "eval.settle_frames")
+        _check(1 <= len(self.gain_candidates) <= 64 and all(0 < g <= 2 for g in self.gain_candidates),
+               "eval.gain_candidates", "must be a list of 1 to 64 gains in (0, 2]")
+        _within(self.gain_search_frames, 10, 10**6, "eval.gain_search_frames")
+        _within(self.seed_offset, 0, 2**31 - 1, "eval.seed_offset")
 
 
 @dataclass(frozen=True)
@@ -442,3 +487,40 @@ class Config:
         from dataclasses import asdict
 
         return asdict(self)
+
+
+def estimated_memory_bytes(cfg: Config, training_frames: int = 0) -> dict[str, float]:
+    """A rough upper estimate of the memory a run needs, by part (bytes), to refuse early what cannot fit.
+
+    The DM's influence matrix (dense, on the pupil grid), the interaction matrix with its reconstructor and
+    decompositions, and PO4AO's data set (observations and actions on the actuator grid, float32)."""
+    n_grid = cfg.dm.actuators_across ** 2
+    n_act = 0.8 * n_grid
+    per_subap = 2 if cfg.wfs.signal == "slopes" else 4
+    n_signals = per_subap * cfg.wfs.subapertures ** 2 if cfg.wfs.kind == "pyramid" else n_act
+    focal = (cfg.telescope.pupil_pixels * cfg.wfs.focal_sampling * 2) ** 2 * 16 * 4
+    return {"dm influence": 8.0 * n_grid * cfg.telescope.pupil_pixels ** 2,
+            "calibration": 8.0 * 4 * n_act * max(n_signals, n_act),
+            "sensor": float(focal),
+            "data set": 4.0 * 2 * n_grid * training_frames}
+
+
+def check_memory(cfg: Config, training_frames: int = 0, available: float | None = None) -> None:
+    """Refuse a configuration whose estimated memory exceeds this machine's (``available`` bytes)."""
+    import os
+
+    if available is None:
+        try:
+            available = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+        except (ValueError, OSError, AttributeError):  # not a POSIX machine: no check
+            return
+    parts = estimated_memory_bytes(cfg, training_frames)
+    total = sum(parts.values())
+    if total > available:
+        worst = max(parts, key=lambda k: parts[k])
+        fields_of = {"dm influence": "dm.actuators_across, telescope.pupil_pixels",
+                     "calibration": "dm.actuators_across, wfs.subapertures",
+                     "sensor": "telescope.pupil_pixels, wfs.focal_sampling", "data set": "--frames"}
+        raise ConfigError(f"{fields_of[worst]}: this run needs about {total / 2**30:.3g} GiB "
+                          f"({worst}: {parts[worst] / 2**30:.3g} GiB), more than this machine's "
+                          f"{available / 2**30:.3g} GiB")

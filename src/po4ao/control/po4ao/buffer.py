@@ -136,15 +136,40 @@ class EpisodeBuffer:
                 out[f"boot_{eid}_{e}"] = self._boot[e][i]
         return out
 
-    def load_arrays(self, data: dict[str, np.ndarray]) -> None:
-        self.obs, self.act, self.ids = [], [], []
-        self._boot = [[] for _ in range(self.members)]
-        self._val = []
-        for eid in data["ids"].tolist():
-            self.obs.append(np.asarray(data[f"obs_{eid}"], dtype=np.float32))
-            self.act.append(np.asarray(data[f"act_{eid}"], dtype=np.float32))
-            self.ids.append(int(eid))
-            self._val.append(np.asarray(data[f"val_{eid}"], dtype=np.int64))
+    def load_arrays(self, data: dict[str, np.ndarray], grid: tuple[int, ...] | None = None) -> None:
+        """Restore from :meth:`to_arrays`, checking every array (shape, type, finite, indices in range);
+        raises ``ValueError`` naming the array (``KeyError`` for a missing one)."""
+        ids = np.asarray(data["ids"])
+        if ids.ndim != 1 or ids.dtype.kind not in "iu" or len(set(ids.tolist())) != len(ids) or (ids < 0).any():
+            raise ValueError("ids: must be distinct non-negative integers")
+        next_id = np.asarray(data["next_id"])
+        if next_id.shape != () or next_id.dtype.kind not in "iu" or (len(ids) and int(next_id) <= ids.max()):
+            raise ValueError("next_id: must be an integer above every id")
+        obs_l, act_l, val_l = [], [], []
+        boot_l: list[list[np.ndarray]] = [[] for _ in range(self.members)]
+        for eid in ids.tolist():
+            obs, act = np.asarray(data[f"obs_{eid}"]), np.asarray(data[f"act_{eid}"])
+            for name, arr in ((f"obs_{eid}", obs), (f"act_{eid}", act)):
+                if arr.dtype.kind != "f" or arr.ndim != 3 or (grid is not None and arr.shape[1:] != tuple(grid)):
+                    raise ValueError(f"{name}: expected float frames of shape (T, *{grid}), got {arr.dtype} {arr.shape}")
+                if not np.isfinite(arr).all():
+                    raise ValueError(f"{name}: holds NaN or infinite values")
+            if obs.shape[0] != act.shape[0] + 1:
+                raise ValueError(f"obs_{eid}: {obs.shape[0]} frames for {act.shape[0]} actions (expected one more)")
+            lo, hi = self.t_min, act.shape[0] - 1
+            val = np.asarray(data[f"val_{eid}"])
+            if val.ndim != 1 or val.dtype.kind not in "iu" or (val.size and (val.min() < lo or val.max() > hi)):
+                raise ValueError(f"val_{eid}: must be window times in [{lo}, {hi}]")
             for e in range(self.members):
-                self._boot[e].append(np.asarray(data[f"boot_{eid}_{e}"]))
-        self._next_id = int(data["next_id"])
+                b = np.asarray(data[f"boot_{eid}_{e}"])
+                if b.ndim != 2 or b.shape[1:] != (2,) or b.dtype.kind not in "iu" or (b.size and (
+                        (b[:, 0] != eid).any() or b[:, 1].min() < lo or b[:, 1].max() > hi)):
+                    raise ValueError(f"boot_{eid}_{e}: must be (episode {eid}, time in [{lo}, {hi}]) pairs")
+            obs_l.append(obs.astype(np.float32))
+            act_l.append(act.astype(np.float32))
+            val_l.append(np.asarray(data[f"val_{eid}"], dtype=np.int64))
+            for e in range(self.members):
+                boot_l[e].append(np.asarray(data[f"boot_{eid}_{e}"], dtype=np.int64))
+        self.obs, self.act, self.ids = obs_l, act_l, [int(i) for i in ids.tolist()]
+        self._val, self._boot = val_l, boot_l
+        self._next_id = int(next_id)

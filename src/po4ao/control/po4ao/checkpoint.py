@@ -11,18 +11,23 @@ import json
 import os
 import pickle
 import shutil
-import tempfile
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from ...io import save_npz
+from ...io import atomic_write_text, make_temp_dir, save_npz
 
-FORMAT_VERSION = 2
-"""2: the policy carries its integrator base gain; the data set its held-out windows."""
+FORMAT_VERSION = 3
+"""2: the policy carries its integrator base gain; the data set its held-out windows. 3: the integrator
+baseline is logged with each episode (a checkpoint's record always lines up) and a segment counts from
+its start."""
+SUPPORTED_VERSIONS = (2, 3)
+"""Version 2 loads too: an interrupted one's record is trimmed to line up on resume."""
+MAX_META_BYTES = 64 << 20
 WEIGHTS, META, DATA = "weights.pt", "meta.json", "buffer.npz"
 
 
@@ -34,41 +39,95 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
                     data: dict[str, np.ndarray] | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    recover_checkpoint(path)
+    tmp = make_temp_dir(path)
+    old = None
     try:
         torch.save(tensors, tmp / WEIGHTS)
-        (tmp / META).write_text(json.dumps({"format_version": FORMAT_VERSION, **meta}, indent=2))
         if data is not None:
             save_npz(tmp / DATA, data, compressed=False)
-        old = None
+        # meta.json last: a folder with it is complete (recover_checkpoint relies on that)
+        atomic_write_text(tmp / META, json.dumps({"format_version": FORMAT_VERSION, **meta}, indent=2))
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             if old.exists():
                 shutil.rmtree(old)
             os.replace(path, old)
+        fault("checkpoint-swap")  # between the two renames: only the hidden folders hold a checkpoint
         os.replace(tmp, path)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.is_dir() and not path.exists():
+            os.replace(old, path)  # an exception inside the swap: the previous checkpoint goes back
         raise
     return path
+
+
+def recover_checkpoint(path: Path) -> Path | None:
+    """Put a checkpoint back at ``path`` after a crash inside the swap of :func:`save_checkpoint`.
+
+    A crash between its two renames leaves no ``path`` but the previous checkpoint in ``.NAME.old`` and the
+    new, complete one in a temporary folder (complete: it holds ``meta.json``, written last). The newest
+    complete one is renamed into place; returns ``path`` if one was recovered, else None."""
+    if path.exists():
+        return None
+    candidates = [p for p in path.parent.glob(f".{path.name}.tmp-*") if (p / META).is_file() and (p / WEIGHTS).is_file()]
+    old = path.with_name(f".{path.name}.old")
+    if not candidates and (old / META).is_file():
+        candidates = [old]
+    if not candidates:
+        return None
+    best = max(candidates, key=lambda p: (p / META).stat().st_mtime)
+    os.replace(best, path)
+    return path
+
+
+FAULT_HOOK: Callable[[str], None] | None = None
+"""Tests set this to simulate a crash at a named point (e.g. raise, or ``os._exit``)."""
+
+
+_FAULT_COUNTS: dict[str, int] = {}
+
+
+def fault(point: str) -> None:
+    """A crash-injection point. ``PO4AO_FAULT=POINT:N`` makes the process die (``os._exit``, no clean-up,
+    as SIGKILL or a power cut) the N-th time it passes ``POINT``; tests use it from a subprocess."""
+    if FAULT_HOOK is not None:
+        FAULT_HOOK(point)
+        return
+    spec = os.environ.get("PO4AO_FAULT", "")
+    name, _, count = spec.partition(":")
+    if name == point:
+        _FAULT_COUNTS[point] = _FAULT_COUNTS.get(point, 0) + 1
+        if _FAULT_COUNTS[point] >= int(count or 1):
+            os._exit(137)
 
 
 def load_checkpoint(path: str | Path, with_data: bool = True) -> tuple[dict[str, Any], dict[str, Any],
                                                                       dict[str, np.ndarray] | None]:
     path = Path(path)
+    if not path.exists():
+        recover_checkpoint(path)
+    elif not (path / META).exists():
+        recover_checkpoint(path / "checkpoint")
     if (path / "checkpoint").is_dir():
         path = path / "checkpoint"
     for name in (WEIGHTS, META):
         if not (path / name).is_file():
             raise CheckpointError(f"{path / name}: missing (is {path} a PO4AO checkpoint?)")
     try:
-        meta = json.loads((path / META).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{path / META}: unreadable ({exc})") from None
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path / META}: unsupported format_version {meta.get('format_version')!r}")
+        if (path / META).stat().st_size > MAX_META_BYTES:
+            raise CheckpointError(f"{path / META}: larger than {MAX_META_BYTES >> 20} MiB; not a checkpoint")
+        meta = json.loads((path / META).read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad JSON or not UTF-8
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path / META}: unreadable ({first})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path / META}: must hold a mapping, got {type(meta).__name__}")
+    if meta.get("format_version") not in SUPPORTED_VERSIONS:
+        raise CheckpointError(f"{path / META}: unsupported format_version {str(meta.get('format_version'))[:40]!r}")
     try:
         tensors = torch.load(path / WEIGHTS, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, TypeError, AttributeError,
