@@ -128,11 +128,16 @@ def _dead_pid():
 
 def test_debris_of_a_killed_process_is_removed_and_outputs_follow_the_umask(tmp_path):
     target = tmp_path / "run"
-    stale = tmp_path / f".run.tmp-{_dead_pid()}-abc"
+    dead = _dead_pid()
+    stale = tmp_path / f".run.tmp-{dead}-abc_1234"
     stale.mkdir()
     (stale / "half.npz").write_bytes(b"x")
-    live = tmp_path / f".run.tmp-{os.getpid()}-xyz"  # ours, alive: kept
+    other = tmp_path / f".summary.json.tmp-{dead}-zz9_abcd"  # another target's, same dead writer
+    other.write_text("half")
+    live = tmp_path / f".run.tmp-{os.getpid()}-xyz_5678"  # ours, alive: kept
     live.mkdir()
+    mine = tmp_path / ".run.tmp-notours"  # not our pattern: never touched
+    mine.write_text("user file")
     old = os.umask(0o022)
     try:
         with staged_dir(target) as tmp:
@@ -142,10 +147,11 @@ def test_debris_of_a_killed_process_is_removed_and_outputs_follow_the_umask(tmp_
             atomic_write_text(tmp / "config.yaml", "a: 1\n")
     finally:
         os.umask(old)
-    assert not stale.exists() and live.exists()
+    assert not stale.exists() and not other.exists() and live.exists() and mine.exists()
     assert oct(target.stat().st_mode & 0o777) == oct(0o755)
     assert oct((target / "config.yaml").stat().st_mode & 0o777) == oct(0o644)
     live.rmdir()
+    mine.unlink()
     assert remove_stale(target) == []
 
 

@@ -40,9 +40,14 @@ def temp_prefix(target: Path) -> str:
     return f".{target.name}.tmp-{os.getpid()}-"
 
 
+_TEMP = re.compile(r"^\..+\.tmp-(\d+)-[A-Za-z0-9_]{8}$")
+"""What :func:`temp_prefix` plus ``tempfile``'s eight random characters make."""
+
+
 def remove_stale(target: Path) -> list[Path]:
-    """Remove temporary siblings of ``target`` left by processes that no longer run; returns what went."""
-    pattern = re.compile(rf"^\.{re.escape(target.name)}\.tmp-(\d+)-")
+    """Remove the temporaries in ``target``'s folder (of any target there) left by processes that no longer
+    run; returns what went."""
+    pattern = _TEMP
     removed: list[Path] = []
     try:
         entries = list(target.parent.iterdir())
