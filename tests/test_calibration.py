@@ -17,7 +17,7 @@ def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
     w = bench.pupil.weights
     for i in range(k.shape[1]):
         opd = bench.dm.opd(k[:, i])
-        assert abs(np.dot(w, opd)) < 1e-6  # no piston
+        assert abs(np.dot(w, opd)) < 1e-5  # no piston (a unit mode is 1 m RMS)
 
 
 def test_kl_modes_diagonalise_the_turbulence(tiny_env):

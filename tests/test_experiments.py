@@ -35,3 +35,27 @@ def test_experiment_list_and_bad_names(capsys):
     assert main(["experiment", "robustness", "--conditions", "mars", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "experiment" in err[0] and "--conditions" in err[1]
+
+
+def test_paper_experiment_ideal_wfs_on_tiny(tmp_path):
+    """A paper experiment end to end: the ideal sensor (piston-free, every mode controlled) trains and the
+    report sets the paper's value beside ours."""
+    out = tmp_path / "ideal"
+    argv = ["experiment", "ideal-wfs", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--out", str(out),
+            "--quiet"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    (run,) = res["runs"]
+    assert run["condition"] == "ideal" and run["aborted"] is None and run["contrast_gain_2_6"] > 0
+    assert res["paper"]["ideal"]["value"].startswith("20-90x")
+    assert "kind: ideal" in (out / "ideal__seed0" / "config.yaml").read_text()
+    # the ideal-sensor loop holds: no runaway from a piston leak (it used to reach 400 nm)
+    assert run["residual_rms_nm_integrator"] < 60
+    report = (out / "report.md").read_text()
+    assert "20-90x" in report and "| ideal |" in report
+
+
+def test_experiment_default_presets(capsys):
+    assert main(["experiment", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "lab-winds" in out and "default preset: lab" in out and "noise" in out

@@ -332,7 +332,7 @@ def test_corrupt_cache_with_the_right_key_is_refused(tiny_cfg, tiny_env, tmp_pat
     _corrupt(bad, kind)
     with pytest.raises(CacheError):
         load_calibration(bad, tiny_env.calibration.key, bench.n_actuators, bench.wfs.n_signals, bench.active,
-                         tiny_cfg.loop.kl_fraction)
+                         tiny_cfg)
 
 
 def test_corrupt_cache_is_rebuilt_and_summary_counts_are_sane(tiny_cfg, tiny_env, tmp_path):

@@ -71,11 +71,12 @@ def tiny_bench(tiny_env):
 
 
 def test_pyramid_linearity(tiny_env):
-    """A small KL mode is reconstructed with the right amplitude (within 3 %), in the linear range."""
+    """A small KL mode is reconstructed with the right amplitude (within 3 %), in the linear range
+    (2 and 10 nm RMS: a unit KL coefficient is 1 m RMS)."""
     bench, cal = tiny_env.bench, tiny_env.calibration
     modes = cal.kl_modes
     for i in (1, 10, cal.n_controlled - 5):
-        for amp in (10e-9, 30e-9):
+        for amp in (2e-9, 10e-9):
             opd = bench.dm.opd(modes[:, i] * amp)
             o = cal.reconstructor @ bench.measure(opd, None)
             coeff = modes.T @ cal.gram @ o
@@ -128,3 +129,152 @@ def test_lyot_coronagraph_suppresses_on_axis_light():
     outside = sci.separation_lambda_over_d.reshape(sci.shape) > 4
     assert frame.coronagraphic.max() < 0.05  # the mask and stop remove most of the star
     assert frame.coronagraphic[outside].max() < 1e-2
+
+
+# --- sensor and convention fixes, against theory -------------------------------------------------------------
+
+def _von_karman_psd(fx, fy, r0, L0):
+    return 0.023 * r0 ** (-5 / 3) * (fx**2 + fy**2 + 1 / L0**2) ** (-11 / 6)
+
+
+def fitting_variance(pitch, r0, L0):
+    """Phase variance (rad^2, at the r0 wavelength) beyond the DM's square cut-off |fx|,|fy| < 1/(2 pitch):
+    the von Karman PSD integrated outside the square, in polar form (8-fold symmetry)."""
+    from scipy import integrate
+
+    fc, a2 = 1 / (2 * pitch), 1 / L0**2
+    inner = integrate.quad(lambda phi: 0.6 * ((fc / np.cos(phi)) ** 2 + a2) ** (-5 / 6), 0, np.pi / 4)[0]
+    return 0.023 * r0 ** (-5 / 3) * 8 * inner
+
+
+def frozen_flow_delay_variance(pitch, r0, L0, layers, tau, n=801):
+    """Phase variance (rad^2) of the corrected band after a pure delay ``tau`` under frozen flow:
+    sum over layers of cn2 share x integral of 2 (1 - cos(2 pi f.v tau)) PSD(f) over |fx|,|fy| < 1/(2 pitch)."""
+    fc = 1 / (2 * pitch)
+    f = np.linspace(-fc, fc, n)
+    fx, fy = np.meshgrid(f, f)
+    p = _von_karman_psd(fx, fy, r0, L0)
+    total = 0.0
+    for share, v, theta in layers:
+        shift = 2 * np.pi * (fx * v * np.cos(theta) + fy * v * np.sin(theta)) * tau
+        total += share * np.sum(2 * (1 - np.cos(shift)) * p) * (f[1] - f[0]) ** 2
+    return total
+
+
+@pytest.fixture(scope="module")
+def ideal_small():
+    from po4ao.env import make_env
+
+    return make_env(load_config("small", overrides=["wfs.kind=ideal"]))
+
+
+def test_ideal_sensor_reference_reaches_the_fitting_error(ideal_small):
+    """Piston removed and no KL filtering: the instantaneous ideal correction leaves the fitting error only
+    (it sat at 240-432 nm when the turbulence's piston leaked into the KL modes)."""
+    env = ideal_small
+    a = env.cfg.atmosphere
+    assert env.calibration.n_controlled == env.calibration.kl_modes.shape[1]  # the identity filter
+    theory = np.sqrt(fitting_variance(env.cfg.dm.pitch_m, a.r0_m, a.L0_m)) * a.r0_wavelength_m / (2 * np.pi) * 1e9
+    env.reset(seed=3)
+    ref = [env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(120)]
+    assert np.mean(ref[20:]) == pytest.approx(theory, rel=0.2)
+
+
+def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small):
+    """Integrator on the ideal sensor: residual^2 - fitting^2 against the frozen-flow error of a pure
+    ``delay_frames`` delay on the corrected band, within 1.5x (measured 1.06x at g 0.5, 0.80x at g 0.8)."""
+    from po4ao.control.integrator import Integrator
+
+    env, cfg = ideal_small, ideal_small.cfg
+    a = cfg.atmosphere
+    env.reset(seed=3)
+    fit2 = np.mean(np.square([env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(120)][20:]))
+    layers = [(c, v, np.deg2rad(d)) for c, v, d in zip(a.cn2_fractions, a.wind_speeds_mps, a.wind_directions_deg)]
+    tau = cfg.loop.delay_frames / cfg.loop.frame_rate_hz
+    theory = np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
+        * a.r0_wavelength_m / (2 * np.pi) * 1e9
+    for gain in (0.5, 0.8):
+        ctl = Integrator(gain)
+        obs, _ = env.reset(seed=3)
+        ctl.reset()
+        rms = []
+        for _ in range(350):
+            act = ctl.act(obs)
+            obs, _, _, _, info = env.step(act)
+            ctl.observe(obs, act)
+            rms.append(info["residual_rms_nm"])
+        temporal = np.sqrt(np.mean(np.square(rms[100:])) - fit2)
+        assert theory / 1.5 < temporal < 1.5 * theory, (gain, temporal, theory)
+
+
+def test_a_unit_kl_coefficient_is_one_metre_rms(tiny_env):
+    """``K^T G K = I`` with ``G`` the pupil mean: the mirror shape of a unit coefficient has a mean square of
+    1 m^2 over the pupil (it was 1/N_pix). ``rms_nm`` (piston-free, over the pixels more than half
+    transmitting) is within 3 % of 1 m: it leaves out the partly lit edge pixels, where high-order modes are
+    largest."""
+    bench, k = tiny_env.bench, tiny_env.calibration.kl_modes
+    w = np.asarray(bench.pupil.aperture, dtype=float)
+    for i in (0, 5, 20, k.shape[1] - 1):
+        shape = bench.dm_calibration.opd(k[:, i])
+        assert np.sum(w * shape**2) / np.sum(w) == pytest.approx(1.0, rel=1e-6)
+        assert bench.rms_nm(shape) * 1e-9 == pytest.approx(1.0, rel=0.03)
+
+
+def test_wind_blows_from_the_stated_direction():
+    """``wind_directions_deg`` is where the wind comes from: at 0 degrees the screen moves towards -x."""
+    from po4ao.config import AtmosphereConfig
+
+    pupil = make_pupil(TelescopeConfig(diameter_m=2.0, obstruction_ratio=0.0, pupil_pixels=64))
+    n, dx = 64, pupil.grid.delta[0]
+    for deg, expected in ((0.0, (-4, 0)), (90.0, (0, -4)), (180.0, (4, 0))):
+        cfg = AtmosphereConfig(heights_m=(0.0,), cn2_fractions=(1.0,), wind_speeds_mps=(10.0,), wind_directions_deg=(deg,))
+        atm = Atmosphere(cfg, pupil, 1)
+        a = atm.opd().reshape(n, n)
+        atm.evolve_until(4 * dx / 10.0)  # four pixels of travel
+        b = atm.opd().reshape(n, n)[8:-8, 8:-8]
+        errs = {(sx, sy): np.mean((b - np.roll(a, (sy, sx), axis=(0, 1))[8:-8, 8:-8]) ** 2)
+                for sx in range(-6, 7) for sy in range(-6, 7)}
+        assert min(errs, key=errs.get) == expected, deg
+
+
+def _even_odd(cfg, rms_nm=20.0):
+    bench = Bench(cfg, with_science=False)
+    bench.reset(1)
+    turb = bench.turbulence_opd()
+    res = turb - bench.dm.opd(bench.fit(turb).astype(float))
+    phi = res * rms_nm / bench.rms_nm(res)
+    sp, sm = bench.measure(phi, None), bench.measure(-phi, None)
+    return np.linalg.norm(sp + sm) / np.linalg.norm(sp - sm)
+
+
+NON_MODULATED = ["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1"]
+SEPARATED = ["wfs.pupil_separation=1.5", "wfs.field_stop_lambda_over_d=8"]
+
+
+def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid():
+    """The even (second-order) part of the signal at a 20 nm fitted residual: with the images touching,
+    light spread outside each image interferes on its neighbours (measured 0.22 of the odd part on `tiny`);
+    1.5 diameters apart with a field stop, 0.09."""
+    touching = _even_odd(load_config("tiny", overrides=NON_MODULATED))
+    separated = _even_odd(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
+    assert separated < 0.15 and separated < 0.6 * touching
+
+
+def test_non_modulated_loop_holds_from_open_loop():
+    from po4ao.control.integrator import Integrator
+    from po4ao.env import make_env
+
+    env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
+    ctl = Integrator(0.9)
+    obs, _ = env.reset(seed=2)
+    ctl.reset()
+    rms = []
+    for _ in range(900):
+        act = ctl.act(obs)
+        obs, _, _, _, info = env.step(act)
+        ctl.observe(obs, act)
+        rms.append(info["residual_rms_nm"])
+    late, mid = np.mean(rms[-300:]), np.mean(rms[150:450])
+    # closed (measured 53-55 nm per 300 frames over 1500; the modulated tiny at g 0.6: 58-62) and not drifting
+    assert late < 75 and late < 1.2 * mid
+

@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     p.add_argument("--list", action="store_true", help="list the experiments")
+    p.set_defaults(preset=None)  # each experiment has its own default preset (see --list)
     p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1])
     p.add_argument("--frames", type=int, default=None,
                    help="training frames per run including warm-up (default: warm-up + 5 episodes)")
@@ -300,27 +301,28 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from .experiments import EXPERIMENTS
+    from .experiments import DEFAULT_PRESETS, EXPERIMENTS, run_experiment
 
     if args.list or args.name is None:
         for name, desc in EXPERIMENTS.items():
-            print(f"{name:12s} {desc}")
+            print(f"{name:12s} {desc} [default preset: {DEFAULT_PRESETS[name]}]")
         return 0
     if args.name not in EXPERIMENTS:
         raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
     _positive("frames", args.frames)
     _positive("workers", args.workers, 64)
+    if args.preset is None:
+        args.preset = DEFAULT_PRESETS[args.name]
     cfg = _load_cfg(args)
     episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + 5, cfg.po4ao.episode_frames)
     _preflight(cfg, args.cache_dir, episodes * cfg.po4ao.episode_frames)
-    from .experiments.robustness import run_robustness
-
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"
     check_output_dir(out, allow_existing=True, error=CLIError)  # a re-run completes the grid already there
     _writable(out)
     only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
-    run_robustness(args.preset, list(args.seeds), episodes, out, args.workers, only, tuple(args.overrides),
-                   args.cache_dir, progress=not args.quiet, config_file=args.config)
+    run_experiment(args.name, args.preset, list(args.seeds), episodes, out, workers=args.workers, only=only,
+                   base_overrides=tuple(args.overrides), cache_dir=args.cache_dir, progress=not args.quiet,
+                   config_file=args.config)
     print(f"report: {out / 'report.md'}")
     return 0
 

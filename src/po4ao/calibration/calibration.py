@@ -25,7 +25,8 @@ from ..types import ProjectionFactors
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
 from .kl import kl_basis
 
-CACHE_VERSION = 3
+CACHE_VERSION = 4
+"""4: the Gram matrix is the pupil *mean* (a unit KL coefficient is 1 m RMS); the ideal sensor controls every mode."""
 
 
 @dataclass
@@ -33,12 +34,15 @@ class Calibration:
     """Everything the controllers need from calibration, as plain arrays."""
 
     kl_modes: np.ndarray
-    """(n_act, n_modes) pupil-orthonormal KL command vectors (piston excluded)."""
+    """(n_act, n_modes) pupil-orthonormal KL command vectors (piston excluded): ``K^T G K = I``, so a unit
+    coefficient is a mirror shape of 1 m RMS over the pupil."""
     kl_variances: np.ndarray
     n_controlled: int
     """Number of leading KL modes the reconstructor and the PO4AO policy act on."""
     gram: np.ndarray
-    """(n_act, n_act) pupil inner products of the influence functions."""
+    """(n_act, n_act) pupil-mean inner products of the influence functions, ``F^T W F / sum(W)``: ``c^T G c`` is the
+    mean square over the pupil of the mirror shape of command ``c``, so ``K^T G K = I`` makes a unit KL
+    coefficient 1 m RMS over the pupil."""
     interaction_matrix: np.ndarray
     """(n_signals, n_modes) modal or (n_signals, n_act) zonal, signal per metre."""
     reconstructor: np.ndarray
@@ -90,14 +94,22 @@ def calibration_key(cfg: Config) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def controlled_mode_count(cfg: Config, n_modes: int) -> int:
+    """KL modes the reconstructor and the policy act on: ``loop.kl_fraction`` of them for the pyramid; all of
+    them for the ideal sensor (it sees every mirror mode exactly: the paper's identity filter)."""
+    if cfg.wfs.kind == "ideal":
+        return n_modes
+    return max(1, round(cfg.loop.kl_fraction * n_modes))
+
+
 def build_calibration(cfg: Config, bench: Bench, progress: bool = False) -> Calibration:
     """Measure the calibration on the bench (noiseless, no turbulence, calibration registration)."""
     fit = bench.dm_calibration.fit()
-    gram = fit.gram
+    gram = fit.gram / float(np.sum(bench.pupil.aperture))
     piston = fit(np.ones(bench.pupil.grid.size))
     kl = kl_basis(gram, piston.astype(np.float64), bench.actuator_positions, cfg.atmosphere.r0_m, cfg.atmosphere.L0_m)
     n_modes = kl.modes.shape[1]
-    n_controlled = max(1, round(cfg.loop.kl_fraction * n_modes))
+    n_controlled = controlled_mode_count(cfg, n_modes)
     amp = cfg.loop.poke_amplitude_m
     if cfg.loop.reconstructor == "modal":
         im = push_pull(bench.calibration_signal, kl.modes, amp, progress, desc="interaction matrix (KL)")
@@ -146,7 +158,7 @@ class CacheError(ValueError):
 
 
 def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals: int | None = None,
-                     active: np.ndarray | None = None, kl_fraction: float | None = None) -> Calibration:
+                     active: np.ndarray | None = None, cfg: Config | None = None) -> Calibration:
     """Read a cached calibration and check it field by field against this bench (key, shapes, finite values,
     the active-actuator mask, the number of controlled modes); any mismatch is a :class:`CacheError`."""
     try:
@@ -165,8 +177,9 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
     n_modes = data["KLMODES"].shape[1] if data["KLMODES"].ndim == 2 else 0
     if not isinstance(nctrl, int) or isinstance(nctrl, bool) or not 1 <= nctrl <= n_modes:
         raise CacheError(f"{path}: NCTRL {nctrl!r} is not a mode count in [1, {n_modes}]")
-    if kl_fraction is not None and nctrl != max(1, round(kl_fraction * n_modes)):
-        raise CacheError(f"{path}: NCTRL {nctrl} does not follow loop.kl_fraction {kl_fraction}")
+    if cfg is not None and nctrl != controlled_mode_count(cfg, n_modes):
+        raise CacheError(f"{path}: NCTRL {nctrl} is not the {controlled_mode_count(cfg, n_modes)} controlled modes "
+                         f"this config asks for")
     for name, ndim in (("KLMODES", 2), ("KLVAR", 1), ("GRAM", 2), ("IM", 2), ("REC", 2), ("ACTIVE", 1), ("PISTON", 1)):
         if data[name].ndim != ndim or data[name].dtype.kind not in "fiub":
             raise CacheError(f"{path}: {name} is not a {ndim}-d numeric array")
@@ -197,8 +210,7 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     key = calibration_key(cfg)
     if use_cache and path.exists():
         try:
-            return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals, bench.active,
-                                    cfg.loop.kl_fraction)
+            return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals, bench.active, cfg)
         except CacheError as exc:
             warnings.warn(f"rebuilding calibration: {exc}", stacklevel=2)
     cal = build_calibration(cfg, bench, progress)

@@ -80,7 +80,8 @@ class AtmosphereConfig:
     wind_speeds_mps: tuple[float, ...] = (10.0, 26.0, 35.0)
     """Wind speed of each layer (m/s)."""
     wind_directions_deg: tuple[float, ...] = (0.0, 45.0, 180.0)
-    """Wind direction of each layer (degrees from +x towards +y)."""
+    """Direction each layer's wind blows *from* (the meteorological convention), in degrees from +x towards +y:
+    at 0 degrees the turbulence moves towards -x. (Measured and tested: ``test_physics``.)"""
 
     def __post_init__(self) -> None:
         _finite(self, "atmosphere")
@@ -164,7 +165,16 @@ class WFSConfig:
     modulation_steps: int = 12
     """Tip-tilt positions per modulation cycle."""
     focal_sampling: int = 2
-    """Pixels per lambda/D on the pyramid's focal plane (its apex and facets)."""
+    """Pixels per lambda/D on the pyramid's focal plane (its apex and facets); raised to what the detector's
+    width needs (e.g. 3 for pupil images 1.5 diameters apart)."""
+    pupil_separation: float = 1.0
+    """Distance between the centres of neighbouring pupil images on the detector, in pupil diameters (1: the
+    images touch; a non-modulated pyramid needs more, its light spreads outside each geometric image)."""
+    field_stop_lambda_over_d: float = 0.0
+    """Radius of the circular field stop at the pyramid's apex (lambda/D at the WFS wavelength); 0 keeps the
+    whole simulated focal plane (``telescope.pupil_pixels / 2`` lambda/D)."""
+    detector_binning: int = 2
+    """Simulated detector pixels per subaperture across, summed before the estimator."""
     signal: str = "slopes"
     """``slopes`` (two normalised differences) or ``pixels`` (normalised valid pixels)."""
     wavelength_m: float = 0.85e-6
@@ -185,6 +195,15 @@ class WFSConfig:
         _within(self.modulation_lambda_over_d, 0, 50, "wfs.modulation_lambda_over_d")
         _within(self.modulation_steps, 1, 256, "wfs.modulation_steps")
         _within(self.focal_sampling, 2, 16, "wfs.focal_sampling")
+        _within(self.pupil_separation, 1, 4, "wfs.pupil_separation", " pupil diameters")
+        _within(self.field_stop_lambda_over_d, 0, 1000, "wfs.field_stop_lambda_over_d")
+        _within(self.detector_binning, 1, 8, "wfs.detector_binning")
+        offset = self.pupil_separation * self.subapertures * self.detector_binning
+        _check(abs(offset - round(offset)) < 1e-6, "wfs.pupil_separation",
+               f"times wfs.subapertures x wfs.detector_binning must be a whole number of detector pixels, got "
+               f"{offset:g}")
+        _check(self.field_stop_lambda_over_d == 0 or self.field_stop_lambda_over_d > self.modulation_lambda_over_d,
+               "wfs.field_stop_lambda_over_d", "must be 0 (none) or larger than the modulation radius")
         _check(self.signal in ("slopes", "pixels"), "wfs.signal",
                f"must be 'slopes' or 'pixels', got {self.signal!r:.40}")
         _within(self.wavelength_m, 1e-7, 1e-4, "wfs.wavelength_m", " m")

@@ -1,8 +1,30 @@
 """Experiments: each one command that runs many trainings and writes ``results.json`` and ``report.md``.
 
-``EXPERIMENTS`` maps a name to a one-line description; ``po4ao experiment --list`` prints it.
+``EXPERIMENTS`` maps a name to a one-line description; ``po4ao experiment --list`` prints it, and
+:func:`run_experiment` runs one.
 """
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .paper import PAPER
 
 EXPERIMENTS = {
     "robustness": "PO4AO vs the per-condition tuned integrator over winds, r0 and magnitudes (one factor at a time)",
+    **{name: exp.description for name, exp in PAPER.items()},
 }
+
+DEFAULT_PRESETS = {"robustness": "small", **{name: exp.preset for name, exp in PAPER.items()}}
+
+
+def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
+    """Run (or complete) experiment ``name``; ``kw`` as :func:`.grid.run_grid`'s optional arguments."""
+    if name == "robustness":
+        from .robustness import run_robustness
+
+        return run_robustness(preset, seeds, episodes, out, **kw)
+    from .paper import run_paper
+
+    return run_paper(name, preset, seeds, episodes, out, **kw)

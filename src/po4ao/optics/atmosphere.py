@@ -34,8 +34,10 @@ class Atmosphere:
         children = np.random.SeedSequence(seed).spawn(len(self.cfg.heights_m))
         self.layers = []
         for i, h in enumerate(self.cfg.heights_m):
-            theta = np.deg2rad(self.cfg.wind_directions_deg[i])
+            theta = np.deg2rad(self.cfg.wind_directions_deg[i])  # where the wind blows from
             v = self.cfg.wind_speeds_mps[i]
+            # hcipy moves a layer's screen against its ``velocity``: a velocity along theta makes the
+            # turbulence travel towards theta + 180 degrees, i.e. a wind blowing from theta.
             layer = hcipy.InfiniteAtmosphericLayer(
                 self.pupil.grid, self.cfg.cn2_fractions[i] * cn2_total, self.cfg.L0_m,
                 velocity=np.array([v * np.cos(theta), v * np.sin(theta)]), height=h,

@@ -42,9 +42,12 @@ def valid_subapertures(pupil: Pupil, n_sub: int) -> np.ndarray:
 class PyramidSensor:
     """Pyramid WFS: optics (hcipy, modulated or not), detector (photon and read noise) and estimator.
 
-    The four pupil images are binned to ``subapertures`` pixels across. The estimator returns either the
-    two normalised differences (``slopes``) or the valid pixels (``pixels``), both divided by the mean
-    intensity per valid pixel (global normalisation) and with the flat-wavefront reference subtracted.
+    The four pupil images, ``pupil_separation`` diameters apart, fall on a detector ``(1 + separation)``
+    diameters wide with ``detector_binning`` pixels per subaperture; a circular field stop of
+    ``field_stop_lambda_over_d`` sits at the apex. Each pupil image is binned to ``subapertures`` pixels
+    across. The estimator returns either the two normalised differences (``slopes``) or the valid pixels
+    (``pixels``), both divided by the mean intensity per valid pixel (global normalisation) and with the
+    flat-wavefront reference subtracted.
     """
 
     linear = False
@@ -54,11 +57,17 @@ class PyramidSensor:
         self.pupil = pupil
         d = pupil.diameter_m
         n_sub = cfg.subapertures
-        self._bin = 2
-        out_grid = hcipy.make_pupil_grid(2 * n_sub * self._bin, 2 * d)
+        self._bin = cfg.detector_binning
+        m = n_sub * self._bin  # detector pixels across one pupil image
+        self._offset = round(cfg.pupil_separation * m)  # first pixel of the far images (schema: whole)
+        width_px = self._offset + m
+        out_grid = hcipy.make_pupil_grid(width_px, width_px * d / m)
+        extent = float(np.max(pupil.grid.delta * pupil.grid.dims))
+        q = max(cfg.focal_sampling, int(np.ceil(width_px * d / m / extent - 1e-9)))
+        num_airy = cfg.field_stop_lambda_over_d or None
         self._optics_plain = hcipy.PyramidWavefrontSensorOptics(
-            pupil.grid, out_grid, separation=d, pupil_diameter=d, wavelength_0=cfg.wavelength_m,
-            q=cfg.focal_sampling)
+            pupil.grid, out_grid, separation=cfg.pupil_separation * d, pupil_diameter=d,
+            wavelength_0=cfg.wavelength_m, q=q, num_airy=num_airy)
         if cfg.modulation_lambda_over_d > 0:
             self._optics = hcipy.ModulatedPyramidWavefrontSensorOptics(
                 self._optics_plain, cfg.modulation_lambda_over_d * cfg.wavelength_m / d,
@@ -84,8 +93,7 @@ class PyramidSensor:
             power = np.sum([np.asarray(w.power) for w in out], axis=0) / len(out)
         else:
             power = np.asarray(out.power)
-        n = 2 * self.n_sub
-        img = power.reshape(n * self._bin, n * self._bin).reshape(n, self._bin, n, self._bin).sum(axis=(1, 3))
+        img = self._bin_detector(power)
         if rng is not None:
             if self.cfg.photon_noise:
                 img = rng.poisson(np.maximum(img, 0)).astype(float)
@@ -93,9 +101,24 @@ class PyramidSensor:
                 img = img + rng.normal(0.0, self.cfg.read_noise_e, img.shape)
         return img
 
+    def _bin_detector(self, power: np.ndarray) -> np.ndarray:
+        """Detector pixels summed to subapertures: the whole detector binned when the far pupil images start on
+        a bin boundary (images touching: the default), else the four pupil images, stacked (4, n, n)."""
+        b, s, o = self._bin, self.n_sub, self._offset
+        w = o + s * b
+        power = power.reshape(w, w)
+        if o % b == 0:
+            return power.reshape(w // b, b, w // b, b).sum(axis=(1, 3))
+        m = s * b
+        return np.stack([power[r:r + m, c:c + m].reshape(s, b, s, b).sum(axis=(1, 3))
+                         for r, c in ((0, 0), (0, o), (o, 0), (o, o))])
+
     def _quadrants(self, img: np.ndarray) -> np.ndarray:
-        s = self.n_sub
-        return np.stack([img[:s, :s], img[:s, s:], img[s:, :s], img[s:, s:]])
+        """The four pupil images, each ``subapertures`` across (pixels between them are not read)."""
+        if img.ndim == 3:
+            return img
+        s, o = self.n_sub, self._offset // self._bin
+        return np.stack([img[r:r + s, c:c + s] for r, c in ((0, 0), (0, o), (o, 0), (o, o))])
 
     def _estimate(self, img: np.ndarray, subtract: bool = True) -> np.ndarray:
         q = self._quadrants(img)[:, self.valid]
@@ -121,16 +144,23 @@ class PyramidSensor:
 
 
 class IdealSensor:
-    """Noiseless least-squares projection of the residual path onto the DM influence functions."""
+    """Noiseless least-squares projection of the piston-free residual path onto the DM influence functions.
+
+    Piston is removed first (the pupil-weighted mean): a sensor sees no piston, and the turbulence's piston
+    (of order a micron) would otherwise be fitted and land in the KL modes through the reconstructor, which
+    is orthogonal to piston in the pupil metric only."""
 
     linear = True
 
-    def __init__(self, fit: LeastSquaresFit) -> None:
+    def __init__(self, fit: LeastSquaresFit, aperture: np.ndarray) -> None:
         self._fit = fit
+        w = np.asarray(aperture, dtype=float)
+        self._weights = w / w.sum()
         self.n_signals = fit.gram.shape[0]
 
     def measure(self, opd: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        return self._fit(opd)
+        opd = np.asarray(opd)
+        return self._fit(opd - float(self._weights @ opd))
 
 
 def make_sensor(cfg: WFSConfig, pupil: Pupil, fit: Callable[[], LeastSquaresFit]) -> WavefrontSensor:
@@ -138,4 +168,4 @@ def make_sensor(cfg: WFSConfig, pupil: Pupil, fit: Callable[[], LeastSquaresFit]
     optics) only when needed."""
     if cfg.kind == "pyramid":
         return PyramidSensor(cfg, pupil)
-    return IdealSensor(fit())
+    return IdealSensor(fit(), pupil.aperture)

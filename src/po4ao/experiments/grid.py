@@ -1,0 +1,181 @@
+"""A grid of trainings: one full ``po4ao train`` per (condition, seed), in parallel worker processes.
+
+Each point runs in its own folder ``out/CONDITION__seedS`` (gain search on that condition, warm-up, policy
+episodes, final evaluation); a finished one (its ``summary.json`` exists) is skipped on a re-run, and a
+point that fails is recorded with its error, never allowed to stop the grid. ``results.json`` (every run,
+and mean/min/max per condition) and ``report.md`` (the experiment's own table) are rewritten after every
+point, atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import platform
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import ConfigError, load_config
+from ..io import atomic_write_text
+from ..metrics import median_in_range
+from ..runner_po4ao import run_training
+from ..threads import apply_threads, thread_environment
+
+
+@dataclass(frozen=True)
+class Condition:
+    name: str
+    overrides: tuple[str, ...]
+    """``section.field=value`` lines, relative to the preset."""
+
+
+Report = Callable[[dict[str, Any]], str]
+"""Writes ``report.md`` from what ``results.json`` holds."""
+
+AGGREGATED = ("reward_ratio", "contrast_gain_2_6", "contrast_gain_outer", "speckle_variance_gain_2_6",
+              "worst_episode_rms_ratio", "trips", "residual_rms_nm_integrator", "residual_rms_nm_po4ao",
+              "strehl_integrator", "strehl_po4ao")
+
+
+def _speckle_gain(s: dict[str, Any], lo: float = 2.0, hi: float = 6.0) -> float | None:
+    """Median over ``lo..hi`` lambda/D of the integrator's temporal speckle variance over PO4AO's."""
+    try:
+        ref = s["evaluation"]["integrator"]["contrast_profile"]
+        cand = s["evaluation"]["po4ao"]["contrast_profile"]
+        ratio = np.asarray(ref["speckle_variance"], float) / np.asarray(cand["speckle_variance"], float)
+        value = median_in_range(np.asarray(ref["separation_lambda_over_d"]), ratio, lo, hi)
+    except (KeyError, TypeError, ValueError):
+        return None
+    return float(value) if np.isfinite(value) else None
+
+
+def metrics(s: dict[str, Any]) -> dict[str, Any]:
+    """The per-run numbers a grid reports, from a training's ``summary.json``."""
+    cg = s.get("contrast_gain") or {}
+    outer = next((v for k, v in cg.items() if k != "2-6_lambda_over_d"), None)
+    sv = s["supervisor"]
+    return {"aborted": None, "gain": s["gain"], "reward_ratio": s.get("reward_ratio"),
+            "contrast_gain_2_6": cg.get("2-6_lambda_over_d"), "contrast_gain_outer": outer,
+            "speckle_variance_gain_2_6": _speckle_gain(s),
+            "residual_rms_nm_integrator": s.get("residual_rms_nm_integrator"),
+            "residual_rms_nm_po4ao": s.get("residual_rms_nm"),
+            "strehl_integrator": s.get("strehl_integrator"), "strehl_po4ao": s.get("strehl_po4ao"),
+            "worst_episode_rms_ratio": s["worst_episode_rms_ratio"], "trips": sv["trips"],
+            "fallback_frames_after_warmup": sv["fallback_frames_after_warmup"], "handed_over": sv["handed_over"],
+            "first_policy_episode": sv["first_policy_episode"], "rollbacks": sv["rollbacks"],
+            "eval_trips": len(s["evaluation"]["po4ao"]["supervisor"]["trips"]) if "evaluation" in s else None,
+            "train_seconds_per_episode": s.get("train_seconds_per_episode"),
+            "wall_seconds": s.get("wall_seconds")}
+
+
+def _run_one(preset: str, config_file: str | None, base_overrides: tuple[str, ...], cond: Condition, seed: int,
+             episodes: int, out: str, cache_dir: str | None) -> dict[str, Any]:
+    """One grid point, in a worker process. Never raises: an error is the result."""
+    t0 = time.perf_counter()
+    folder = Path(out) / f"{cond.name}__seed{seed}"
+    try:
+        cfg = load_config(preset, config_file, (*base_overrides, *cond.overrides))
+        apply_threads(cfg.threads)
+        summary = run_training(cfg, seed, episodes, folder, cache_dir)
+        return {"condition": cond.name, "seed": seed, "folder": str(folder), **metrics(summary)}
+    except Exception as exc:  # noqa: BLE001 - a failed grid point is recorded, not fatal to the grid
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return {"condition": cond.name, "seed": seed, "folder": str(folder), "aborted": last,
+                "wall_seconds": time.perf_counter() - t0}
+
+
+def _load_done(folder: Path, cond: Condition, seed: int) -> dict[str, Any] | None:
+    path = folder / f"{cond.name}__seed{seed}" / "summary.json"
+    if not path.is_file():
+        return None
+    try:
+        return {"condition": cond.name, "seed": seed, "folder": str(path.parent),
+                **metrics(json.loads(path.read_text()))}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean, min and max over the finished runs of one condition."""
+    ok = [r for r in rows if not r.get("aborted")]
+
+    def stat(key: str) -> dict[str, float] | None:
+        v = np.array([r[key] for r in ok if r.get(key) is not None], dtype=float)
+        return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())} if v.size else None
+
+    return {"runs": len(rows), "aborted": len(rows) - len(ok), **{k: stat(k) for k in AGGREGATED}}
+
+
+def select(conditions: Sequence[Condition], only: list[str] | None) -> list[Condition]:
+    grid = [c for c in conditions if not only or c.name in only]
+    if only and len(grid) != len(set(only)):
+        known = ", ".join(c.name for c in conditions)
+        raise ConfigError(f"--conditions: unknown name in {only}; known: {known}")
+    return grid
+
+
+def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: list[int], episodes: int, out: Path,
+             report: Report, workers: int = 1, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
+             progress: bool = True, config_file: str | None = None, extra: dict[str, Any] | None = None
+             ) -> dict[str, Any]:
+    """Run (or complete) ``grid`` x ``seeds``; returns what ``results.json`` holds."""
+    cfg = load_config(preset, config_file, base_overrides)
+    for cond in grid:  # every point's config is valid before any work
+        load_config(preset, config_file, (*base_overrides, *cond.overrides))
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[dict[str, Any]] = []
+    todo = []
+    for cond in grid:
+        for seed in seeds:
+            done = _load_done(out, cond, seed)
+            if done is not None:
+                results.append(done)
+            else:
+                todo.append((cond, seed))
+    header = {"experiment": experiment, "preset": preset, "seeds": seeds, "episodes": episodes,
+              "conditions_run": [c.name for c in grid], **(extra or {})}
+    if progress:
+        print(f"{experiment} on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
+              f"{len(todo)} to run on {workers} worker(s), {episodes} episodes each")
+    os.environ.update(thread_environment(cfg.threads))  # the workers' BLAS pools, before they import numpy
+    # spawn, not fork: a child forked from a process whose torch/OpenMP pools have run can hang on a lock it
+    # inherited (seen: the test suite's worker slept forever)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
+        futures = [pool.submit(_run_one, preset, config_file, base_overrides, c, s, episodes, str(out),
+                               cache_dir) for c, s in todo]
+        for fut in as_completed(futures):
+            r = fut.result()
+            results.append(r)
+            if progress:
+                what = (f"aborted: {r['aborted']}" if r["aborted"] else
+                        f"reward ratio {r['reward_ratio']:.2f}, worst episode {r['worst_episode_rms_ratio']:.2f}x, "
+                        f"{r['trips']} trips")
+                print(f"  {r['condition']} seed {r['seed']}: {what}", flush=True)
+            _write(out, header, results, report)
+    return _write(out, header, results, report)
+
+
+def _write(out: Path, header: dict[str, Any], rows: list[dict[str, Any]], report: Report) -> dict[str, Any]:
+    rows = sorted(rows, key=lambda r: (r["condition"], r["seed"]))
+    by_cond: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_cond.setdefault(r["condition"], []).append(r)
+    result = {**header, "date": time.strftime("%Y-%m-%d"),
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+              "runs": rows, "conditions": {c: aggregate(v) for c, v in by_cond.items()}}
+    atomic_write_text(out / "results.json", json.dumps(result, indent=2))
+    atomic_write_text(out / "report.md", report(result))
+    return result
+
+
+def fmt(v: Any, spec: str = ".2f") -> str:
+    return "n/a" if v is None else format(v, spec)
