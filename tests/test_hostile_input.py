@@ -354,3 +354,27 @@ def test_out_path_that_cannot_be_written_fails_first(tmp_path, command):
     code, err = _run_cli([command, "--preset", "tiny", "--frames", "400", "--out", str(out), "--quiet"])
     assert code == 2 and len(err) == 1 and err[0].startswith("po4ao: error: --out") and "cannot be written" in err[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_checkpoint_evaluates_and_trains_on_other_winds_but_keeps_its_geometry(checkpoint, tmp_path):
+    """The paper's data mismatch needs evaluation and training under another atmosphere; a change that breaks
+    what was trained (the grid, the networks) is refused in one line."""
+    ev = tmp_path / "ev"
+    code, err = _run_cli(["evaluate", "--checkpoint", str(checkpoint), "--frames", "20", "--out", str(ev),
+                          "--set", "atmosphere.wind_speeds_mps=[10,15]", "--quiet"])
+    assert code == 0, err
+    assert "- 10.0\n  - 15.0" in (ev / "config.yaml").read_text()
+    for argv, needle in ((["evaluate", "--checkpoint", str(checkpoint), "--set", "dm.actuators_across=11"],
+                          "dm.actuators_across"),
+                         (["train", "--resume", str(checkpoint.parent), "--set", "po4ao.filters=8"], "po4ao.filters"),
+                         (["evaluate", "--checkpoint", str(checkpoint), "--set", "wfs.subapertures=4"],
+                          "wfs.subapertures")):
+        code, err = _run_cli([*argv, "--out", str(tmp_path / "never"), "--quiet"])
+        assert code == 2 and len(err) == 1 and needle in err[0] and "trained checkpoint" in err[0], err
+    res = tmp_path / "resumed"
+    code, err = _run_cli(["train", "--resume", str(checkpoint.parent), "--frames", "40", "--out", str(res),
+                          "--set", "atmosphere.wind_directions_deg=[90,180]", "--set", "po4ao.policy_lr=0.0005",
+                          "--quiet", "--no-eval"])
+    assert code == 0, err
+    saved = json.loads((res / "checkpoint" / "meta.json").read_text())["config"]
+    assert saved["atmosphere"]["wind_directions_deg"] == [90.0, 180.0] and saved["po4ao"]["policy_lr"] == 0.0005

@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="re-run the final evaluation of a saved PO4AO checkpoint")
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
+    p.add_argument("--config", default=None, metavar="FILE.yaml",
+                   help="overrides of the checkpoint's config (atmosphere, star, noise, eval, supervisor only)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="one override, e.g. --set atmosphere.wind_speeds_mps=[20,30] (evaluate on other winds)")
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--out", default=None)
     p.add_argument("--cache-dir", default=None)
@@ -229,8 +233,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     progress = not args.quiet
     saved = None
     if args.resume:
+        from .config import CHANGEABLE_ON_CHECKPOINT, TRAINING_RATES, changed_config
+
         saved = read_training(args.resume)
-        cfg = saved.cfg
+        # training goes on under other turbulence, noise or rates if asked (the paper's data mismatch);
+        # the geometry and the networks are the checkpoint's
+        cfg = changed_config(saved.cfg, args.config, args.overrides, CHANGEABLE_ON_CHECKPOINT + TRAINING_RATES)
+        saved.cfg = cfg
         out = Path(args.out) if args.out else Path(args.resume)
         if out.name == "checkpoint":
             out = out.parent
@@ -275,13 +284,14 @@ def _print_summary(s: dict) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .config import changed_config
     from .env import make_env
     from .runner_po4ao import build_summary, final_evaluation, read_training, resume_state, write_outputs
     from .threads import apply_threads
 
     _positive("frames", args.frames)
     saved = read_training(args.checkpoint)
-    cfg = saved.cfg
+    cfg = saved.cfg = changed_config(saved.cfg, args.config, args.overrides)  # e.g. other winds
     apply_threads(cfg.threads)
     _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)

@@ -1,6 +1,16 @@
 """Configuration: frozen dataclasses per part, YAML presets, validation with field-named errors."""
 
-from .loader import config_from_dict, dump_config, list_presets, load_config, parse_override, read_yaml_file
+from .loader import (
+    CHANGEABLE_ON_CHECKPOINT,
+    TRAINING_RATES,
+    changed_config,
+    config_from_dict,
+    dump_config,
+    list_presets,
+    load_config,
+    parse_override,
+    read_yaml_file,
+)
 from .schema import (
     AtmosphereConfig,
     Config,
@@ -18,7 +28,26 @@ from .schema import (
 )
 
 __all__ = [
-    "AtmosphereConfig", "Config", "ConfigError", "DMConfig", "EvalConfig", "LoopConfig", "MisregistrationConfig",
-    "PO4AOConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig", "ThreadsConfig", "WFSConfig", "config_from_dict", "dump_config",
-    "list_presets", "load_config", "parse_override", "read_yaml_file",
+    "CHANGEABLE_ON_CHECKPOINT",
+    "TRAINING_RATES",
+    "AtmosphereConfig",
+    "Config",
+    "ConfigError",
+    "DMConfig",
+    "EvalConfig",
+    "LoopConfig",
+    "MisregistrationConfig",
+    "PO4AOConfig",
+    "ScienceConfig",
+    "SupervisorConfig",
+    "TelescopeConfig",
+    "ThreadsConfig",
+    "WFSConfig",
+    "changed_config",
+    "config_from_dict",
+    "dump_config",
+    "list_presets",
+    "load_config",
+    "parse_override",
+    "read_yaml_file",
 ]

@@ -239,3 +239,45 @@ def _plain(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [_plain(v) for v in obj]
     return obj
+
+
+CHANGEABLE_ON_CHECKPOINT = ("atmosphere.", "wfs.magnitude", "wfs.photons_per_frame_0mag", "wfs.photon_noise",
+                            "wfs.read_noise_e", "eval.", "supervisor.", "threads.")
+"""What a trained checkpoint may be evaluated or trained on with other values: the turbulence, the star and the
+detector noise, the evaluation, the supervisor and the thread pools. The grid, the mirror, the sensor's optics,
+the loop and the networks' shapes are what was trained."""
+TRAINING_RATES = tuple(f"po4ao.{k}" for k in ("dynamics_lr", "policy_lr", "dynamics_iterations", "policy_iterations",
+                                               "batch_size", "action_penalty", "disagreement_penalty", "grad_clip",
+                                               "capacity_episodes", "handover_margin"))
+"""Also changeable when training goes on (``train --resume``): optimiser and data-set settings."""
+
+
+def _leaves(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_leaves(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def changed_config(cfg: Config, config_file: str | Path | None, overrides: Sequence[str],
+                   allowed: Sequence[str] = CHANGEABLE_ON_CHECKPOINT) -> Config:
+    """``cfg`` (a checkpoint's) with a file and ``--set`` lines applied, refusing any change outside ``allowed``
+    prefixes with a :class:`ConfigError` that names the field."""
+    data = cfg.to_dict()
+    if config_file is not None:
+        extra = read_yaml_file(config_file)
+        if "preset" in extra:
+            raise ConfigError(f"config file {config_file}: 'preset' is chosen with --preset, not in the file")
+        data = _merge(data, extra)
+    for text in overrides:
+        data = _merge(data, parse_override(text))
+    new = _build(Config, data, "")
+    before, after = _leaves(cfg.to_dict()), _leaves(new.to_dict())
+    for key, value in after.items():
+        if before.get(key) != value and not key.startswith(tuple(allowed)):
+            raise ConfigError(f"{key}: cannot change on a trained checkpoint (it was trained with "
+                              f"{_short(before.get(key), 40)}); only {', '.join(p.rstrip('.') for p in allowed)} may")
+    return new
