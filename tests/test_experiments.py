@@ -59,3 +59,18 @@ def test_experiment_default_presets(capsys):
     assert main(["experiment", "--list"]) == 0
     out = capsys.readouterr().out
     assert "lab-winds" in out and "default preset: lab" in out and "noise" in out
+
+
+def test_data_mismatch_on_tiny(tmp_path):
+    out = tmp_path / "dm"
+    argv = ["experiment", "data-mismatch", "--preset", "tiny", "--seeds", "0", "--frames", "1000", "--out", str(out),
+            "--quiet"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    (run,) = res["runs"]
+    assert run["contrast_gain_2_6"] > 0 and len(run["recovery_ratios"]) == 5
+    trained = (out / "seed0" / "trained" / "config.yaml").read_text()
+    evaluated = (out / "seed0" / "evaluated" / "config.yaml").read_text()
+    assert "- 10.0\n  - 15.0" in trained and "- 20.0\n  - 30.0" in evaluated  # tiny's winds: 20, 30 m/s
+    assert "capacity_episodes: 5" in evaluated
+    assert "frames to recover" in (out / "report.md").read_text()

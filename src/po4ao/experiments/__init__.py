@@ -14,9 +14,10 @@ from .paper import PAPER
 EXPERIMENTS = {
     "robustness": "PO4AO vs the per-condition tuned integrator over winds, r0 and magnitudes (one factor at a time)",
     **{name: exp.description for name, exp in PAPER.items()},
+    "data-mismatch": "train on halved, turned winds; evaluate on the true ones; recover with a bounded data set",
 }
 
-DEFAULT_PRESETS = {"robustness": "small", **{name: exp.preset for name, exp in PAPER.items()}}
+DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", **{name: exp.preset for name, exp in PAPER.items()}}
 
 
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
@@ -25,6 +26,10 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
         from .robustness import run_robustness
 
         return run_robustness(preset, seeds, episodes, out, **kw)
+    if name == "data-mismatch":
+        from .mismatch import run_mismatch
+
+        return run_mismatch(preset, seeds, episodes, out, **kw)
     from .paper import run_paper
 
     return run_paper(name, preset, seeds, episodes, out, **kw)

@@ -6,7 +6,9 @@ dm: {actuators_across: 41, pitch_m: 0.2, coupling: 0.3, active_threshold: 0.02}
 wfs: {kind: pyramid, subapertures: 41, modulation_lambda_over_d: 0.0, modulation_steps: 1,
       pupil_separation: 1.5, field_stop_lambda_over_d: 41,
       wavelength_m: 0.85e-6, magnitude: 0, photons_per_frame_0mag: 1.25e8}
-loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.4, kl_fraction: 0.85, bootstrap: fit}
+# kl_fraction 0.7: with 85 % of the modes the non-modulated loop ran away after about 1300 frames (61 -> 1390 nm);
+# with 70 % it held 64-67 nm per 1000 frames over 5000 at the searched gain 0.9
+loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.9, kl_fraction: 0.7, bootstrap: fit}
 science: {wavelength_m: 1.65e-6, coronagraph: perfect}
 eval: {gain_candidates: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]}
 po4ao: {history_obs: 15, history_act: 15, episode_frames: 500, warmup_episodes: 10}
