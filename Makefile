@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/frame_cost.py
 	$(VENV)/bin/python benchmarks/control_latency.py
 	$(VENV)/bin/python benchmarks/training_time.py
+	$(VENV)/bin/python benchmarks/paired_threads.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
