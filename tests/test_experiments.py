@@ -74,3 +74,19 @@ def test_data_mismatch_on_tiny(tmp_path):
     assert "- 10.0\n  - 15.0" in trained and "- 20.0\n  - 30.0" in evaluated  # tiny's winds: 20, 30 m/s
     assert "capacity_episodes: 5" in evaluated
     assert "frames to recover" in (out / "report.md").read_text()
+
+
+def test_optical_gain_on_tiny(tmp_path):
+    """The measured modal optical gains follow the physics: below 1 on a closed-loop residual, and lower at
+    600 nm than at 850 nm (the same optical path is a larger phase); PO4AO's shadow gains are recorded."""
+    out = tmp_path / "og"
+    argv = ["experiment", "optical-gain", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--out", str(out),
+            "--quiet"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    by_wl = {r["wavelength_nm"]: r for r in res["runs"]}
+    for band, og850 in by_wl[850]["optical_gain"].items():
+        assert 0.5 < by_wl[600]["optical_gain"][band] < og850 < 1.02, band
+    for r in res["runs"]:
+        assert all(0 < v < 5 for v in r["effective_gain"].values())
+    assert (out / "optical_gain.png").is_file() and "measured optical gain" in (out / "report.md").read_text()

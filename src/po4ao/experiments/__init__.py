@@ -15,9 +15,10 @@ EXPERIMENTS = {
     "robustness": "PO4AO vs the per-condition tuned integrator over winds, r0 and magnitudes (one factor at a time)",
     **{name: exp.description for name, exp in PAPER.items()},
     "data-mismatch": "train on halved, turned winds; evaluate on the true ones; recover with a bounded data set",
+    "optical-gain": "PO4AO's effective modal gains at WFS 850 and 600 nm, beside the bench's measured optical gains",
 }
 
-DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", **{name: exp.preset for name, exp in PAPER.items()}}
+DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", **{name: exp.preset for name, exp in PAPER.items()}}
 
 
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
@@ -26,6 +27,10 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
         from .robustness import run_robustness
 
         return run_robustness(preset, seeds, episodes, out, **kw)
+    if name == "optical-gain":
+        from .optical_gain import run_optical_gain
+
+        return run_optical_gain(preset, seeds, episodes, out, **kw)
     if name == "data-mismatch":
         from .mismatch import run_mismatch
 

@@ -1,0 +1,170 @@
+"""The paper's optical-gain experiment (Fig. "og"), and the bench's own modal optical gains beside it.
+
+Per WFS wavelength (850 and 600 nm by default), in ``out/wfsNNNnm__seedS``:
+
+1. PO4AO is trained on that bench (``trained/``, the usual training folder);
+2. the integrator then drives the loop for ``eval.frames`` frames while the trained policy runs in shadow:
+   it sees the same observations and the integrator's actions in its history, and what it *would* command
+   is recorded, never applied. Per controlled KL mode, ``std(a_po4ao) / std(o_int)`` is PO4AO's effective
+   modal gain on the integrator's loop (the paper's quantity);
+3. beyond the paper (which used a semi-analytic model): the modal optical gains are measured on the bench.
+   At a few closed-loop residuals, each controlled KL mode is pushed and pulled by ``probe_nm`` on top of
+   the residual; the reconstructed response of that mode, over the calibrated one (1, about a flat
+   wavefront), is its optical gain. A controller that compensates optical gains has its effective gain
+   rising as the optical gain falls.
+
+The report gives both per band of modes, and their ratios between the two wavelengths.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import load_config
+from ..control.integrator import Integrator
+from ..control.po4ao import PO4AOAgent
+from ..env import NM, AOEnv, make_env
+from ..io import atomic_write_text, save_npz
+from ..runner_po4ao import read_training, resume_state, run_training
+from ..threads import apply_threads
+from .grid import fmt
+
+PAPER = ("PO4AO's modal gain std(a)/std(o) is higher at the shorter WFS wavelength, where the optical gains are "
+         "lower: it compensates them (Fig. og)")
+BANDS = (("low order", 0.0, 0.25), ("mid order", 0.25, 0.6), ("high order", 0.6, 1.0))
+"""Bands of the controlled KL modes, as shares of their count."""
+
+
+def shadow_gains(env: AOEnv, agent: PO4AOAgent, gain: float, seed: int, frames: int, settle: int,
+                 probes: int, probe_nm: float) -> dict[str, np.ndarray]:
+    """The integrator drives; the policy proposes in shadow. Returns per controlled mode the effective gains
+    and the measured optical gains (mean over ``probes`` residual snapshots)."""
+    cal = env.calibration
+    k = cal.controlled_modes
+    gk = cal.gram @ k  # coefficient of a command vector on mode i: (G K)_i . v (K^T G K = I)
+    integrator = Integrator(gain)
+    obs, _ = env.reset(seed=seed)
+    integrator.reset()
+    agent.reset()
+    o_coef, a_coef = [], []
+    probe_at = set(np.linspace(settle, settle + frames - 1, probes).astype(int).tolist())
+    og = []
+    for t in range(settle + frames):
+        a_po = agent.propose(obs)
+        a_int = integrator.act(obs)
+        agent.commit(a_int)
+        if t >= settle:
+            o_coef.append(env.from_grid(obs) @ gk)
+            a_coef.append(env.from_grid(a_po) @ gk)
+        if t in probe_at:
+            og.append(_optical_gains(env, k, gk, probe_nm))
+        obs, _, _, _, _ = env.step(a_int)
+        integrator.observe(obs, a_int)
+    o, a = np.asarray(o_coef), np.asarray(a_coef)
+    so = o.std(axis=0)
+    return {"std_obs": so, "std_po4ao": a.std(axis=0), "effective_gain": a.std(axis=0) / np.maximum(so, 1e-12),
+            "optical_gain": np.mean(og, axis=0)}
+
+
+def _optical_gains(env: AOEnv, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
+    """Push-pull of every controlled mode on top of the current closed-loop residual (noiseless)."""
+    bench, rec = env.bench, env.calibration.reconstructor
+    res = env.residual_opd
+    amp = probe_nm * NM
+    out = np.empty(k.shape[1])
+    for i in range(k.shape[1]):
+        shape = bench.dm.opd(k[:, i] * amp)
+        plus = rec @ bench.measure(res + shape, None)
+        minus = rec @ bench.measure(res - shape, None)
+        out[i] = float((plus - minus) @ gk[:, i]) / (2 * amp)
+    return out
+
+
+def _bands(x: np.ndarray) -> dict[str, float]:
+    """Median per band of modes (the first ten; then shares of the controlled modes)."""
+    n = len(x)
+    out = {"modes 1-10": float(np.median(x[:min(10, n)]))}
+    for name, lo, hi in BANDS:
+        a = int(lo * n)
+        out[name] = float(np.median(x[a:max(int(hi * n), a + 1)]))
+    return out
+
+
+def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wavelengths_nm: tuple[float, ...] = (850, 600),
+                     probes: int = 3, probe_nm: float = 5.0, base_overrides: tuple[str, ...] = (),
+                     cache_dir: str | None = None, progress: bool = True, config_file: str | None = None,
+                     **_: Any) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in seeds:
+        for wl in wavelengths_nm:
+            cfg = load_config(preset, config_file, (*base_overrides, f"wfs.wavelength_m={wl * 1e-9:g}"))
+            apply_threads(cfg.threads)
+            folder = out / f"wfs{wl:g}nm__seed{seed}"
+            if not (folder / "trained" / "summary.json").is_file():
+                run_training(cfg, seed, episodes, folder / "trained", cache_dir, progress, evaluate=False)
+            saved = read_training(folder / "trained")
+            env = make_env(cfg, cache_dir)
+            state = resume_state(saved, env)
+            agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
+                               state.learner.version)
+            g = shadow_gains(env, agent, state.gain, seed + cfg.eval.seed_offset, cfg.eval.frames,
+                             cfg.eval.settle_frames, probes, probe_nm)
+            save_npz(folder / "modal_gains.npz", g)
+            rows.append({"seed": seed, "wavelength_nm": wl, "integrator_gain": state.gain,
+                         "effective_gain": _bands(g["effective_gain"]), "optical_gain": _bands(g["optical_gain"]),
+                         "folder": str(folder)})
+            if progress:
+                print(f"  {wl:g} nm seed {seed}: effective gain {rows[-1]['effective_gain']}, optical gain "
+                      f"{rows[-1]['optical_gain']}", flush=True)
+    res = {"experiment": "optical-gain", "preset": preset, "seeds": seeds, "episodes": episodes,
+           "wavelengths_nm": list(wavelengths_nm), "probe_nm": probe_nm, "date": time.strftime("%Y-%m-%d"),
+           "machine": f"{platform.machine()}, {os.cpu_count()} cores", "paper": PAPER, "runs": rows}
+    atomic_write_text(out / "results.json", json.dumps(res, indent=2))
+    atomic_write_text(out / "report.md", _report(res))
+    _figure(out, res)
+    return res
+
+
+def _report(res: dict[str, Any]) -> str:
+    lines = [f"# `optical-gain` on `{res['preset']}`", "",
+             (f"PO4AO trained at each WFS wavelength ({res['episodes']} episodes), then run in shadow beside the "
+              f"integrator; optical gains probed with {res['probe_nm']:g} nm RMS push-pulls on the closed-loop "
+              f"residual. {res['date']}, {res['machine']}. Command: `po4ao experiment optical-gain --preset "
+              f"{res['preset']} --seeds {' '.join(map(str, res['seeds']))}`."), "", f"Paper: {res['paper']}.", "",
+             "| seed | WFS wavelength (nm) | band | PO4AO effective gain std(a)/std(o) | measured optical gain |",
+             "|---|---|---|---|---|"]
+    for r in res["runs"]:
+        for band in r["effective_gain"]:
+            lines.append(f"| {r['seed']} | {r['wavelength_nm']:g} | {band} | {fmt(r['effective_gain'][band])} | "
+                         f"{fmt(r['optical_gain'][band])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _figure(out: Path, res: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for r in res["runs"]:
+        z = np.load(Path(r["folder"]) / "modal_gains.npz")
+        label = f"{r['wavelength_nm']:g} nm, seed {r['seed']}"
+        ax[0].plot(z["effective_gain"], label=label)
+        ax[1].plot(z["optical_gain"], label=label)
+    ax[0].set(xlabel="KL mode", ylabel="std(a_PO4AO) / std(o_int)", title="PO4AO's effective modal gain")
+    ax[1].set(xlabel="KL mode", ylabel="response / calibrated response", title="measured optical gain")
+    for a in ax:
+        a.legend()
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "optical_gain.png", dpi=110)
+    plt.close(fig)
