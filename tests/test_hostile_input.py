@@ -69,7 +69,7 @@ def _one_line_naming_a_field(msg):
     return "\n" not in msg and len(msg) < 400 and any(s in msg for s in SECTIONS)
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=600, deadline=None, derandomize=True)
 @given(field=st.sampled_from(FIELDS), value=VALUES)
 def test_any_value_in_any_field_is_accepted_finite_or_refused_in_one_line(field, value):
     try:
@@ -90,7 +90,7 @@ def _run_cli(argv):
     return code, err.getvalue().strip().splitlines()
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(field=st.sampled_from(FIELDS), value=VALUES)
 def test_cli_config_values_exit_0_or_2_in_one_line(field, value):
     """The whole CLI path (config, then a deliberately bad --gain so nothing is simulated)."""
@@ -110,7 +110,7 @@ SUFFIX = {"run": ["--gain", "7"], "train": ["--frames", "1"], "experiment": ["ro
           "evaluate": ["--checkpoint", "/nonexistent/run"]}
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(command=st.sampled_from(sorted(SUFFIX)), tokens=st.lists(st.sampled_from(TOKENS), max_size=8))
 def test_cli_random_arguments_never_trace_back(command, tokens):
     cwd = os.getcwd()
