@@ -184,6 +184,7 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
     """Integrator on the ideal sensor: residual^2 - fitting^2 against the frozen-flow error of a pure
     ``delay_frames`` delay on the corrected band, within 1.5x (measured 1.06x at g 0.5, 0.80x at g 0.8)."""
     from po4ao.control.integrator import Integrator
+    from po4ao.runner import rollout
 
     env, cfg = ideal_small, ideal_small.cfg
     a = cfg.atmosphere
@@ -194,15 +195,8 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
     theory = np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
         * a.r0_wavelength_m / (2 * np.pi) * 1e9
     for gain in (0.5, 0.8):
-        ctl = Integrator(gain)
         obs, _ = env.reset(seed=3)
-        ctl.reset()
-        rms = []
-        for _ in range(350):
-            act = ctl.act(obs)
-            obs, _, _, _, info = env.step(act)
-            ctl.observe(obs, act)
-            rms.append(info["residual_rms_nm"])
+        rms = rollout(env, Integrator(gain), 350, obs)[0].residual_rms_nm
         temporal = np.sqrt(np.mean(np.square(rms[100:])) - fit2)
         assert theory / 1.5 < temporal < 1.5 * theory, (gain, temporal, theory)
 
@@ -263,17 +257,11 @@ def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid()
 def test_non_modulated_loop_holds_from_open_loop():
     from po4ao.control.integrator import Integrator
     from po4ao.env import make_env
+    from po4ao.runner import rollout
 
     env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
-    ctl = Integrator(0.9)
     obs, _ = env.reset(seed=2)
-    ctl.reset()
-    rms = []
-    for _ in range(900):
-        act = ctl.act(obs)
-        obs, _, _, _, info = env.step(act)
-        ctl.observe(obs, act)
-        rms.append(info["residual_rms_nm"])
+    rms = rollout(env, Integrator(0.9), 900, obs)[0].residual_rms_nm
     late, mid = np.mean(rms[-300:]), np.mean(rms[150:450])
     # closed (measured 53-55 nm per 300 frames over 1500; the modulated tiny at g 0.6: 58-62) and not drifting
     assert late < 75 and late < 1.2 * mid

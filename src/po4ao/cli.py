@@ -246,12 +246,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = load_config(args.preset, args.config, args.overrides)
         out = run_dir(args.out, cfg.preset, "po4ao", args.seed)
-        check_output_dir(out, allow_existing=True, error=CLIError)
-        if out.is_dir() and not out.is_symlink():
-            remove_stale(out / "checkpoint")  # a run killed before its first checkpoint left only these
-        if out.is_dir() and not out.is_symlink() and any(out.iterdir()):
+    check_output_dir(out, allow_existing=True, error=CLIError)  # after it, `out` is a folder or absent
+    if saved is None and out.is_dir():
+        remove_stale(out / "checkpoint")  # a run killed before its first checkpoint left only these
+        if any(out.iterdir()):
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
-    check_output_dir(out, allow_existing=True, error=CLIError)
     apply_threads(cfg.threads)
     pc = cfg.po4ao
     episodes = _episodes(args.frames, 10 if args.resume else pc.warmup_episodes + 10, pc.episode_frames)

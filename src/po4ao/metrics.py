@@ -29,13 +29,14 @@ def median_in_range(x: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float
     return float(np.median(y[sel])) if sel.any() else float("nan")
 
 
-def contrast_gain(reference: dict, candidate: dict, lo: float, hi: float) -> float | None:
-    """Median over ``lo..hi`` (lambda/D) of ``reference``'s raw-contrast profile over ``candidate``'s (each a
-    ``contrast_profile`` dict of a summary); None if the range is empty."""
+def contrast_gain(reference: dict, candidate: dict, lo: float, hi: float, key: str = "raw_contrast") -> float | None:
+    """Median over ``lo..hi`` (lambda/D) of ``reference``'s ``key`` profile (raw contrast, or the temporal
+    ``speckle_variance``) over ``candidate``'s (each a ``contrast_profile`` dict of a summary); None if the range
+    is empty or the median is not finite."""
     if hi <= lo:
         return None
     sep = np.asarray(reference["separation_lambda_over_d"])
-    ratio = np.asarray(reference["raw_contrast"]) / np.asarray(candidate["raw_contrast"])
+    ratio = np.asarray(reference[key], dtype=float) / np.asarray(candidate[key], dtype=float)
     value = median_in_range(sep, ratio, lo, hi)
     return None if not np.isfinite(value) else value
 

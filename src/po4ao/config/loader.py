@@ -209,10 +209,8 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
         raise ConfigError(f"{prefix or 'config'}: {exc}") from None
 
 
-def load_config(preset: str = "small", config_file: str | Path | None = None,
-                overrides: Sequence[str] = ()) -> Config:
-    """Resolve preset, then file, then ``--set`` overrides, into a validated :class:`Config`."""
-    data: dict[str, Any] = _read_preset(preset)
+def _apply(data: dict[str, Any], config_file: str | Path | None, overrides: Sequence[str]) -> dict[str, Any]:
+    """``data`` with a YAML file of overrides, then ``--set`` lines, merged in (``preset`` may not be set there)."""
     if config_file is not None:
         extra = read_yaml_file(config_file)
         if "preset" in extra:
@@ -220,6 +218,13 @@ def load_config(preset: str = "small", config_file: str | Path | None = None,
         data = _merge(data, extra)
     for text in overrides:
         data = _merge(data, parse_override(text))
+    return data
+
+
+def load_config(preset: str = "small", config_file: str | Path | None = None,
+                overrides: Sequence[str] = ()) -> Config:
+    """Resolve preset, then file, then ``--set`` overrides, into a validated :class:`Config`."""
+    data = _apply(_read_preset(preset), config_file, overrides)
     data["preset"] = preset
     return _build(Config, data, "")
 
@@ -266,15 +271,7 @@ def changed_config(cfg: Config, config_file: str | Path | None, overrides: Seque
                    allowed: Sequence[str] = CHANGEABLE_ON_CHECKPOINT) -> Config:
     """``cfg`` (a checkpoint's) with a file and ``--set`` lines applied, refusing any change outside ``allowed``
     prefixes with a :class:`ConfigError` that names the field."""
-    data = cfg.to_dict()
-    if config_file is not None:
-        extra = read_yaml_file(config_file)
-        if "preset" in extra:
-            raise ConfigError(f"config file {config_file}: 'preset' is chosen with --preset, not in the file")
-        data = _merge(data, extra)
-    for text in overrides:
-        data = _merge(data, parse_override(text))
-    new = _build(Config, data, "")
+    new = _build(Config, _apply(cfg.to_dict(), config_file, overrides), "")
     before, after = _leaves(cfg.to_dict()), _leaves(new.to_dict())
     for key, value in after.items():
         if before.get(key) != value and not key.startswith(tuple(allowed)):

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..config import ConfigError, load_config
 from ..io import atomic_write_text
-from ..metrics import median_in_range
+from ..metrics import contrast_gain
 from ..runner_po4ao import run_training
 from ..threads import apply_threads, thread_environment
 
@@ -48,13 +48,11 @@ AGGREGATED = ("reward_ratio", "contrast_gain_2_6", "contrast_gain_outer", "speck
 def _speckle_gain(s: dict[str, Any], lo: float = 2.0, hi: float = 6.0) -> float | None:
     """Median over ``lo..hi`` lambda/D of the integrator's temporal speckle variance over PO4AO's."""
     try:
-        ref = s["evaluation"]["integrator"]["contrast_profile"]
-        cand = s["evaluation"]["po4ao"]["contrast_profile"]
-        ratio = np.asarray(ref["speckle_variance"], float) / np.asarray(cand["speckle_variance"], float)
-        value = median_in_range(np.asarray(ref["separation_lambda_over_d"]), ratio, lo, hi)
+        ev = s["evaluation"]
+        return contrast_gain(ev["integrator"]["contrast_profile"], ev["po4ao"]["contrast_profile"], lo, hi,
+                             key="speckle_variance")
     except (KeyError, TypeError, ValueError):
         return None
-    return float(value) if np.isfinite(value) else None
 
 
 def metrics(s: dict[str, Any]) -> dict[str, Any]:
@@ -169,9 +167,13 @@ def _write(out: Path, header: dict[str, Any], rows: list[dict[str, Any]], report
     by_cond: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         by_cond.setdefault(r["condition"], []).append(r)
-    result = {**header, "date": time.strftime("%Y-%m-%d"),
-              "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-              "runs": rows, "conditions": {c: aggregate(v) for c, v in by_cond.items()}}
+    return write_results(out, {**header, "runs": rows, "conditions": {c: aggregate(v) for c, v in by_cond.items()}},
+                         report)
+
+
+def write_results(out: Path, result: dict[str, Any], report: Report) -> dict[str, Any]:
+    """Stamp ``result`` with the date and the machine, then write ``results.json`` and ``report.md`` atomically."""
+    result = {**result, "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
     atomic_write_text(out / "results.json", json.dumps(result, indent=2))
     atomic_write_text(out / "report.md", report(result))
     return result

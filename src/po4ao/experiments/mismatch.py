@@ -14,10 +14,6 @@ Per seed, in ``out/seedS``:
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import platform
-import time
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +21,6 @@ import numpy as np
 
 from ..config import load_config
 from ..env import make_env
-from ..io import atomic_write_text
 from ..metrics import contrast_gain
 from ..runner import gain_search
 from ..runner_po4ao import (
@@ -38,7 +33,7 @@ from ..runner_po4ao import (
     write_outputs,
 )
 from ..threads import apply_threads
-from .grid import fmt
+from .grid import fmt, write_results
 
 PAPER = "PO4AO still better than the integrator close to the star; more wind-driven halo further out (Fig. mismatch)"
 
@@ -109,12 +104,8 @@ def run_mismatch(preset: str, seeds: list[int], episodes: int, out: Path, recove
             r = rows[-1]
             print(f"  seed {seed}: contrast gain 2-6 {fmt(r['contrast_gain_2_6'])}, outer "
                   f"{fmt(r['contrast_gain_outer'])}; frames to recover {r['frames_to_recover']}", flush=True)
-    res = {"experiment": "data-mismatch", "preset": preset, "seeds": seeds, "episodes": episodes,
-           "recover_episodes": recover_episodes, "date": time.strftime("%Y-%m-%d"),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores", "paper": PAPER, "runs": rows}
-    atomic_write_text(out / "results.json", json.dumps(res, indent=2))
-    atomic_write_text(out / "report.md", _report(res))
-    return res
+    return write_results(out, {"experiment": "data-mismatch", "preset": preset, "seeds": seeds, "episodes": episodes,
+                               "recover_episodes": recover_episodes, "paper": PAPER, "runs": rows}, _report)
 
 
 def _report(res: dict[str, Any]) -> str:

@@ -18,10 +18,6 @@ The report gives both per band of modes, and their ratios between the two wavele
 
 from __future__ import annotations
 
-import json
-import os
-import platform
-import time
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +27,10 @@ from ..config import load_config
 from ..control.integrator import Integrator
 from ..control.po4ao import PO4AOAgent
 from ..env import NM, AOEnv, make_env
-from ..io import atomic_write_text, save_npz
+from ..io import save_npz
 from ..runner_po4ao import read_training, resume_state, run_training
 from ..threads import apply_threads
-from .grid import fmt
+from .grid import fmt, write_results
 
 PAPER = ("PO4AO's modal gain std(a)/std(o) is higher at the shorter WFS wavelength, where the optical gains are "
          "lower: it compensates them (Fig. og)")
@@ -124,11 +120,9 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
             if progress:
                 print(f"  {wl:g} nm seed {seed}: effective gain {rows[-1]['effective_gain']}, optical gain "
                       f"{rows[-1]['optical_gain']}", flush=True)
-    res = {"experiment": "optical-gain", "preset": preset, "seeds": seeds, "episodes": episodes,
-           "wavelengths_nm": list(wavelengths_nm), "probe_nm": probe_nm, "date": time.strftime("%Y-%m-%d"),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores", "paper": PAPER, "runs": rows}
-    atomic_write_text(out / "results.json", json.dumps(res, indent=2))
-    atomic_write_text(out / "report.md", _report(res))
+    res = write_results(out, {"experiment": "optical-gain", "preset": preset, "seeds": seeds, "episodes": episodes,
+                              "wavelengths_nm": list(wavelengths_nm), "probe_nm": probe_nm, "paper": PAPER,
+                              "runs": rows}, _report)
     _figure(out, res)
     return res
 
