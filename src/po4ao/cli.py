@@ -1,4 +1,4 @@
-"""Command line: ``po4ao presets | calibrate | run | train | evaluate``.
+"""Command line: ``po4ao presets | calibrate | run | train | evaluate | experiment | compare``.
 
 Bad input (config values, files, checkpoints) prints one line naming the field or file and exits 2.
 Run folders are written to a temporary sibling and renamed into place at the end, so an interrupted
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
-from .control.registry import runnable
+from .control.registry import DEFAULT_COMPARISON, runnable
 from .io import check_output_dir, remove_stale, save_npz, staged_dir
 
 
@@ -85,6 +85,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
     p.add_argument("--out", default=None, help="results folder (default runs/{preset}__{experiment}); re-running "
                                                "skips the runs already done there")
+
+    p = sub.add_parser("compare", help="every controller on the same turbulence and noise per seed, in one table")
+    _common(p)
+    p.add_argument("--controllers", default=",".join(DEFAULT_COMPARISON),
+                   help=f"comma-separated, from {', '.join(runnable() + ('po4ao', 'reference'))} "
+                        f"(default: {','.join(DEFAULT_COMPARISON)})")
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1, 2])
+    p.add_argument("--frames", type=int, default=None,
+                   help="PO4AO's training frames including warm-up (default: warm-up + 10 episodes, as `train`)")
+    p.add_argument("--out", default=None, help="results folder (default runs/{preset}__compare); re-running skips "
+                                               "the seeds already done there")
 
     p = sub.add_parser("evaluate", help="re-run the final evaluation of a saved PO4AO checkpoint")
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
@@ -182,7 +193,7 @@ def _write_summary(path: Path, summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
-    from .control.registry import CONTROLLERS, make_controller
+    from .control.registry import CONTROLLERS, Setup, build
     from .env import make_env
     from .report import run_figures
     from .runner import bench_facts, gain_search, run_controller, run_dir
@@ -208,10 +219,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                                            progress=not args.quiet)
         else:
             gain = None
-        controller = make_controller(args.controller, gain if gain is not None else cfg.loop.gain)
+        setup = Setup(gain if gain is not None else cfg.loop.gain, env, args.seed, not args.quiet)
+        controller = build(args.controller, setup)  # the tuned ones record and fit on this seed first
         tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
-                   "gain": gain, "gain_search": scores, **summ, **bench_facts(env)}
+                   "gain": gain, "gain_search": scores, **({"tuning": setup.tuning} if setup.tuning else {}),
+                   **summ, **bench_facts(env)}
         (tmp / "config.yaml").write_text(dump_config(cfg))
         save_npz(tmp / "telemetry.npz", tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
@@ -336,8 +349,40 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import parse_controllers, run_compare
+
+    try:
+        controllers = parse_controllers(args.controllers)
+    except ValueError as exc:
+        raise CLIError(f"--controllers: {exc}") from None
+    if len(set(args.seeds)) != len(args.seeds):
+        raise CLIError("--seeds: a seed is named twice")
+    _positive("frames", args.frames)
+    cfg = _load_cfg(args)
+    pc = cfg.po4ao
+    episodes = _episodes(args.frames, pc.warmup_episodes + 10, pc.episode_frames)
+    if "po4ao" in controllers and episodes <= pc.warmup_episodes:
+        raise CLIError(f"--frames: PO4AO needs more than its warm-up ({pc.warmup_episodes * pc.episode_frames} "
+                       "frames) to be compared")
+    _preflight(cfg, args.cache_dir, episodes * pc.episode_frames)
+    out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__compare"
+    check_output_dir(out, allow_existing=True, error=CLIError)
+    _writable(out)
+    command = (f"po4ao compare --preset {args.preset} --controllers {','.join(controllers)} --seeds "
+               + " ".join(map(str, args.seeds)) + (f" --frames {args.frames}" if args.frames else "")
+               + "".join(f" --set {o}" for o in args.overrides) + (f" --config {args.config}" if args.config else ""))
+    result = run_compare(cfg, controllers, list(args.seeds), episodes, out, args.cache_dir, not args.quiet, command)
+    for name, stats in result["table"].items():
+        rms, power = stats["residual_rms_nm"], stats.get("power_vs_integrator")
+        print(f"{name:17s} residual {rms['mean']:6.1f} +- {rms['std']:4.1f} nm"
+              + (f", power / integrator {power['mean']:.2f}" if power else ""))
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
 COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, "train": cmd_train,
-            "evaluate": cmd_evaluate,
+            "evaluate": cmd_evaluate, "compare": cmd_compare,
             "experiment": cmd_experiment}
 
 

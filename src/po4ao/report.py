@@ -38,6 +38,17 @@ def _contrast_axes(ax, profiles: dict[str, dict], control_radius: float | None) 
     ax.legend(fontsize=8)
 
 
+def contrast_figure(profiles: dict[str, dict], control_radius: float | None, path: Path, title: str) -> Path:
+    """Raw-contrast profiles of several controllers on one plot (``po4ao compare``)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    _contrast_axes(ax, profiles, control_radius)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _image(ax, img: np.ndarray, extent: float, title: str, vmin: float, vmax: float):
     im = ax.imshow(np.log10(np.maximum(img, 1e-12)), origin="lower", cmap="inferno", vmin=vmin, vmax=vmax,
                    extent=(-extent, extent, -extent, extent))

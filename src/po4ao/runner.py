@@ -106,13 +106,10 @@ def gain_search(env: AOEnv, seed: int, candidates: tuple[float, ...], frames: in
                 progress: bool = False) -> tuple[float, dict[float, float]]:
     """Run the integrator at each gain on the same turbulence and noise; return the gain with the lowest
     mean residual RMS over the last two thirds of the run (the first third is the closing transient)."""
-    scores: dict[float, float] = {}
-    skip = frames // 3
-    for g in tqdm(candidates, desc="gain search", disable=not progress, leave=False):
-        obs, _ = env.reset(seed=seed)
-        tel, _ = rollout(env, Integrator(g), frames, obs)
-        rms = np.asarray(tel.residual_rms_nm[skip:])
-        scores[float(g)] = float(np.mean(rms)) if np.all(np.isfinite(rms)) else float("inf")
+    from .control.tuning import bench_score
+
+    scores = {float(g): bench_score(env, Integrator(g), seed, frames)
+              for g in tqdm(candidates, desc="gain search", disable=not progress, leave=False)}
     best = min(scores, key=lambda k: scores[k])
     return best, scores
 

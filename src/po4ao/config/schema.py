@@ -454,6 +454,66 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class ModalIntegratorConfig:
+    """The optimised modal integrator (Gendron & Lena 1994): one integrator gain per group of KL modes."""
+
+    orders_per_group: int = 2
+    """KL modes are grouped by their radial order (estimated from the mode index as for Zernike
+    polynomials, ``n = ceil((sqrt(8 j + 1) - 3) / 2)`` for the j-th mode, j = 1 the first after piston), this
+    many orders to a group, each group with its own gain."""
+    gain_candidates: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    """Per-group gains tried when the gains are optimised on a recorded closed loop."""
+    scale_candidates: tuple[float, ...] = (0.8, 1.0, 1.25, 1.5)
+    """The optimised gain vector is then tried on the bench at these multiples (the replay assumes a linear
+    sensor; the pyramid's optical gains below 1 call for more), each over ``eval.gain_search_frames``."""
+
+    def __post_init__(self) -> None:
+        _finite(self, "modal_integrator")
+        _check(isinstance(self.orders_per_group, int) and 1 <= self.orders_per_group <= 256,
+               "modal_integrator.orders_per_group", f"must be an integer in [1, 256], got {self.orders_per_group}")
+        for name in ("gain_candidates", "scale_candidates"):
+            values = getattr(self, name)
+            _check(1 <= len(values) <= 64 and all(0 < g <= 2 for g in values), f"modal_integrator.{name}",
+                   "must be a list of 1 to 64 values in (0, 2]")
+
+
+@dataclass(frozen=True)
+class EOFConfig:
+    """The empirical-orthogonal-function predictor (Guyon & Males 2017): a regularised least-squares linear
+    prediction of the pseudo-open-loop KL coefficients ``loop.delay_frames`` ahead from their last frames."""
+
+    history_candidates: tuple[int, ...] = (1, 2, 3, 5)
+    """History lengths (frames of every controlled mode) tried by the search; one value fixes it."""
+    regularization_candidates: tuple[float, ...] = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+    """Ridge weights tried by the search, relative to the mean variance of the regressors; one value fixes it."""
+    neighbours: int = 0
+    """0: each mode is predicted from the history of all controlled modes (a full spatio-temporal filter).
+    k > 0: from the history of the modes within k of it in the KL order (modes of similar spatial frequency),
+    solved mode by mode; for large benches, where the full filter's size grows as (modes x history)^2."""
+    refit_every_frames: int = 500
+    """Refit the predictor from the rolling buffer every this many frames (0 = never refit after tuning)."""
+    buffer_frames: int = 5000
+    """Frames of pseudo-open-loop coefficients the rolling buffer keeps."""
+    validation_fraction: float = 0.2
+    """Last share of the tuning record held out to score the history / regularisation candidates."""
+
+    def __post_init__(self) -> None:
+        _finite(self, "eof")
+        _check(1 <= len(self.history_candidates) <= 16 and all(isinstance(n, int) and 1 <= n <= 64
+                                                               for n in self.history_candidates),
+               "eof.history_candidates", "must be a list of 1 to 16 integers in [1, 64]")
+        _check(1 <= len(self.regularization_candidates) <= 16
+               and all(0 < a <= 1e6 for a in self.regularization_candidates),
+               "eof.regularization_candidates", "must be a list of 1 to 16 values in (0, 1e6]")
+        _check(isinstance(self.neighbours, int) and 0 <= self.neighbours <= 10**4, "eof.neighbours",
+               f"must be an integer in [0, 1e4], got {self.neighbours}")
+        _within(self.refit_every_frames, 0, 10**7, "eof.refit_every_frames")
+        _within(self.buffer_frames, 100, 10**6, "eof.buffer_frames")
+        _check(0 < self.validation_fraction < 0.5, "eof.validation_fraction",
+               f"must be in (0, 0.5), got {self.validation_fraction}")
+
+
+@dataclass(frozen=True)
 class ThreadsConfig:
     """Thread pools of a process, set when a command (or a worker it starts) begins.
 
@@ -487,6 +547,8 @@ class Config:
     po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    modal_integrator: ModalIntegratorConfig = field(default_factory=ModalIntegratorConfig)
+    eof: EOFConfig = field(default_factory=EOFConfig)
     threads: ThreadsConfig = field(default_factory=ThreadsConfig)
 
     def __post_init__(self) -> None:

@@ -1,17 +1,51 @@
-"""One name -> controller registry for the CLI, the evaluations and the report labels.
+"""One name -> controller registry for the CLI, the comparisons and the report labels.
 
-A new classical controller is one file and one line here; ``trained`` controllers (PO4AO) are built by
-their training command and only need their label.
+A new classical controller is one file and one line here. A controller is built from a :class:`Setup`: the
+integrator gain (searched or given) and, for the tuned ones (modal gains, EOF), the bench and the seed of the
+turbulence they are tuned on. ``trained`` controllers (PO4AO) are built by their training command and only
+need their label.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from .base import BenchDriver, Controller
 from .ideal import InstantaneousReference
 from .integrator import Integrator
+
+if TYPE_CHECKING:
+    from ..env import AOEnv
+
+
+@dataclass
+class Setup:
+    """What a controller factory may use."""
+
+    gain: float
+    env: AOEnv | None = None
+    seed: int = 0
+    progress: bool = False
+    tuning: dict[str, Any] = field(default_factory=dict)
+    """Filled by tuned factories: what they chose and the scores behind it (for the summary)."""
+    record: Any = None
+    """An integrator POL record (:func:`~po4ao.control.tuning.record_pol`) tuned factories may share."""
+
+
+def _tuned(kind: str) -> Callable[[Setup], Controller]:
+    def make(setup: Setup) -> Controller:
+        from . import tuning
+
+        if setup.env is None:
+            raise ValueError(f"controller {kind!r} is tuned on a bench: give the environment")
+        tune = tuning.tune_eof if kind == "eof" else tuning.tune_modal_integrator
+        ctrl, info = tune(setup.env, setup.seed, setup.gain, setup.record, setup.progress)
+        setup.tuning.update(info)
+        return ctrl
+
+    return make
 
 
 @dataclass(frozen=True)
@@ -20,16 +54,30 @@ class ControllerSpec:
     """How figures and tables name it."""
     color: str
     style: str = "-"
-    make: Callable[[float], Controller | BenchDriver] | None = None
-    """Factory from the integrator gain (searched or given); None for trained controllers."""
+    make: Callable[[Setup], Controller | BenchDriver] | None = None
+    """Factory; None for trained controllers."""
     needs_gain: bool = False
+    """Built on the searched integrator gain."""
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "integrator": ControllerSpec("integrator", "tab:blue", make=Integrator, needs_gain=True),
-    "ideal": ControllerSpec("no noise, no temporal error", "black", "--", make=lambda gain: InstantaneousReference()),
+    "integrator": ControllerSpec("integrator", "tab:blue", make=lambda s: Integrator(s.gain), needs_gain=True),
+    "modal-integrator": ControllerSpec("modal integrator", "tab:green", make=_tuned("modal-integrator"),
+                                       needs_gain=True),
+    "eof": ControllerSpec("EOF predictor", "tab:purple", make=_tuned("eof"), needs_gain=True),
+    "ideal": ControllerSpec("no noise, no temporal error", "black", "--", make=lambda s: InstantaneousReference()),
     "po4ao": ControllerSpec("PO4AO", "tab:red"),
 }
+
+DEFAULT_COMPARISON = ("integrator", "modal-integrator", "eof", "po4ao", "reference")
+"""What ``po4ao compare`` runs unless told."""
+
+ALIASES = {"reference": "ideal"}
+"""Other names the commands accept."""
+
+
+def canonical(name: str) -> str:
+    return ALIASES.get(name, name)
 
 
 def runnable() -> tuple[str, ...]:
@@ -37,13 +85,18 @@ def runnable() -> tuple[str, ...]:
     return tuple(n for n, s in CONTROLLERS.items() if s.make is not None)
 
 
-def make_controller(name: str, gain: float) -> Controller | BenchDriver:
-    spec = CONTROLLERS[name]
+def make_controller(name: str, gain: float, env: AOEnv | None = None, seed: int = 0,
+                    progress: bool = False) -> Controller | BenchDriver:
+    return build(name, Setup(gain, env, seed, progress))
+
+
+def build(name: str, setup: Setup) -> Controller | BenchDriver:
+    spec = CONTROLLERS[canonical(name)]
     if spec.make is None:
         raise ValueError(f"controller {name!r} is trained, not built from a gain")
-    return spec.make(gain)
+    return spec.make(setup)
 
 
 def label(name: str) -> str:
-    spec = CONTROLLERS.get(name)
+    spec = CONTROLLERS.get(canonical(name))
     return spec.label if spec else name

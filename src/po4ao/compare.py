@@ -1,0 +1,209 @@
+"""``po4ao compare``: every controller on one turbulence and noise per seed, in one table and one plot.
+
+Per seed S, on the bench of the config:
+
+1. the integrator gain is searched on seed S (as ``po4ao train`` does);
+2. PO4AO, if asked, is trained on seed S (a ``po4ao train`` run folder under ``seed{S}/po4ao``), and its final
+   evaluation (under its supervisor) is taken as it is;
+3. the tuned classical controllers record the integrator at that gain on seed S for PO4AO's warm-up budget and
+   fit on the record (modal gains, the EOF filter: :mod:`po4ao.control.tuning`);
+4. every classical controller is evaluated as PO4AO's final evaluation is: seed ``S + eval.seed_offset``,
+   ``eval.settle_frames`` of the integrator, then ``eval.frames`` with the science path on every frame. Same
+   seed, same turbulence and, frame by frame, the same noise draws for all.
+
+The per-seed results are kept in ``seed{S}/results.json``; a re-run skips the seeds already done there.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config, dump_config
+from .control.registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
+from .control.tuning import record_pol, warmup_frames
+from .env import NM, make_env
+from .experiments.grid import fmt, write_results
+from .io import atomic_write_text
+from .metrics import median_in_range
+from .runner import evaluate, gain_search, summarise
+from .runner_po4ao import run_training
+
+DEFAULT_CONTROLLERS = DEFAULT_COMPARISON
+
+
+def parse_controllers(text: str) -> list[str]:
+    """``a,b,c`` -> canonical names, checked; raises ValueError naming the unknown one."""
+    names = [canonical(n.strip()) for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError("expected at least one controller")
+    for n in names:
+        if n not in CONTROLLERS:
+            raise ValueError(f"unknown controller {n!r}; choose from {', '.join([*CONTROLLERS, 'reference'])}")
+    if len(set(names)) != len(names):
+        raise ValueError("a controller is named twice")
+    return names
+
+
+def _bands(control_radius: float) -> dict[str, tuple[float, float]]:
+    return {"2-6": (2.0, 6.0), f"6-{control_radius:g}": (6.0, control_radius)}
+
+
+def scalar_metrics(result: dict[str, Any], control_radius: float, lyot: bool) -> dict[str, float | None]:
+    """The table's numbers of one controller's evaluation."""
+    out: dict[str, float | None] = {"residual_rms_nm": result["residual_rms_nm"], "strehl": result["strehl"],
+                                    "observed_power_nm2": -result["reward_mean"]}
+    prof = result.get("contrast_profile")
+    for band, (lo, hi) in _bands(control_radius).items():
+        key = f"raw_contrast_{band}"
+        out[key] = None
+        if prof is not None and hi > lo:
+            v = median_in_range(np.asarray(prof["separation_lambda_over_d"]), np.asarray(prof["raw_contrast"]), lo, hi)
+            out[key] = v if np.isfinite(v) else None
+        if lyot and prof is not None and hi > lo:
+            v = median_in_range(np.asarray(prof["separation_lambda_over_d"]), np.asarray(prof["speckle_variance"]),
+                                lo, hi)
+            out[f"speckle_variance_{band}"] = v if np.isfinite(v) else None
+    return out
+
+
+def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: int, folder: Path,
+                 cache_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """One seed of the comparison; writes and returns ``folder/results.json``'s content."""
+    folder.mkdir(parents=True, exist_ok=True)
+    env = make_env(cfg, cache_dir)
+    gain, scores = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    results: dict[str, Any] = {}
+    if "po4ao" in controllers:
+        summary = run_training(cfg, seed, episodes, folder / "po4ao", cache_dir, progress)
+        results["po4ao"] = {**summary["evaluation"]["po4ao"], "training": {
+            "episodes": summary["episodes"], "frames": summary["frames"],
+            "train_seconds_per_episode": summary["train_seconds_per_episode"],
+            "worst_episode_rms_ratio": summary["worst_episode_rms_ratio"]}}
+    tuned = [n for n in controllers if n in ("modal-integrator", "eof")]
+    record = record_pol(env, seed, gain, warmup_frames(env), progress) if tuned else None
+    eval_seed = seed + cfg.eval.seed_offset
+    for name in controllers:
+        if name == "po4ao":
+            continue
+        setup = Setup(gain, env, seed, progress, record=record)
+        ctrl = build(name, setup)
+        env.reset(seed=eval_seed)
+        if hasattr(ctrl, "initial_command_nm"):  # the bench's starting command is known to the controller
+            ctrl.initial_command_nm = env.to_grid(env.command / NM)
+        tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
+        results[name] = summarise(tel, env)
+        if setup.tuning:
+            results[name]["tuning"] = setup.tuning
+        if hasattr(ctrl, "describe"):
+            results[name]["after_evaluation"] = ctrl.describe()
+    out = {"seed": seed, "eval_seed": eval_seed, "gain": gain, "gain_search": {str(k): v for k, v in scores.items()},
+           "warmup_frames": warmup_frames(env), "controllers": list(controllers), "results": results,
+           "control_radius_lambda_over_d": env.control_radius_lambda_over_d}
+    atomic_write_text(folder / "results.json", json.dumps(out, indent=2))
+    return out
+
+
+def _load_seed(folder: Path, controllers: Sequence[str]) -> dict[str, Any] | None:
+    path = folder / "results.json"
+    if not path.is_file():
+        return None
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # a damaged record is run again
+    return done if isinstance(done, dict) and done.get("controllers") == list(controllers) else None
+
+
+def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: bool) -> dict[str, Any]:
+    """Mean and spread (sample standard deviation) over seeds of each controller's metrics, its residual power
+    relative to the integrator's on the same seeds, and its seed-mean contrast profile."""
+    cr = float(seeds[0]["control_radius_lambda_over_d"])
+    table: dict[str, Any] = {}
+    for name in controllers:
+        rows = [scalar_metrics(s["results"][name], cr, lyot) for s in seeds]
+        if "integrator" in controllers:
+            for row, s in zip(rows, seeds):
+                it = s["results"]["integrator"]["residual_rms_nm"]
+                row["power_vs_integrator"] = (row["residual_rms_nm"] / it) ** 2 if it else None
+        stats: dict[str, Any] = {}
+        for key in rows[0]:
+            vals = [float(v) for r in rows if (v := r.get(key)) is not None]
+            if vals:
+                stats[key] = {"mean": float(np.mean(vals)),
+                              "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0, "n": len(vals)}
+        profiles = [s["results"][name].get("contrast_profile") for s in seeds]
+        if all(p is not None for p in profiles):
+            stats["contrast_profile"] = {
+                "separation_lambda_over_d": profiles[0]["separation_lambda_over_d"],
+                "raw_contrast": np.mean([p["raw_contrast"] for p in profiles], axis=0).tolist()}
+        table[name] = stats
+    return table
+
+
+def report(result: dict[str, Any]) -> str:
+    cr = result["control_radius_lambda_over_d"]
+    lyot = result["lyot"]
+    cols = [("residual RMS (nm)", "residual_rms_nm", ".1f"), ("residual power / integrator", "power_vs_integrator",
+                                                               ".2f"),
+            (f"Strehl at {result['science_wavelength_um']:.2f} um", "strehl", ".4f"),
+            ("raw contrast 2-6 lambda/D", "raw_contrast_2-6", ".2e"),
+            (f"raw contrast 6-{cr:g} lambda/D", f"raw_contrast_6-{cr:g}", ".2e")]
+    if lyot:
+        cols.append(("speckle variance 2-6 lambda/D", "speckle_variance_2-6", ".2e"))
+    lines = [f"# Controllers compared on `{result['preset']}`", "",
+             (f"One turbulence and noise per seed for all controllers (evaluation seed = seed + "
+             f"{result['seed_offset']}); seeds {result['seeds']}; {result['eval_frames']} evaluation frames after "
+             f"{result['settle_frames']} of integrator settling; PO4AO trained {result['episodes']} episodes; "
+             f"the tuned controllers recorded {result['warmup_frames']} integrator frames (PO4AO's warm-up). "
+             f"Mean +- standard deviation over seeds. {result['date']}, {result['machine']}."), "",
+             f"Command: `{result['command']}`", "",
+             "| controller | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, stats in result["table"].items():
+        cells = []
+        for _, key, spec in cols:
+            s = stats.get(key)
+            cells.append("n/a" if s is None else f"{fmt(s['mean'], spec)} +- {fmt(s['std'], spec)}")
+        lines.append(f"| {label(name)} | " + " | ".join(cells) + " |")
+    lines += ["", ("Residual power / integrator: the true residual's mean square over the integrator's on the same "
+                  "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual)."), ""]
+    return "\n".join(lines)
+
+
+def profile_figure(result: dict[str, Any], path: Path) -> None:
+    from .report import contrast_figure
+
+    profiles = {n: s["contrast_profile"] for n, s in result["table"].items() if "contrast_profile" in s}
+    contrast_figure(profiles, result["control_radius_lambda_over_d"], path,
+                    f"{result['preset']}: raw contrast, mean over seeds {result['seeds']}")
+
+
+def run_compare(cfg: Config, controllers: Sequence[str], seeds: Sequence[int], episodes: int, out: Path,
+                cache_dir: str | Path | None = None, progress: bool = False, command: str = "") -> dict[str, Any]:
+    """Run (or complete) the comparison; writes ``results.json``, ``report.md`` and ``contrast_profiles.png``."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.yaml", dump_config(cfg))
+    per_seed = []
+    for seed in seeds:
+        folder = out / f"seed{seed}"
+        done = _load_seed(folder, controllers)
+        if done is None:
+            if progress:
+                print(f"seed {seed}: {', '.join(controllers)}", flush=True)
+            done = compare_seed(cfg, seed, controllers, episodes, folder, cache_dir, progress)
+        per_seed.append(done)
+    lyot = cfg.science.coronagraph == "lyot"
+    result = {"preset": cfg.preset, "controllers": list(controllers), "seeds": list(seeds), "episodes": episodes,
+              "command": command, "seed_offset": cfg.eval.seed_offset, "eval_frames": cfg.eval.frames,
+              "settle_frames": cfg.eval.settle_frames, "warmup_frames": per_seed[0]["warmup_frames"],
+              "science_wavelength_um": cfg.science.wavelength_m * 1e6, "lyot": lyot,
+              "control_radius_lambda_over_d": per_seed[0]["control_radius_lambda_over_d"],
+              "gains": {str(s["seed"]): s["gain"] for s in per_seed},
+              "table": aggregate(per_seed, controllers, lyot)}
+    result = write_results(out, result, report)
+    profile_figure(result, out / "contrast_profiles.png")
+    return result

@@ -1,0 +1,186 @@
+"""Empirical orthogonal functions (Guyon & Males 2017): linear predictive control on pseudo-open-loop modes.
+
+Each frame, the pseudo-open-loop (POL) KL coefficients ``p_t = c(o_t) + c(v)`` (the observation plus the command
+that acted in that frame) are stacked with the ``n - 1`` before them, and a linear filter predicts the POL
+coefficients ``delay`` frames ahead, when the command set now first acts:
+
+    p_hat_{t+d} = F [p_t, p_{t-1}, ..., p_{t-n+1}],     v <- p_hat_{t+d}  (projected on the controlled modes)
+
+``F`` is the regularised least-squares solution over a rolling buffer of POL coefficients,
+``F = Y X^T (X X^T + alpha * mean(diag(X X^T)) I)^-1``, refitted every ``refit_every_frames``. With
+``neighbours = k > 0`` mode i is predicted from the history of modes i-k..i+k only (modes of similar spatial
+frequency in the KL order), which keeps the fit affordable on large benches. Until a filter is fitted and the
+history is full, the controller is the integrator.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .modal import CommandTrack, ModalBasis
+
+
+@dataclass
+class LinearPredictor:
+    """``p_hat_{t+delay} = weights @ concat(p_t, ..., p_{t-history+1})``."""
+
+    weights: np.ndarray
+    """(n_modes, n_modes * history), the newest frame's block first."""
+    history: int
+    delay: int
+    regularization: float
+
+    def predict(self, stacked: np.ndarray) -> np.ndarray:
+        return self.weights @ stacked
+
+
+def regressors(pol: np.ndarray, history: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``X_t = [p_t, ..., p_{t-history+1}]`` and targets ``Y_t = p_{t+delay}`` of a (T, n) POL record."""
+    T, n = pol.shape
+    rows = T - history - delay + 1
+    if rows < 1:
+        raise ValueError(f"a POL record of {T} frames is too short for history {history} and delay {delay}")
+    X = np.empty((rows, n * history))
+    for lag in range(history):
+        X[:, lag * n:(lag + 1) * n] = pol[history - 1 - lag: history - 1 - lag + rows]
+    Y = pol[history - 1 + delay: history - 1 + delay + rows]
+    return X, Y
+
+
+def _ridge(xtx: np.ndarray, xty: np.ndarray, alpha: float) -> np.ndarray:
+    lam = alpha * max(float(np.mean(np.diag(xtx))), 1e-30)
+    return np.linalg.solve(xtx + lam * np.eye(xtx.shape[0]), xty).T
+
+
+def _neighbour_columns(n: int, history: int, k: int) -> list[np.ndarray]:
+    lag_offsets = np.arange(history)[:, None] * n
+    return [(lag_offsets + np.arange(max(0, i - k), min(n, i + k + 1))[None, :]).ravel() for i in range(n)]
+
+
+def fit_from_moments(xtx: np.ndarray, xty: np.ndarray, n: int, history: int, alpha: float,
+                     neighbours: int = 0) -> np.ndarray:
+    """Predictor weights from ``X^T X`` and ``X^T Y``."""
+    if neighbours <= 0:
+        return _ridge(xtx, xty, alpha)
+    weights = np.zeros((n, n * history))
+    for i, cols in enumerate(_neighbour_columns(n, history, neighbours)):
+        weights[i, cols] = _ridge(xtx[np.ix_(cols, cols)], xty[cols, i:i + 1], alpha)[0]
+    return weights
+
+
+def fit_predictor(pol: np.ndarray, history: int, delay: int, regularization: float,
+                  neighbours: int = 0) -> LinearPredictor:
+    """Fit the filter on a (T, n_modes) POL record."""
+    X, Y = regressors(np.asarray(pol, dtype=np.float64), history, delay)
+    w = fit_from_moments(X.T @ X, X.T @ Y, pol.shape[1], history, regularization, neighbours)
+    return LinearPredictor(w, history, delay, regularization)
+
+
+def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], regularizations: tuple[float, ...],
+                     validation_fraction: float, neighbours: int = 0) -> tuple[LinearPredictor, dict[str, float]]:
+    """Choose history and regulariser by the prediction error on the last ``validation_fraction`` of the record
+    (the mean power of ``p_{t+d} - p_hat_{t+d}``: with a linear sensor, the residual power the loop would see),
+    then refit on the whole record. Returns the predictor and the held-out error of every candidate."""
+    pol = np.asarray(pol, dtype=np.float64)
+    split = round(pol.shape[0] * (1 - validation_fraction))
+    scores: dict[str, float] = {}
+    best: tuple[float, int, float] | None = None
+    for h in histories:
+        Xa, Ya = regressors(pol[:split], h, delay)
+        Xv, Yv = regressors(pol[split - h + 1:], h, delay)
+        xtx, xty = Xa.T @ Xa, Xa.T @ Ya
+        for alpha in regularizations:
+            w = fit_from_moments(xtx, xty, pol.shape[1], h, alpha, neighbours)
+            err = float(np.mean(np.sum((Yv - Xv @ w.T) ** 2, axis=1)))
+            scores[f"history={h},regularization={alpha:g}"] = err
+            if best is None or err < best[0]:
+                best = (err, h, alpha)
+    assert best is not None
+    return fit_predictor(pol, best[1], delay, best[2], neighbours), scores
+
+
+class EOFController:
+    """POL linear predictive control with a rolling buffer and periodic refits.
+
+    Parameters
+    ----------
+    basis : the controlled KL modes.
+    predictor : a fitted filter, or None (the integrator drives, and the buffer fills, until the first refit).
+    gain : the integrator gain used while no filter is fitted or the history is short.
+    delay, leak : the loop's (``loop.delay_frames``, ``loop.leak``).
+    refit_every_frames, buffer_frames, neighbours : as :class:`~po4ao.config.EOFConfig`.
+    """
+
+    def __init__(self, basis: ModalBasis, predictor: LinearPredictor | None, gain: float, delay: int, leak: float,
+                 refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0,
+                 history: int | None = None, regularization: float | None = None) -> None:
+        self.basis, self.predictor, self.gain = basis, predictor, float(gain)
+        self.delay = int(delay)
+        self.history = predictor.history if predictor is not None else int(history or 1)
+        self.regularization = predictor.regularization if predictor is not None else float(regularization or 1e-2)
+        self.refit_every, self.neighbours = int(refit_every_frames), int(neighbours)
+        self.track = CommandTrack(delay, leak, basis.n_modes)
+        self.buffer: deque[np.ndarray] = deque(maxlen=int(buffer_frames))
+        self.refits = 0
+        self.name = "eof"
+        self.reset()
+
+    @property
+    def initial_command_nm(self) -> np.ndarray:
+        return self.basis.image(self.track.initial)
+
+    @initial_command_nm.setter
+    def initial_command_nm(self, image: np.ndarray) -> None:
+        """The command the bench starts from (a bootstrapped loop), so the POL coefficients are absolute."""
+        self.track.initial = self.basis.coefficients(image)
+        self.track.reset()
+
+    @property
+    def min_fit_frames(self) -> int:
+        """Frames the buffer must hold before a refit: twice the regressors, or all it can hold."""
+        return min(int(self.buffer.maxlen or 0), 2 * self.history * self.basis.n_modes)
+
+    def reset(self) -> None:
+        """Forget the history and the command track (a new run); the fitted filter and the buffer (data of the
+        same conditions) stay."""
+        self.track.reset()
+        self.recent: deque[np.ndarray] = deque(maxlen=self.history)
+        self._since_fit = 0
+
+    def _record(self, obs: np.ndarray) -> np.ndarray:
+        c = self.basis.coefficients(obs)
+        p = self.track.pol(c)
+        self.recent.appendleft(p)
+        self.buffer.append(p)
+        self._since_fit += 1
+        if self.refit_every and self._since_fit >= self.refit_every and len(self.buffer) >= self.min_fit_frames:
+            self.refit()
+        return c
+
+    def refit(self) -> None:
+        """Refit the filter on the rolling buffer (history and regulariser kept)."""
+        self.predictor = fit_predictor(np.asarray(self.buffer), self.history, self.delay, self.regularization,
+                                       self.neighbours)
+        self.refits += 1
+        self._since_fit = 0
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        self._record(obs)
+        self.track.push(self.basis.coefficients(action))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        c = self._record(obs)
+        if self.predictor is None or len(self.recent) < self.history:
+            self.track.push(self.gain * c)
+            return (self.gain * np.asarray(obs)).astype(np.float32)
+        target = self.predictor.predict(np.concatenate(self.recent))
+        delta = target - self.track.leak * self.track.latest
+        self.track.push(delta)
+        return self.basis.image(delta)
+
+    def describe(self) -> dict:
+        return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
+                "refit_every_frames": self.refit_every, "refits": self.refits}

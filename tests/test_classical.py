@@ -1,0 +1,189 @@
+"""The classical peers of PO4AO: the optimised modal integrator and the EOF predictor, and ``po4ao compare``."""
+
+import json
+
+import numpy as np
+import pytest
+
+from po4ao.cli import main
+from po4ao.control import Integrator
+from po4ao.control.eof import EOFController, regressors, search_predictor
+from po4ao.control.modal import ModalBasis, radial_orders
+from po4ao.control.modal_integrator import ModalIntegrator, optimal_group_gains, replay_residual_power
+from po4ao.control.registry import Setup, build
+from po4ao.control.tuning import record_pol, warmup_frames
+from po4ao.runner import evaluate, gain_search, summarise
+
+
+def frozen_flow(frames: int, seed: int = 1, noise: float = 0.01) -> np.ndarray:
+    """(frames, 64) samples of a von-Karman-like screen blown across an 8x8 window at (0.37, 0.21) px/frame."""
+    rng = np.random.default_rng(seed)
+    n = 64
+    k = np.fft.fftfreq(n)
+    kx, ky = np.meshgrid(k, k)
+    kk = np.hypot(kx, ky)
+    kk[0, 0] = 1
+    spectrum = kk ** (-11 / 6)
+    spectrum[0, 0] = 0
+    screen = np.fft.fft2(rng.standard_normal((n, n))) * spectrum
+    out = np.empty((frames, 64))
+    for t in range(frames):
+        shifted = np.real(np.fft.ifft2(screen * np.exp(-2j * np.pi * (kx * 0.37 * t + ky * 0.21 * t))))
+        out[t] = shifted[20:28, 20:28].ravel()
+    out /= out.std()
+    return out + noise * rng.standard_normal(out.shape)
+
+
+def test_eof_predicts_frozen_flow_far_better_than_persistence():
+    p = frozen_flow(3000)
+    predictor, scores = search_predictor(p[:2400], 2, (1, 2, 3, 5), (1e-6, 1e-4, 1e-2), 0.2)
+    assert len(scores) == 12
+    X, Y = regressors(p[2400:], predictor.history, 2)
+    err = np.mean(np.sum((Y - X @ predictor.weights.T) ** 2, axis=1))
+    persistence = np.mean(np.sum((p[2400 + 2:] - p[2400:-2]) ** 2, axis=1))
+    assert err < 0.25 * persistence  # measured 0.04
+    assert predictor.history > 1  # the motion needs more than one frame
+
+
+def test_neighbour_predictor_is_banded_and_still_predicts():
+    p = frozen_flow(2000)
+    full, _ = search_predictor(p, 2, (3,), (1e-4,), 0.2)
+    banded, _ = search_predictor(p, 2, (3,), (1e-4,), 0.2, neighbours=2)
+    w = banded.weights.reshape(64, 3, 64).transpose(0, 2, 1)  # (predicted mode, source mode, lag)
+    i, j = np.indices((64, 64))
+    assert np.all(w[np.abs(i - j) > 2] == 0) and np.all(w[np.abs(i - j) <= 2] != 0)
+    X, Y = regressors(p[1600:], 3, 2)
+    persistence = np.mean(np.sum((p[1602:] - p[1600:-2]) ** 2, axis=1))
+    for pred in (full, banded):
+        assert np.mean(np.sum((Y - X @ pred.weights.T) ** 2, axis=1)) < persistence
+
+
+def test_replayed_integrator_on_white_noise_matches_theory():
+    """With a one-frame delay the integrator's rejection of white noise has power 2 / (2 - g) of the input."""
+    rng = np.random.default_rng(0)
+    pol = rng.standard_normal((20000, 40))
+    gains = np.array([0.2, 0.5, 1.0])
+    power = replay_residual_power(pol, gains, delay=1).mean(axis=1)
+    np.testing.assert_allclose(power, 2 / (2 - gains), rtol=0.03)
+
+
+def test_optimal_gains_follow_signal_to_noise():
+    """Pure noise wants the lowest gain; a strong random walk under little noise wants a high one."""
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal((6000, 3))
+    walk = np.cumsum(rng.standard_normal((6000, 3)), axis=0) + 0.1 * rng.standard_normal((6000, 3))
+    groups = np.array([0, 0, 0, 1, 1, 1])
+    gains = optimal_group_gains(np.concatenate([noise, walk], axis=1), groups, (0.05, 0.2, 0.5, 0.8), delay=2)
+    assert np.all(gains[:3] == 0.05) and np.all(gains[3:] >= 0.5)
+
+
+def test_radial_orders_are_zernike_like():
+    assert radial_orders(9).tolist() == [1, 1, 2, 2, 2, 3, 3, 3, 3]
+
+
+@pytest.fixture(scope="module")
+def tiny_tuning(tiny_env):
+    gain, _ = gain_search(tiny_env, 0, tiny_env.cfg.eval.gain_candidates, tiny_env.cfg.eval.gain_search_frames)
+    return gain, record_pol(tiny_env, 0, gain, warmup_frames(tiny_env))
+
+
+def _evaluate(env, ctrl, gain):
+    cfg = env.cfg
+    return evaluate(env, ctrl, 1000, cfg.eval.frames, cfg.eval.settle_frames, gain)
+
+
+def test_modal_integrator_with_equal_gains_is_the_integrator(tiny_env, tiny_tuning, tiny_cfg):
+    """Frame by frame to float precision without photon noise. With it, a Poisson draw is discontinuous in
+    the intensity, so a rounding difference of 1e-8 can flip one photon and the runs part; their means agree."""
+    from dataclasses import replace
+
+    from po4ao.env import make_env
+
+    gain, _ = tiny_tuning
+    quiet = make_env(replace(tiny_cfg, wfs=replace(tiny_cfg.wfs, photon_noise=False)))
+    for env, rtol in ((quiet, 1e-5), (tiny_env, None)):
+        basis = ModalBasis.of(env)
+        a = _evaluate(env, Integrator(gain), gain)
+        b = _evaluate(env, ModalIntegrator(basis, np.full(basis.n_modes, gain)), gain)
+        if rtol is not None:
+            np.testing.assert_allclose(b.residual_rms_nm, a.residual_rms_nm, rtol=rtol)
+        else:
+            assert np.mean(b.residual_rms_nm) == pytest.approx(np.mean(a.residual_rms_nm), rel=0.01)
+
+
+def test_modal_integrator_applies_each_modes_gain(tiny_env):
+    basis = ModalBasis.of(tiny_env)
+    gains = np.linspace(0.1, 0.9, basis.n_modes)
+    c = np.random.default_rng(0).standard_normal(basis.n_modes)
+    action = ModalIntegrator(basis, gains).act(basis.image(c))
+    np.testing.assert_allclose(basis.coefficients(action), gains * c, rtol=1e-5, atol=1e-6)
+
+
+def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
+    """Same realisation (evaluation seed), same noise draws: the tuned EOF leaves less residual."""
+    gain, pol = tiny_tuning
+    integ = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)
+    setup = Setup(gain, tiny_env, 0, record=pol)
+    eof = build("eof", setup)
+    assert isinstance(eof, EOFController)
+    result = summarise(_evaluate(tiny_env, eof, gain), tiny_env)
+    assert result["residual_rms_nm"] < 0.9 * integ["residual_rms_nm"]  # measured 40 nm against 54 nm
+    assert setup.tuning["held_out_prediction_power_nm2"] < setup.tuning["held_out_integrator_power_nm2"]
+    assert setup.tuning["history_frames"] in tiny_env.cfg.eof.history_candidates
+
+
+def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):
+    gain, pol = tiny_tuning
+    from po4ao.control.eof import fit_predictor
+
+    ctrl = EOFController(ModalBasis.of(tiny_env), fit_predictor(pol, 2, 2, 1e-4), gain, 2, 1.0,
+                         refit_every_frames=100, buffer_frames=400)
+    ctrl.buffer.extend(pol[-400:])
+    before = ctrl.predictor.weights.copy()
+    tel = _evaluate(tiny_env, ctrl, gain)
+    assert ctrl.refits >= 2 and not np.array_equal(ctrl.predictor.weights, before)
+    assert np.all(np.isfinite(tel.residual_rms_nm))
+
+
+def test_run_cli_tunes_and_records(tmp_path, capsys):
+    out = tmp_path / "eof"
+    assert main(["run", "--preset", "tiny", "--controller", "eof", "--frames", "300", "--out", str(out),
+                 "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["controller"] == "eof" and "held_out_error_nm2" in summary["tuning"]
+    assert "eof on tiny" in capsys.readouterr().out
+
+
+def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuning):
+    out = tmp_path / "cmp"
+    args = ["compare", "--preset", "tiny", "--controllers", "integrator,modal-integrator,eof,reference",
+            "--seeds", "0", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    result = json.loads((out / "results.json").read_text())
+    table = result["table"]
+    assert list(table) == ["integrator", "modal-integrator", "eof", "ideal"]
+    assert (out / "contrast_profiles.png").is_file() and "EOF predictor" in (out / "report.md").read_text()
+    # the integrator in the table is the integrator of the evaluation seed, as a direct evaluation gives it
+    gain, _ = tiny_tuning
+    direct = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)
+    assert table["integrator"]["residual_rms_nm"]["mean"] == pytest.approx(direct["residual_rms_nm"], rel=1e-9)
+    assert table["ideal"]["residual_rms_nm"]["mean"] < table["eof"]["residual_rms_nm"]["mean"]
+    assert table["eof"]["power_vs_integrator"]["mean"] < 0.9
+    # a re-run finds the seed done and leaves its record as it was
+    before = (out / "seed0" / "results.json").read_text()
+    assert main(args) == 0
+    assert (out / "seed0" / "results.json").read_text() == before
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--controllers", "integrator,foo"], "--controllers: unknown controller 'foo'"),
+    (["--controllers", "eof,eof"], "--controllers: a controller is named twice"),
+    (["--seeds", "1", "1"], "--seeds: a seed is named twice"),
+    (["--set", "eof.history_candidates=[0]"], "eof.history_candidates"),
+    (["--set", "modal_integrator.scale_candidates=[3]"], "modal_integrator.scale_candidates"),
+])
+def test_compare_refuses_bad_input_in_one_line(tmp_path, capsys, argv, message):
+    assert main(["compare", "--preset", "tiny", "--out", str(tmp_path / "x"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x").exists()
