@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from po4ao.cli import main
 
 
@@ -35,6 +37,15 @@ def test_experiment_list_and_bad_names(capsys):
     assert main(["experiment", "robustness", "--conditions", "mars", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "experiment" in err[0] and "--conditions" in err[1]
+
+
+@pytest.mark.parametrize("name", ["data-mismatch", "optical-gain"])
+@pytest.mark.parametrize("flag", [["--conditions", "preset"], ["--workers", "2"]])
+def test_protocol_experiments_refuse_grid_flags(tmp_path, capsys, name, flag):
+    """A flag an experiment would not honour is refused, not silently dropped."""
+    assert main(["experiment", name, "--out", str(tmp_path / "x"), "--quiet", *flag]) == 2
+    err = capsys.readouterr().err.strip()
+    assert flag[0] in err and len(err.splitlines()) == 1 and not (tmp_path / "x").exists()
 
 
 def test_paper_experiment_ideal_wfs_on_tiny(tmp_path):

@@ -105,9 +105,10 @@ def test_cli_config_values_exit_0_or_2_in_one_line(field, value):
 TOKENS = ["--preset", "tiny", "nope", "--set", "wfs.magnitude=.nan", "loop.gain=1e999", "a.b.c.d=1", "preset.x=1",
           "=", "--frames", "0", "-1", "1e12", "10", "--seed", "x", "-5", "99999999999", "--out", "", ".",
           "--config", "/dev/zero", "/nonexistent.yaml", "--resume", "--gain", "nan", "auto", "--workers",
-          "--cache-dir", "--seeds", "--conditions", "\x00", "é", "--quiet", "--no-eval", "--controller", "eof"]
+          "--cache-dir", "--seeds", "--conditions", "\x00", "é", "--quiet", "--no-eval", "--controller", "eof",
+          "--controllers", "integrator,eof", "reference,,x"]
 SUFFIX = {"run": ["--gain", "7"], "train": ["--frames", "1"], "experiment": ["robustness", "--frames", "1"],
-          "evaluate": ["--checkpoint", "/nonexistent/run"]}
+          "evaluate": ["--checkpoint", "/nonexistent/run"], "compare": ["--frames", "1"]}
 
 
 @settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])

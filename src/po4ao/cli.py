@@ -194,7 +194,7 @@ def _write_summary(path: Path, summary: dict) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
     from .control.registry import CONTROLLERS, Setup, build
-    from .env import make_env
+    from .env import NonFiniteAction, make_env
     from .report import run_figures
     from .runner import bench_facts, gain_search, run_controller, run_dir
 
@@ -221,7 +221,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             gain = None
         setup = Setup(gain if gain is not None else cfg.loop.gain, env, args.seed, not args.quiet)
         controller = build(args.controller, setup)  # the tuned ones record and fit on this seed first
-        tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
+        try:
+            tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
+        except NonFiniteAction as exc:
+            raise CLIError(f"{args.controller} diverged: {exc}; nothing was written") from None
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
                    "gain": gain, "gain_search": scores, **({"tuning": setup.tuning} if setup.tuning else {}),
                    **summ, **bench_facts(env)}
@@ -323,7 +326,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from .experiments import DEFAULT_PRESETS, EXPERIMENTS, run_experiment
+    from .experiments import DEFAULT_PRESETS, EXPERIMENTS, GRIDS, run_experiment
 
     if args.list or args.name is None:
         for name, desc in EXPERIMENTS.items():
@@ -333,6 +336,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
     _positive("frames", args.frames)
     _positive("workers", args.workers, 64)
+    if args.name not in GRIDS:
+        for flag, given in (("--conditions", args.conditions is not None), ("--workers", args.workers != 1)):
+            if given:
+                raise CLIError(f"{flag}: {args.name} runs one protocol per seed, in sequence; only "
+                               f"{', '.join(GRIDS)} take it")
     if args.preset is None:
         args.preset = DEFAULT_PRESETS[args.name]
     cfg = _load_cfg(args)
@@ -374,9 +382,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
                + "".join(f" --set {o}" for o in args.overrides) + (f" --config {args.config}" if args.config else ""))
     result = run_compare(cfg, controllers, list(args.seeds), episodes, out, args.cache_dir, not args.quiet, command)
     for name, stats in result["table"].items():
-        rms, power = stats["residual_rms_nm"], stats.get("power_vs_integrator")
-        print(f"{name:17s} residual {rms['mean']:6.1f} +- {rms['std']:4.1f} nm"
-              + (f", power / integrator {power['mean']:.2f}" if power else ""))
+        rms, power, diverged = stats.get("residual_rms_nm"), stats.get("power_vs_integrator"), stats["diverged_on_seeds"]
+        print(f"{name:17s} " + (f"residual {rms['mean']:6.1f} +- {rms['std']:4.1f} nm" if rms else "no result")
+              + (f", power / integrator {power['mean']:.2f}" if power else "")
+              + (f"; diverged on seeds {diverged}" if diverged else ""))
     print(f"report: {out / 'report.md'}")
     return 0
 

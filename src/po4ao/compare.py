@@ -26,7 +26,7 @@ import numpy as np
 from .config import Config, dump_config
 from .control.registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
 from .control.tuning import record_pol, warmup_frames
-from .env import NM, make_env
+from .env import NM, NonFiniteAction, make_env
 from .experiments.grid import fmt, write_results
 from .io import atomic_write_text
 from .metrics import median_in_range
@@ -79,7 +79,9 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
     gain, scores = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
     results: dict[str, Any] = {}
     if "po4ao" in controllers:
-        summary = run_training(cfg, seed, episodes, folder / "po4ao", cache_dir, progress)
+        summary = _finished_training(folder / "po4ao", episodes)  # a comparison killed after training resumes here
+        if summary is None:
+            summary = run_training(cfg, seed, episodes, folder / "po4ao", cache_dir, progress)
         results["po4ao"] = {**summary["evaluation"]["po4ao"], "training": {
             "episodes": summary["episodes"], "frames": summary["frames"],
             "train_seconds_per_episode": summary["train_seconds_per_episode"],
@@ -95,7 +97,11 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
         env.reset(seed=eval_seed)
         if hasattr(ctrl, "initial_command_nm"):  # the bench's starting command is known to the controller
             ctrl.initial_command_nm = env.to_grid(env.command / NM)
-        tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
+        try:
+            tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
+        except NonFiniteAction as exc:  # recorded as what it is; the other controllers still run
+            results[name] = {"diverged": str(exc), **({"tuning": setup.tuning} if setup.tuning else {})}
+            continue
         results[name] = summarise(tel, env)
         if setup.tuning:
             results[name]["tuning"] = setup.tuning
@@ -106,6 +112,16 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
            "control_radius_lambda_over_d": env.control_radius_lambda_over_d}
     atomic_write_text(folder / "results.json", json.dumps(out, indent=2))
     return out
+
+
+def _finished_training(folder: Path, episodes: int) -> dict[str, Any] | None:
+    """The summary of a finished, evaluated PO4AO run of ``episodes`` in ``folder``, else None."""
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(summary, dict) and summary.get("episodes") == episodes and "evaluation" in summary
+    return summary if ok else None
 
 
 def _load_seed(folder: Path, controllers: Sequence[str]) -> dict[str, Any] | None:
@@ -125,18 +141,21 @@ def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: boo
     cr = float(seeds[0]["control_radius_lambda_over_d"])
     table: dict[str, Any] = {}
     for name in controllers:
-        rows = [scalar_metrics(s["results"][name], cr, lyot) for s in seeds]
-        if "integrator" in controllers:
-            for row, s in zip(rows, seeds):
-                it = s["results"]["integrator"]["residual_rms_nm"]
-                row["power_vs_integrator"] = (row["residual_rms_nm"] / it) ** 2 if it else None
-        stats: dict[str, Any] = {}
+        ran = [s for s in seeds if "diverged" not in s["results"][name]]
+        stats: dict[str, Any] = {"diverged_on_seeds": [s["seed"] for s in seeds if s not in ran]}
+        if not ran:
+            table[name] = stats
+            continue
+        rows = [scalar_metrics(s["results"][name], cr, lyot) for s in ran]
+        for row, s in zip(rows, ran):
+            it = s["results"].get("integrator", {}).get("residual_rms_nm")
+            row["power_vs_integrator"] = (row["residual_rms_nm"] / it) ** 2 if it else None
         for key in rows[0]:
             vals = [float(v) for r in rows if (v := r.get(key)) is not None]
             if vals:
                 stats[key] = {"mean": float(np.mean(vals)),
                               "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0, "n": len(vals)}
-        profiles = [s["results"][name].get("contrast_profile") for s in seeds]
+        profiles = [s["results"][name].get("contrast_profile") for s in ran]
         if all(p is not None for p in profiles):
             stats["contrast_profile"] = {
                 "separation_lambda_over_d": profiles[0]["separation_lambda_over_d"],
@@ -168,7 +187,9 @@ def report(result: dict[str, Any]) -> str:
         for _, key, spec in cols:
             s = stats.get(key)
             cells.append("n/a" if s is None else f"{fmt(s['mean'], spec)} +- {fmt(s['std'], spec)}")
-        lines.append(f"| {label(name)} | " + " | ".join(cells) + " |")
+        diverged = stats.get("diverged_on_seeds")
+        lines.append(f"| {label(name)}" + (f" (diverged on seeds {diverged})" if diverged else "") + " | "
+                     + " | ".join(cells) + " |")
     lines += ["", ("Residual power / integrator: the true residual's mean square over the integrator's on the same "
                   "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual)."), ""]
     return "\n".join(lines)

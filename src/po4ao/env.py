@@ -33,6 +33,10 @@ from .optics import Bench, ScienceCamera, ScienceFrame
 NM = 1e-9
 
 
+class NonFiniteAction(ValueError):
+    """A controller proposed NaN or inf: the bench refuses it (nothing reaches the mirror)."""
+
+
 class AOEnv(gym.Env):
     """Closed-loop AO bench: delay line, noise and reward around a :class:`~po4ao.optics.Bench`."""
 
@@ -139,7 +143,8 @@ class AOEnv(gym.Env):
         if a.shape != self.grid_shape:
             raise ValueError(f"action: expected shape {self.grid_shape}, got {a.shape}")
         if not np.all(np.isfinite(a)):
-            raise ValueError("action: contains NaN or infinite values (a diverged controller?)")
+            raise NonFiniteAction(f"action: contains NaN or infinite values at frame {self._t + 1} "
+                                  "(a diverged controller?)")
         stroke = self.cfg.dm.stroke_m
         self._v = np.clip(self.cfg.loop.leak * self._v + self.from_grid(a) * NM, -stroke, stroke)
         self._delay.append(self._v.copy())

@@ -490,6 +490,12 @@ class EOFConfig:
     """0: each mode is predicted from the history of all controlled modes (a full spatio-temporal filter).
     k > 0: from the history of the modes within k of it in the KL order (modes of similar spatial frequency),
     solved mode by mode; for large benches, where the full filter's size grows as (modes x history)^2."""
+    gain_candidates: tuple[float, ...] = (0.5, 0.7, 1.0)
+    """Gains g of the predictive update ``v <- (1 - g) v + g p_hat`` tried on the bench (g = 1: the command is the
+    prediction). Below 1 it damps the POL loop where the pyramid's optical gain is far from 1, which biases the
+    POL coefficients (``p = OG r + v``) and can make a pure predictor unstable. Each candidate is scored over
+    ``eval.gain_search_frames`` on the tuning seed; the plain integrator is a candidate too, so the result is
+    never worse on that seed."""
     refit_every_frames: int = 500
     """Refit the predictor from the rolling buffer every this many frames (0 = never refit after tuning)."""
     buffer_frames: int = 5000
@@ -505,6 +511,8 @@ class EOFConfig:
         _check(1 <= len(self.regularization_candidates) <= 16
                and all(0 < a <= 1e6 for a in self.regularization_candidates),
                "eof.regularization_candidates", "must be a list of 1 to 16 values in (0, 1e6]")
+        _check(1 <= len(self.gain_candidates) <= 16 and all(0 < g <= 1 for g in self.gain_candidates),
+               "eof.gain_candidates", "must be a list of 1 to 16 gains in (0, 1]")
         _check(isinstance(self.neighbours, int) and 0 <= self.neighbours <= 10**4, "eof.neighbours",
                f"must be an integer in [0, 1e4], got {self.neighbours}")
         _within(self.refit_every_frames, 0, 10**7, "eof.refit_every_frames")

@@ -4,8 +4,10 @@ Each frame, the pseudo-open-loop (POL) KL coefficients ``p_t = c(o_t) + c(v)`` (
 that acted in that frame) are stacked with the ``n - 1`` before them, and a linear filter predicts the POL
 coefficients ``delay`` frames ahead, when the command set now first acts:
 
-    p_hat_{t+d} = F [p_t, p_{t-1}, ..., p_{t-n+1}],     v <- p_hat_{t+d}  (projected on the controlled modes)
+    p_hat_{t+d} = F [p_t, p_{t-1}, ..., p_{t-n+1}],     v <- (1 - g) v + g p_hat_{t+d}  (on the controlled modes)
 
+(g = 1: the command is the prediction; g < 1 damps the loop the POL estimate closes when the sensor's optical
+gain is not 1.)
 ``F`` is the regularised least-squares solution over a rolling buffer of POL coefficients,
 ``F = Y X^T (X X^T + alpha * mean(diag(X X^T)) I)^-1``, refitted every ``refit_every_frames``. With
 ``neighbours = k > 0`` mode i is predicted from the history of modes i-k..i+k only (modes of similar spatial
@@ -110,14 +112,19 @@ class EOFController:
     basis : the controlled KL modes.
     predictor : a fitted filter, or None (the integrator drives, and the buffer fills, until the first refit).
     gain : the integrator gain used while no filter is fitted or the history is short.
+    predictive_gain : g of the predictive update (1: the command is the prediction).
     delay, leak : the loop's (``loop.delay_frames``, ``loop.leak``).
     refit_every_frames, buffer_frames, neighbours : as :class:`~po4ao.config.EOFConfig`.
     """
 
     def __init__(self, basis: ModalBasis, predictor: LinearPredictor | None, gain: float, delay: int, leak: float,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0,
-                 history: int | None = None, regularization: float | None = None) -> None:
+                 history: int | None = None, regularization: float | None = None,
+                 predictive_gain: float = 1.0) -> None:
+        if not 0 < predictive_gain <= 1:
+            raise ValueError(f"predictive_gain: must be in (0, 1], got {predictive_gain}")
         self.basis, self.predictor, self.gain = basis, predictor, float(gain)
+        self.predictive_gain = float(predictive_gain)
         self.delay = int(delay)
         self.history = predictor.history if predictor is not None else int(history or 1)
         self.regularization = predictor.regularization if predictor is not None else float(regularization or 1e-2)
@@ -176,11 +183,13 @@ class EOFController:
         if self.predictor is None or len(self.recent) < self.history:
             self.track.push(self.gain * c)
             return (self.gain * np.asarray(obs)).astype(np.float32)
-        target = self.predictor.predict(np.concatenate(self.recent))
-        delta = target - self.track.leak * self.track.latest
+        latest = self.track.latest
+        target = latest + self.predictive_gain * (self.predictor.predict(np.concatenate(self.recent)) - latest)
+        delta = target - self.track.leak * latest
         self.track.push(delta)
         return self.basis.image(delta)
 
     def describe(self) -> dict:
         return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
-                "refit_every_frames": self.refit_every, "refits": self.refits}
+                "predictive_gain": self.predictive_gain, "refit_every_frames": self.refit_every,
+                "refits": self.refits}

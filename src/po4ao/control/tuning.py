@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from .base import Controller
 from .eof import EOFController, search_predictor
+from .integrator import Integrator
 from .modal import CommandTrack, ModalBasis
 from .modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
 
@@ -96,9 +97,11 @@ def tune_modal_integrator(env: AOEnv, seed: int, gain: float, pol: np.ndarray | 
 
 
 def tune_eof(env: AOEnv, seed: int, gain: float, pol: np.ndarray | None = None,
-             progress: bool = False) -> tuple[EOFController, dict[str, Any]]:
+             progress: bool = False) -> tuple[Controller, dict[str, Any]]:
     """History and regulariser by the held-out prediction error on the record; the filter is then fitted on
-    all of it, and the rolling buffer starts with its last ``eof.buffer_frames`` frames."""
+    all of it, and the rolling buffer starts with its last ``eof.buffer_frames`` frames. The predictive gain is
+    chosen on the bench among ``eof.gain_candidates`` and the plain integrator (if the integrator wins, it is
+    what this returns, and the summary says so)."""
     cfg = env.cfg.eof
     delay = env.cfg.loop.delay_frames
     if pol is None:
@@ -106,13 +109,30 @@ def tune_eof(env: AOEnv, seed: int, gain: float, pol: np.ndarray | None = None,
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, cfg.history_candidates, cfg.regularization_candidates,
                                          cfg.validation_fraction, cfg.neighbours)
-    ctrl = EOFController(ModalBasis.of(env), predictor, gain, delay, env.cfg.loop.leak, cfg.refit_every_frames,
-                         cfg.buffer_frames, cfg.neighbours)
-    ctrl.buffer.extend(pol[-cfg.buffer_frames:])
+    basis = ModalBasis.of(env)
+
+    def make(g: float) -> EOFController:
+        ctrl = EOFController(basis, predictor, gain, delay, env.cfg.loop.leak, cfg.refit_every_frames,
+                             cfg.buffer_frames, cfg.neighbours, predictive_gain=g)
+        ctrl.buffer.extend(pol[-cfg.buffer_frames:])
+        return ctrl
+
+    frames = env.cfg.eval.gain_search_frames
+    bench: dict[str, float] = {"integrator": bench_score(env, Integrator(gain), seed, frames)}
+    for g in tqdm(cfg.gain_candidates, desc="EOF gain on the bench", disable=not progress, leave=False):
+        # scored with refits off: each candidate starts from the same filter and the same buffer
+        trial = make(g)
+        trial.refit_every = 0
+        bench[f"{g:g}"] = bench_score(env, trial, seed, frames)
+    best = min(bench, key=lambda k: bench[k])
     split = round(pol.shape[0] * (1 - cfg.validation_fraction))
     # the integrator's residual over the same held-out frames under the same linear-sensor model
     integ = float(replay_residual_power(pol, np.array([gain]), delay, env.cfg.loop.leak, skip=split).sum())
-    info = {"held_out_error_nm2": scores, **ctrl.describe(), "held_out_integrator_power_nm2": integ,
-            "held_out_prediction_power_nm2": min(scores.values())}
+    info: dict[str, Any] = {"held_out_error_nm2": scores, "held_out_integrator_power_nm2": integ,
+                            "held_out_prediction_power_nm2": min(scores.values()), "bench_scores_nm": bench,
+                            "chosen": best}
+    if best == "integrator":
+        return Integrator(gain), info
+    ctrl = make(float(best))
+    info.update(ctrl.describe())
     return ctrl, info
-

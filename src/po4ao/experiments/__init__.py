@@ -18,11 +18,20 @@ EXPERIMENTS = {
     "optical-gain": "PO4AO's effective modal gains at WFS 850 and 600 nm, beside the bench's measured optical gains",
 }
 
+GRIDS = ("robustness", *PAPER)
+"""The experiments that are a grid of conditions: they take ``--conditions`` and run ``--workers`` in parallel.
+The others (``data-mismatch``, ``optical-gain``) follow one protocol per seed, in sequence."""
+
 DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", **{name: exp.preset for name, exp in PAPER.items()}}
 
 
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
-    """Run (or complete) experiment ``name``; ``kw`` as :func:`.grid.run_grid`'s optional arguments."""
+    """Run (or complete) experiment ``name``; ``kw`` as :func:`.grid.run_grid`'s optional arguments (``workers`` and
+    ``only`` for the :data:`GRIDS` only)."""
+    if name not in GRIDS:
+        for key in ("workers", "only"):
+            if kw.pop(key, None) not in (None, 1):
+                raise ValueError(f"{name}: runs one protocol per seed, in sequence; it takes no {key}")
     if name == "robustness":
         from .robustness import run_robustness
 
