@@ -130,6 +130,24 @@ def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
     assert result["residual_rms_nm"] < 0.9 * integ["residual_rms_nm"]  # measured 40 nm against 54 nm
     assert setup.tuning["held_out_prediction_power_nm2"] < setup.tuning["held_out_integrator_power_nm2"]
     assert setup.tuning["history_frames"] in tiny_env.cfg.eof.history_candidates
+    scores = setup.tuning["bench_scores_nm"]
+    assert setup.tuning["chosen"] == min(scores, key=scores.get) != "integrator"
+
+
+def test_eof_predictive_gain_moves_the_command_part_way(tiny_env):
+    """v <- (1 - g) v + g p_hat: with a filter that predicts zero, g = 0.5 halves the command each frame."""
+    from po4ao.control.eof import LinearPredictor
+
+    basis = ModalBasis.of(tiny_env)
+    n = basis.n_modes
+    ctrl = EOFController(basis, LinearPredictor(np.zeros((n, n)), 1, 2, 1e-3), 0.5, 2, 1.0, refit_every_frames=0,
+                         predictive_gain=0.5)
+    c0 = np.random.default_rng(0).standard_normal(n)
+    ctrl.initial_command_nm = basis.image(c0)
+    action = ctrl.act(np.zeros(basis.grid_shape, dtype=np.float32))
+    np.testing.assert_allclose(basis.coefficients(action), -0.5 * c0, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="predictive_gain"):
+        EOFController(basis, None, 0.5, 2, 1.0, predictive_gain=1.5)
 
 
 def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):

@@ -164,6 +164,21 @@ def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: boo
     return table
 
 
+def _choices(seed_result: dict[str, Any]) -> dict[str, Any]:
+    """One seed's tuning in a line: the integrator gain, the modal group gains, the EOF's history, regulariser and
+    predictive gain (or 'integrator' where the plain integrator won the EOF's bench check)."""
+    out: dict[str, Any] = {"integrator gain": seed_result["gain"]}
+    for name, r in seed_result["results"].items():
+        t = r.get("tuning", {})
+        if name == "modal-integrator" and "group_gains" in t:
+            out["modal group gains"] = t["group_gains"]
+        if name == "eof" and "chosen" in t:
+            out["EOF"] = (t["chosen"] if t["chosen"] == "integrator" else
+                          f"history {t['history_frames']}, regularisation {t['regularization']:g}, "
+                          f"predictive gain {t['predictive_gain']:g}")
+    return out
+
+
 def report(result: dict[str, Any]) -> str:
     cr = result["control_radius_lambda_over_d"]
     lyot = result["lyot"]
@@ -224,6 +239,7 @@ def run_compare(cfg: Config, controllers: Sequence[str], seeds: Sequence[int], e
               "science_wavelength_um": cfg.science.wavelength_m * 1e6, "lyot": lyot,
               "control_radius_lambda_over_d": per_seed[0]["control_radius_lambda_over_d"],
               "gains": {str(s["seed"]): s["gain"] for s in per_seed},
+              "tuning": {str(s["seed"]): _choices(s) for s in per_seed},
               "table": aggregate(per_seed, controllers, lyot)}
     result = write_results(out, result, report)
     profile_figure(result, out / "contrast_profiles.png")
