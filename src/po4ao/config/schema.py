@@ -496,6 +496,11 @@ class EOFConfig:
     POL coefficients (``p = OG r + v``) and can make a pure predictor unstable. Each candidate is scored over
     ``eval.gain_search_frames`` on the tuning seed; the plain integrator is a candidate too, so the result is
     never worse on that seed."""
+    bootstrap_frames: int = 200
+    """After a reset, the integrator drives this many frames (the EOF only records) before the prediction takes
+    over, as a deployed EOF is switched on in a closed loop. Closing from open loop, where the pyramid's
+    optical gain is far below 1, a pure predictor can diverge (measured on `small`: g = 1 diverged from open
+    loop on all three seeds and held 40 nm once the integrator had closed the loop)."""
     refit_every_frames: int = 500
     """Refit the predictor from the rolling buffer every this many frames (0 = never refit after tuning)."""
     buffer_frames: int = 5000
@@ -516,6 +521,7 @@ class EOFConfig:
         _check(isinstance(self.neighbours, int) and 0 <= self.neighbours <= 10**4, "eof.neighbours",
                f"must be an integer in [0, 1e4], got {self.neighbours}")
         _within(self.refit_every_frames, 0, 10**7, "eof.refit_every_frames")
+        _within(self.bootstrap_frames, 0, 10**6, "eof.bootstrap_frames")
         _within(self.buffer_frames, 100, 10**6, "eof.buffer_frames")
         _check(0 < self.validation_fraction < 0.5, "eof.validation_fraction",
                f"must be in (0, 0.5), got {self.validation_fraction}")

@@ -11,8 +11,8 @@ gain is not 1.)
 ``F`` is the regularised least-squares solution over a rolling buffer of POL coefficients,
 ``F = Y X^T (X X^T + alpha * mean(diag(X X^T)) I)^-1``, refitted every ``refit_every_frames``. With
 ``neighbours = k > 0`` mode i is predicted from the history of modes i-k..i+k only (modes of similar spatial
-frequency in the KL order), which keeps the fit affordable on large benches. Until a filter is fitted and the
-history is full, the controller is the integrator.
+frequency in the KL order), which keeps the fit affordable on large benches. Until a filter is fitted, the history is
+full and ``bootstrap_frames`` have passed since a reset, the controller is the integrator.
 """
 
 from __future__ import annotations
@@ -114,17 +114,19 @@ class EOFController:
     gain : the integrator gain used while no filter is fitted or the history is short.
     predictive_gain : g of the predictive update (1: the command is the prediction).
     delay, leak : the loop's (``loop.delay_frames``, ``loop.leak``).
-    refit_every_frames, buffer_frames, neighbours : as :class:`~po4ao.config.EOFConfig`.
+    refit_every_frames, buffer_frames, neighbours, bootstrap_frames : as :class:`~po4ao.config.EOFConfig`
+        (frames another controller drove, :meth:`observe`, count towards the bootstrap).
     """
 
     def __init__(self, basis: ModalBasis, predictor: LinearPredictor | None, gain: float, delay: int, leak: float,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0,
                  history: int | None = None, regularization: float | None = None,
-                 predictive_gain: float = 1.0) -> None:
+                 predictive_gain: float = 1.0, bootstrap_frames: int = 0) -> None:
         if not 0 < predictive_gain <= 1:
             raise ValueError(f"predictive_gain: must be in (0, 1], got {predictive_gain}")
         self.basis, self.predictor, self.gain = basis, predictor, float(gain)
         self.predictive_gain = float(predictive_gain)
+        self.bootstrap_frames = int(bootstrap_frames)
         self.delay = int(delay)
         self.history = predictor.history if predictor is not None else int(history or 1)
         self.regularization = predictor.regularization if predictor is not None else float(regularization or 1e-2)
@@ -156,6 +158,7 @@ class EOFController:
         self.track.reset()
         self.recent: deque[np.ndarray] = deque(maxlen=self.history)
         self._since_fit = 0
+        self._since_reset = 0
 
     def _record(self, obs: np.ndarray) -> np.ndarray:
         c = self.basis.coefficients(obs)
@@ -163,6 +166,7 @@ class EOFController:
         self.recent.appendleft(p)
         self.buffer.append(p)
         self._since_fit += 1
+        self._since_reset += 1
         if self.refit_every and self._since_fit >= self.refit_every and len(self.buffer) >= self.min_fit_frames:
             self.refit()
         return c
@@ -180,7 +184,7 @@ class EOFController:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         c = self._record(obs)
-        if self.predictor is None or len(self.recent) < self.history:
+        if self.predictor is None or len(self.recent) < self.history or self._since_reset <= self.bootstrap_frames:
             self.track.push(self.gain * c)
             return (self.gain * np.asarray(obs)).astype(np.float32)
         latest = self.track.latest
@@ -191,5 +195,6 @@ class EOFController:
 
     def describe(self) -> dict:
         return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
-                "predictive_gain": self.predictive_gain, "refit_every_frames": self.refit_every,
+                "predictive_gain": self.predictive_gain, "bootstrap_frames": self.bootstrap_frames,
+                "refit_every_frames": self.refit_every,
                 "refits": self.refits}

@@ -25,9 +25,9 @@ if TYPE_CHECKING:
 NM = 1e-9
 
 
-def bench_score(env: AOEnv, controller: Controller, seed: int, frames: int) -> float:
-    """Mean residual RMS (nm) over the last two thirds of ``frames`` from open loop on ``seed``; inf if the run
-    produced a non-finite residual or action."""
+def bench_score(env: AOEnv, controller: Controller, seed: int, frames: int, skip: int | None = None) -> float:
+    """Mean residual RMS (nm) over ``frames`` from open loop on ``seed`` after the first ``skip`` (default: a
+    third, the closing transient); inf if the run produced a non-finite residual or action."""
     obs, _ = env.reset(seed=seed)
     controller.reset()
     rms = []
@@ -37,7 +37,7 @@ def bench_score(env: AOEnv, controller: Controller, seed: int, frames: int) -> f
             return float("inf")
         obs, _, _, _, info = env.step(action)
         rms.append(info["residual_rms_nm"])
-    tail = np.asarray(rms[frames // 3:])
+    tail = np.asarray(rms[frames // 3 if skip is None else skip:])
     return float(np.mean(tail)) if np.all(np.isfinite(tail)) else float("inf")
 
 
@@ -113,17 +113,20 @@ def tune_eof(env: AOEnv, seed: int, gain: float, pol: np.ndarray | None = None,
 
     def make(g: float) -> EOFController:
         ctrl = EOFController(basis, predictor, gain, delay, env.cfg.loop.leak, cfg.refit_every_frames,
-                             cfg.buffer_frames, cfg.neighbours, predictive_gain=g)
+                             cfg.buffer_frames, cfg.neighbours, predictive_gain=g,
+                             bootstrap_frames=cfg.bootstrap_frames)
         ctrl.buffer.extend(pol[-cfg.buffer_frames:])
         return ctrl
 
-    frames = env.cfg.eval.gain_search_frames
-    bench: dict[str, float] = {"integrator": bench_score(env, Integrator(gain), seed, frames)}
+    # each candidate from open loop: its bootstrap, then the search's frames, scored after their first third
+    frames = cfg.bootstrap_frames + env.cfg.eval.gain_search_frames
+    skip = cfg.bootstrap_frames + env.cfg.eval.gain_search_frames // 3
+    bench: dict[str, float] = {"integrator": bench_score(env, Integrator(gain), seed, frames, skip)}
     for g in tqdm(cfg.gain_candidates, desc="EOF gain on the bench", disable=not progress, leave=False):
         # scored with refits off: each candidate starts from the same filter and the same buffer
         trial = make(g)
         trial.refit_every = 0
-        bench[f"{g:g}"] = bench_score(env, trial, seed, frames)
+        bench[f"{g:g}"] = bench_score(env, trial, seed, frames, skip)
     best = min(bench, key=lambda k: bench[k])
     split = round(pol.shape[0] * (1 - cfg.validation_fraction))
     # the integrator's residual over the same held-out frames under the same linear-sensor model
