@@ -180,7 +180,8 @@ def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuni
     result = json.loads((out / "results.json").read_text())
     table = result["table"]
     assert list(table) == ["integrator", "modal-integrator", "eof", "ideal"]
-    assert (out / "contrast_profiles.png").is_file() and "EOF predictor" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert (out / "contrast_profiles.png").is_file() and "EOF predictor" in report and "- seed 0: integrator gain" in report
     # the integrator in the table is the integrator of the evaluation seed, as a direct evaluation gives it
     gain, _ = tiny_tuning
     direct = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)

@@ -206,7 +206,11 @@ def report(result: dict[str, Any]) -> str:
         lines.append(f"| {label(name)}" + (f" (diverged on seeds {diverged})" if diverged else "") + " | "
                      + " | ".join(cells) + " |")
     lines += ["", ("Residual power / integrator: the true residual's mean square over the integrator's on the same "
-                  "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual)."), ""]
+                  "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual)."), "",
+              "Tuning, per seed (the integrator gain; what the tuned controllers chose on the bench):", ""]
+    for seed, t in result.get("tuning", {}).items():
+        lines.append(f"- seed {seed}: " + "; ".join(f"{k} {v}" for k, v in t.items()))
+    lines.append("")
     return "\n".join(lines)
 
 
