@@ -26,7 +26,7 @@ import numpy as np
 from .config import Config, dump_config
 from .control.registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
 from .control.tuning import record_pol, warmup_frames
-from .env import NM, NonFiniteAction, make_env
+from .env import NonFiniteAction, make_env
 from .experiments.grid import fmt, write_results
 from .io import atomic_write_text
 from .metrics import median_in_range
@@ -58,16 +58,13 @@ def scalar_metrics(result: dict[str, Any], control_radius: float, lyot: bool) ->
     out: dict[str, float | None] = {"residual_rms_nm": result["residual_rms_nm"], "strehl": result["strehl"],
                                     "observed_power_nm2": -result["reward_mean"]}
     prof = result.get("contrast_profile")
+    profiles = ("raw_contrast", "speckle_variance") if lyot else ("raw_contrast",)
     for band, (lo, hi) in _bands(control_radius).items():
-        key = f"raw_contrast_{band}"
-        out[key] = None
-        if prof is not None and hi > lo:
-            v = median_in_range(np.asarray(prof["separation_lambda_over_d"]), np.asarray(prof["raw_contrast"]), lo, hi)
-            out[key] = v if np.isfinite(v) else None
-        if lyot and prof is not None and hi > lo:
-            v = median_in_range(np.asarray(prof["separation_lambda_over_d"]), np.asarray(prof["speckle_variance"]),
-                                lo, hi)
-            out[f"speckle_variance_{band}"] = v if np.isfinite(v) else None
+        for key in profiles:
+            v = float("nan")
+            if prof is not None and hi > lo:
+                v = median_in_range(np.asarray(prof["separation_lambda_over_d"]), np.asarray(prof[key]), lo, hi)
+            out[f"{key}_{band}"] = v if np.isfinite(v) else None
     return out
 
 
@@ -96,7 +93,7 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
         ctrl = build(name, setup)
         env.reset(seed=eval_seed)
         if hasattr(ctrl, "initial_command_nm"):  # the bench's starting command is known to the controller
-            ctrl.initial_command_nm = env.to_grid(env.command / NM)
+            ctrl.initial_command_nm = env.command_image_nm
         try:
             tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
         except NonFiniteAction as exc:  # recorded as what it is; the other controllers still run

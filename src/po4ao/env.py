@@ -99,6 +99,11 @@ class AOEnv(gym.Env):
         return self._v.copy()
 
     @property
+    def command_image_nm(self) -> np.ndarray:
+        """Current command as a grid image (nm): what a controller that follows the mirror starts from."""
+        return self.to_grid(self._v / NM)
+
+    @property
     def residual_opd(self) -> np.ndarray:
         """Residual optical path of the current frame on the pupil grid (m)."""
         return self._residual

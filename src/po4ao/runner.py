@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from .config import Config
 from .control import BenchDriver, Controller, Integrator
+from .control.tuning import bench_score
 from .env import AOEnv
 from .metrics import mean_image, temporal_variance
 
@@ -106,8 +107,6 @@ def gain_search(env: AOEnv, seed: int, candidates: tuple[float, ...], frames: in
                 progress: bool = False) -> tuple[float, dict[float, float]]:
     """Run the integrator at each gain on the same turbulence and noise; return the gain with the lowest
     mean residual RMS over the last two thirds of the run (the first third is the closing transient)."""
-    from .control.tuning import bench_score
-
     scores = {float(g): bench_score(env, Integrator(g), seed, frames)
               for g in tqdm(candidates, desc="gain search", disable=not progress, leave=False)}
     best = min(scores, key=lambda k: scores[k])

@@ -162,7 +162,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     obs, _ = env.reset(seed=seg_seed)
     agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device, learner.version)
     sup = make_supervisor(state, agent)
-    sup.reset(command_nm=env.to_grid(env.command / NM))
+    sup.reset(command_nm=env.command_image_nm)
     if state.handed_over:
         sup.offer(learner.snapshot())  # drives again once the integrator has closed this segment's loop
     bar = tqdm(total=episodes, desc="PO4AO episodes", disable=not progress)
@@ -397,7 +397,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     sup = make_supervisor(state, agent)
     sup.primed_level = state.integrator_level_nm2
     env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
-    sup.initial_command_nm = env.to_grid(env.command / NM)
+    sup.initial_command_nm = env.command_image_nm
     if state.handed_over:
         sup.offer(state.learner.snapshot())
     results, arrays = {}, {}

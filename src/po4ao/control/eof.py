@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .integrator import Integrator
 from .modal import CommandTrack, ModalBasis
 
 
@@ -125,6 +126,7 @@ class EOFController:
         if not 0 < predictive_gain <= 1:
             raise ValueError(f"predictive_gain: must be in (0, 1], got {predictive_gain}")
         self.basis, self.predictor, self.gain = basis, predictor, float(gain)
+        self._integrator = Integrator(gain)
         self.predictive_gain = float(predictive_gain)
         self.bootstrap_frames = int(bootstrap_frames)
         self.delay = int(delay)
@@ -186,7 +188,7 @@ class EOFController:
         c = self._record(obs)
         if self.predictor is None or len(self.recent) < self.history or self._since_reset <= self.bootstrap_frames:
             self.track.push(self.gain * c)
-            return (self.gain * np.asarray(obs)).astype(np.float32)
+            return self._integrator.act(obs)
         latest = self.track.latest
         target = latest + self.predictive_gain * (self.predictor.predict(np.concatenate(self.recent)) - latest)
         delta = target - self.track.leak * latest

@@ -71,9 +71,10 @@ class CommandTrack:
     ``p_t = c(o_t) + c(v)`` of the command applied in that frame, ``delay - 1`` actions before the latest.
     """
 
-    def __init__(self, delay: int, leak: float, n_modes: int) -> None:
-        self.delay, self.leak, self.n_modes = int(delay), float(leak), int(n_modes)
-        self.initial = np.zeros(n_modes)
+    def __init__(self, delay: int, leak: float, shape: int | tuple[int, ...]) -> None:
+        """``shape``: the modes, or (candidates, modes) to follow several loops at once."""
+        self.delay, self.leak = int(delay), float(leak)
+        self.initial = np.zeros(shape)
         self.reset()
 
     def reset(self) -> None:
@@ -83,9 +84,14 @@ class CommandTrack:
     def latest(self) -> np.ndarray:
         return self._cmds[-1]
 
+    @property
+    def applied(self) -> np.ndarray:
+        """The command acting in the frame of the newest observation."""
+        return self._cmds[0]
+
     def pol(self, obs_coefficients: np.ndarray) -> np.ndarray:
         """POL coefficients of the frame whose observation has these coefficients."""
-        return obs_coefficients + self._cmds[0]
+        return obs_coefficients + self.applied
 
     def push(self, action_coefficients: np.ndarray) -> None:
         self._cmds.append(self.leak * self._cmds[-1] + action_coefficients)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .modal import ModalBasis, radial_orders
+from .modal import CommandTrack, ModalBasis, radial_orders
 
 
 def mode_groups(n_modes: int, orders_per_group: int) -> np.ndarray:
@@ -72,13 +72,13 @@ def replay_residual_power(pol: np.ndarray, gains: np.ndarray, delay: int, leak: 
     g = np.asarray(gains, dtype=np.float64)[:, None]
     T, n = pol.shape
     skip = T // 3 if skip is None else skip
-    cmds = [np.zeros((g.shape[0], n)) for _ in range(delay)]  # u^(t-d+1) ... u^(t)
+    track = CommandTrack(delay, leak, (g.shape[0], n))  # one loop per candidate gain
     total = np.zeros((g.shape[0], n))
     for t in range(T):
-        m = pol[t] - cmds[0]
+        m = pol[t] - track.applied
         if t >= skip:
             total += m * m
-        cmds = [*cmds[1:], leak * cmds[-1] + g * m]
+        track.push(g * m)
     return total / max(T - skip, 1)
 
 

@@ -22,8 +22,6 @@ from .modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains,
 if TYPE_CHECKING:
     from ..env import AOEnv
 
-NM = 1e-9
-
 
 def bench_score(env: AOEnv, controller: Controller, seed: int, frames: int, skip: int | None = None) -> float:
     """Mean residual RMS (nm) over ``frames`` from open loop on ``seed`` after the first ``skip`` (default: a
@@ -41,24 +39,20 @@ def bench_score(env: AOEnv, controller: Controller, seed: int, frames: int, skip
     return float(np.mean(tail)) if np.all(np.isfinite(tail)) else float("inf")
 
 
-def starting_command(env: AOEnv, basis: ModalBasis) -> np.ndarray:
-    """KL coefficients (nm) of the command the bench starts from after ``reset`` (flat, or the bootstrap fit)."""
-    return basis.coefficients(env.to_grid(env.command / NM))
-
-
 def record_pol(env: AOEnv, seed: int, gain: float, frames: int, progress: bool = False) -> np.ndarray:
     """(frames, n_modes) pseudo-open-loop KL coefficients (nm) of an integrator loop of gain ``gain``."""
     basis = ModalBasis.of(env)
     obs, _ = env.reset(seed=seed)
     track = CommandTrack(env.cfg.loop.delay_frames, env.cfg.loop.leak, basis.n_modes)
-    track.initial = starting_command(env, basis)
+    track.initial = basis.coefficients(env.command_image_nm)  # flat, or the bootstrap fit
     track.reset()
+    integrator = Integrator(gain)
     pol = np.empty((frames, basis.n_modes))
     for t in tqdm(range(frames), desc="recording the integrator", disable=not progress, leave=False):
         c = basis.coefficients(obs)
         pol[t] = track.pol(c)
-        track.push(gain * c)
-        obs, *_ = env.step((gain * obs).astype(np.float32))
+        track.push(gain * c)  # the integrator's action, g * o, in modes
+        obs, *_ = env.step(integrator.act(obs))
     return pol
 
 
