@@ -10,7 +10,8 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	# the CPU build of torch first (on local disk here); an unpinned torch would pull a CUDA build
 	$(VENV)/bin/python -m pip install --quiet torch==2.13.0
-	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
+	# the extras' tests run in CI too: install them with the dev tools
+	$(VENV)/bin/python -m pip install --quiet -e '.[dev,ray]'
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 

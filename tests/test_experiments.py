@@ -40,7 +40,8 @@ def test_experiment_list_and_bad_names(capsys):
 
 
 @pytest.mark.parametrize("name", ["data-mismatch", "optical-gain"])
-@pytest.mark.parametrize("flag", [["--conditions", "preset"], ["--workers", "2"]])
+@pytest.mark.parametrize("flag", [["--conditions", "preset"], ["--workers", "2"], ["--engine", "ray"],
+                                  ["--address", "auto"]])
 def test_protocol_experiments_refuse_grid_flags(tmp_path, capsys, name, flag):
     """A flag an experiment would not honour is refused, not silently dropped."""
     assert main(["experiment", name, "--out", str(tmp_path / "x"), "--quiet", *flag]) == 2
@@ -101,3 +102,29 @@ def test_optical_gain_on_tiny(tmp_path):
     for r in res["runs"]:
         assert all(0 < v < 5 for v in r["effective_gain"].values())
     assert (out / "optical_gain.png").is_file() and "measured optical gain" in (out / "report.md").read_text()
+
+
+def test_cnn_table_on_tiny(tmp_path):
+    """Table 3 end to end on one design: the design's networks are the ones trained, its inference time is
+    measured at VLT and ELT size, and the report sets the paper's numbers beside ours."""
+    out = tmp_path / "cnn"
+    argv = ["experiment", "cnn-table", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--conditions", "cnn5",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    (run,) = res["runs"]
+    assert run["condition"] == "cnn5" and run["aborted"] is None and run["train_seconds_per_episode"] > 0
+    cfg = (out / "cnn5__seed0" / "config.yaml").read_text()
+    assert "filters: 64" in cfg and "history_obs: 10" in cfg and "history_act: 10" in cfg
+    t = res["timing"]["designs"]["cnn5"]
+    assert res["timing"]["grids"] == {"vlt": 41, "elt": 121}
+    # the cost grows with the image: 121x121 is 8.7x the pixels of 41x41
+    assert 0 < t["inference_ms_vlt"] < t["inference_ms_elt"]
+    report = (out / "report.md").read_text()
+    assert "| cnn5 | 64 | 10 | 0.30 / 0.67 |" in report and "95.60 / -4002" in report
+
+
+def test_cnn_table_inference_grows_with_filters():
+    from po4ao.experiments.cnn_table import inference_ms
+
+    assert inference_ms(128, 10, 41, repeats=5) > inference_ms(32, 10, 41, repeats=5)

@@ -271,3 +271,89 @@ def test_bootstrap_fit_starts_a_closed_loop():
     assert fit_info["residual_rms_nm"] < 0.3 * open_info["residual_rms_nm"]
     tel, _ = rollout(fit_env, Integrator(0.5), 60, obs)
     assert max(tel.residual_rms_nm) < 3 * fit_info["residual_rms_nm"]
+
+
+def _pol_ensemble(k=4, m=4, delay=2, n=7):
+    torch.manual_seed(1)
+    dyn = DynamicsEnsemble(3, k, m, 8, 3, 0.01, torch.ones(n, n), delay=delay)
+    for p in dyn.parameters():  # a trained-looking network, not the zero start
+        torch.nn.init.normal_(p, std=0.3)
+    return dyn
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_pol_dynamics_act_through_the_calibrated_loop_only(delay):
+    """The action that reaches the mirror by t+1 moves the prediction by exactly -1, whatever the weights;
+    the actions too recent to reach it do not move it at all."""
+    k, m, n = 4, 4, 7
+    dyn = _pol_ensemble(k, m, delay, n)
+    state, action = torch.randn(5, k + m, n, n), torch.randn(5, n, n)
+    base = dyn.members_on(state, action)
+    bump = torch.randn(n, n)
+    acting = (lambda s, a: (s, a + bump)) if delay == 1 else None
+    if delay > 1:
+        def acting(s, a):
+            s = s.clone()
+            s[:, k + m + 1 - delay] += bump
+            return s, a
+    s2, a2 = acting(state, action)
+    torch.testing.assert_close(dyn.members_on(s2, a2) - base, -bump.expand_as(base), rtol=0, atol=1e-5)
+    for age in range(delay - 1):  # a_t .. a_{t+2-d}
+        s3, a3 = state.clone(), action.clone()
+        if age == 0:
+            a3 = a3 + bump
+        else:
+            s3[:, k + m - age] += bump
+        torch.testing.assert_close(dyn.members_on(s3, a3), base, rtol=0, atol=1e-6)
+
+
+def test_pol_dynamics_start_as_the_linear_loop_and_see_increments():
+    k, m, n, d = 3, 3, 5, 2
+    dyn = DynamicsEnsemble(2, k, m, 8, 3, 0.01, torch.ones(n, n), delay=d)
+    state, action = torch.randn(4, k + m, n, n), torch.randn(4, n, n)
+    out = dyn.members_on(state, action)  # untrained: o_t - a_{t-1}, for every member
+    expect = (state[:, k - 1] - state[:, k + m - 1]).unsqueeze(1).expand_as(out)
+    torch.testing.assert_close(out, expect)
+    x, _ = dyn.inputs(state, action)  # the increments dp_t = o_t - o_{t-1} + a_{t-2}, newest first
+    torch.testing.assert_close(x[:, 0], state[:, k - 1] - state[:, k - 2] + state[:, k + m - 2])
+    torch.testing.assert_close(x[:, -1], state[:, k - 1])
+    assert x.shape[1] == dyn.channels == min(k - 1, m - d + 1) + 1
+
+
+def test_pol_dynamics_refuse_a_delay_the_state_cannot_hold(tiny_env):
+    from po4ao.config import ConfigError, load_config
+
+    with pytest.raises(ValueError, match="delay"):
+        DynamicsEnsemble(2, 3, 1, 8, 3, 0.01, torch.ones(5, 5), delay=2)
+    with pytest.raises(ConfigError, match="po4ao.history_act"):
+        load_config("tiny", None, ("loop.delay_frames=3", "po4ao.history_act=2"))
+
+
+def test_rollout_noise_is_measured_and_the_check_is_repeatable(tiny_env):
+    learner = _learner(tiny_env, validation_fraction=0.25)
+    learner.scale = 1.0
+    buf = EpisodeBuffer(3, 3, 3, seed=0, validation_fraction=0.25)
+    rng = np.random.default_rng(0)
+    n = tiny_env.grid_shape[0]
+    mask = tiny_env.active_mask.astype(np.float32)
+    for _ in range(2):
+        obs = rng.normal(size=(41, n, n)).astype(np.float32) * mask
+        buf.add_episode(obs, rng.normal(size=(40, n, n)).astype(np.float32) * mask * 0.1)
+    std = learner.estimate_observation_noise(buf)
+    assert std is not None and std.shape == (n, n)
+    active = torch.as_tensor(tiny_env.active_mask)
+    # white unit-variance observations: nothing is predictable, so the error std is about 1 (plus model error)
+    assert 0.7 < float(std[active].mean()) < 2.0 and float(std[~active].abs().max()) == 0.0
+    learner.loss.noise_std = std
+    learner.base_gain = 0.5
+    one, two = learner.check_handover(buf), learner.check_handover(buf)
+    assert one is not None and one.policy_power == two.policy_power and one.integrator_power == two.integrator_power
+
+
+def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
+    from po4ao.runner_po4ao import _with_old_defaults
+
+    old = {"po4ao": {"history_obs": 15}, "loop": {"gain": 0.5}}
+    got = _with_old_defaults(old)
+    assert got["po4ao"] == {"dynamics_input": "state", "rollout_noise": False, "history_obs": 15}
+    assert _with_old_defaults({"po4ao": {"dynamics_input": "pol"}})["po4ao"]["dynamics_input"] == "pol"

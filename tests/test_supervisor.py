@@ -146,8 +146,8 @@ def test_rollback_on_a_non_finite_loss(tiny_env):
 
     real_rollout = learner.loss.rollout
 
-    def nan_rollout(state, policy):
-        loss, powers = real_rollout(state, policy)
+    def nan_rollout(state, policy, generator=None):
+        loss, powers = real_rollout(state, policy, generator)
         return loss * float("nan"), powers
 
     learner.loss.rollout = nan_rollout

@@ -15,6 +15,7 @@ from typing import NoReturn
 
 from .control.registry import DEFAULT_COMPARISON, runnable
 from .io import check_output_dir, remove_stale, save_npz, staged_dir
+from .sweep import ENGINES, Engine, EngineError
 
 
 class CLIError(Exception):
@@ -83,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training frames per run including warm-up (default: warm-up + 5 episodes)")
     p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
     p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
+    p.add_argument("--engine", choices=ENGINES, default="processes",
+                   help="where the runs go: worker processes here, or Ray tasks (needs the ray extra)")
+    p.add_argument("--address", default=None, help="join this Ray cluster ('auto' or host:port; implies "
+                                                   "--engine ray) instead of starting a local instance")
     p.add_argument("--out", default=None, help="results folder (default runs/{preset}__{experiment}); re-running "
                                                "skips the runs already done there")
 
@@ -337,10 +342,17 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     _positive("frames", args.frames)
     _positive("workers", args.workers, 64)
     if args.name not in GRIDS:
-        for flag, given in (("--conditions", args.conditions is not None), ("--workers", args.workers != 1)):
+        for flag, given in (("--conditions", args.conditions is not None), ("--workers", args.workers != 1),
+                            ("--engine", args.engine != "processes"), ("--address", args.address is not None)):
             if given:
                 raise CLIError(f"{flag}: {args.name} runs one protocol per seed, in sequence; only "
                                f"{', '.join(GRIDS)} take it")
+    engine = "ray" if args.address is not None else args.engine
+    if args.name in GRIDS:
+        try:  # a missing Ray or a wrong flag is said before any work
+            Engine(engine, args.workers, args.address)
+        except EngineError as exc:
+            raise CLIError(str(exc)) from None
     if args.preset is None:
         args.preset = DEFAULT_PRESETS[args.name]
     cfg = _load_cfg(args)
@@ -352,7 +364,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
     run_experiment(args.name, args.preset, list(args.seeds), episodes, out, workers=args.workers, only=only,
                    base_overrides=tuple(args.overrides), cache_dir=args.cache_dir, progress=not args.quiet,
-                   config_file=args.config)
+                   config_file=args.config, engine=engine, address=args.address)
     print(f"report: {out / 'report.md'}")
     return 0
 
@@ -401,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     previous = _terminate_cleanly()
-    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError)
+    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError)
     try:
         from .control.po4ao.checkpoint import CheckpointError
 

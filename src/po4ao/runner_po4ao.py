@@ -122,7 +122,7 @@ def new_state(cfg: Config, env: AOEnv, seed: int, progress: bool) -> TrainingSta
 def build_learner(cfg: Config, env: AOEnv, seed: int, gain: float, segments: int) -> tuple[PO4AOLearner, EpisodeBuffer]:
     """The one way to make the learner and its data set (new training and resume alike)."""
     learner = PO4AOLearner(cfg.po4ao, env.active_mask, env.calibration.projection_factors(), seed=seed,
-                           base_gain=gain)
+                           base_gain=gain, delay=cfg.loop.delay_frames)
     buffer = EpisodeBuffer(cfg.po4ao.history_obs, cfg.po4ao.history_act, cfg.po4ao.ensemble_size,
                            cfg.po4ao.capacity_episodes, seed=seed + 1 + segments,
                            validation_fraction=cfg.po4ao.validation_fraction)
@@ -312,12 +312,26 @@ def validate_meta(meta: Any, where: str) -> None:
             raise bad(f"log.{key}", f"has {len(log.get(key, []))} entries for {done} episodes done")
 
 
+OLD_DEFAULTS = {"po4ao": {"dynamics_input": "state", "rollout_noise": False}}
+"""What a checkpoint saved before a field existed was trained with (the field's default has since changed)."""
+
+
+def _with_old_defaults(config: Any) -> Any:
+    if not isinstance(config, dict):
+        return config
+    out = dict(config)
+    for section, fields in OLD_DEFAULTS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**fields, **out[section]}
+    return out
+
+
 def read_training(path: str | Path) -> SavedTraining:
     tensors, meta, data = load_checkpoint(path)
     where = f"{path}/meta.json" if not str(path).endswith("meta.json") else str(path)
     validate_meta(meta, where)
     try:
-        cfg = config_from_dict(meta["config"])
+        cfg = config_from_dict(_with_old_defaults(meta["config"]))
     except ConfigError as exc:
         raise CheckpointError(f"{where}: config: {exc}") from None
     for group in ("policy", "dynamics", "policy_optimizer", "dynamics_optimizer"):

@@ -26,3 +26,9 @@ def apply_threads(cfg: ThreadsConfig) -> None:
     os.environ.update(thread_environment(cfg))  # for any child process
     threadpool_limits(limits=cfg.simulation)
     torch.set_num_threads(cfg.training if cfg.training else (os.cpu_count() or 1))
+
+
+def cpus_per_task(cfg: ThreadsConfig) -> int:
+    """CPUs a task with these pools should reserve from a scheduler: its largest pool (``training=0``, one
+    thread per core, counts as one: on a shared machine the scheduler's share is what it gets)."""
+    return max(1, cfg.simulation, cfg.training)

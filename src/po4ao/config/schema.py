@@ -351,6 +351,15 @@ class PO4AOConfig:
     policy loss; it keeps the policy where the models agree, i.e. near the data (0 = off)."""
     validation_fraction: float = 0.1
     """Share of each episode's windows held out from fitting: the validation loss and the hand-over check."""
+    dynamics_input: str = "pol"
+    """``pol``: the calibrated loop is built into the dynamics models, ``o_{t+1} = o_t - a_{t+1-d} + Δp``, and
+    the networks predict the pseudo-open-loop increment ``Δp`` from the POL increments in the state and the
+    newest observation (identifiable whatever the controller that made the data); ``state``: the networks
+    read the raw state and action, as in the paper (see :class:`~po4ao.control.po4ao.DynamicsEnsemble`)."""
+    rollout_noise: bool = True
+    """In the policy's model rollout, the observation fed into the next state is the ensemble mean plus
+    Gaussian noise with the per-actuator variance of the models' held-out error (photon noise and what the
+    models cannot predict), so the policy trains on states as noisy as the bench's (false: the mean alone)."""
     handover_margin: float = 0.02
     """A policy version is offered to the loop only if its predicted residual power over the planning horizon,
     on held-out windows, is below ``(1 - margin)`` times the integrator's through the same models."""
@@ -377,6 +386,8 @@ class PO4AOConfig:
         _check(self.policy_base in ("integrator", "none"), "po4ao.policy_base",
                f"must be 'integrator' or 'none', got {self.policy_base!r:.40}")
         _within(self.disagreement_penalty, 0, 1e6, "po4ao.disagreement_penalty")
+        _check(self.dynamics_input in ("pol", "state"), "po4ao.dynamics_input",
+               f"must be 'pol' or 'state', got {self.dynamics_input!r:.40}")
         _check(0 < self.validation_fraction < 0.5, "po4ao.validation_fraction", "must be in (0, 0.5)")
         _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
 
@@ -568,6 +579,11 @@ class Config:
     def __post_init__(self) -> None:
         # Cross-section checks: the DM grid must cover the pupil.
         dm_extent = (self.dm.actuators_across - 1) * self.dm.pitch_m
+        _check(self.po4ao.dynamics_input != "pol" or self.loop.delay_frames <= self.po4ao.history_act,
+               "po4ao.history_act", f"must be >= loop.delay_frames = {self.loop.delay_frames} for "
+               "po4ao.dynamics_input=pol (a POL increment needs the action that acted in its frame)")
+        _check(self.po4ao.dynamics_input != "pol" or self.po4ao.history_obs >= 2, "po4ao.history_obs",
+               "must be >= 2 for po4ao.dynamics_input=pol")
         _check(dm_extent >= 0.95 * self.telescope.diameter_m - 1e-9, "dm.actuators_across",
                f"the {self.dm.actuators_across}x{self.dm.actuators_across} grid at {self.dm.pitch_m} m pitch spans "
                f"{dm_extent:.3f} m and does not cover the {self.telescope.diameter_m} m pupil")

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from .cnn_table import DESCRIPTION as CNN_TABLE
 from .paper import PAPER
 
 EXPERIMENTS = {
@@ -16,26 +17,31 @@ EXPERIMENTS = {
     **{name: exp.description for name, exp in PAPER.items()},
     "data-mismatch": "train on halved, turned winds; evaluate on the true ones; recover with a bounded data set",
     "optical-gain": "PO4AO's effective modal gains at WFS 850 and 600 nm, beside the bench's measured optical gains",
+    "cnn-table": CNN_TABLE,
 }
 
-GRIDS = ("robustness", *PAPER)
+GRIDS = ("robustness", "cnn-table", *PAPER)
 """The experiments that are a grid of conditions: they take ``--conditions`` and run ``--workers`` in parallel.
 The others (``data-mismatch``, ``optical-gain``) follow one protocol per seed, in sequence."""
 
-DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", **{name: exp.preset for name, exp in PAPER.items()}}
+DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", "cnn-table": "small", **{name: exp.preset for name, exp in PAPER.items()}}
 
 
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
     """Run (or complete) experiment ``name``; ``kw`` as :func:`.grid.run_grid`'s optional arguments (``workers`` and
     ``only`` for the :data:`GRIDS` only)."""
     if name not in GRIDS:
-        for key in ("workers", "only"):
-            if kw.pop(key, None) not in (None, 1):
+        for key, default in (("workers", 1), ("only", None), ("engine", "processes"), ("address", None)):
+            if kw.pop(key, default) not in (None, default):
                 raise ValueError(f"{name}: runs one protocol per seed, in sequence; it takes no {key}")
     if name == "robustness":
         from .robustness import run_robustness
 
         return run_robustness(preset, seeds, episodes, out, **kw)
+    if name == "cnn-table":
+        from .cnn_table import run_cnn_table
+
+        return run_cnn_table(preset, seeds, episodes, out, **kw)
     if name == "optical-gain":
         from .optical_gain import run_optical_gain
 

@@ -4,19 +4,18 @@ Each point runs in its own folder ``out/CONDITION__seedS`` (gain search on that 
 episodes, final evaluation); a finished one (its ``summary.json`` exists) is skipped on a re-run, and a
 point that fails is recorded with its error, never allowed to stop the grid. ``results.json`` (every run,
 and mean/min/max per condition) and ``report.md`` (the experiment's own table) are rewritten after every
-point, atomically.
+point, atomically. The points run as tasks of :mod:`po4ao.sweep`: worker processes here, or Ray (local or a
+cluster).
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import platform
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,8 @@ from ..config import ConfigError, load_config
 from ..io import atomic_write_text
 from ..metrics import contrast_gain
 from ..runner_po4ao import run_training
-from ..threads import apply_threads, thread_environment
+from ..sweep import Engine, run_tasks
+from ..threads import apply_threads, cpus_per_task, thread_environment
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ Report = Callable[[dict[str, Any]], str]
 
 AGGREGATED = ("reward_ratio", "contrast_gain_2_6", "contrast_gain_outer", "speckle_variance_gain_2_6",
               "worst_episode_rms_ratio", "trips", "residual_rms_nm_integrator", "residual_rms_nm_po4ao",
-              "strehl_integrator", "strehl_po4ao")
+              "strehl_integrator", "strehl_po4ao", "train_seconds_per_episode")
 
 
 def _speckle_gain(s: dict[str, Any], lo: float = 2.0, hi: float = 6.0) -> float | None:
@@ -122,10 +122,17 @@ def select(conditions: Sequence[Condition], only: list[str] | None) -> list[Cond
 
 def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: list[int], episodes: int, out: Path,
              report: Report, workers: int = 1, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
-             progress: bool = True, config_file: str | None = None, extra: dict[str, Any] | None = None
-             ) -> dict[str, Any]:
-    """Run (or complete) ``grid`` x ``seeds``; returns what ``results.json`` holds."""
+             progress: bool = True, config_file: str | None = None, extra: dict[str, Any] | None = None,
+             engine: str = "processes", address: str | None = None) -> dict[str, Any]:
+    """Run (or complete) ``grid`` x ``seeds``, ``workers`` points at once on ``engine`` (:mod:`po4ao.sweep`);
+    returns what ``results.json`` holds."""
     cfg = load_config(preset, config_file, base_overrides)
+    if cfg.threads.training == 0 and (workers > 1 or engine != "processes"):
+        # "one torch thread per core" in every one of several tasks oversubscribes the cores: give each its share
+        share = 1 if address else max(1, (os.cpu_count() or 1) // max(1, workers))
+        base_overrides = (*base_overrides, f"threads.training={share}")
+        cfg = load_config(preset, config_file, base_overrides)
+    runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
     for cond in grid:  # every point's config is valid before any work
         load_config(preset, config_file, (*base_overrides, *cond.overrides))
     out.mkdir(parents=True, exist_ok=True)
@@ -142,23 +149,24 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
               "conditions_run": [c.name for c in grid], **(extra or {})}
     if progress:
         print(f"{experiment} on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
-              f"{len(todo)} to run on {workers} worker(s), {episodes} episodes each")
+              f"{len(todo)} to run on {runner.describe()}, {episodes} episodes each")
     os.environ.update(thread_environment(cfg.threads))  # the workers' BLAS pools, before they import numpy
-    # spawn, not fork: a child forked from a process whose torch/OpenMP pools have run can hang on a lock it
-    # inherited (seen: the test suite's worker slept forever)
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=context) as pool:
-        futures = [pool.submit(_run_one, preset, config_file, base_overrides, c, s, episodes, str(out),
-                               cache_dir) for c, s in todo]
-        for fut in as_completed(futures):
-            r = fut.result()
-            results.append(r)
-            if progress:
-                what = (f"aborted: {r['aborted']}" if r["aborted"] else
-                        f"reward ratio {r['reward_ratio']:.2f}, worst episode {r['worst_episode_rms_ratio']:.2f}x, "
-                        f"{r['trips']} trips")
-                print(f"  {r['condition']} seed {r['seed']}: {what}", flush=True)
-            _write(out, header, results, report)
+    tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir) for c, s in todo]
+
+    def lost(task: tuple[Any, ...], exc: BaseException) -> dict[str, Any]:
+        cond, seed = task[3], task[4]
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return {"condition": cond.name, "seed": seed, "folder": str(out / f"{cond.name}__seed{seed}"),
+                "aborted": f"the worker was lost: {last:.300}"}
+
+    for r in run_tasks(runner, _run_one, tasks, lost):
+        results.append(r)
+        if progress:
+            what = (f"aborted: {r['aborted']}" if r["aborted"] else
+                    f"reward ratio {r['reward_ratio']:.2f}, worst episode {r['worst_episode_rms_ratio']:.2f}x, "
+                    f"{r['trips']} trips")
+            print(f"  {r['condition']} seed {r['seed']}: {what}", flush=True)
+        _write(out, header, results, report)
     return _write(out, header, results, report)
 
 

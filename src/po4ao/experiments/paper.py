@@ -59,7 +59,8 @@ PAPER = {e.name: e for e in (
 
 def run_paper(name: str, preset: str | None, seeds: list[int], episodes: int, out: Path, workers: int = 1,
               only: list[str] | None = None, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
-              progress: bool = True, config_file: str | None = None) -> dict[str, Any]:
+              progress: bool = True, config_file: str | None = None, engine: str = "processes",
+              address: str | None = None) -> dict[str, Any]:
     exp = PAPER[name]
     grid = select([p.condition for p in exp.points], only)
     points = {p.condition.name: p for p in exp.points}
@@ -70,7 +71,7 @@ def run_paper(name: str, preset: str | None, seeds: list[int], episodes: int, ou
     return run_grid(name, preset or exp.preset, grid, seeds, episodes, out, report, workers, base_overrides,
                     cache_dir, progress, config_file,
                     extra={"paper": {n: {"figure": p.figure, "metric": p.metric, "value": p.paper}
-                                     for n, p in points.items()}})
+                                     for n, p in points.items()}}, engine=engine, address=address)
 
 
 def _subset(exp: PaperExperiment, res: dict[str, Any]) -> str:

@@ -38,11 +38,12 @@ def conditions(cfg: Config) -> list[Condition]:
 def run_robustness(preset: str, seeds: list[int], episodes: int, out: Path, workers: int = 1,
                    only: list[str] | None = None, base_overrides: tuple[str, ...] = (),
                    cache_dir: str | None = None, progress: bool = True,
-                   config_file: str | None = None) -> dict[str, Any]:
+                   config_file: str | None = None, engine: str = "processes",
+                   address: str | None = None) -> dict[str, Any]:
     """Run (or complete) the grid; returns what ``results.json`` holds."""
     grid = select(conditions(load_config(preset, config_file, base_overrides)), only)
     return run_grid("robustness", preset, grid, seeds, episodes, out, _report, workers, base_overrides, cache_dir,
-                    progress, config_file, extra={"targets": TARGETS})
+                    progress, config_file, extra={"targets": TARGETS}, engine=engine, address=address)
 
 
 def _report(res: dict[str, Any]) -> str:

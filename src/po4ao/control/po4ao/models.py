@@ -50,28 +50,76 @@ class EnsembleConv(nn.Module):
 
 
 class DynamicsEnsemble(nn.Module):
-    """Predicts ``o_{t+1}`` from ``(s_t, a_t)``; output masked to the active actuators."""
+    """Predicts ``o_{t+1}`` from ``(s_t, a_t)``; output masked to the active actuators.
+
+    ``delay=0``: each member is a network of the whole state and action, as in the paper.
+
+    ``delay`` ``d`` > 0: the calibrated loop is built in and the networks learn the turbulence. With a linear
+    sensor, ``o_{t+1} = o_t - a_{t+1-d} + Δp_{t+1}``, where ``p`` is the pseudo-open-loop (POL) signal and
+    ``Δp_j = o_j - o_{j-1} + a_{j-d}`` its increment, which no controller can change. Each member predicts
+    ``Δp_{t+1}`` from the POL increments in the state and the newest observation ``o_t`` (for the sensor's
+    own response to the residual it sees), and the action reaches the prediction only through the loop term,
+    at the interaction matrix's -1.
+
+    Why (measured at 9 mag on ``small``): under a feedback loop an action is nearly a linear function of the
+    observations already in the state (``a_{t-1} = g o_{t-1}`` plus the warm-up's small exploration), so a
+    network of the raw history can split a weight between an observation and the action made from it at
+    will. The data do not say how; the held-out loss was the same (0.65 of the observation power) for fits
+    whose response to ``a_t`` (which cannot reach the mirror by ``t+1``) was 0 or -0.3 and to ``a_{t-1}``
+    -0.53 to -1. A policy optimised through such a model drove the bench away within a hundred frames of
+    every hand-over. POL increments carry the same information without the ambiguity.
+    """
 
     mask: torch.Tensor
 
     def __init__(self, members: int, k: int, m: int, filters: int, layers: int, leaky_slope: float,
-                 mask: torch.Tensor) -> None:
+                 mask: torch.Tensor, delay: int = 0) -> None:
         super().__init__()
-        self.members, self.k, self.m = members, k, m
-        self.net = EnsembleConv(members, k + m + 1, filters, layers, leaky_slope)
+        self.members, self.k, self.m, self.delay = members, k, m, int(delay)
+        if self.delay:
+            self.increments = min(k - 1, m - self.delay + 1)
+            """POL increments in the state: ``Δp_j`` for the newest ``j = t, t-1, ...``."""
+            if self.delay < 0 or self.increments < 1:
+                raise ValueError(f"delay: {delay} frames need k >= 2 and m >= delay (k={k}, m={m})")
+            channels = self.increments + 1
+        else:
+            channels = k + m + 1
+        self.net = EnsembleConv(members, channels, filters, layers, leaky_slope)
+        self.channels = channels
         self.register_buffer("mask", mask.to(torch.float32).reshape(1, 1, *mask.shape[-2:]))
+        if self.delay:
+            last = self.net.convs[-1]
+            assert isinstance(last, nn.Conv2d) and last.bias is not None
+            with torch.no_grad():
+                last.weight.zero_()
+                last.bias.zero_()
+
+    def _action(self, state: torch.Tensor, action: torch.Tensor, age: int) -> torch.Tensor:
+        """``a_{t-age}`` (``age`` >= 0) from the state's action block, or ``action`` itself for age 0."""
+        return action if age == 0 else state[..., self.k + self.m - age, :, :]
+
+    def inputs(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(network input (..., channels, n, n), loop term (..., n, n)) of ``state`` (..., k+m, n, n) and
+        ``action`` (..., n, n)."""
+        k, d = self.k, self.delay
+        if not d:
+            return torch.cat([state, action.unsqueeze(-3)], dim=-3), torch.zeros_like(action)
+        o = state[..., :k, :, :]
+        incs = [o[..., k - 1 - i, :, :] - o[..., k - 2 - i, :, :] + self._action(state, action, d + i)
+                for i in range(self.increments)]
+        loop = o[..., k - 1, :, :] - self._action(state, action, d - 1)
+        return torch.stack([*incs, o[..., k - 1, :, :]], dim=-3), loop
 
     def forward_members(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Each member on its own input: ``state`` (B, E, k+m, n, n), ``action`` (B, E, n, n) -> (B, E, n, n)."""
-        b, e, c, h, w = state.shape
-        x = torch.cat([state, action.unsqueeze(2)], dim=2).reshape(b, e * (c + 1), h, w)
-        return self.net(x) * self.mask
+        b, e, _, h, w = state.shape
+        x, loop = self.inputs(state, action)
+        return (self.net(x.reshape(b, e * self.channels, h, w)) + loop) * self.mask
 
     def members_on(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """All members on the same input: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, E, n, n)."""
-        x = torch.cat([state, action.unsqueeze(1)], dim=1)
-        x = x.repeat(1, self.members, 1, 1)
-        return self.net(x) * self.mask
+        x, loop = self.inputs(state, action)
+        return (self.net(x.repeat(1, self.members, 1, 1)) + loop.unsqueeze(1)) * self.mask
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """All members on the same input, averaged: ``state`` (B, k+m, n, n), ``action`` (B, n, n) -> (B, n, n)."""

@@ -33,24 +33,39 @@ class ModelRolloutLoss:
     states (next state from the ensemble mean) and sum the predicted residual power ``||o_{t+1}||^2``,
     plus ``disagreement_penalty`` times the members' variance of that prediction (large where the models
     have seen no data, so the policy is not rewarded for exploiting their errors there).
-    Gradients reach the policy only; the dynamics parameters are frozen for the duration."""
+    Gradients reach the policy only; the dynamics parameters are frozen for the duration.
+
+    ``noise_std`` (an ``(n, n)`` map, normalised units, or None): the observation that enters the next
+    state is the ensemble mean plus Gaussian noise of that per-actuator standard deviation. The ensemble
+    predicts the *expected* next observation; a measured one also carries photon noise and what the
+    model cannot predict. Without this the policy is optimised, from the second model step on, on
+    states far less noisy than the bench's, learns to trust its newest observations as if they were
+    noise-free, and amplifies the sensor noise once it drives the loop (measured at 9 mag). The loss is
+    still the power of the mean prediction: the added noise is no part of what the policy controls.
+    """
 
     def __init__(self, dynamics: DynamicsEnsemble, policy: Policy, horizon: int, action_penalty: float,
                  n_active: int, disagreement_penalty: float = 0.0) -> None:
         self.dynamics, self.policy = dynamics, policy
         self.horizon, self.action_penalty, self.n_active = horizon, action_penalty, n_active
         self.disagreement_penalty = disagreement_penalty
+        self.noise_std: torch.Tensor | None = None
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
         return self.rollout(state, self.policy)[0]
 
-    def rollout(self, state: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor]
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(loss, predicted residual power per step and sample (H, B)) of ``policy`` from ``state``."""
+    def rollout(self, state: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss, predicted residual power per step and sample (H, B)) of ``policy`` from ``state``.
+        ``generator`` draws the observation noise (the global generator if None)."""
         k = self.policy.k
         total = state.new_zeros(())
         powers = []
-        for _ in range(self.horizon):
+        noise = None
+        if self.noise_std is not None:
+            shape = (self.horizon, *state[:, 0].shape)
+            noise = torch.randn(shape, generator=generator, device=state.device) * self.noise_std
+        for step in range(self.horizon):
             a = policy(state)
             members = self.dynamics.members_on(state, a)
             o = members.mean(dim=1)
@@ -62,7 +77,7 @@ class ModelRolloutLoss:
                 total = total + self.disagreement_penalty * spread.mean()
             if self.action_penalty:
                 total = total + self.action_penalty * (a**2).sum(dim=(1, 2)).mean() / self.n_active
-            state = shift_state(state, o, a, k)
+            state = shift_state(state, o if noise is None else o + noise[step], a, k)
         return total, torch.stack(powers)
 
 
@@ -105,7 +120,8 @@ class PO4AOLearner:
     """
 
     def __init__(self, cfg: PO4AOConfig, active_mask: np.ndarray, projection: ProjectionFactors,
-                 seed: int = 0, device: str | torch.device = "cpu", base_gain: float = 0.0) -> None:
+                 seed: int = 0, device: str | torch.device = "cpu", base_gain: float = 0.0, delay: int = 0) -> None:
+        """``delay``: the loop's delay in frames, for the dynamics' built-in loop (``po4ao.dynamics_input``)."""
         self.cfg = cfg
         self.device = torch.device(device)
         torch.manual_seed(seed)
@@ -113,7 +129,8 @@ class PO4AOLearner:
         mask = torch.as_tensor(active_mask, dtype=torch.float32)
         self.n_active = int(active_mask.sum())
         self.dynamics = DynamicsEnsemble(cfg.ensemble_size, cfg.history_obs, cfg.history_act, cfg.filters,
-                                         cfg.layers, cfg.leaky_slope, mask).to(self.device)
+                                         cfg.layers, cfg.leaky_slope, mask,
+                                         delay if cfg.dynamics_input == "pol" else 0).to(self.device)
         proj = KLProjection(torch.as_tensor(projection.left), torch.as_tensor(projection.right),
                             torch.as_tensor(np.flatnonzero(active_mask.ravel())), n, projection.complement)
         self.base_gain = float(base_gain)
@@ -225,6 +242,18 @@ class PO4AOLearner:
         return [float(v) for v in self._dynamics_loss(rep(b.state), rep(b.action), rep(b.next_obs))]
 
     @torch.no_grad()
+    def estimate_observation_noise(self, buffer: EpisodeBuffer, max_windows: int = 1024) -> torch.Tensor | None:
+        """Per-actuator std (normalised units) of the ensemble mean's error on the held-out windows: the part
+        of the next observation the models cannot predict (sensor noise, model error). None without windows."""
+        pairs = buffer.validation_pairs()[-max_windows:]
+        if len(pairs) < 2:
+            return None
+        b = buffer.windows(pairs)
+        err = self.dynamics(self._t(b.state), self._t(b.action)) - self._t(b.next_obs) * self.dynamics.mask[0]
+        std = err.pow(2).mean(dim=0).sqrt() * self.dynamics.mask[0, 0]
+        return std if bool(torch.isfinite(std).all()) else None
+
+    @torch.no_grad()
     def check_handover(self, buffer: EpisodeBuffer, max_windows: int = 256) -> HandoverCheck | None:
         """Predicted residual power of the policy and of the integrator over the horizon from held-out
         windows, through the same models; passed if the policy's is below ``(1 - handover_margin)`` times
@@ -235,8 +264,10 @@ class PO4AOLearner:
         state = self._t(buffer.windows(pairs).state)
         k, g = self.policy.k, self.base_gain
         proj = self.policy.projection
-        pol = self.loss.rollout(state, self.policy)[1].mean().item()
-        integ = self.loss.rollout(state, lambda s: proj(g * s[:, k - 1]))[1].mean().item()
+        # the same noise draws for both (common random numbers), the same on every call
+        pol = self.loss.rollout(state, self.policy, torch.Generator(self.device).manual_seed(0))[1].mean().item()
+        integ = self.loss.rollout(state, lambda s: proj(g * s[:, k - 1]),
+                                  torch.Generator(self.device).manual_seed(0))[1].mean().item()
         passed = bool(np.isfinite(pol) and pol < (1 - self.cfg.handover_margin) * integ)
         return HandoverCheck(pol, integ, passed)
 
@@ -255,6 +286,8 @@ class PO4AOLearner:
         except FloatingPointError as exc:
             self._restore(self.dynamics, self.dyn_opt, self._good_dynamics)
             events.append(f"dynamics rolled back to the last good state: {exc}")
+        if self.cfg.rollout_noise:
+            self.loss.noise_std = self.estimate_observation_noise(buffer)
         try:
             p = self.improve_policy(buffer, self.cfg.policy_iterations + extra_p)
             self._good_policy = self._save(self.policy, self.pol_opt)

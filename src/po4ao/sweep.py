@@ -1,0 +1,133 @@
+"""Where the tasks of a sweep run: worker processes on this machine, or Ray.
+
+A *task* is a picklable module-level function and its arguments; :func:`run_tasks` yields each result as
+it finishes, in completion order. The function must not raise (a grid point records its own error); if a
+task dies anyway (a worker killed, a Ray node lost), ``on_error`` turns the exception into its result, and
+the results already finished are kept. On Ray a lost worker loses its own task only; a process pool whose
+worker is killed is broken, so every task not yet finished there is lost (a re-run does them).
+
+- ``processes``: a pool of ``workers`` spawned processes (no ``fork``: a child forked from a process whose
+  torch/OpenMP pools have run can hang on a lock it inherited).
+- ``ray``: one Ray task per point, each reserving ``cpus_per_task`` CPUs, in a fresh worker process
+  (``max_calls=1``: no state carried from one point to the next). With no ``address`` an embedded local
+  instance is started with ``workers * cpus_per_task`` CPUs and shut down after; with one, the sweep joins
+  that cluster (``"auto"``, or ``host:port``) and the cluster's size sets the parallelism. Either way the
+  workers get ``env`` (the BLAS/OpenMP thread counts) in their environment before they import numpy.
+
+Ray is the ``ray`` extra (``pip install 'po4ao[ray]'``); nothing else here needs it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any
+
+ENGINES = ("processes", "ray")
+
+
+class EngineError(ValueError):
+    """A sweep engine cannot start (unknown kind, Ray missing, no cluster at the address)."""
+
+
+@dataclass(frozen=True)
+class Engine:
+    kind: str = "processes"
+    workers: int = 1
+    """Tasks at once on this machine (``processes``, or an embedded Ray instance)."""
+    address: str | None = None
+    """Ray cluster to join (``ray`` only); None starts an embedded local instance."""
+    cpus_per_task: int = 1
+    """CPUs each task reserves (Ray's scheduler); the task's own thread pools should not exceed it."""
+    env: dict[str, str] = field(default_factory=dict)
+    """Environment of every worker (set before it imports numpy)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ENGINES:
+            raise EngineError(f"--engine: must be one of {', '.join(ENGINES)}, got {self.kind!r:.40}")
+        if self.address is not None and self.kind != "ray":
+            raise EngineError("--address: joins a Ray cluster; it needs --engine ray")
+        if not 1 <= self.workers <= 1024:
+            raise EngineError(f"--workers: must be in [1, 1024], got {self.workers}")
+        if not 1 <= self.cpus_per_task <= 1024:
+            raise EngineError(f"cpus per task: must be in [1, 1024], got {self.cpus_per_task}")
+        if self.kind == "ray":
+            _ray()  # missing Ray is said before any work
+
+    def describe(self) -> str:
+        if self.kind == "processes":
+            return f"{self.workers} worker process(es)"
+        where = f"the Ray cluster at {self.address}" if self.address else f"a local Ray instance ({self.workers} workers)"
+        return f"{where}, {self.cpus_per_task} CPU(s) per task"
+
+
+Task = tuple[Any, ...]
+
+
+def run_tasks(engine: Engine, fn: Callable[..., Any], tasks: Sequence[Task],
+              on_error: Callable[[Task, BaseException], Any]) -> Iterator[Any]:
+    """``fn(*task)`` for every task on ``engine``; yields the results as they finish."""
+    if not tasks:
+        return
+    if engine.kind == "ray":
+        yield from _run_ray(engine, fn, tasks, on_error)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=engine.workers, mp_context=context) as pool:
+        futures = {pool.submit(fn, *t): t for t in tasks}
+        for fut in as_completed(futures):
+            try:
+                yield fut.result()
+            except Exception as exc:  # noqa: BLE001 - a lost worker loses its task, not the sweep
+                yield on_error(futures[fut], exc)
+
+
+def _call(fn: Callable[..., Any], *args: Any) -> Any:
+    """What a Ray worker runs: ``fn`` travels as an argument, so any picklable callable will do."""
+    return fn(*args)
+
+
+def _ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise EngineError("--engine ray: Ray is not installed; install the extra: pip install 'po4ao[ray]'") from exc
+    return ray
+
+
+def _run_ray(engine: Engine, fn: Callable[..., Any], tasks: Sequence[Task],
+             on_error: Callable[[Task, BaseException], Any]) -> Iterator[Any]:
+    ray = _ray()
+    started = False
+    if not ray.is_initialized():
+        runtime_env = {"env_vars": dict(engine.env)}
+        try:
+            if engine.address:
+                ray.init(address=engine.address, runtime_env=runtime_env, log_to_driver=False)
+            else:
+                # Ray nices its workers (15) by default; here they are the work, and at that niceness any other
+                # process on the machine starves them (seen: 4 % of a core each beside two busy processes)
+                os.environ.setdefault("RAY_worker_niceness", "0")
+                ray.init(num_cpus=engine.workers * engine.cpus_per_task, include_dashboard=False,
+                         runtime_env=runtime_env, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            where = f"the Ray cluster at {engine.address!r}" if engine.address else "a local Ray instance"
+            raise EngineError(f"--engine ray: cannot start or join {where}: {str(exc).splitlines()[0]:.200}") from exc
+        started = True
+    try:
+        remote = ray.remote(num_cpus=engine.cpus_per_task, max_calls=1, max_retries=0)(_call)
+        pending = {remote.remote(fn, *t): t for t in tasks}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            task = pending.pop(ref)
+            try:
+                yield ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 - a lost worker or node loses its task, not the sweep
+                yield on_error(task, exc)
+    finally:
+        if started:
+            ray.shutdown()
