@@ -266,3 +266,22 @@ def test_non_modulated_loop_holds_from_open_loop():
     # closed (measured 53-55 nm per 300 frames over 1500; the modulated tiny at g 0.6: 58-62) and not drifting
     assert late < 75 and late < 1.2 * mid
 
+
+
+def test_noiseless_observation_is_the_observation_without_photon_noise(tiny_cfg, _calibration_cache):
+    import dataclasses
+
+    from po4ao.env import make_env
+
+    for noise in (False, True):
+        cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
+        env = make_env(cfg)
+        obs, _ = env.reset(seed=3)
+        diffs = []
+        for _ in range(5):
+            obs, *_ = env.step(np.zeros(env.grid_shape, dtype=np.float32))
+            diffs.append(float(np.sum((obs - env.noiseless_observation()) ** 2)))
+        if noise:
+            assert min(diffs) > 0
+        else:
+            assert max(diffs) < 1e-6 * float(np.sum(obs.astype(np.float64) ** 2))

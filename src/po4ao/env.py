@@ -115,6 +115,11 @@ class AOEnv(gym.Env):
         w = self.bench.measure(self._residual, self._noise_rng() if noisy else None)
         return (self._rec @ w) / NM
 
+    def noiseless_observation(self) -> np.ndarray:
+        """This frame's observation as a noiseless sensor would give it (grid image, nm): for diagnostics
+        such as the noise floor, never for a controller."""
+        return self.to_grid(self._observe(noisy=False))
+
     def _info(self) -> dict[str, Any]:
         info: dict[str, Any] = {"frame": self._t, "residual_rms_nm": self.bench.rms_nm(self._residual)}
         if self.science_every and self._t % self.science_every == 0:
