@@ -75,6 +75,7 @@ def run_tasks(engine: Engine, fn: Callable[..., Any], tasks: Sequence[Task],
     if engine.kind == "ray":
         yield from _run_ray(engine, fn, tasks, on_error)
         return
+    os.environ.update(engine.env)  # spawned workers inherit it before they import numpy
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=engine.workers, mp_context=context) as pool:
         futures = {pool.submit(fn, *t): t for t in tasks}

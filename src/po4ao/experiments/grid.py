@@ -150,7 +150,6 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
     if progress:
         print(f"{experiment} on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
               f"{len(todo)} to run on {runner.describe()}, {episodes} episodes each")
-    os.environ.update(thread_environment(cfg.threads))  # the workers' BLAS pools, before they import numpy
     tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir) for c, s in todo]
 
     def lost(task: tuple[Any, ...], exc: BaseException) -> dict[str, Any]:

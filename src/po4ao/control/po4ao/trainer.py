@@ -264,10 +264,11 @@ class PO4AOLearner:
         state = self._t(buffer.windows(pairs).state)
         k, g = self.policy.k, self.base_gain
         proj = self.policy.projection
-        # the same noise draws for both (common random numbers), the same on every call
-        pol = self.loss.rollout(state, self.policy, torch.Generator(self.device).manual_seed(0))[1].mean().item()
-        integ = self.loss.rollout(state, lambda s: proj(g * s[:, k - 1]),
-                                  torch.Generator(self.device).manual_seed(0))[1].mean().item()
+        def predicted(policy: Callable[[torch.Tensor], torch.Tensor]) -> float:
+            # the same noise draws for both (common random numbers), the same on every call
+            return self.loss.rollout(state, policy, torch.Generator(self.device).manual_seed(0))[1].mean().item()
+
+        pol, integ = predicted(self.policy), predicted(lambda s: proj(g * s[:, k - 1]))
         passed = bool(np.isfinite(pol) and pol < (1 - self.cfg.handover_margin) * integ)
         return HandoverCheck(pol, integ, passed)
 
