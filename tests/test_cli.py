@@ -102,7 +102,16 @@ def test_po4ao_beats_integrator_on_same_realisation(trained):
 def test_evaluate_and_resume(trained, tmp_path):
     ev = tmp_path / "ev"
     assert main(["evaluate", "--checkpoint", str(trained), "--frames", "60", "--out", str(ev), "--quiet"]) == 0
-    assert json.loads((ev / "summary.json").read_text())["eval_frames"] == 60
+    same = json.loads((ev / "summary.json").read_text())
+    assert same["eval_frames"] == 60
+    level = json.loads((trained / "checkpoint" / "meta.json").read_text())["integrator_level_nm2"]
+    assert same["evaluation"]["po4ao"]["supervisor"]["primed_level_nm2"] == level  # same conditions: kept
+    # other winds: the supervisor's reference is the integrator's level on them (twice the speed: more power)
+    fast = tmp_path / "fast"
+    assert main(["evaluate", "--checkpoint", str(trained), "--frames", "60", "--out", str(fast), "--quiet",
+                 "--set", "atmosphere.wind_speeds_mps=[40,60]"]) == 0
+    moved = json.loads((fast / "summary.json").read_text())["evaluation"]["po4ao"]["supervisor"]["primed_level_nm2"]
+    assert level is not None and moved > 1.2 * level
     res = tmp_path / "resumed"
     assert main(["train", "--resume", str(trained), "--frames", "200", "--out", str(res), "--quiet",
                  "--no-eval"]) == 0

@@ -20,6 +20,10 @@ def test_robustness_grid_point_and_resume(tmp_path, capsys):
     (run,) = res["runs"]
     assert run["condition"] == "mag5" and run["seed"] == 0 and run["aborted"] is None
     assert run["worst_episode_rms_ratio"] is not None and run["reward_ratio"] > 0
+    # at 5 mag the noise floor is shared by both controllers: without it the ratio can only grow
+    assert run["reward_ratio_noiseless"] is not None
+    assert (run["reward_ratio_noiseless"] - 1) * (run["reward_ratio"] - 1) >= 0
+    assert abs(run["reward_ratio_noiseless"] - 1) >= 0.95 * abs(run["reward_ratio"] - 1)  # noise powers: sampled
     assert (out / "mag5__seed0" / "summary.json").is_file()
     cfg = (out / "mag5__seed0" / "config.yaml").read_text()
     assert "magnitude: 5" in cfg
@@ -39,7 +43,7 @@ def test_experiment_list_and_bad_names(capsys):
     assert len(err) == 2 and "experiment" in err[0] and "--conditions" in err[1]
 
 
-@pytest.mark.parametrize("name", ["data-mismatch", "optical-gain"])
+@pytest.mark.parametrize("name", ["data-mismatch", "optical-gain", "elt-scale"])
 @pytest.mark.parametrize("flag", [["--conditions", "preset"], ["--workers", "2"], ["--engine", "ray"],
                                   ["--address", "auto"]])
 def test_protocol_experiments_refuse_grid_flags(tmp_path, capsys, name, flag):
@@ -85,6 +89,12 @@ def test_data_mismatch_on_tiny(tmp_path):
     evaluated = (out / "seed0" / "evaluated" / "config.yaml").read_text()
     assert "- 10.0\n  - 15.0" in trained and "- 20.0\n  - 30.0" in evaluated  # tiny's winds: 20, 30 m/s
     assert "capacity_episodes: 5" in evaluated
+    # the supervisor compares with the integrator on the true winds (twice as fast: a larger temporal error),
+    # not with the level measured on the training winds
+    log = json.loads((out / "seed0" / "trained" / "checkpoint" / "meta.json").read_text())["log"]
+    trained_level = -sum(log["integrator_reward"]) / len(log["integrator_reward"])  # the baseline's observed power
+    ev = json.loads((out / "seed0" / "evaluated" / "summary.json").read_text())["evaluation"]["po4ao"]
+    assert ev["supervisor"]["primed_level_nm2"] > 1.2 * trained_level
     assert "frames to recover" in (out / "report.md").read_text()
 
 
@@ -128,3 +138,46 @@ def test_cnn_table_inference_grows_with_filters():
     from po4ao.experiments.cnn_table import inference_ms
 
     assert inference_ms(128, 10, 41, repeats=5) > inference_ms(32, 10, 41, repeats=5)
+
+
+def test_elt_scale_on_tiny(tmp_path, capsys):
+    """The ELT-scale protocol end to end at tiny size: the calibration is built when missing (with its cost
+    estimated first) and loaded when cached, the control steps are timed, the short loop runs with the
+    protocol's shortened warm-up and the user's --set winning over it, and a re-run does not train again."""
+    out, cache = tmp_path / "elt", tmp_path / "cache"
+    argv = ["experiment", "elt-scale", "--preset", "tiny", "--seeds", "0", "--cache-dir", str(cache),
+            "--set", "eval.frames=100", "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "no cached calibration" in printed and "push-pull sensor passes" in printed
+    res = json.loads((out / "results.json").read_text())
+    cal, t = res["calibration"], res["timing"]
+    assert not cal["cached"] and cal["estimate_seconds"] > 0 and cal["calibration_seconds"] > 0
+    for key in ("frame", "integrator_step", "po4ao_step"):
+        assert 0 < t[key]["median_ms"] <= t[key]["p99_ms"]
+    (run,) = res["runs"]
+    assert run["aborted"] is None and run["warmup_episodes"] == 2 and run["episodes"] == 4  # 2 + POLICY_EPISODES
+    assert run["train_seconds_per_episode"] > 0 and run["reward_ratio"] > 0
+    evaluated = (out / "seed0" / "config.yaml").read_text()
+    assert "frames: 100" in evaluated and "warmup_episodes: 2" in evaluated  # the user's --set won
+    report = (out / "report.md").read_text()
+    assert "0.37 ms" in report and "| 0 | 4 (2) |" in report
+    before = (out / "seed0" / "summary.json").stat().st_mtime_ns
+    assert main(argv) == 0  # the calibration now comes from the cache and the seed is not trained again
+    assert json.loads((out / "results.json").read_text())["calibration"]["cached"]
+    assert (out / "seed0" / "summary.json").stat().st_mtime_ns == before
+
+
+def test_cost_estimate_counts_the_protocol(tiny_cfg):
+    """The estimate is the protocol's own arithmetic: every loop frame (gain search, baseline and PO4AO
+    training, three evaluations with their settling) at the measured frame cost, and every Adam step."""
+    from po4ao.experiments.cost import Costs, duration, measure_costs, run_seconds
+
+    e, p = tiny_cfg.eval, tiny_cfg.po4ao
+    frames = len(e.gain_candidates) * e.gain_search_frames + 2 * 7 * p.episode_frames + 3 * (e.settle_frames + e.frames)
+    assert run_seconds(Costs(1.0, 0.0, 0.0, 0.0), tiny_cfg, 7) == frames
+    steps = 7 * p.dynamics_iterations + p.handover_dynamics_iterations
+    assert run_seconds(Costs(0.0, 0.0, 1.0, 0.0), tiny_cfg, 7) == steps
+    measured = measure_costs(tiny_cfg, repeats=1)
+    assert all(v > 0 for v in (measured.frame, measured.science, measured.dynamics_step, measured.policy_step))
+    assert (duration(42), duration(1020), duration(3.5 * 3600)) == ("42 s", "17 min", "3.5 h")

@@ -285,3 +285,29 @@ def test_noiseless_observation_is_the_observation_without_photon_noise(tiny_cfg,
             assert min(diffs) > 0
         else:
             assert max(diffs) < 1e-6 * float(np.sum(obs.astype(np.float64) ** 2))
+
+
+def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg, _calibration_cache):
+    """Noise off: the two rewards agree. Noise on (8 mag): the observed power exceeds the noiseless power by
+    the noise power, measured independently frame by frame as |o - o_noiseless|^2 (noise is independent of
+    the residual, so the cross term averages out), within 20 %."""
+    import dataclasses
+
+    from po4ao.control import Integrator
+    from po4ao.env import make_env
+    from po4ao.runner import evaluate, rollout, summarise
+
+    for noise in (False, True):
+        cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
+        env = make_env(cfg)
+        s = summarise(evaluate(env, Integrator(0.4), 5, 200, 50, 0.4), env)
+        if not noise:
+            assert s["reward_mean_noiseless"] == pytest.approx(s["reward_mean"], rel=1e-9)
+            continue
+        observed, clean = -s["reward_mean"], -s["reward_mean_noiseless"]
+        obs, _ = env.reset(seed=5)
+        powers: list[float] = []
+        rollout(env, Integrator(0.4), 250, obs, hook=lambda o, a, r, nxt, env=env, powers=powers: powers.append(
+            float(np.sum((nxt.astype(np.float64) - env.noiseless_observation()) ** 2))))
+        assert observed > clean
+        assert observed - clean == pytest.approx(np.mean(powers[50:]), rel=0.2)

@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(preset=None)  # each experiment has its own default preset (see --list)
     p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1])
     p.add_argument("--frames", type=int, default=None,
-                   help="training frames per run including warm-up (default: warm-up + 5 episodes)")
+                   help="training frames per run including warm-up (default: warm-up + 5 episodes; elt-scale: + 2)")
     p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
     p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
     p.add_argument("--engine", choices=ENGINES, default="processes",
@@ -169,11 +169,12 @@ def cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_cfg(args: argparse.Namespace):
+def _load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
+    """The config of ``args``; ``protocol``: an experiment's own overrides, before the user's (which win)."""
     from .config import load_config
     from .threads import apply_threads
 
-    cfg = load_config(args.preset, args.config, args.overrides)
+    cfg = load_config(args.preset, args.config, (*protocol, *args.overrides))
     apply_threads(cfg.threads)
     return cfg
 
@@ -306,16 +307,27 @@ def _print_summary(s: dict) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .config import changed_config
     from .env import make_env
-    from .runner_po4ao import build_summary, final_evaluation, read_training, resume_state, write_outputs
+    from .runner_po4ao import (
+        build_summary,
+        conditions_changed,
+        final_evaluation,
+        integrator_level,
+        read_training,
+        resume_state,
+        write_outputs,
+    )
     from .threads import apply_threads
 
     _positive("frames", args.frames)
     saved = read_training(args.checkpoint)
+    trained = saved.cfg
     cfg = saved.cfg = changed_config(saved.cfg, args.config, args.overrides)  # e.g. other winds
     apply_threads(cfg.threads)
     _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env)
+    if conditions_changed(trained, cfg):  # the supervisor's reference: the integrator on these conditions
+        state.integrator_level_nm2 = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
     frames = args.frames or cfg.eval.frames
     src = Path(args.checkpoint)
     if src.name == "checkpoint":
@@ -331,7 +343,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from .experiments import DEFAULT_PRESETS, EXPERIMENTS, GRIDS, run_experiment
+    from .experiments import DEFAULT_PRESETS, EXPERIMENTS, GRIDS, POLICY_EPISODES, PROTOCOL_OVERRIDES, run_experiment
 
     if args.list or args.name is None:
         for name, desc in EXPERIMENTS.items():
@@ -355,8 +367,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
     if args.preset is None:
         args.preset = DEFAULT_PRESETS[args.name]
-    cfg = _load_cfg(args)
-    episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + 5, cfg.po4ao.episode_frames)
+    cfg = _load_cfg(args, PROTOCOL_OVERRIDES.get(args.name, ()))
+    episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + POLICY_EPISODES.get(args.name, 5),
+                         cfg.po4ao.episode_frames)
     _preflight(cfg, args.cache_dir, episodes * cfg.po4ao.episode_frames)
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"
     check_output_dir(out, allow_existing=True, error=CLIError)  # a re-run completes the grid already there

@@ -126,6 +126,9 @@ class AOEnv(gym.Env):
             frame: ScienceFrame = self.bench.expose(self._residual)
             info["science"] = frame
             info["strehl"] = frame.strehl
+            # what a noiseless sensor would have scored (truth, on science frames only: one more sensor pass)
+            o = self._observe(noisy=False)
+            info["reward_noiseless"] = -float(np.dot(o, o))
         return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -31,6 +31,9 @@ class Telemetry:
     residual_rms_nm: list[float] = field(default_factory=list)
     reward: list[float] = field(default_factory=list)
     strehl: list[float] = field(default_factory=list)
+    reward_noiseless: list[float] = field(default_factory=list)
+    """The reward a noiseless sensor would have given (science frames; NaN elsewhere): the residual's share
+    of the reward without the photon and read noise that no controller can remove."""
     n_science: int = 0
     psf_sum: np.ndarray | None = None
     coro_sum: np.ndarray | None = None
@@ -95,6 +98,7 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
             tel.residual_rms_nm.append(info.get("residual_rms_nm", np.nan))
             tel.reward.append(reward)
             tel.strehl.append(info.get("strehl", np.nan))
+            tel.reward_noiseless.append(info.get("reward_noiseless", np.nan))
             if "science" in info:
                 tel.add_science(info["science"])
             obs = nxt
@@ -135,10 +139,12 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
     rms = np.asarray(tel.residual_rms_nm)[window]
     rew = np.asarray(tel.reward)[window]
     st = np.asarray(tel.strehl)[window]
+    clean = np.asarray(tel.reward_noiseless)[window]
     out: dict = {
         "residual_rms_nm": float(np.mean(rms)),
         "strehl": float(np.nanmean(st)) if np.isfinite(st).any() else None,
         "reward_mean": float(np.mean(rew)),
+        "reward_mean_noiseless": float(np.nanmean(clean)) if np.isfinite(clean).any() else None,
     }
     contrast, variance = tel.raw_contrast, tel.speckle_variance
     sci = env.science

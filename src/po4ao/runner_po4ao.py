@@ -400,6 +400,21 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
                          integrator_level_nm2=meta.get("integrator_level_nm2"))
 
 
+def integrator_level(env: AOEnv, gain: float, seed: int, frames: int) -> float:
+    """The plain integrator's mean observed power ``||o_t||^2`` (nm^2) on ``env``'s conditions: ``frames``
+    frames after as many to close the loop, on ``seed``'s turbulence. It is the supervisor's reference when the
+    conditions changed since training (other winds, another star): the level training measured belongs to
+    the old ones, and a policy no worse than the integrator on stronger turbulence would trip against it."""
+    obs, _ = env.reset(seed=seed)
+    tel, _ = rollout(env, Integrator(gain), 2 * frames, obs)
+    return float(-np.mean(tel.reward[frames:]))
+
+
+def conditions_changed(before: Config, after: Config) -> bool:
+    """Whether the turbulence, the star or the detector noise differ (what a checkpoint may change)."""
+    return before.atmosphere != after.atmosphere or before.wfs != after.wfs
+
+
 def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bool) -> tuple[dict, dict]:
     """Integrator, PO4AO (under its supervisor, as it would be deployed) and the reference on the
     evaluation seed; same settling for all. The supervisor starts from the integrator level measured in
@@ -420,6 +435,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
         results[ctrl.name] = summarise(tel, env)
         arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
     results["po4ao"]["supervisor"] = sup.summary()  # it drove the evaluated frames only (settling is observed)
+    results["po4ao"]["supervisor"]["primed_level_nm2"] = state.integrator_level_nm2  # what it compared with
     return results, arrays
 
 
@@ -456,6 +472,9 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
             "residual_rms_nm": po["residual_rms_nm"], "strehl": po["strehl"], "reward_mean": po["reward_mean"],
             "contrast_profile": po.get("contrast_profile"),
             "reward_ratio": it["reward_mean"] / po["reward_mean"],
+            "reward_ratio_noiseless": (it["reward_mean_noiseless"] / po["reward_mean_noiseless"]
+                                       if it.get("reward_mean_noiseless") and po.get("reward_mean_noiseless")
+                                       else None),
             "contrast_gain": {"2-6_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"], 2, 6),
                               f"6-{cr:g}_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"],
                                                                        6, cr)},

@@ -10,6 +10,9 @@ from pathlib import Path
 from typing import Any
 
 from .cnn_table import DESCRIPTION as CNN_TABLE
+from .elt_scale import DESCRIPTION as ELT_SCALE
+from .elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
+from .elt_scale import SHORT as ELT_SHORT
 from .paper import PAPER
 
 EXPERIMENTS = {
@@ -18,13 +21,21 @@ EXPERIMENTS = {
     "data-mismatch": "train on halved, turned winds; evaluate on the true ones; recover with a bounded data set",
     "optical-gain": "PO4AO's effective modal gains at WFS 850 and 600 nm, beside the bench's measured optical gains",
     "cnn-table": CNN_TABLE,
+    "elt-scale": ELT_SCALE,
 }
 
 GRIDS = ("robustness", "cnn-table", *PAPER)
 """The experiments that are a grid of conditions: they take ``--conditions`` and run ``--workers`` in parallel.
-The others (``data-mismatch``, ``optical-gain``) follow one protocol per seed, in sequence."""
+The others (``data-mismatch``, ``optical-gain``, ``elt-scale``) follow one protocol per seed, in sequence."""
 
-DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", "cnn-table": "small", **{name: exp.preset for name, exp in PAPER.items()}}
+DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", "cnn-table": "small",
+                   "elt-scale": "elt", **{name: exp.preset for name, exp in PAPER.items()}}
+
+PROTOCOL_OVERRIDES = {"elt-scale": ELT_SHORT}
+"""Overrides an experiment's protocol puts before the user's ``--set`` (so that the user's win)."""
+
+POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES}
+"""Episodes after the warm-up when ``--frames`` is not given (5 for the others)."""
 
 
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
@@ -50,6 +61,10 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
         from .mismatch import run_mismatch
 
         return run_mismatch(preset, seeds, episodes, out, **kw)
+    if name == "elt-scale":
+        from .elt_scale import run_elt_scale
+
+        return run_elt_scale(preset, seeds, episodes, out, **kw)
     from .paper import run_paper
 
     return run_paper(name, preset, seeds, episodes, out, **kw)

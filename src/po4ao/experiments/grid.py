@@ -28,6 +28,7 @@ from ..metrics import contrast_gain
 from ..runner_po4ao import run_training
 from ..sweep import Engine, run_tasks
 from ..threads import apply_threads, cpus_per_task, thread_environment
+from .cost import HOURS, Costs, duration, measure_costs, run_seconds
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class Condition:
 Report = Callable[[dict[str, Any]], str]
 """Writes ``report.md`` from what ``results.json`` holds."""
 
-AGGREGATED = ("reward_ratio", "contrast_gain_2_6", "contrast_gain_outer", "speckle_variance_gain_2_6",
+AGGREGATED = ("reward_ratio", "reward_ratio_noiseless", "contrast_gain_2_6", "contrast_gain_outer", "speckle_variance_gain_2_6",
               "worst_episode_rms_ratio", "trips", "residual_rms_nm_integrator", "residual_rms_nm_po4ao",
               "strehl_integrator", "strehl_po4ao", "train_seconds_per_episode")
 
@@ -61,6 +62,7 @@ def metrics(s: dict[str, Any]) -> dict[str, Any]:
     outer = next((v for k, v in cg.items() if k != "2-6_lambda_over_d"), None)
     sv = s["supervisor"]
     return {"aborted": None, "gain": s["gain"], "reward_ratio": s.get("reward_ratio"),
+            "reward_ratio_noiseless": s.get("reward_ratio_noiseless"),
             "contrast_gain_2_6": cg.get("2-6_lambda_over_d"), "contrast_gain_outer": outer,
             "speckle_variance_gain_2_6": _speckle_gain(s),
             "residual_rms_nm_integrator": s.get("residual_rms_nm_integrator"),
@@ -150,6 +152,8 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
     if progress:
         print(f"{experiment} on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
               f"{len(todo)} to run on {runner.describe()}, {episodes} episodes each")
+        if todo:
+            _print_estimate(preset, config_file, base_overrides, [c for c, _ in todo], episodes, workers)
     tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir) for c, s in todo]
 
     def lost(task: tuple[Any, ...], exc: BaseException) -> dict[str, Any]:
@@ -158,15 +162,39 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
         return {"condition": cond.name, "seed": seed, "folder": str(out / f"{cond.name}__seed{seed}"),
                 "aborted": f"the worker was lost: {last:.300}"}
 
-    for r in run_tasks(runner, _run_one, tasks, lost):
+    started = time.perf_counter()
+    for k, r in enumerate(run_tasks(runner, _run_one, tasks, lost), start=1):
         results.append(r)
         if progress:
             what = (f"aborted: {r['aborted']}" if r["aborted"] else
                     f"reward ratio {r['reward_ratio']:.2f}, worst episode {r['worst_episode_rms_ratio']:.2f}x, "
                     f"{r['trips']} trips")
-            print(f"  {r['condition']} seed {r['seed']}: {what}", flush=True)
+            left = (time.perf_counter() - started) / k * (len(tasks) - k)
+            print(f"  {r['condition']} seed {r['seed']}: {what} [{k}/{len(tasks)}, about {duration(left)} left]",
+                  flush=True)
         _write(out, header, results, report)
     return _write(out, header, results, report)
+
+
+def _print_estimate(preset: str, config_file: str | None, base_overrides: tuple[str, ...],
+                    conditions: list[Condition], episodes: int, workers: int) -> None:
+    """Say what the runs will cost here before any starts (measured: :mod:`.cost`); warn when it is hours."""
+    measured: dict[Any, Costs] = {}
+    total = 0.0
+    for cond in conditions:
+        cfg = load_config(preset, config_file, (*base_overrides, *cond.overrides))
+        key = (cfg.telescope, cfg.dm, cfg.wfs, cfg.science, cfg.po4ao)
+        if key not in measured:
+            measured[key] = measure_costs(cfg)
+        total += run_seconds(measured[key], cfg, episodes)
+    first = next(iter(measured.values()))
+    wall = total / max(1, min(workers, len(conditions)))
+    print(f"  about {duration(total / len(conditions))} per run here ({1e3 * first.frame:.0f} ms a loop frame, "
+          f"{first.dynamics_step:.2f} + {first.policy_step:.2f} s a dynamics + policy step), about {duration(wall)} "
+          f"for the {len(conditions)} to run with {workers} at once", flush=True)
+    if wall > HOURS:
+        print("  that is hours on this machine: more workers on more cores, or a Ray cluster (--engine ray "
+              "--address), shorten it; a re-run keeps what is done", flush=True)
 
 
 def _write(out: Path, header: dict[str, Any], rows: list[dict[str, Any]], report: Report) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from ..runner import gain_search
 from ..runner_po4ao import (
     build_summary,
     final_evaluation,
+    integrator_level,
     read_training,
     resume_state,
     run_training,
@@ -67,6 +68,8 @@ def run_one(preset: str, seed: int, episodes: int, recover_episodes: int, capaci
     env = make_env(eval_cfg, cache_dir)
     state = resume_state(saved, env)
     state.gain, _ = gain_search(env, seed, eval_cfg.eval.gain_candidates, eval_cfg.eval.gain_search_frames, progress)
+    # the supervisor compares with the integrator on the true winds, not with the level of the training winds
+    state.integrator_level_nm2 = integrator_level(env, state.gain, seed, eval_cfg.supervisor.reference_frames)
     evaluation, arrays = final_evaluation(state, env, eval_cfg.eval.frames, progress)
     summary = build_summary(state, env, evaluation, eval_cfg.eval.frames)
     evaluated.mkdir(parents=True, exist_ok=True)

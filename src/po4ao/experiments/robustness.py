@@ -52,18 +52,21 @@ def _report(res: dict[str, Any]) -> str:
              f"{res['date']}, {res['machine']}.")
     targets = (f"Targets: no run aborts; worst episode after warm-up <= {TARGETS['worst_episode_rms_ratio']}x the "
                f"integrator's residual; reward ratio >= {TARGETS['reward_ratio']} where the integrator holds the "
-               f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset.")
-    header = ("| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | contrast gain 2-6 | "
+               f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset. The reward ratio is the issue's: observed power, "
+               f"photon noise included, which caps it where noise dominates; 'noiseless' scores the same "
+               f"evaluation frames as a noiseless sensor would (the residual's share only).")
+    header = ("| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | reward ratio, noiseless | "
+              "contrast gain 2-6 | "
               "worst episode / int | trips | frames on int. after warm-up | first episode the policy drove |")
     lines = [f"# Robustness grid on `{res['preset']}`", "", intro, "", targets, "", header,
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         if r.get("aborted"):
-            lines.append(f"| {r['condition']} | {r['seed']} | ABORTED: {r['aborted']} |||||||||")
+            lines.append(f"| {r['condition']} | {r['seed']} | ABORTED: {r['aborted']} ||||||||||")
             continue
         lines.append(f"| {r['condition']} | {r['seed']} | {fmt(r['gain'])} | "
                      f"{fmt(r['residual_rms_nm_integrator'], '.1f')} / {fmt(r['residual_rms_nm_po4ao'], '.1f')} | "
-                     f"{fmt(r['reward_ratio'])} | {fmt(r['contrast_gain_2_6'])} | "
+                     f"{fmt(r['reward_ratio'])} | {fmt(r.get('reward_ratio_noiseless'))} | {fmt(r['contrast_gain_2_6'])} | "
                      f"{fmt(r['worst_episode_rms_ratio'])} | {r['trips']} | {r['fallback_frames_after_warmup']} | "
                      f"{fmt(r['first_policy_episode'], 'd')} |")
     return "\n".join(lines) + "\n"
