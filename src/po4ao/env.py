@@ -120,15 +120,21 @@ class AOEnv(gym.Env):
         such as the noise floor, never for a controller."""
         return self.to_grid(self._observe(noisy=False))
 
-    def _info(self) -> dict[str, Any]:
+    @staticmethod
+    def _reward(o: np.ndarray) -> float:
+        """The paper's reward: minus the observed residual power ``||o||^2`` (nm^2)."""
+        return -float(np.dot(o, o))
+
+    def _info(self, noiseless: np.ndarray | None = None) -> dict[str, Any]:
+        """Diagnostics of this frame; ``noiseless``: this frame's observation when it was already noiseless."""
         info: dict[str, Any] = {"frame": self._t, "residual_rms_nm": self.bench.rms_nm(self._residual)}
         if self.science_every and self._t % self.science_every == 0:
             frame: ScienceFrame = self.bench.expose(self._residual)
             info["science"] = frame
             info["strehl"] = frame.strehl
             # what a noiseless sensor would have scored (truth, on science frames only: one more sensor pass)
-            o = self._observe(noisy=False)
-            info["reward_noiseless"] = -float(np.dot(o, o))
+            o = self._observe(noisy=False) if noiseless is None else noiseless
+            info["reward_noiseless"] = self._reward(o)
         return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -166,8 +172,7 @@ class AOEnv(gym.Env):
         self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
         self._residual = self.bench.residual_opd(applied)
         o = self._observe()
-        reward = -float(np.dot(o, o))
-        return self.to_grid(o), reward, False, False, self._info()
+        return self.to_grid(o), self._reward(o), False, False, self._info()
 
     def step_instantaneous(self, iterations: int | None = None):
         """The 'no noise, no temporal error' reference frame.
@@ -187,7 +192,7 @@ class AOEnv(gym.Env):
             self._v = self._v + self._rec @ self.bench.measure(res, None)
         self._residual = turb - self.bench.dm.opd(self._v)
         o = self._observe(noisy=False)
-        return self.to_grid(o), -float(np.dot(o, o)), False, False, self._info()
+        return self.to_grid(o), self._reward(o), False, False, self._info(noiseless=o)
 
 
 def make_env(cfg: Config, cache_dir: str | Path | None = None, progress: bool = False) -> AOEnv:

@@ -520,11 +520,13 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
 
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
-                 progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True) -> dict:
+                 progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,
+                 env: AOEnv | None = None) -> dict:
     """One ``po4ao train``: build (or resume) the state, run ``episodes`` of Algorithm 1 with checkpoints in
-    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary."""
+    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary. ``env``: ``cfg``'s calibrated
+    bench when the caller already has it (made here otherwise)."""
     t0 = time.perf_counter()
-    env = make_env(cfg, cache_dir)
+    env = env if env is not None else make_env(cfg, cache_dir)
     state = resume_state(saved, env) if saved is not None else new_state(cfg, env, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
     train_po4ao(state, env, episodes, progress, checkpoint_dir=out / "checkpoint")

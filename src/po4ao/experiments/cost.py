@@ -9,6 +9,7 @@ needed, so the estimate comes in seconds even where the calibration itself takes
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +36,8 @@ class Costs:
     """One Adam step of the policy through the planning horizon."""
 
 
-def _median(fn, repeats: int) -> float:
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time of ``repeats`` calls of ``fn``."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -44,9 +46,13 @@ def _median(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def measure_costs(cfg: Config, repeats: int = 3) -> Costs:
-    """Time each unit of work of ``cfg``'s bench and networks (a few seconds on `small`, tens on `vlt`)."""
-    bench = Bench(cfg, seed=0)
+def measure_costs(cfg: Config, repeats: int = 3, bench: Bench | None = None) -> Costs:
+    """Time each unit of work of ``cfg``'s bench and networks (a few seconds on `small`, tens on `vlt`);
+    ``bench``: ``cfg``'s bench when the caller already built it (it is reset: the clock starts again at 0)."""
+    if bench is None:
+        bench = Bench(cfg, seed=0)
+    else:
+        bench.reset(0)
     rng = np.random.default_rng(0)
     clock = [0.0]
     flat = np.zeros(bench.n_actuators)
@@ -59,8 +65,8 @@ def measure_costs(cfg: Config, repeats: int = 3) -> Costs:
         return res
 
     residual = frame()
-    frame_s = _median(frame, repeats)
-    science_s = _median(lambda: bench.expose(residual), repeats) if bench.science is not None else 0.0
+    frame_s = median_seconds(frame, repeats)
+    science_s = median_seconds(lambda: bench.expose(residual), repeats) if bench.science is not None else 0.0
 
     pc, n = cfg.po4ao, cfg.dm.actuators_across
     active = np.asarray(bench.active, dtype=bool).reshape(n, n)
@@ -76,8 +82,8 @@ def measure_costs(cfg: Config, repeats: int = 3) -> Costs:
     learner.set_scale(buffer.obs[0])
     learner.fit_dynamics(buffer, 1)  # warm the kernels and the allocator
     learner.improve_policy(buffer, 1)
-    dyn = _median(lambda: learner.fit_dynamics(buffer, 1), repeats)
-    pol = _median(lambda: learner.improve_policy(buffer, 1), repeats)
+    dyn = median_seconds(lambda: learner.fit_dynamics(buffer, 1), repeats)
+    pol = median_seconds(lambda: learner.improve_policy(buffer, 1), repeats)
     return Costs(frame_s, science_s, dyn, pol)
 
 

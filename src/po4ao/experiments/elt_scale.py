@@ -34,7 +34,7 @@ from ..env import AOEnv
 from ..optics import Bench
 from ..runner_po4ao import build_learner, run_training
 from ..threads import apply_threads
-from .cost import duration
+from .cost import duration, measure_costs, median_seconds, run_seconds
 from .grid import fmt, metrics, write_results
 
 DESCRIPTION = "the 40 m bench: calibration built once (cached), PO4AO's inference and training time, a short loop"
@@ -68,12 +68,7 @@ def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[AOEnv
                             "n_actuators": int(bench.n_actuators), "n_signals": int(bench.wfs.n_signals)}
     if not cached:
         flat = np.zeros(bench.n_actuators)
-        passes = []
-        for _ in range(3):
-            t1 = time.perf_counter()
-            bench.calibration_signal(flat)
-            passes.append(time.perf_counter() - t1)
-        info["sensor_pass_seconds"] = float(np.median(passes))
+        info["sensor_pass_seconds"] = median_seconds(lambda: bench.calibration_signal(flat), 3)
         info["estimate_seconds"] = 2 * bench.n_actuators * info["sensor_pass_seconds"]
         if progress:
             print(f"elt-scale: no cached calibration for {cfg.preset}; building it: about "
@@ -124,19 +119,18 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
     out.mkdir(parents=True, exist_ok=True)
     env, cal = calibrate(cfg, cache_dir, progress)
     times = timing(env, cfg, seeds[0])
-    frames = episodes * cfg.po4ao.episode_frames
     if progress:
-        loop_s = (frames + len(cfg.eval.gain_candidates) * cfg.eval.gain_search_frames) * times["frame"]["median_ms"] / 1e3
+        per_seed = run_seconds(measure_costs(cfg, bench=env.bench), cfg, episodes)
         print(f"elt-scale: one loop frame {times['frame']['median_ms']:.0f} ms, PO4AO's control step "
-              f"{times['po4ao_step']['median_ms']:.1f} ms here; the short loop ({episodes} episodes, {frames} frames) "
-              f"simulates for about {duration(loop_s)} per seed, plus a training round after each episode and "
-              f"the evaluation", flush=True)
+              f"{times['po4ao_step']['median_ms']:.1f} ms here; the short loop ({episodes} episodes of "
+              f"{cfg.po4ao.episode_frames} frames, training and evaluation) takes about {duration(per_seed)} "
+              f"per seed", flush=True)
     rows = []
     for seed in seeds:
         folder = out / f"seed{seed}"
         done = folder / "summary.json"
         summary = json.loads(done.read_text()) if done.is_file() else run_training(cfg, seed, episodes, folder,
-                                                                                    cache_dir, progress)
+                                                                                    cache_dir, progress, env=env)
         rows.append({"seed": seed, "folder": str(folder), **metrics(summary),
                      "episodes": summary["episodes"], "warmup_episodes": summary["warmup_episodes"]})
         if progress:

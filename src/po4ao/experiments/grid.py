@@ -183,7 +183,8 @@ def _print_estimate(preset: str, config_file: str | None, base_overrides: tuple[
     total = 0.0
     for cond in conditions:
         cfg = load_config(preset, config_file, (*base_overrides, *cond.overrides))
-        key = (cfg.telescope, cfg.dm, cfg.wfs, cfg.science, cfg.po4ao)
+        # what a run costs does not depend on the turbulence or the star: one measurement per bench and networks
+        key = (cfg.telescope, cfg.dm, repr(cfg.wfs.calibration_fields()), cfg.science, cfg.po4ao)
         if key not in measured:
             measured[key] = measure_costs(cfg)
         total += run_seconds(measured[key], cfg, episodes)
