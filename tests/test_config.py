@@ -30,6 +30,7 @@ def test_vlt_has_table1_values():
     lab = load_config("lab")
     assert lab.po4ao.history_obs == 10 and lab.wfs.modulation_lambda_over_d == 3.0
     assert lab.science.coronagraph == "lyot" and lab.science.lyot_mask_radius_lambda_over_d == 2.5
+    assert lab.atmosphere.injection == "dm" and load_config("vlt").atmosphere.injection == "pupil"
 
 
 def test_overrides_and_file(tmp_path):
@@ -46,6 +47,7 @@ def test_overrides_and_file(tmp_path):
     (["loop.delay_frames=0"], "loop.delay_frames"),
     (["dm.actuators_across=5"], "dm.actuators_across"),
     (["wfs.kind=shack"], "wfs.kind"),
+    (["atmosphere.injection=tweeter"], "atmosphere.injection"),
     (["loop.nonsense=1"], "loop.nonsense"),
     (["loop.gain=abc"], "loop.gain"),
     (["atmosphere.cn2_fractions=[0.5, 0.2]"], "atmosphere.cn2_fractions"),

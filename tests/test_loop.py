@@ -124,3 +124,21 @@ def test_contrast_gain_is_the_median_ratio_in_range():
     cand = {"separation_lambda_over_d": sep, "raw_contrast": [1.0, 1.0, 2.0, 2.0, 1.0]}
     assert contrast_gain(ref, cand, 2, 6) == 4.0  # median of 4, 3, 5
     assert contrast_gain(ref, cand, 6, 5) is None and contrast_gain(ref, cand, 8, 9) is None
+
+
+def test_a_kick_adds_its_shape_and_the_integrator_recovers(tiny_env):
+    """``AOEnv.kick`` adds a mirror shape to the command: once through the delay line the residual carries it
+    (a KL mode of 40 nm RMS adds in quadrature, within 25 %), and the closed loop, in the pyramid's linear
+    range, takes it out again."""
+    env = tiny_env
+    k = env.calibration.controlled_modes
+    obs, _ = env.reset(seed=7)
+    tel, obs = rollout(env, Integrator(0.5), 150, obs)
+    before = float(np.mean(tel.residual_rms_nm[-50:]))
+    env.kick(k[:, 3] * 40e-9)
+    after, obs = rollout(env, Integrator(0.5), 150, obs)
+    peak = max(after.residual_rms_nm[:5])  # the kick reaches the mirror through the delay line
+    assert peak == pytest.approx(np.hypot(before, 40.0), rel=0.25), (before, peak)
+    assert np.mean(after.residual_rms_nm[-50:]) < 1.2 * before
+    with pytest.raises(ValueError, match="kick"):
+        env.kick(np.full(k.shape[0], np.nan))

@@ -201,6 +201,49 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
         assert theory / 1.5 < temporal < 1.5 * theory, (gain, temporal, theory)
 
 
+def test_dm_injection_is_the_screens_fit_onto_the_mirror(tiny_cfg):
+    """``atmosphere.injection = dm`` plays the screen's least-squares fit on the mirror (the lab practice): the
+    injected path lies in the mirror's span (fitting it again leaves nothing), and it is the orthogonal part
+    of the pupil screen, so the two variances add up to the screen's (the fitting error is the rest)."""
+    from dataclasses import replace
+
+    dm_cfg = replace(tiny_cfg, atmosphere=replace(tiny_cfg.atmosphere, injection="dm"))
+    pupil_bench, dm_bench = Bench(tiny_cfg, seed=5, with_science=False), Bench(dm_cfg, seed=5, with_science=False)
+    for t in (0.0, 0.013):
+        pupil_bench.evolve_until(t)
+        dm_bench.evolve_until(t)
+        screen, injected = pupil_bench.turbulence_opd(), dm_bench.turbulence_opd()
+        refit = injected - dm_bench.dm.opd(dm_bench.fit(injected))
+        assert dm_bench.rms_nm(refit) < 1e-3 * dm_bench.rms_nm(injected)
+        fitting = pupil_bench.rms_nm(screen - injected)
+        assert 0 < fitting < pupil_bench.rms_nm(screen)
+        assert pupil_bench.rms_nm(injected) ** 2 + fitting**2 == pytest.approx(pupil_bench.rms_nm(screen) ** 2,
+                                                                                 rel=0.02)
+
+
+def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
+    """Injected through the mirror there is no fitting error: the ideal-sensor reference corrects the frame to
+    (numerically) nothing, and the integrator's whole residual is the frozen-flow error of the delay on the
+    corrected band, within 1.5x, with no fitting term to subtract."""
+    from po4ao.control.integrator import Integrator
+    from po4ao.env import make_env
+    from po4ao.runner import rollout
+
+    env = make_env(load_config("small", overrides=["wfs.kind=ideal", "atmosphere.injection=dm"]))
+    cfg, a = env.cfg, env.cfg.atmosphere
+    env.reset(seed=3)
+    ref = [env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(30)]
+    assert max(ref[5:]) < 0.5, ref
+    layers = [(c, v, np.deg2rad(d)) for c, v, d in zip(a.cn2_fractions, a.wind_speeds_mps, a.wind_directions_deg)]
+    tau = cfg.loop.delay_frames / cfg.loop.frame_rate_hz
+    theory = np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
+        * a.r0_wavelength_m / (2 * np.pi) * 1e9
+    obs, _ = env.reset(seed=3)
+    rms = rollout(env, Integrator(0.5), 350, obs)[0].residual_rms_nm
+    temporal = np.sqrt(np.mean(np.square(rms[100:])))
+    assert theory / 1.5 < temporal < 1.5 * theory, (temporal, theory)
+
+
 def test_a_unit_kl_coefficient_is_one_metre_rms(tiny_env):
     """``K^T G K = I`` with ``G`` the pupil mean: the mirror shape of a unit coefficient has a mean square of
     1 m^2 over the pupil (it was 1/N_pix). ``rms_nm`` (piston-free, over the pixels more than half

@@ -98,6 +98,14 @@ class AOEnv(gym.Env):
         """Current command ``v_t`` over the active actuators (m)."""
         return self._v.copy()
 
+    def kick(self, command: np.ndarray) -> None:
+        """Add ``command`` (m, over the active actuators) to the mirror's command at once: a disturbance of the
+        loop's state, for measuring how far from its working point a controller recaptures the loop."""
+        command = np.asarray(command, dtype=float)
+        if command.shape != self._v.shape or not np.all(np.isfinite(command)):
+            raise ValueError(f"kick: needs {self._v.shape[0]} finite actuator values, got shape {command.shape}")
+        self._v = self._v + command
+
     @property
     def command_image_nm(self) -> np.ndarray:
         """Current command as a grid image (nm): what a controller that follows the mirror starts from."""

@@ -82,6 +82,10 @@ class AtmosphereConfig:
     wind_directions_deg: tuple[float, ...] = (0.0, 45.0, 180.0)
     """Direction each layer's wind blows *from* (the meteorological convention), in degrees from +x towards +y:
     at 0 degrees the turbulence moves towards -x. (Measured and tested: ``test_physics``.)"""
+    injection: str = "pupil"
+    """Where the turbulence enters: ``pupil`` (a phase screen in the pupil: the mirror leaves its fitting error)
+    or ``dm`` (the screen's least-squares fit onto the operating mirror, as a lab bench plays a phase screen
+    across its own DM: every disturbance is correctable and there is no fitting error)."""
 
     def __post_init__(self) -> None:
         _finite(self, "atmosphere")
@@ -100,6 +104,8 @@ class AtmosphereConfig:
                "must be in [0, 500] m/s")
         _check(all(-360 <= d <= 720 for d in self.wind_directions_deg), "atmosphere.wind_directions_deg",
                "must be in [-360, 720] degrees")
+        _check(self.injection in ("pupil", "dm"), "atmosphere.injection",
+               f"must be 'pupil' or 'dm', got {self.injection!r:.40}")
 
 
 @dataclass(frozen=True)

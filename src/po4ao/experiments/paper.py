@@ -49,8 +49,8 @@ PAPER = {e.name: e for e in (
                                    "contrast_gain_2_6", "4-7x"),
                         PaperPoint(Condition("mag9", ("wfs.magnitude=9",)), "Fig. contrast, 9 mag (sect. 7.2)",
                                    "contrast_gain_2_6", "3-9x"))),
-    PaperExperiment("lab-winds", "the lab bench at 5, 15 and 30 m/s: temporal speckle variance behind the Lyot "
-                    "(paper, MagAO-X: 3-7x)", "lab", tuple(
+    PaperExperiment("lab-winds", "the lab bench at 5, 15 and 30 m/s, the screen played on the woofer as on MagAO-X: "
+                    "temporal speckle variance behind the Lyot (paper: 3-7x)", "lab", tuple(
                         PaperPoint(Condition(f"wind_{v}mps", (f"atmosphere.wind_speeds_mps=[{v}]",)),
                                    "Fig. magaox (sect. 8)", "speckle_variance_gain_2_6", "3-7x")
                         for v in (5, 15, 30))),

@@ -34,6 +34,7 @@ class Bench:
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
         self._fit: LeastSquaresFit | None = None
+        self._piston: np.ndarray | None = None
         self.wfs: WavefrontSensor = make_sensor(cfg.wfs, self.pupil, lambda: self.fit)
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
@@ -60,7 +61,19 @@ class Bench:
         self.atmosphere.evolve_until(t)
 
     def turbulence_opd(self) -> np.ndarray:
-        return self.atmosphere.opd()
+        """The disturbance's optical path on the pupil grid (m): the phase screens themselves, or with
+        ``atmosphere.injection = dm`` their least-squares fit played as a shape of the operating mirror, less
+        its piston command (a bench plays piston-free screens; the mirror's piston is not a flat path, so
+        left in, it would add a shape no controller is meant to correct)."""
+        opd = self.atmosphere.opd()
+        if self.cfg.atmosphere.injection == "dm":
+            fit = self.fit
+            if self._piston is None:
+                self._piston = fit(np.ones(self.pupil.grid.size)).astype(np.float64)
+            p, command = self._piston, fit(opd).astype(np.float64)
+            command -= p * (p @ fit.gram @ command) / (p @ fit.gram @ p)
+            return self.dm.opd(command)
+        return opd
 
     def residual_opd(self, command: np.ndarray) -> np.ndarray:
         """Turbulence minus the mirror's optical path (m) for a command over the active actuators (m)."""
