@@ -161,6 +161,15 @@ def frozen_flow_delay_variance(pitch, r0, L0, layers, tau, n=801):
     return total
 
 
+def frozen_flow_delay_error_nm(cfg):
+    """RMS (nm) of :func:`frozen_flow_delay_variance` for ``cfg``'s layers, mirror pitch and loop delay."""
+    a = cfg.atmosphere
+    layers = [(c, v, np.deg2rad(d)) for c, v, d in zip(a.cn2_fractions, a.wind_speeds_mps, a.wind_directions_deg)]
+    tau = cfg.loop.delay_frames / cfg.loop.frame_rate_hz
+    return np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
+        * a.r0_wavelength_m / (2 * np.pi) * 1e9
+
+
 @pytest.fixture(scope="module")
 def ideal_small():
     from po4ao.env import make_env
@@ -187,13 +196,9 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
     from po4ao.runner import rollout
 
     env, cfg = ideal_small, ideal_small.cfg
-    a = cfg.atmosphere
     env.reset(seed=3)
     fit2 = np.mean(np.square([env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(120)][20:]))
-    layers = [(c, v, np.deg2rad(d)) for c, v, d in zip(a.cn2_fractions, a.wind_speeds_mps, a.wind_directions_deg)]
-    tau = cfg.loop.delay_frames / cfg.loop.frame_rate_hz
-    theory = np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
-        * a.r0_wavelength_m / (2 * np.pi) * 1e9
+    theory = frozen_flow_delay_error_nm(cfg)
     for gain in (0.5, 0.8):
         obs, _ = env.reset(seed=3)
         rms = rollout(env, Integrator(gain), 350, obs)[0].residual_rms_nm
@@ -230,14 +235,11 @@ def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
     from po4ao.runner import rollout
 
     env = make_env(load_config("small", overrides=["wfs.kind=ideal", "atmosphere.injection=dm"]))
-    cfg, a = env.cfg, env.cfg.atmosphere
+    cfg = env.cfg
     env.reset(seed=3)
     ref = [env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(30)]
     assert max(ref[5:]) < 0.5, ref
-    layers = [(c, v, np.deg2rad(d)) for c, v, d in zip(a.cn2_fractions, a.wind_speeds_mps, a.wind_directions_deg)]
-    tau = cfg.loop.delay_frames / cfg.loop.frame_rate_hz
-    theory = np.sqrt(frozen_flow_delay_variance(cfg.dm.pitch_m, a.r0_m, a.L0_m, layers, tau)) \
-        * a.r0_wavelength_m / (2 * np.pi) * 1e9
+    theory = frozen_flow_delay_error_nm(cfg)
     obs, _ = env.reset(seed=3)
     rms = rollout(env, Integrator(0.5), 350, obs)[0].residual_rms_nm
     temporal = np.sqrt(np.mean(np.square(rms[100:])))

@@ -34,7 +34,8 @@ class Bench:
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
         self._fit: LeastSquaresFit | None = None
-        self._piston: np.ndarray | None = None
+        self._piston: tuple[np.ndarray, np.ndarray] | None = None
+        """The mirror's piston command and its dual ``G p / (p^T G p)`` (``dm`` injection removes it)."""
         self.wfs: WavefrontSensor = make_sensor(cfg.wfs, self.pupil, lambda: self.fit)
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
@@ -67,12 +68,12 @@ class Bench:
         left in, it would add a shape no controller is meant to correct)."""
         opd = self.atmosphere.opd()
         if self.cfg.atmosphere.injection == "dm":
-            fit = self.fit
             if self._piston is None:
-                self._piston = fit(np.ones(self.pupil.grid.size)).astype(np.float64)
-            p, command = self._piston, fit(opd).astype(np.float64)
-            command -= p * (p @ fit.gram @ command) / (p @ fit.gram @ p)
-            return self.dm.opd(command)
+                p = self.fit(np.ones(self.pupil.grid.size)).astype(np.float64)
+                self._piston = (p, self.fit.gram @ p / (p @ self.fit.gram @ p))
+            p, dual = self._piston
+            command = self.fit(opd).astype(np.float64)
+            return self.dm.opd(command - p * (dual @ command))
         return opd
 
     def residual_opd(self, command: np.ndarray) -> np.ndarray:
