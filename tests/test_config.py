@@ -48,6 +48,7 @@ def test_overrides_and_file(tmp_path):
     (["dm.actuators_across=5"], "dm.actuators_across"),
     (["wfs.kind=shack"], "wfs.kind"),
     (["atmosphere.injection=tweeter"], "atmosphere.injection"),
+    (["supervisor.restore_frames=-1"], "supervisor.restore_frames"),
     (["loop.nonsense=1"], "loop.nonsense"),
     (["loop.gain=abc"], "loop.gain"),
     (["atmosphere.cn2_fractions=[0.5, 0.2]"], "atmosphere.cn2_fractions"),

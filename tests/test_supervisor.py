@@ -184,3 +184,84 @@ def test_a_condition_that_opened_the_loop_now_stays_near_the_integrator(tmp_path
     assert np.all(po < 1.5 * it), (po, it)
     assert s["worst_episode_rms_ratio"] < 1.5 and s["supervisor"]["handed_over"]
     assert z["train_fallback_frames"][:5].tolist() == [200.0] * 5  # the integrator drove the warm-up
+
+
+class _Ramp(_BadPolicy):
+    """The integrator's action plus a constant push: the command walks off along ``push`` every frame."""
+
+    def __init__(self, gain, push):
+        super().__init__(gain, "ramp")
+        self.push = push
+
+    def propose(self, obs):
+        return (self.gain * obs + self.push).astype(np.float32)
+
+
+def _walk_off(restore_frames, bad_powers, delay=2, push_scale=3.0):
+    """30 frames of the integrator, then the ramp offered: five frames at the integrator level, then frames of
+    the given observed powers (in units of the level). Returns the commands sent and the supervisor."""
+    n, gain = 8, 0.5
+    rng = np.random.default_rng(0)
+    push = push_scale * rng.normal(size=(n, n)).astype(np.float32)
+    cfg = SupervisorConfig(reference_frames=30, probation_frames=50, restore_frames=restore_frames)
+    sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, stroke_nm=1e6, leak=1.0, delay_frames=delay)
+    sup.reset(command_nm=np.zeros((n, n)))
+    sup.primed_level = float(n * n)  # an observation of ones is at the level
+    commands = [np.zeros((n, n))]
+    for p in [1.0] * 35 + list(bad_powers):
+        if len(commands) == 31:
+            sup.offer(1)  # the integrator has driven 30 frames: its command moves 0.5 a frame per actuator
+        commands.append(commands[-1] + sup.act(np.full((n, n), np.sqrt(p), dtype=np.float32)))
+    return commands, sup
+
+
+def test_a_trip_restores_the_last_command_before_the_walk_off():
+    # the integrator drives frames 0-29, the ramp from frame 30 on: commands[31] is its first command and each
+    # of its steps is beyond twice the integrator's move, so no later measurement vouches for one, though they
+    # all look fine (as a pyramid's do while its optical gain collapses); the spike at frame 35 trips and the
+    # mirror goes back to commands[30] in that one frame, whatever the delay
+    for delay in (1, 2):
+        commands, sup = _walk_off(restore_frames=10, bad_powers=[100.0], delay=delay)
+        assert sup.trips[0].reason == "residual spike" and sup.restores == 1
+        np.testing.assert_allclose(commands[-1], commands[30], atol=1e-4)
+
+
+def test_no_restore_when_switched_off_stale_or_within_the_integrators_motion():
+    commands, sup = _walk_off(restore_frames=0, bad_powers=[100.0])
+    assert sup.trips and sup.restores == 0  # bumpless: the integrator's action on top of the command
+    np.testing.assert_allclose(commands[-1] - commands[-2], 0.5 * np.full((8, 8), 10.0), atol=1e-4)
+    # the last good measurement (frame 31, of commands[30]) is 4 frames old at the trip: beyond restore_frames 3
+    commands, sup = _walk_off(restore_frames=3, bad_powers=[100.0])
+    assert sup.trips and sup.restores == 0
+    # a policy that moved the mirror no more than the integrator does: the old command would just be stale
+    commands, sup = _walk_off(restore_frames=10, bad_powers=[100.0], push_scale=0.0)
+    assert sup.trips and sup.restores == 0
+
+
+def _ramp_on_tiny(env, gain, restore_frames):
+    """The integrator closes `tiny` for 300 frames under the supervisor; then a policy that walks the command
+    off along KL mode 10 (200 nm RMS more per frame) is offered. Residual of every frame after the offer."""
+    k = env.calibration.controlled_modes[:, 10]
+    push = env.to_grid(k / NM / env.bench.rms_nm(env.bench.dm.opd(k))) * 200.0
+    cfg = SupervisorConfig(reference_frames=100, restore_frames=restore_frames)
+    sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
+                     env.cfg.loop.delay_frames)
+    obs, _ = env.reset(seed=5)
+    sup.reset(command_nm=env.command_image_nm)
+    tel, obs = rollout(env, sup, 300, obs)
+    sup.offer(1)
+    tel, _ = rollout(env, sup, 60, obs)
+    return sup, np.asarray(tel.residual_rms_nm)
+
+
+def test_on_the_real_loop_the_restore_takes_the_walk_off_out_at_once(tiny_env, tiny_gain):
+    plain, r_plain = _ramp_on_tiny(tiny_env, tiny_gain, restore_frames=0)
+    fixed, r_fixed = _ramp_on_tiny(tiny_env, tiny_gain, restore_frames=10)
+    assert plain.trips and fixed.trips and plain.trips[0].frame == fixed.trips[0].frame
+    assert plain.restores == 0 and fixed.restores == 1
+    t = fixed.trips[0].frame - 300 + 1  # the restored command is on the mirror from the next frame on
+    # same frames up to the trip; right after it, the restore has taken the walk-off out, bumpless has not
+    np.testing.assert_allclose(r_plain[:t], r_fixed[:t])
+    assert r_fixed[t:t + 3].mean() < 0.7 * r_plain[t:t + 3].mean()
+    # and the integrator, holding for the frame whose measurement is of the undone command, does not overshoot
+    assert r_fixed[t:].mean() < r_plain[t:].mean()

@@ -132,7 +132,8 @@ def build_learner(cfg: Config, env: AOEnv, seed: int, gain: float, segments: int
 def make_supervisor(state: TrainingState, agent: PO4AOAgent) -> Supervisor:
     """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
     cfg = state.cfg
-    sup = Supervisor(agent, Integrator(state.gain), cfg.supervisor, cfg.dm.stroke_m / NM, cfg.loop.leak)
+    sup = Supervisor(agent, Integrator(state.gain), cfg.supervisor, cfg.dm.stroke_m / NM, cfg.loop.leak,
+                     cfg.loop.delay_frames)
     sup.accepted_once = state.handed_over
     return sup
 
@@ -462,6 +463,7 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
                                           if log.fallback_frames[e] < T), None),
             "trips": int(sum(log.trips)), "fallback_frames_after_warmup": int(sum(log.fallback_frames[W:])),
             "rollbacks": sum("rolled back" in ev["event"] for ev in log.events),
+            "mirror_restores": sum(ev["event"].startswith("mirror restored") for ev in log.events),
             "events": log.events,
         },
     }

@@ -423,7 +423,7 @@ class SupervisorConfig:
     a command walking off in a direction the sensor sees poorly (a pyramid's optical gain collapses at large
     residuals, so the observed power alone can stay low while the true residual grows). On the stroke trip
     (a saturated mirror the integrator may not recover) the mirror is put back on the last command the
-    integrator left it at; every other trip hands over bumpless."""
+    integrator left it at; every other trip hands over bumpless, unless the mirror is restored (``restore_frames``)."""
     probation_frames: int = 100
     """A newly offered policy drives this many frames on probation before it is accepted."""
     probation_ratio: float = 1.05
@@ -431,6 +431,18 @@ class SupervisorConfig:
     holdoff_frames: int = 250
     """After a trip of an accepted policy, the integrator drives at least this long (doubling with every
     further trip of the same version) before the policy is given back, unless a new version is offered."""
+    restore_frames: int = 10
+    """On a trip, put the mirror back on the last *good* command if that is at most this many frames old and
+    the command has walked off from it (``restore_ratio``); 0: never (every trip but the stroke's hands over
+    bumpless). Good: its measurement had at most ``trip_ratio`` times the integrator level, and it was reached
+    from the previous good command by a usual move. A few frames of large learned actions can leave the
+    residual beyond what the integrator recaptures (a non-modulated pyramid's linear range is small:
+    ``benchmarks/trip_recovery.py``); undoing them takes one frame. Beyond this age the turbulence has moved
+    on and the old command is no better."""
+    restore_ratio: float = 2.0
+    """A move is *usual* if its RMS is at most this multiple of the RMS by which the plain integrator's own
+    command moves over as many frames (the turbulence's share of a change). A restore from a command the
+    present one has not walked off from would cost more in temporal error than the learned actions did."""
 
     def __post_init__(self) -> None:
         _finite(self, "supervisor")
@@ -443,6 +455,9 @@ class SupervisorConfig:
         _check(0 < self.stroke_fraction <= 1, "supervisor.stroke_fraction", "must be in (0, 1]")
         _check(self.command_ratio > 1, "supervisor.command_ratio", "must be > 1")
         _check(self.probation_ratio > 0, "supervisor.probation_ratio", "must be > 0")
+        _check(self.restore_ratio >= 1, "supervisor.restore_ratio", f"must be >= 1, got {self.restore_ratio}")
+        _check(isinstance(self.restore_frames, int) and 0 <= self.restore_frames <= 10**4, "supervisor.restore_frames",
+               f"must be an integer in [0, 1e4], got {self.restore_frames}")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,12 @@ exploration noise); it is ready once the loop has been closed for a while after 
 Hand-over: the primary drives only after it is *offered* a policy version that has passed a check
 (:meth:`offer`), then on probation for ``probation_frames``: it is accepted if its mean residual power is
 at most ``probation_ratio`` times the integrator level. A trip hands the loop back in the same frame and is
-logged with its reason. Before any version has been accepted, only a new version can try again; after the
+logged with its reason. When the command is known, a trip also puts the mirror back on the last *good*
+command, if that is at most ``restore_frames`` old and the mirror has walked off from it: the learned actions
+since then, which may have left the residual beyond the integrator's capture range, are undone in one frame.
+Good: its measurement (``delay_frames`` later) showed at most ``trip_ratio`` times the integrator level, and
+it was reached from the previous good command by a move the integrator's own command makes over as many
+frames (within ``restore_ratio``): a pyramid's measurement alone can look fine while the mirror walks off. Before any version has been accepted, only a new version can try again; after the
 hand-over has been earned once, the loaded version is given back after a hold-off that doubles with every
 further trip of that version (or earlier, when a new version is offered).
 """
@@ -85,13 +90,19 @@ class Supervisor:
         Thresholds (:class:`~po4ao.config.SupervisorConfig`).
     stroke_nm, leak
         The mirror's stroke (nm of optical path) and the loop's leak, to predict the command.
+    delay_frames
+        The loop's delay: the observation of frame t measures the command sent ``delay_frames - 1`` frames
+        earlier, which tells which command a good measurement vouches for.
     """
 
     def __init__(self, primary: Supervisable, fallback: Controller, cfg: SupervisorConfig, stroke_nm: float,
-                 leak: float = 1.0) -> None:
+                 leak: float = 1.0, delay_frames: int = 2) -> None:
         self.primary, self.fallback, self.cfg = primary, fallback, cfg
         self.name = primary.name
         self.stroke_nm, self.leak = float(stroke_nm), float(leak)
+        self.delay = int(delay_frames)
+        self.restores = 0
+        """Trips on which the mirror was put back on the last good command."""
         self.fallback_clean = True
         self.trips: list[Trip] = []
         self.events: list[tuple[int, str]] = []
@@ -122,6 +133,15 @@ class Supervisor:
             command_nm = self.initial_command_nm
         self._command = None if command_nm is None else np.asarray(command_nm, dtype=np.float64).copy()
         self._safe_command = None if self._command is None else self._command.copy()
+        # (frame since reset, command after it; -1: the reset's) of the commands sent, newest last; of those the
+        # plain integrator sent (its motion over n frames is the turbulence's share of a change); and the last
+        # command a measurement vouched for, with the frame of that measurement
+        self._sent: deque[tuple[int, np.ndarray]] = deque([] if self._command is None else [(-1, self._command.copy())],
+                                                          maxlen=self.delay)
+        self._by_integrator: deque[tuple[int, np.ndarray]] = deque(maxlen=self.cfg.reference_frames)
+        self._good: tuple[int, int, np.ndarray] | None = None
+        self._hold = 0
+        """Frames left whose measurement is of a command the last restore undid: the fallback holds."""
         self._refs.clear()
         self._cmd_refs.clear()
         self._since_reset = 0
@@ -199,19 +219,75 @@ class Supervisor:
         """The command the mirror now holds (as the environment applies it: leak, then the stroke clip)."""
         if self._command is not None:
             self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
+            self._sent.append((self._since_reset, self._command.copy()))
+
+    def _vouch(self, obs_power: float) -> None:
+        """A measurement at the integrator's level vouches for the command it measured, if that command was
+        reached from the last good one by a usual move. A pyramid's optical gain collapses at large residuals,
+        so its measurement alone can look fine while the mirror walks off: the chain of usual moves keeps a
+        walked-off command from being vouched for (until ``restore_frames`` have passed and the chain starts
+        anew)."""
+        ref = self.reference
+        if ref is None or len(self._sent) < self.delay or obs_power > self.cfg.trip_ratio * ref:
+            return
+        index, command = self._sent[0]
+        chain = self._good is not None and self._since_reset - self._good[0] <= self.cfg.restore_frames
+        if chain and self._walked_off(index, command) is not None:
+            return
+        self._good = (self._since_reset, index, command)
+
+    def _walked_off(self, index: int, command: np.ndarray) -> float | None:
+        """How far ``command`` (sent at frame ``index``) has moved from the last good one, in units of the
+        integrator's usual move over as many frames, if beyond ``restore_ratio``; else None."""
+        assert self._good is not None
+        _, good_index, good = self._good
+        usual = self._integrator_motion(index - good_index)
+        walked = float(np.sum(np.square(command - good)))
+        if usual is None or walked <= self.cfg.restore_ratio**2 * usual:
+            return None
+        return float(np.sqrt(walked / usual))
+
+    def _recovery(self, reason: str) -> np.ndarray | None:
+        """The action that puts the mirror back after a trip, or None to hand over bumpless."""
+        if self._command is None:
+            return None
+        target = None
+        if self._good is not None and self._since_reset - self._good[0] <= self.cfg.restore_frames:
+            lag = self._since_reset - 1 - self._good[1]  # frames between the good command and the present one
+            moved = self._walked_off(self._since_reset - 1, self._command)
+            if moved is not None:
+                target = self._good[2]
+                self.restores += 1
+                text = f"mirror restored to the command of {lag} frames ago (it had moved {moved:.1f}x the integrator's usual)"
+                self.events.append((self.frame, text))
+        if target is None and reason == "stroke" and self._safe_command is not None:
+            # a saturated mirror goes back to the last command the integrator left
+            target = self._safe_command
+        return None if target is None else (target - self.leak * self._command).astype(np.float32)
+
+    def _integrator_motion(self, lag: int) -> float | None:
+        """Mean ``||v_{i+lag} - v_i||^2`` over the commands the plain integrator sent (None: too few pairs)."""
+        if lag <= 0:
+            return None
+        sent = dict(self._by_integrator)
+        moves = [float(np.sum(np.square(sent[i + lag] - v))) for i, v in sent.items() if i + lag in sent]
+        return float(np.mean(moves)) if len(moves) >= 10 else None
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (e.g. the evaluation's settling integrator)."""
+        self._vouch(float(np.sum(np.square(obs, dtype=np.float64))))
         self.primary.observe(obs, action)
         self._advance_command(action)
+        self._remember_integrator()
         self._since_reset += 1
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         p = float(np.sum(np.square(obs, dtype=np.float64)))
+        self._vouch(p)
         if self.mode == FALLBACK and self._may_drive():
             self._start_probation(FALLBACK)
         action = None
-        by_fallback = True
+        by_fallback, restored = True, False
         if self.mode != FALLBACK:
             ref = self.reference
             assert ref is not None  # probation starts only with a reference
@@ -222,9 +298,10 @@ class Supervisor:
             if reason is not None:
                 self._trip(reason)
                 fb = self.fallback.act(obs)
-                if reason == "stroke" and self._safe_command is not None and self._command is not None:
-                    # not bumpless on purpose: a saturated mirror goes back to the last command the integrator left
-                    fb = (self._safe_command - self.leak * self._command).astype(np.float32)
+                restore = self._recovery(reason)
+                if restore is not None:
+                    fb, restored = restore, True
+                    self._hold = self.delay - 1
                 self.primary.commit(fb)
                 action = fb
             else:
@@ -233,6 +310,12 @@ class Supervisor:
                 by_fallback = False
                 if self.mode == PROBATION:
                     self._probation_step(p, ref)
+        if action is None and self._hold > 0:
+            # this measurement is of a command the restore undid: acting on it would undo the walk-off twice
+            self._hold -= 1
+            action = np.zeros_like(obs, dtype=np.float32)
+            self.primary.observe(obs, action)
+            restored = True
         if action is None:
             action = self.fallback.act(obs)
             self.primary.observe(obs, action)
@@ -244,9 +327,16 @@ class Supervisor:
             self._safe_command = self._command.copy()
             if self.fallback_clean and self._since_reset >= self.cfg.reference_frames:
                 self._cmd_refs.append(float(np.sum(np.square(self._command))))
+            if self.fallback_clean and not restored:
+                self._remember_integrator()
         self._since_reset += 1
         self.frame += 1
         return action
+
+    def _remember_integrator(self) -> None:
+        """Keep the plain integrator's command of this frame, once the loop has closed after a reset."""
+        if self._command is not None and self.cfg.restore_frames > 0 and self._since_reset >= self.cfg.reference_frames // 3:
+            self._by_integrator.append(self._sent[-1])
 
     def _probation_step(self, power: float, ref: float) -> None:
         self._prob_sum += power
@@ -264,5 +354,5 @@ class Supervisor:
 
     def summary(self) -> dict[str, Any]:
         return {"trips": [t.to_dict() for t in self.trips], "fallback_frames": int(np.sum(self.fallback_frames)),
-                "frames": self.frame, "accepted": self.accepted_once,
+                "frames": self.frame, "accepted": self.accepted_once, "restores": self.restores,
                 "events": [{"frame": f, "event": e} for f, e in self.events]}

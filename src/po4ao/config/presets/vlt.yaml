@@ -11,4 +11,7 @@ wfs: {kind: pyramid, subapertures: 41, modulation_lambda_over_d: 0.0, modulation
 loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.9, kl_fraction: 0.7, bootstrap: fit}
 science: {wavelength_m: 1.65e-6, coronagraph: perfect}
 eval: {gain_candidates: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]}
+# action_ratio 2: the non-modulated pyramid's capture range is small (benchmarks/capture_range.py); in 2625
+# frames of a trained policy driving, its action RMS peaked at 1.65x the integrator level's
+supervisor: {action_ratio: 2.0}
 po4ao: {history_obs: 15, history_act: 15, episode_frames: 500, warmup_episodes: 10}
