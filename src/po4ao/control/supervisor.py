@@ -17,16 +17,17 @@ The integrator's level is the mean ``||o_t||^2`` over the last frames the *plain
 exploration noise); it is ready once the loop has been closed for a while after a reset.
 
 Hand-over: the primary drives only after it is *offered* a policy version that has passed a check
-(:meth:`offer`), then on probation for ``probation_frames``: it is accepted if its mean residual power is
-at most ``probation_ratio`` times the integrator level. A trip hands the loop back in the same frame and is
+(:meth:`offer`), then on probation for ``probation_frames``: it is accepted if its mean residual power is at
+most ``probation_ratio`` times the integrator level. A trip hands the loop back in the same frame and is
 logged with its reason. When the command is known, a trip also puts the mirror back on the last *good*
 command, if that is at most ``restore_frames`` old and the mirror has walked off from it: the learned actions
 since then, which may have left the residual beyond the integrator's capture range, are undone in one frame.
-Good: its measurement (``delay_frames`` later) showed at most ``trip_ratio`` times the integrator level, and
-it was reached from the previous good command by a move the integrator's own command makes over as many
-frames (within ``restore_ratio``): a pyramid's measurement alone can look fine while the mirror walks off. Before any version has been accepted, only a new version can try again; after the
-hand-over has been earned once, the loaded version is given back after a hold-off that doubles with every
-further trip of that version (or earlier, when a new version is offered).
+Good: its measurement (``delay_frames - 1`` frames later) showed at most ``trip_ratio`` times the integrator
+level, and it was reached from the previous good command by a move the integrator's own command makes over as
+many frames (within ``restore_ratio``): a pyramid's measurement alone can look fine while the mirror walks
+off. Before any version has been accepted, only a new version can try again; after the hand-over has been
+earned once, the loaded version is given back after a hold-off that doubles with every further trip of that
+version (or earlier, when a new version is offered).
 """
 
 from __future__ import annotations
@@ -258,7 +259,8 @@ class Supervisor:
             if moved is not None:
                 target = self._good[2]
                 self.restores += 1
-                text = f"mirror restored to the command of {lag} frames ago (it had moved {moved:.1f}x the integrator's usual)"
+                text = (f"mirror restored to the command of {lag} frames ago "
+                        f"(it had moved {moved:.1f}x the integrator's usual)")
                 self.events.append((self.frame, text))
         if target is None and reason == "stroke" and self._safe_command is not None:
             # a saturated mirror goes back to the last command the integrator left
@@ -335,7 +337,8 @@ class Supervisor:
 
     def _remember_integrator(self) -> None:
         """Keep the plain integrator's command of this frame, once the loop has closed after a reset."""
-        if self._command is not None and self.cfg.restore_frames > 0 and self._since_reset >= self.cfg.reference_frames // 3:
+        closed = self._since_reset >= self.cfg.reference_frames // 3
+        if self._command is not None and self.cfg.restore_frames > 0 and closed:
             self._by_integrator.append(self._sent[-1])
 
     def _probation_step(self, power: float, ref: float) -> None:
