@@ -45,16 +45,14 @@ class Rogue:
     def __init__(self, gain: float, direction: np.ndarray, step_nm: float) -> None:
         self.gain, self.direction, self.step_nm = gain, direction, step_nm
         self.version = 0
-        self.k = 0
 
     def reset(self) -> None:
-        self.k = 0
+        pass
 
     def load(self, snapshot: object) -> None:
         self.version = int(snapshot)  # type: ignore[call-overload]
 
     def propose(self, obs: np.ndarray) -> np.ndarray:
-        self.k += 1
         return (self.gain * obs + self.step_nm * self.direction).astype(np.float32)
 
     def commit(self, action: np.ndarray) -> None:
@@ -124,8 +122,8 @@ def main() -> None:
                    "recovered": bool(last <= 1.1 * level)}
             rows.append(row)
             print(f"  mode {mode}, {step:g} nm/frame, action_ratio {ratio:g}, restore_frames {rf}: trip at frame "
-                  f"{row['trip_frame']} ({row['trip_reason']}), peak {row['residual_peak_nm']:.0f} nm, last 100 {last:.1f} nm: "
-                  f"{'recovered' if row['recovered'] else 'NOT recovered'}", flush=True)
+                  f"{row['trip_frame']} ({row['trip_reason']}), peak {row['residual_peak_nm']:.0f} nm, "
+                  f"last 100 {last:.1f} nm: {'recovered' if row['recovered'] else 'NOT recovered'}", flush=True)
     write_json(f"trip_recovery_{args.preset}.json",
                {"preset": args.preset, "gain": gain, "seed": args.seed, "settle": args.settle, "frames": args.frames,
                 "supervisor": dataclasses.asdict(cfg.supervisor), "no_fault_last100_nm": level, "rows": rows,

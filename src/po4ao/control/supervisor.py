@@ -134,13 +134,19 @@ class Supervisor:
             command_nm = self.initial_command_nm
         self._command = None if command_nm is None else np.asarray(command_nm, dtype=np.float64).copy()
         self._safe_command = None if self._command is None else self._command.copy()
-        # (frame since reset, command after it; -1: the reset's) of the commands sent, newest last; of those the
-        # plain integrator sent (its motion over n frames is the turbulence's share of a change); and the last
+        # (frame since reset, command after it; -1: the reset's) of the commands sent, newest last, and the last
         # command a measurement vouched for, with the frame of that measurement
         self._sent: deque[tuple[int, np.ndarray]] = deque([] if self._command is None else [(-1, self._command.copy())],
                                                           maxlen=self.delay)
-        self._by_integrator: deque[tuple[int, np.ndarray]] = deque(maxlen=self.cfg.reference_frames)
         self._good: tuple[int, int, np.ndarray] | None = None
+        # The plain integrator's motion (the turbulence's share of a change), kept as it comes so that a query
+        # costs no vector work: its last commands (count, frame, command) and, per lag up to the largest a restore
+        # asks for, (count of the earlier command, ||v_j - v_i||^2) of its pairs; the window is the last
+        # reference_frames commands it sent
+        self._max_lag = self.cfg.restore_frames + self.delay - 1
+        self._recent: deque[tuple[int, int, np.ndarray]] = deque(maxlen=self._max_lag)
+        self._moves: dict[int, deque[tuple[int, float]]] = {}
+        self._remembered = 0
         self._hold = 0
         """Frames left whose measurement is of a command the last restore undid: the fallback holds."""
         self._refs.clear()
@@ -220,7 +226,7 @@ class Supervisor:
         """The command the mirror now holds (as the environment applies it: leak, then the stroke clip)."""
         if self._command is not None:
             self._command = np.clip(self.leak * self._command + action, -self.stroke_nm, self.stroke_nm)
-            self._sent.append((self._since_reset, self._command.copy()))
+            self._sent.append((self._since_reset, self._command))  # never changed in place: no copy
 
     def _vouch(self, obs_power: float) -> None:
         """A measurement at the integrator's level vouches for the command it measured, if that command was
@@ -268,12 +274,15 @@ class Supervisor:
         return None if target is None else (target - self.leak * self._command).astype(np.float32)
 
     def _integrator_motion(self, lag: int) -> float | None:
-        """Mean ``||v_{i+lag} - v_i||^2`` over the commands the plain integrator sent (None: too few pairs)."""
-        if lag <= 0:
+        """Mean ``||v_{i+lag} - v_i||^2`` over the pairs among the last ``reference_frames`` commands the plain
+        integrator sent (None: fewer than 10 pairs)."""
+        moves = self._moves.get(lag)
+        if moves is None:
             return None
-        sent = dict(self._by_integrator)
-        moves = [float(np.sum(np.square(sent[i + lag] - v))) for i, v in sent.items() if i + lag in sent]
-        return float(np.mean(moves)) if len(moves) >= 10 else None
+        first = self._remembered - self.cfg.reference_frames  # the oldest command still in the window
+        while moves and moves[0][0] < first:
+            moves.popleft()
+        return float(np.mean([m for _, m in moves])) if len(moves) >= 10 else None
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (e.g. the evaluation's settling integrator)."""
@@ -338,8 +347,16 @@ class Supervisor:
     def _remember_integrator(self) -> None:
         """Keep the plain integrator's command of this frame, once the loop has closed after a reset."""
         closed = self._since_reset >= self.cfg.reference_frames // 3
-        if self._command is not None and self.cfg.restore_frames > 0 and closed:
-            self._by_integrator.append(self._sent[-1])
+        if self._command is None or self.cfg.restore_frames == 0 or not closed:
+            return
+        index, command = self._sent[-1]
+        for count, i, v in self._recent:  # the earlier command of a pair up to _max_lag apart is among these
+            lag = index - i
+            if lag <= self._max_lag:
+                pairs = self._moves.setdefault(lag, deque(maxlen=self.cfg.reference_frames))
+                pairs.append((count, float(np.sum(np.square(command - v)))))
+        self._recent.append((self._remembered, index, command))
+        self._remembered += 1
 
     def _probation_step(self, power: float, ref: float) -> None:
         self._prob_sum += power
