@@ -95,3 +95,35 @@ def test_misregistration_degrades_but_loop_still_closes():
     assert out[1] > 1.3 * out[0]
     # ...but the loop still closes: well below open loop, and not growing
     assert out[1] < 0.5 * opened[1] and late[1][1] < 1.2 * late[1][0]
+
+
+def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
+    """The modulated bootstrap's reconstructor: cached under its own key (another modulation, another file),
+    read back as written, and a corrupt, NaN or wrong-shaped file is rebuilt with a warning."""
+    from astropy.io import fits
+
+    from po4ao.calibration import bootstrap_cache_path, get_bootstrap_reconstructor
+    from po4ao.env import make_env
+
+    cfg = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
+                                         "loop.bootstrap=modulated"])
+    env = make_env(cfg, tmp_path)
+    path = bootstrap_cache_path(cfg, tmp_path)
+    assert path.is_file()
+    rec = env._bootstrap_rec
+    assert rec.shape == (env.n_actuators, env.bench.wfs.n_signals) and np.all(np.isfinite(rec))
+    np.testing.assert_array_equal(get_bootstrap_reconstructor(cfg, env.bench, env.calibration, tmp_path), rec)
+    other = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
+                                           "loop.bootstrap=modulated", "loop.bootstrap_modulation_lambda_over_d=4"])
+    assert bootstrap_cache_path(other, tmp_path) != path
+    for bad in (b"not a fits file", np.full_like(rec, np.nan), rec[:, :-1]):
+        if isinstance(bad, bytes):
+            path.write_bytes(bad)
+        else:
+            fits.HDUList([fits.PrimaryHDU(header=fits.Header([("PO4AOKEY", path.stem.split("-")[-1])])),
+                          fits.ImageHDU(bad, name="REC")]).writeto(path, overwrite=True)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            again = get_bootstrap_reconstructor(cfg, env.bench, env.calibration, tmp_path)
+        assert any("rebuilding the bootstrap reconstructor" in str(w.message) for w in caught), bad
+        np.testing.assert_allclose(again, rec, rtol=1e-6, atol=1e-9)

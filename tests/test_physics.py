@@ -356,3 +356,44 @@ def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg
             float(np.sum((nxt.astype(np.float64) - env.noiseless_observation()) ** 2))))
         assert observed > clean
         assert observed - clean == pytest.approx(np.mean(powers[50:]), rel=0.2)
+
+
+def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bump():
+    """``loop.bootstrap=modulated`` on the non-modulated tiny pyramid, with the bootstrap modulated as the tiny
+    preset's own pyramid (2 lambda/D, 8 steps; images apart and field stop as the run's) and no photon noise: its
+    frames are, to float precision, the modulated loop's (same turbulence clock, same modes, another interaction matrix measured on them);
+    then the non-modulated run starts where it ended, and its integrator holds that level."""
+    from po4ao.control.integrator import Integrator
+    from po4ao.env import make_env
+    from po4ao.runner import rollout
+
+    quiet = ["wfs.photon_noise=false"]
+    modulated = make_env(load_config("tiny", overrides=quiet + SEPARATED))
+    frames, gain = 60, 0.5
+    obs, _ = modulated.reset(seed=4)
+    expected = rollout(modulated, Integrator(gain), frames, obs)[0].residual_rms_nm[-1]
+    boot = make_env(load_config("tiny", overrides=quiet + NON_MODULATED + SEPARATED + [
+        "loop.bootstrap=modulated", "loop.bootstrap_modulation_lambda_over_d=2", "loop.bootstrap_modulation_steps=8",
+        f"loop.bootstrap_frames={frames}", f"loop.bootstrap_gain={gain}"]))
+    obs, info = boot.reset(seed=4)
+    assert boot.bootstrap_residual_rms_nm == pytest.approx(expected, rel=1e-4)
+    assert info["residual_rms_nm"] == boot.bootstrap_residual_rms_nm  # frame 0 is the bootstrap's last frame
+    # open loop on this turbulence is far above it
+    assert info["residual_rms_nm"] < 0.5 * boot.bench.rms_nm(boot.bench.turbulence_opd())
+    rms = np.asarray(rollout(boot, Integrator(0.9), 300, obs)[0].residual_rms_nm)
+    # no bump at the switch (measured: 58.1 nm at the switch, at most 56.8 nm in the next 20 frames; open loop 252
+    # nm) and held (57.1 nm over the last 100 frames)
+    assert np.max(rms[:20]) < 1.5 * expected
+    assert np.mean(rms[-100:]) < 75
+
+
+def test_modulated_bootstrap_draws_its_own_photon_noise_and_is_reproducible():
+    from po4ao.env import make_env
+
+    env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED + ["loop.bootstrap=modulated",
+                                                                               "loop.bootstrap_frames=20"]))
+    first = env.reset(seed=7)[0]
+    again = env.reset(seed=7)[0]
+    other = env.reset(seed=8)[0]
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, other)

@@ -357,3 +357,26 @@ def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
     got = _with_old_defaults(old)
     assert got["po4ao"] == {"dynamics_input": "state", "rollout_noise": False, "history_obs": 15}
     assert _with_old_defaults({"po4ao": {"dynamics_input": "pol"}})["po4ao"]["dynamics_input"] == "pol"
+
+
+def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
+    """Algorithm 1 adds every episode to the data set except one in which the supervisor recaptured a lost loop
+    (another sensor's measurements, frames far off the working point), unless the data set is still empty."""
+    from types import SimpleNamespace
+
+    from po4ao.control.po4ao.algorithm import Episode, run_po4ao
+    from po4ao.control.po4ao.buffer import EpisodeBuffer
+    from po4ao.control.po4ao.trainer import RoundStats
+
+    rng = np.random.default_rng(0)
+    usable = [False, True, False, True]
+    seen: list[tuple[int, bool, int]] = []
+    buffer = EpisodeBuffer(k=2, m=2, members=1)
+    learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise_nm=0.0), scale=1.0,
+                              train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0))
+    sup = SimpleNamespace(set_fallback=lambda controller, clean: None, primary=SimpleNamespace(version=0))
+    episodes = iter(Episode(rng.normal(size=(21, 3, 3)), rng.normal(size=(20, 3, 3)), usable=u) for u in usable)
+    run_po4ao(learner, buffer, sup, lambda s: next(episodes), 0, len(usable), 0.5, None, np.ones((3, 3), bool), rng,
+              callbacks=(lambda ep, data, stats: seen.append((ep, data.added, len(buffer))),))
+    # the first has a recapture but the data set is empty: kept (and said so); the third is left out
+    assert seen == [(0, True, 1), (1, True, 2), (2, False, 2), (3, True, 3)]

@@ -10,6 +10,7 @@ from po4ao.control import Integrator
 from po4ao.control.supervisor import Supervisor
 from po4ao.env import NM
 from po4ao.runner import gain_search, rollout
+from po4ao.runner_po4ao import lost_loop_coefficients
 
 
 class _BadPolicy:
@@ -265,3 +266,68 @@ def test_on_the_real_loop_the_restore_takes_the_walk_off_out_at_once(tiny_env, t
     assert r_fixed[t:t + 3].mean() < 0.7 * r_plain[t:t + 3].mean()
     # and the integrator, holding for the frame whose measurement is of the undone command, does not overshoot
     assert r_fixed[t:].mean() < r_plain[t:].mean()
+
+
+_NON_MODULATED_TINY = ["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1", "wfs.pupil_separation=1.5",
+                       "wfs.field_stop_lambda_over_d=8"]
+
+
+@pytest.fixture(scope="module")
+def non_modulated_tiny():
+    from po4ao.config import load_config
+    from po4ao.env import make_env
+
+    return make_env(load_config("tiny", overrides=_NON_MODULATED_TINY + ["supervisor.recapture_frames=60"]))
+
+
+def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250):
+    """The integrator (gain 0.9) closes the non-modulated `tiny` loop under the supervisor for 200 frames; then
+    KL mode ``mode`` is kicked onto the mirror. Residual of the frames after the kick, and the supervisor."""
+    cfg = SupervisorConfig(reference_frames=100, recapture_frames=recapture_frames)
+    sup = Supervisor(_BadPolicy(0.9, "nan"), Integrator(0.9), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
+                     env.cfg.loop.delay_frames, env.cfg.loop.bootstrap_gain, lost_loop_coefficients(env))
+    obs, _ = env.reset(seed=2)
+    sup.reset(command_nm=env.command_image_nm)
+    obs = rollout(env, sup, 200, obs)[1]
+    if amplitude_nm:
+        env.kick(env.calibration.controlled_modes[:, mode] * amplitude_nm * NM)
+        sup.sync_command(env.command_image_nm)
+    tel, _ = rollout(env, sup, frames, obs)
+    return sup, np.asarray(tel.residual_rms_nm)
+
+
+def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_tiny):
+    """A kick the non-modulated pyramid cannot recapture (measured: 1042 nm over the last 50 of 250 frames,
+    from a level of 51.8 nm): its measurement stays at the usual level while the command's KL modes leave their
+    range (49.9x their usual power); the supervisor sees the command, flattens the mirror, closes with the modulated
+    pyramid, and the loop is back at its level (51.8 nm). No recapture where the integrator holds or recovers by
+    itself."""
+    env = non_modulated_tiny
+    _, calm = _kicked(env, 60, 0, 0.0)
+    level = calm[-50:].mean()
+    lost, r_lost = _kicked(env, 0, 40, 400.0)
+    assert r_lost[-50:].mean() > 4 * level and lost.recaptures == 0
+    back, r_back = _kicked(env, 60, 40, 400.0)
+    assert back.recaptures == 1 and any(e.startswith("loop lost") for _, e in back.events)
+    assert not back.modulation_request and not env.modulated  # the modulation is off again
+    assert r_back[-50:].mean() < 1.2 * level
+    for mode, amplitude in ((0, 0.0), (20, 200.0)):
+        sup, r = _kicked(env, 60, mode, amplitude)
+        assert sup.recaptures == 0 and r[-50:].mean() < 1.2 * level
+
+
+def test_the_lost_loop_coordinates_are_the_commands_kl_coefficients_in_nm_rms(tiny_env):
+    """A command image of KL mode i at ``a`` nm RMS over the pupil has coefficient ``a`` on mode i and 0 on the
+    others (pupil-orthonormal modes); the supervisor scores each in units of its own usual mean square."""
+    from po4ao.control.supervisor import kl_coefficients
+
+    cal = tiny_env.calibration
+    n = cal.n_controlled
+    coefficients = kl_coefficients(cal.controlled_modes, cal.gram, tiny_env.active_mask)
+    for mode in (0, n // 2, n - 1):
+        command = tiny_env.to_grid(cal.controlled_modes[:, mode] * 30.0)
+        assert tiny_env.bench.rms_nm(tiny_env.bench.dm.opd(cal.controlled_modes[:, mode] * 30e-9)) \
+            == pytest.approx(30.0, rel=0.02)
+        expected = np.zeros(n)
+        expected[mode] = 30.0
+        np.testing.assert_allclose(coefficients(command), expected, atol=1e-3)

@@ -297,8 +297,8 @@ def _print_summary(s: dict) -> None:
               + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
     sv = s["supervisor"]
     print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
-          f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv['rollbacks']} rollbacks; "
-          "worst episode after warm-up "
+          f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv.get('recaptures', 0)} recaptures, "
+          f"{sv['rollbacks']} rollbacks; worst episode after warm-up "
           f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
           f"the integrator's residual")
     print(f"  first episode beating the integrator: "

@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .calibration import Calibration, get_calibration
+from .calibration import Calibration, get_bootstrap_reconstructor, get_calibration
 from .config import Config
 from .optics import Bench, ScienceCamera, ScienceFrame
 
@@ -42,8 +42,19 @@ class AOEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's class attribute)
 
-    def __init__(self, cfg: Config, bench: Bench, calibration: Calibration, science_every: int = 0) -> None:
+    def __init__(self, cfg: Config, bench: Bench, calibration: Calibration, science_every: int = 0,
+                 bootstrap_reconstructor: np.ndarray | None = None) -> None:
         super().__init__()
+        if needs_modulated_reconstructor(cfg) and bootstrap_reconstructor is None:
+            raise ValueError("loop.bootstrap=modulated or supervisor.recapture_frames: the environment needs the "
+                             "modulated pyramid's reconstructor (make_env measures it, or "
+                             "calibration.get_bootstrap_reconstructor)")
+        self._bootstrap_rec = bootstrap_reconstructor
+        self.bootstrap_residual_rms_nm: float | None = None
+        """True residual RMS (nm) at the end of the last ``modulated`` bootstrap; None for the other starts."""
+        self._modulated = False
+        self._t0 = 0
+        """Frames that passed before frame 0 (the ``modulated`` bootstrap's): the turbulence's clock starts there."""
         self.cfg = cfg
         self.bench = bench
         self.calibration = calibration
@@ -119,9 +130,27 @@ class AOEnv(gym.Env):
     def _noise_rng(self) -> np.random.Generator:
         return np.random.default_rng([self._seed, self._t])
 
+    @property
+    def modulated(self) -> bool:
+        """Whether the pyramid is modulated for a recapture (:meth:`set_modulated`)."""
+        return self._modulated
+
+    def set_modulated(self, on: bool) -> None:
+        """Switch the ``loop.bootstrap_modulation_*`` modulation on or off, from the next measurement on: the
+        observation is then the modulated pyramid's, reconstructed with its own interaction matrix (in the same
+        units and modes). What a real bench does to recapture a non-modulated loop it has lost. ``reset``
+        switches it off."""
+        if on and self._bootstrap_rec is None:
+            raise ValueError("set_modulated: this environment has no modulated reconstructor (loop.bootstrap="
+                             "modulated or supervisor.recapture_frames > 0 builds one)")
+        self._modulated = bool(on)
+
     def _observe(self, noisy: bool = True) -> np.ndarray:
-        w = self.bench.measure(self._residual, self._noise_rng() if noisy else None)
-        return (self._rec @ w) / NM
+        rng = self._noise_rng() if noisy else None
+        if self._modulated:
+            assert self._bootstrap_rec is not None
+            return (self._bootstrap_rec @ self.bench.bootstrap_wfs.measure(self._residual, rng)) / NM
+        return (self._rec @ self.bench.measure(self._residual, rng)) / NM
 
     def noiseless_observation(self) -> np.ndarray:
         """This frame's observation as a noiseless sensor would give it (grid image, nm): for diagnostics
@@ -150,11 +179,38 @@ class AOEnv(gym.Env):
         self._seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         self.bench.reset(self._seed)
         self._t = 0
-        self._v = self._bootstrap_command()
-        self._delay = deque(self._v.copy() for _ in range(self.cfg.loop.delay_frames - 1))
-        self._residual = self.bench.residual_opd(self._v)
+        self._t0 = 0
+        self._modulated = False
+        if self.cfg.loop.bootstrap == "modulated":
+            self._modulated_bootstrap()
+        else:
+            self._v = self._bootstrap_command()
+            self._delay = deque(self._v.copy() for _ in range(self.cfg.loop.delay_frames - 1))
+            self._residual = self.bench.residual_opd(self._v)
         obs = self.to_grid(self._observe())
         return obs, self._info()
+
+    def _modulated_bootstrap(self) -> None:
+        """Close the loop from a flat mirror with the modulated pyramid and its own reconstructor: an integrator
+        at ``loop.bootstrap_gain`` for ``loop.bootstrap_frames`` frames, with the loop's delay, leak, stroke and
+        photon noise (its own draws). Then the modulation is off: frame 0 is measured by the run's sensor, the
+        commands in flight stay in flight, and the turbulence goes on from where the bootstrap left it."""
+        loop = self.cfg.loop
+        assert self._bootstrap_rec is not None  # checked in __init__
+        stroke = self.cfg.dm.stroke_m
+        sensor = self.bench.bootstrap_wfs
+        self._v = np.zeros(self.bench.n_actuators)
+        self._delay = deque(self._v.copy() for _ in range(loop.delay_frames - 1))
+        self._residual = self.bench.residual_opd(self._v)
+        for k in range(1, loop.bootstrap_frames + 1):
+            w = sensor.measure(self._residual, np.random.default_rng([self._seed, k, 1]))
+            self._v = np.clip(loop.leak * self._v + loop.bootstrap_gain * (self._bootstrap_rec @ w), -stroke, stroke)
+            self._delay.append(self._v.copy())
+            applied = self._delay.popleft()
+            self.bench.evolve_until(k / loop.frame_rate_hz)
+            self._residual = self.bench.residual_opd(applied)
+        self._t0 = loop.bootstrap_frames
+        self.bootstrap_residual_rms_nm = self.bench.rms_nm(self._residual)
 
     def _bootstrap_command(self) -> np.ndarray:
         """The starting command: flat, or (``loop.bootstrap = fit``) the fit of the turbulence on the
@@ -177,7 +233,7 @@ class AOEnv(gym.Env):
         self._delay.append(self._v.copy())
         applied = self._delay.popleft()
         self._t += 1
-        self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
+        self.bench.evolve_until((self._t0 + self._t) / self.cfg.loop.frame_rate_hz)
         self._residual = self.bench.residual_opd(applied)
         o = self._observe()
         return self.to_grid(o), self._reward(o), False, False, self._info()
@@ -193,7 +249,7 @@ class AOEnv(gym.Env):
         if iterations is None:
             iterations = 1 if self.bench.wfs.linear else 3
         self._t += 1
-        self.bench.evolve_until(self._t / self.cfg.loop.frame_rate_hz)
+        self.bench.evolve_until((self._t0 + self._t) / self.cfg.loop.frame_rate_hz)
         turb = self.bench.turbulence_opd()
         for _ in range(iterations):
             res = turb - self.bench.dm.opd(self._v)
@@ -203,7 +259,17 @@ class AOEnv(gym.Env):
         return self.to_grid(o), self._reward(o), False, False, self._info(noiseless=o)
 
 
+def needs_modulated_reconstructor(cfg: Config) -> bool:
+    """Whether a run of ``cfg`` may modulate its pyramid: a ``modulated`` bootstrap or a supervisor's recapture."""
+    return cfg.loop.bootstrap == "modulated" or cfg.supervisor.recapture_frames > 0
+
+
 def make_env(cfg: Config, cache_dir: str | Path | None = None, progress: bool = False) -> AOEnv:
-    """The simulated bench of ``cfg`` with its calibration (loaded from the cache, or measured and cached)."""
+    """The simulated bench of ``cfg`` with its calibration (loaded from the cache, or measured and cached), and
+    for ``loop.bootstrap = modulated`` the modulated pyramid's reconstructor too."""
     bench = Bench(cfg)
-    return AOEnv(cfg, bench, get_calibration(cfg, bench, cache_dir, progress=progress))
+    cal = get_calibration(cfg, bench, cache_dir, progress=progress)
+    boot = None
+    if needs_modulated_reconstructor(cfg):
+        boot = get_bootstrap_reconstructor(cfg, bench, cal, cache_dir, progress=progress)
+    return AOEnv(cfg, bench, cal, bootstrap_reconstructor=boot)

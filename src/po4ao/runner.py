@@ -91,6 +91,10 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
                 action = np.zeros_like(obs)
             else:
                 action = controller.act(obs)
+                # a controller may ask for the pyramid's modulation (the supervisor's recapture of a lost loop)
+                want = getattr(controller, "modulation_request", None)
+                if want is not None and want != env.modulated:
+                    env.set_modulated(want)
                 nxt, reward, _, _, info = env.step(action)
             if hook is not None:
                 hook(obs, action, reward, nxt)
@@ -162,7 +166,9 @@ def bench_facts(env: AOEnv) -> dict:
     return {"n_actuators": env.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
             "control_radius_lambda_over_d": env.control_radius_lambda_over_d,
             "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
-            "frame_rate_hz": env.cfg.loop.frame_rate_hz}
+            "frame_rate_hz": env.cfg.loop.frame_rate_hz, "bootstrap": env.cfg.loop.bootstrap,
+            # the true residual the last ``modulated`` bootstrap left before frame 0 (None for the other starts)
+            "bootstrap_residual_rms_nm": env.bootstrap_residual_rms_nm}
 
 
 def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> Path:

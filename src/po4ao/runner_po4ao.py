@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from .control.po4ao import (
 from .control.po4ao.algorithm import Episode, run_po4ao
 from .control.po4ao.trainer import RoundStats
 from .control.registry import make_controller
-from .control.supervisor import Supervisor
+from .control.supervisor import Supervisor, kl_coefficients
 from .env import NM, AOEnv, make_env
 from .io import atomic_write_text, save_npz
 from .metrics import contrast_gain, flat_metrics
@@ -129,11 +130,20 @@ def build_learner(cfg: Config, env: AOEnv, seed: int, gain: float, segments: int
     return learner, buffer
 
 
-def make_supervisor(state: TrainingState, agent: PO4AOAgent) -> Supervisor:
+def lost_loop_coefficients(env: AOEnv) -> Callable[[np.ndarray], np.ndarray] | None:
+    """What the supervisor judges a lost loop on (``supervisor.recapture_frames`` > 0): the command's controlled
+    KL coefficients. None when recapture is off."""
+    if env.cfg.supervisor.recapture_frames == 0:
+        return None
+    cal = env.calibration
+    return kl_coefficients(cal.controlled_modes, cal.gram, env.active_mask)
+
+
+def make_supervisor(state: TrainingState, agent: PO4AOAgent, env: AOEnv) -> Supervisor:
     """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
     cfg = state.cfg
     sup = Supervisor(agent, Integrator(state.gain), cfg.supervisor, cfg.dm.stroke_m / NM, cfg.loop.leak,
-                     cfg.loop.delay_frames)
+                     cfg.loop.delay_frames, cfg.loop.bootstrap_gain, lost_loop_coefficients(env))
     sup.accepted_once = state.handed_over
     return sup
 
@@ -162,7 +172,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
 
     obs, _ = env.reset(seed=seg_seed)
     agent = PO4AOAgent(learner.policy, learner.scale or 1.0, env.grid_shape, learner.device, learner.version)
-    sup = make_supervisor(state, agent)
+    sup = make_supervisor(state, agent, env)
     sup.reset(command_nm=env.command_image_nm)
     if state.handed_over:
         sup.offer(learner.snapshot())  # drives again once the integrator has closed this segment's loop
@@ -173,9 +183,12 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         obs_ep: list[np.ndarray] = [loop["obs"]]
         act_ep: list[np.ndarray] = []
         marks = (sup.frame, len(sup.trips), len(sup.events))
+        recaptures = sup.recaptures
         tel, loop["obs"] = rollout(env, controller, T, loop["obs"], science_every=science_every,
                                    hook=_episode_recorder(obs_ep, act_ep))
-        return Episode(np.stack(obs_ep), np.stack(act_ep), (tel, marks))
+        # a recapture's frames are another sensor's measurements, and the lost frames before it far off the
+        # working point: such an episode is not data for the dynamics
+        return Episode(np.stack(obs_ep), np.stack(act_ep), (tel, marks), usable=sup.recaptures == recaptures)
 
     def log_episode(ep: int, data: Episode, stats: RoundStats) -> None:
         tel, (first_frame, first_trip, first_event) = data.extra
@@ -198,6 +211,9 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         log.policy_version.append(float(stats.version))
         log.train_seconds.append(stats.seconds)
         events = sup.events[first_event:] + [(sup.frame, e) for e in stats.events]
+        if not data.usable:
+            events.append((sup.frame, "episode added to the data set despite a recapture in it (the data set was "
+                           "empty)" if data.added else "episode not added to the data set (a recapture in it)"))
         log.events.extend({"episode": ep, "frame": int(f), "event": e} for f, e in events)
         state.handed_over = sup.accepted_once
         state.integrator_level_nm2 = sup.reference if sup.reference is not None else state.integrator_level_nm2
@@ -424,7 +440,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     seed = state.seed + cfg.eval.seed_offset
     agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
                        state.learner.version)
-    sup = make_supervisor(state, agent)
+    sup = make_supervisor(state, agent, env)
     sup.primed_level = state.integrator_level_nm2
     env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
     sup.initial_command_nm = env.command_image_nm
@@ -464,6 +480,7 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
             "trips": int(sum(log.trips)), "fallback_frames_after_warmup": int(sum(log.fallback_frames[W:])),
             "rollbacks": sum("rolled back" in ev["event"] for ev in log.events),
             "mirror_restores": sum(ev["event"].startswith("mirror restored") for ev in log.events),
+            "recaptures": sum(ev["event"].startswith("loop lost") for ev in log.events),
             "events": log.events,
         },
     }

@@ -217,3 +217,64 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     if use_cache:
         save_calibration(cal, path)
     return cal
+
+
+# -- the modulated bootstrap's reconstructor ----------------------------------------------------------------
+
+def bootstrap_key(cfg: Config) -> str:
+    """Hash of what the ``modulated`` bootstrap's reconstructor depends on: the main calibration and the
+    bootstrap's modulation."""
+    parts = {"calibration": calibration_key(cfg), "radius": cfg.loop.bootstrap_modulation_lambda_over_d,
+             "steps": cfg.loop.bootstrap_modulation_steps}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def bootstrap_cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Path:
+    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    return d / f"bootstrap-{cfg.preset}-{bootstrap_key(cfg)}.fits"
+
+
+def build_bootstrap_reconstructor(cfg: Config, bench: Bench, cal: Calibration, progress: bool = False) -> np.ndarray:
+    """Push-pull of the controlled KL modes through the modulated pyramid (:attr:`Bench.bootstrap_wfs`) and
+    its modal reconstructor, (n_act, n_signals) float32: the same modes as the main loop, another sensor."""
+    im = push_pull(bench.bootstrap_calibration_signal, cal.controlled_modes, cfg.loop.poke_amplitude_m, progress,
+                   desc="bootstrap interaction matrix (modulated)")
+    return modal_reconstructor(im, cal.kl_modes, cal.n_controlled)
+
+
+def load_bootstrap_reconstructor(path: Path, expected_key: str, shape: tuple[int, int]) -> np.ndarray:
+    """Read a cached bootstrap reconstructor; a wrong key, shape or a non-finite value is a :class:`CacheError`."""
+    try:
+        with fits.open(path, memmap=False) as hdul:
+            key = hdul[0].header.get("PO4AOKEY")
+            rec = np.array(hdul["REC"].data)
+    except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:
+        raise CacheError(f"{path}: unreadable FITS ({exc})") from None
+    if key != expected_key:
+        raise CacheError(f"{path}: stale (key {key} != {expected_key})")
+    if rec.shape != shape or rec.dtype.kind != "f":
+        raise CacheError(f"{path}: REC is {rec.shape} {rec.dtype}, this bench needs {shape} floats")
+    if not np.all(np.isfinite(rec)):
+        raise CacheError(f"{path}: non-finite values in REC")
+    return rec.astype(np.float32)
+
+
+def get_bootstrap_reconstructor(cfg: Config, bench: Bench, cal: Calibration, cache_dir: str | Path | None = None,
+                                progress: bool = False, use_cache: bool = True) -> np.ndarray:
+    """Load the cached bootstrap reconstructor, or measure (and cache) it when missing, stale or corrupt."""
+    path = bootstrap_cache_path(cfg, cache_dir)
+    key = bootstrap_key(cfg)
+    shape = (bench.n_actuators, bench.bootstrap_wfs.n_signals)
+    if use_cache and path.exists():
+        try:
+            return load_bootstrap_reconstructor(path, key, shape)
+        except CacheError as exc:
+            warnings.warn(f"rebuilding the bootstrap reconstructor: {exc}", stacklevel=2)
+    rec = build_bootstrap_reconstructor(cfg, bench, cal, progress)
+    if use_cache:
+        hdr = fits.Header()
+        hdr["PO4AOKEY"] = key
+        hdus = fits.HDUList([fits.PrimaryHDU(header=hdr), fits.ImageHDU(rec, name="REC")])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, lambda tmp: hdus.writeto(tmp, overwrite=True))
+    return rec

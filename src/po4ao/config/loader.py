@@ -247,10 +247,10 @@ def _plain(obj: Any) -> Any:
 
 
 CHANGEABLE_ON_CHECKPOINT = ("atmosphere.", "wfs.magnitude", "wfs.photons_per_frame_0mag", "wfs.photon_noise",
-                            "wfs.read_noise_e", "eval.", "supervisor.", "threads.")
+                            "wfs.read_noise_e", "loop.bootstrap", "eval.", "supervisor.", "threads.")
 """What a trained checkpoint may be evaluated or trained on with other values: the turbulence, the star and the
-detector noise, the evaluation, the supervisor and the thread pools. The grid, the mirror, the sensor's optics,
-the loop and the networks' shapes are what was trained."""
+detector noise, how a run starts (``loop.bootstrap*``), the evaluation, the supervisor and the thread pools. The
+grid, the mirror, the sensor's optics, the rest of the loop and the networks' shapes are what was trained."""
 TRAINING_RATES = tuple(f"po4ao.{k}" for k in ("dynamics_lr", "policy_lr", "dynamics_iterations", "policy_iterations",
                                                "batch_size", "action_penalty", "disagreement_penalty", "grad_clip",
                                                "capacity_episodes", "handover_margin"))

@@ -252,9 +252,20 @@ class LoopConfig:
     poke_amplitude_m: float = 10e-9
     """Push-pull amplitude of each calibration mode, as optical path RMS over the pupil (m)."""
     bootstrap: str = "none"
-    """How a run starts: ``none`` (open loop, flat mirror) or ``fit`` (the mirror starts at the least-squares
-    fit of the turbulence on the controlled modes, as if the loop had been closed before, e.g. with
-    modulation; needed by a non-modulated pyramid that cannot close from open loop)."""
+    """How a run starts: ``none`` (open loop, flat mirror); ``fit`` (the mirror starts at the least-squares
+    fit of the turbulence on the controlled modes, as if the loop had been closed before: the ideal of a
+    bootstrap, free); or ``modulated`` (what a real non-modulated pyramid does: before frame 0 the integrator
+    closes the loop from a flat mirror with the pyramid modulated at ``bootstrap_modulation_lambda_over_d``
+    and its own interaction matrix, for ``bootstrap_frames`` frames, then the modulation is switched off and
+    the run starts, with the commands in flight kept). A non-modulated pyramid cannot close from open loop."""
+    bootstrap_modulation_lambda_over_d: float = 3.0
+    """Modulation radius of the ``modulated`` bootstrap (lambda/D at the WFS wavelength)."""
+    bootstrap_modulation_steps: int = 12
+    """Tip-tilt positions per modulation cycle of the ``modulated`` bootstrap."""
+    bootstrap_frames: int = 100
+    """Frames the ``modulated`` bootstrap closes the loop for before the run's frame 0."""
+    bootstrap_gain: float = 0.5
+    """Integrator gain of the ``modulated`` bootstrap."""
 
     def __post_init__(self) -> None:
         _finite(self, "loop")
@@ -268,7 +279,14 @@ class LoopConfig:
                f"must be 'modal' or 'tikhonov', got {self.reconstructor!r}")
         _within(self.tikhonov_alpha, 0, 1e6, "loop.tikhonov_alpha")
         _check(0 < self.poke_amplitude_m <= 1e-6, "loop.poke_amplitude_m", "must be in (0, 1e-6] m")
-        _check(self.bootstrap in ("none", "fit"), "loop.bootstrap", f"must be 'none' or 'fit', got {self.bootstrap!r}")
+        _check(self.bootstrap in ("none", "fit", "modulated"), "loop.bootstrap",
+               f"must be 'none', 'fit' or 'modulated', got {self.bootstrap!r:.40}")
+        _check(0 < self.bootstrap_modulation_lambda_over_d <= 50, "loop.bootstrap_modulation_lambda_over_d",
+               f"must be in (0, 50] lambda/D, got {self.bootstrap_modulation_lambda_over_d}")
+        _within(self.bootstrap_modulation_steps, 1, 256, "loop.bootstrap_modulation_steps")
+        _check(isinstance(self.bootstrap_frames, int) and 1 <= self.bootstrap_frames <= 10**5, "loop.bootstrap_frames",
+               f"must be an integer in [1, 100000], got {self.bootstrap_frames}")
+        _check(0 < self.bootstrap_gain <= 2, "loop.bootstrap_gain", f"must be in (0, 2], got {self.bootstrap_gain}")
 
 
 @dataclass(frozen=True)
@@ -443,6 +461,19 @@ class SupervisorConfig:
     """A move is *usual* if its RMS is at most this multiple of the RMS by which the plain integrator's own
     command moves over as many frames (the turbulence's share of a change). A restore from a command the
     present one has not walked off from would cost more in temporal error than the learned actions did."""
+    recapture_frames: int = 0
+    """Recapture a lost loop (0: never): the mirror is flattened and an integrator at ``loop.bootstrap_gain``
+    closes the loop with the pyramid modulated (``loop.bootstrap_modulation_*``, its own interaction matrix)
+    for this many frames; then the modulation goes off and the fallback drives. What a real non-modulated
+    pyramid does when it has lost its loop; needs ``wfs.kind: pyramid``."""
+    lost_ratio: float = 2.0
+    """The loop counts as lost when, for ``lost_frames`` frames in a row under the fallback, the command's
+    controlled KL coefficients, squared and each in units of its mean square while the plain integrator held the
+    loop, average beyond this (about 1 while the loop holds: 1.16-1.37 measured on ``vlt``). A lost
+    non-modulated pyramid reads a residual of the usual size (its signal saturates): what leaves its range is
+    the mirror's command."""
+    lost_frames: int = 50
+    """Frames in a row the command must stay beyond ``lost_ratio`` before a recapture."""
 
     def __post_init__(self) -> None:
         _finite(self, "supervisor")
@@ -458,6 +489,11 @@ class SupervisorConfig:
         _check(self.restore_ratio >= 1, "supervisor.restore_ratio", f"must be >= 1, got {self.restore_ratio}")
         _check(isinstance(self.restore_frames, int) and 0 <= self.restore_frames <= 10**4, "supervisor.restore_frames",
                f"must be an integer in [0, 1e4], got {self.restore_frames}")
+        _check(isinstance(self.recapture_frames, int) and 0 <= self.recapture_frames <= 10**5,
+               "supervisor.recapture_frames", f"must be an integer in [0, 1e5], got {self.recapture_frames}")
+        _check(1 < self.lost_ratio <= 1e6, "supervisor.lost_ratio", f"must be in (1, 1e6], got {self.lost_ratio}")
+        _check(isinstance(self.lost_frames, int) and 1 <= self.lost_frames <= 10**5, "supervisor.lost_frames",
+               f"must be an integer in [1, 1e5], got {self.lost_frames}")
 
 
 @dataclass(frozen=True)
@@ -610,6 +646,19 @@ class Config:
                f"{dm_extent:.3f} m and does not cover the {self.telescope.diameter_m} m pupil")
         _check(dm_extent <= 2.0 * self.telescope.diameter_m, "dm.pitch_m",
                f"the DM grid spans {dm_extent:.3f} m, more than twice the pupil; check dm.pitch_m")
+        if self.loop.bootstrap == "modulated":
+            _check(self.wfs.kind == "pyramid", "loop.bootstrap",
+                   "'modulated' needs wfs.kind=pyramid (the ideal sensor closes from open loop)")
+        if self.supervisor.recapture_frames > 0:
+            _check(self.wfs.kind == "pyramid", "supervisor.recapture_frames",
+                   "a recapture modulates the pyramid: needs wfs.kind=pyramid (or 0)")
+            _check(self.supervisor.recapture_frames > self.loop.delay_frames, "supervisor.recapture_frames",
+                   f"must be 0 or more than loop.delay_frames ({self.loop.delay_frames})")
+        if self.loop.bootstrap == "modulated" or self.supervisor.recapture_frames > 0:
+            stop = self.wfs.field_stop_lambda_over_d
+            _check(stop == 0 or stop > self.loop.bootstrap_modulation_lambda_over_d,
+                   "loop.bootstrap_modulation_lambda_over_d",
+                   f"must be smaller than the field stop (wfs.field_stop_lambda_over_d = {stop:g})")
         if self.wfs.kind == "pyramid":
             _check(self.telescope.pupil_pixels % self.wfs.subapertures == 0, "wfs.subapertures",
                    f"telescope.pupil_pixels ({self.telescope.pupil_pixels}) must be a multiple of it "

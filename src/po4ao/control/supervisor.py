@@ -28,11 +28,22 @@ many frames (within ``restore_ratio``): a pyramid's measurement alone can look f
 off. Before any version has been accepted, only a new version can try again; after the hand-over has been
 earned once, the loaded version is given back after a hold-off that doubles with every further trip of that
 version (or earlier, when a new version is offered).
+
+Recapture (``recapture_frames`` > 0): a non-modulated pyramid that has lost its loop reads a residual of the
+usual size (its signal saturates), and the integrator cannot bring it back. The sign the real-time computer
+has is the command: under the fallback it leaves its usual range. The supervisor looks at the command's
+controlled KL coefficients every ``LOST_CHECK_EVERY`` frames, each in units of its mean square while the plain
+integrator held the loop; when their mean stays beyond ``lost_ratio`` for ``lost_frames`` frames (about 1 while
+the loop holds), the supervisor flattens the mirror, asks the bench
+for the modulated pyramid (:attr:`modulation_request`, which the runner passes to the environment), holds for the
+measurements of the commands it undid, and closes the loop again with an integrator at ``recapture_gain`` on the
+modulated measurements, as at a bootstrap; then it asks for the modulation off and the fallback drives.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -78,6 +89,7 @@ class Trip:
 
 
 FALLBACK, PROBATION, ACCEPTED = "fallback", "probation", "accepted"
+"""Who drives: the fallback, or the primary on probation or accepted. A recapture is a fallback frame."""
 
 
 class Supervisor:
@@ -94,16 +106,34 @@ class Supervisor:
     delay_frames
         The loop's delay: the observation of frame t measures the command sent ``delay_frames - 1`` frames
         earlier, which tells which command a good measurement vouches for.
+    recapture_gain
+        The integrator gain of a recapture, on the modulated pyramid (``loop.bootstrap_gain``).
+    command_coefficients
+        What a lost loop is judged on: a command image (nm) -> a vector of its coordinates; the runner gives its
+        controlled KL coefficients (:func:`kl_coefficients`). Default: every pixel of the image.
+        Each coordinate is measured in units of its own mean square while the plain integrator held the loop,
+        so a walked-off high-order mode counts as much as a low-order one, though it hardly changes the RMS.
     """
 
     def __init__(self, primary: Supervisable, fallback: Controller, cfg: SupervisorConfig, stroke_nm: float,
-                 leak: float = 1.0, delay_frames: int = 2) -> None:
+                 leak: float = 1.0, delay_frames: int = 2, recapture_gain: float = 0.5,
+                 command_coefficients: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        self._coefficients = command_coefficients or (lambda c: np.asarray(c, dtype=np.float64).reshape(-1))
+        self._looks: deque[np.ndarray] = deque(maxlen=cfg.reference_frames)
+        """Squared coefficients of the plain integrator's commands, one per look (the last ``reference_frames``)."""
+        self._looks_sum: np.ndarray | None = None
         self.primary, self.fallback, self.cfg = primary, fallback, cfg
         self.name = primary.name
         self.stroke_nm, self.leak = float(stroke_nm), float(leak)
         self.delay = int(delay_frames)
+        self.recapture_gain = float(recapture_gain)
         self.restores = 0
         """Trips on which the mirror was put back on the last good command."""
+        self.recaptures = 0
+        """Lost loops the supervisor closed again with the modulated pyramid."""
+        self.modulation_request = False
+        """True while a recapture wants the pyramid modulated; whoever steps the bench passes it on
+        (:func:`po4ao.runner.rollout` calls ``env.set_modulated``)."""
         self.fallback_clean = True
         self.trips: list[Trip] = []
         self.events: list[tuple[int, str]] = []
@@ -149,11 +179,29 @@ class Supervisor:
         self._remembered = 0
         self._hold = 0
         """Frames left whose measurement is of a command the last restore undid: the fallback holds."""
+        self._recapture_left = 0
+        """Frames left of a recapture (the modulated pyramid's measurements, the recapture integrator drives)."""
+        self._lost_run = 0
+        """Looks in a row at which the fallback's command was beyond ``lost_ratio``."""
+        self._look: np.ndarray | None = None
+        """This frame's squared command coefficients, when it was looked at."""
+        self._primary_frame = -(10**9)
+        """The last frame (since the reset) the primary drove."""
+        self.modulation_request = False
         self._refs.clear()
         self._cmd_refs.clear()
+        self._looks.clear()
+        self._looks_sum = None
         self._since_reset = 0
         self._ema = 0.0
         self._prob_sum, self._prob_n = 0.0, 0
+
+    def sync_command(self, command_nm: np.ndarray) -> None:
+        """The mirror's command was changed outside the loop (an offload, a disturbance test): track this one
+        from now on. No earlier command is vouched for any more."""
+        self._command = np.asarray(command_nm, dtype=np.float64).copy()
+        self._sent.append((self._since_reset - 1, self._command))
+        self._good = None
 
     def set_fallback(self, controller: Controller, clean: bool = True) -> None:
         """Swap the fallback (e.g. the warm-up's noisy integrator). Only frames of a ``clean`` fallback (no
@@ -285,14 +333,22 @@ class Supervisor:
         return float(np.mean([m for _, m in moves])) if len(moves) >= 10 else None
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
-        """A frame another controller drove (e.g. the evaluation's settling integrator)."""
+        """A frame another controller drove (e.g. the evaluation's settling integrator, the plain integrator: its
+        command's size is what a lost loop is judged against)."""
         self._vouch(float(np.sum(np.square(obs, dtype=np.float64))))
         self.primary.observe(obs, action)
+        closed = self._since_reset >= self.cfg.reference_frames // 3
+        if self.cfg.recapture_frames and self._command is not None and closed \
+                and self._since_reset % self.LOST_CHECK_EVERY == 0:
+            self._keep_look(np.square(self._coefficients(self.leak * self._command + action)))
         self._advance_command(action)
         self._remember_integrator()
         self._since_reset += 1
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        self._look = None
+        if self._recapture_left > 0:
+            return self._recapture_step(obs)
         p = float(np.sum(np.square(obs, dtype=np.float64)))
         self._vouch(p)
         if self.mode == FALLBACK and self._may_drive():
@@ -319,6 +375,7 @@ class Supervisor:
                 self.primary.commit(proposal)
                 action = proposal
                 by_fallback = False
+                self._primary_frame = self._since_reset
                 if self.mode == PROBATION:
                     self._probation_step(p, ref)
         if action is None and self._hold > 0:
@@ -327,19 +384,97 @@ class Supervisor:
             action = np.zeros_like(obs, dtype=np.float32)
             self.primary.observe(obs, action)
             restored = True
+        lost = False
         if action is None:
             action = self.fallback.act(obs)
-            self.primary.observe(obs, action)
-            if self.fallback_clean:
+            lost = self._lost(action)
+            if lost:
+                action = self._start_recapture()
+            elif self.fallback_clean and self._lost_run == 0:
                 self._refs.append(p)
+            self.primary.observe(obs, action)
         self.fallback_frames.append(by_fallback)
         self._advance_command(action)
-        if self._command is not None and by_fallback:
-            self._safe_command = self._command.copy()
-            if self.fallback_clean and self._since_reset >= self.cfg.reference_frames:
+        if self._command is not None and by_fallback and not lost:
+            usual = self._lost_run == 0  # a command beyond lost_ratio is not the integrator's usual one
+            if usual:
+                self._safe_command = self._command.copy()
+            if self.fallback_clean and usual and self._since_reset >= self.cfg.reference_frames:
                 self._cmd_refs.append(float(np.sum(np.square(self._command))))
-            if self.fallback_clean and not restored:
+            # this frame's look at the command (the clip aside, the same), once the loop has closed after a reset,
+            # and not in the first lost_frames after the primary drove: the loop it left may be lost already
+            settled = self._since_reset - self._primary_frame > self.cfg.lost_frames
+            if self.fallback_clean and usual and self._look is not None and settled \
+                    and self._since_reset >= self.cfg.reference_frames // 3:
+                self._keep_look(self._look)
+            if self.fallback_clean and usual and not restored:
                 self._remember_integrator()
+        self._since_reset += 1
+        self.frame += 1
+        return action
+
+    # -- recapture ----------------------------------------------------------------------------------
+    LOST_CHECK_EVERY = 10
+    """Frames between two looks at the command's size for a lost loop (the statistic is one dense product)."""
+
+    def _lost(self, action: np.ndarray) -> bool:
+        """Whether the fallback's command (after ``action``) has been beyond ``lost_ratio`` at every look over the
+        last ``lost_frames`` frames. Between looks the last verdict stands."""
+        if self.cfg.recapture_frames == 0 or self._command is None or self._since_reset % self.LOST_CHECK_EVERY:
+            return False
+        self._look = np.square(self._coefficients(self.leak * self._command + action))
+        score = self._score(self._look)
+        if score is None:
+            return False
+        self._lost_run = self._lost_run + 1 if score > self.cfg.lost_ratio else 0
+        return self._lost_run * self.LOST_CHECK_EVERY >= self.cfg.lost_frames
+
+    def _score(self, look: np.ndarray) -> float | None:
+        """Mean over the coordinates of ``look`` (squared coefficients) in units of their mean under the plain
+        integrator: about 1 while the loop holds. None before 10 looks."""
+        if self._looks_sum is None or len(self._looks) < 10:
+            return None
+        usual = self._looks_sum / len(self._looks)
+        return float(np.mean(look / np.maximum(usual, 1e-12 * float(usual.max()) + 1e-300)))
+
+    def _keep_look(self, look: np.ndarray) -> None:
+        if self._looks_sum is None:
+            self._looks_sum = np.zeros_like(look)
+        if len(self._looks) == self._looks.maxlen:
+            self._looks_sum -= self._looks[0]
+        self._looks.append(look)
+        self._looks_sum += look
+
+    def _start_recapture(self) -> np.ndarray:
+        """Flatten the mirror and ask for the modulated pyramid; the next frames are the recapture's."""
+        assert self._command is not None
+        score = self._score(np.square(self._coefficients(self._command))) or float("nan")
+        self.recaptures += 1
+        text = (f"loop lost (the command's modes at {score:.1f}x their usual power for {self.cfg.lost_frames} frames): mirror "
+                f"flattened, modulation on for {self.cfg.recapture_frames} frames")
+        self.events.append((self.frame, text))
+        self._recapture_left = self.cfg.recapture_frames
+        self._hold = self.delay - 1  # measurements of the commands the flattening undid
+        self._lost_run = 0
+        self._good = None
+        self.modulation_request = True
+        return (-self.leak * self._command).astype(np.float32)
+
+    def _recapture_step(self, obs: np.ndarray) -> np.ndarray:
+        """One frame of a recapture: hold for the flattened commands' measurements, then integrate the
+        modulated pyramid's measurement; at the last frame the modulation goes off."""
+        self._recapture_left -= 1
+        if self._hold > 0:
+            self._hold -= 1
+            action = np.zeros_like(obs, dtype=np.float32)
+        else:
+            action = (self.recapture_gain * np.asarray(obs, dtype=np.float32)).astype(np.float32)
+        if self._recapture_left == 0:
+            self.modulation_request = False
+            self.events.append((self.frame, "recapture done: modulation off, integrator drives"))
+        self.primary.observe(obs, action)
+        self.fallback_frames.append(True)
+        self._advance_command(action)
         self._since_reset += 1
         self.frame += 1
         return action
@@ -375,4 +510,18 @@ class Supervisor:
     def summary(self) -> dict[str, Any]:
         return {"trips": [t.to_dict() for t in self.trips], "fallback_frames": int(np.sum(self.fallback_frames)),
                 "frames": self.frame, "accepted": self.accepted_once, "restores": self.restores,
+                "recaptures": self.recaptures,
                 "events": [{"frame": f, "event": e} for f, e in self.events]}
+
+
+def kl_coefficients(modes: np.ndarray, gram: np.ndarray, active: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """A command image (nm) -> its coefficients on the KL ``modes`` (n_act, n_modes; pupil-orthonormal in
+    ``gram``, so the coefficients are nm RMS over the pupil); ``active`` is the grid's active-actuator mask. One
+    (n_modes, n_act) float32 product a call."""
+    w = (modes.T @ gram).astype(np.float32)
+    idx = np.flatnonzero(np.asarray(active).reshape(-1))
+
+    def coefficients(command_nm: np.ndarray) -> np.ndarray:
+        return (w @ np.asarray(command_nm, dtype=np.float32).reshape(-1)[idx]).astype(np.float64)
+
+    return coefficients

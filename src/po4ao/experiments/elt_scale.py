@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..calibration import cache_path, get_calibration
+from ..calibration import cache_path, get_bootstrap_reconstructor, get_calibration
 from ..config import Config, load_config
 from ..control import Integrator
 from ..control.po4ao import PO4AOAgent
-from ..env import AOEnv
+from ..env import AOEnv, needs_modulated_reconstructor
 from ..optics import Bench
 from ..runner_po4ao import build_learner, run_training
 from ..threads import apply_threads
@@ -80,7 +80,10 @@ def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[AOEnv
     info["calibration_seconds"] = time.perf_counter() - t0
     info["cached"] = cached and path.stat().st_mtime_ns == stamp  # a stale or corrupt cache is rebuilt
     info["n_controlled_modes"] = int(cal.n_controlled)
-    return AOEnv(cfg, bench, cal), info
+    boot = None
+    if needs_modulated_reconstructor(cfg):
+        boot = get_bootstrap_reconstructor(cfg, bench, cal, cache_dir, progress=progress)
+    return AOEnv(cfg, bench, cal, bootstrap_reconstructor=boot), info
 
 
 def timing(env: AOEnv, cfg: Config, seed: int, frames: int = 20, repeats: int = 50) -> dict[str, Any]:

@@ -72,6 +72,7 @@ def metrics(s: dict[str, Any]) -> dict[str, Any]:
             "fallback_frames_after_warmup": sv["fallback_frames_after_warmup"], "handed_over": sv["handed_over"],
             "first_policy_episode": sv["first_policy_episode"], "rollbacks": sv["rollbacks"],
             "mirror_restores": sv.get("mirror_restores", 0),
+            "recaptures": sv.get("recaptures", 0),
             "eval_trips": len(s["evaluation"]["po4ao"]["supervisor"]["trips"]) if "evaluation" in s else None,
             "train_seconds_per_episode": s.get("train_seconds_per_episode"),
             "wall_seconds": s.get("wall_seconds")}

@@ -8,6 +8,8 @@ that reproduces the residual, and *adding* it to the mirror cancels the residual
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..config import Config
@@ -37,6 +39,7 @@ class Bench:
         self._piston: tuple[np.ndarray, np.ndarray] | None = None
         """The mirror's piston command and its dual ``G p / (p^T G p)`` (``dm`` injection removes it)."""
         self.wfs: WavefrontSensor = make_sensor(cfg.wfs, self.pupil, lambda: self.fit)
+        self._bootstrap_wfs: WavefrontSensor | None = None
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
@@ -87,6 +90,23 @@ class Bench:
     def calibration_signal(self, command: np.ndarray) -> np.ndarray:
         """Noiseless signal of the calibration-registration mirror shape alone (no turbulence)."""
         return self.wfs.measure(self.dm_calibration.opd(command), None)
+
+    @property
+    def bootstrap_wfs(self) -> WavefrontSensor:
+        """The same pyramid with its modulation set to ``loop.bootstrap_modulation_lambda_over_d`` (the
+        sensor a ``modulated`` bootstrap closes the loop with); built on first use."""
+        if self._bootstrap_wfs is None:
+            if self.cfg.wfs.kind != "pyramid":
+                raise ValueError("loop.bootstrap: a modulated bootstrap needs wfs.kind=pyramid")
+            loop = self.cfg.loop
+            wfs = replace(self.cfg.wfs, modulation_lambda_over_d=loop.bootstrap_modulation_lambda_over_d,
+                          modulation_steps=loop.bootstrap_modulation_steps)
+            self._bootstrap_wfs = make_sensor(wfs, self.pupil, lambda: self.fit)
+        return self._bootstrap_wfs
+
+    def bootstrap_calibration_signal(self, command: np.ndarray) -> np.ndarray:
+        """:meth:`calibration_signal` through :attr:`bootstrap_wfs`."""
+        return self.bootstrap_wfs.measure(self.dm_calibration.opd(command), None)
 
     def rms_nm(self, opd: np.ndarray) -> float:
         """Piston-removed RMS of a pupil optical path (nm), from the path itself (never from a wrapped phase)."""

@@ -38,6 +38,11 @@ class Episode:
     obs: np.ndarray
     act: np.ndarray
     extra: Any = None
+    usable: bool = True
+    """False for an episode that is not data for the dynamics (the supervisor recaptured a lost loop in it);
+    it is kept only while the data set is empty."""
+    added: bool = False
+    """Set by :func:`run_po4ao`: whether the episode went into the data set."""
 
 
 EpisodeCallback = Callable[[int, Episode, RoundStats], None]
@@ -57,7 +62,9 @@ def run_po4ao(learner: PO4AOLearner, buffer: EpisodeBuffer, supervisor: Supervis
                     else Integrator(gain))
         supervisor.set_fallback(fallback, clean=sigma == 0)
         data = run_episode(supervisor)
-        buffer.add_episode(data.obs, data.act)
+        data.added = data.usable or len(buffer) == 0
+        if data.added:
+            buffer.add_episode(data.obs, data.act)
         if learner.scale == 0.0:
             learner.set_scale(data.obs)
         stats = learner.train_round(buffer, handover=ep == warmup - 1)
