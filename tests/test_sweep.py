@@ -36,6 +36,18 @@ def test_a_lost_worker_is_a_result_not_a_crash(kind):
         assert sorted(r for r in got if not isinstance(r, tuple)) == [2, 5]
 
 
+def test_stopping_a_sweep_stops_its_workers():
+    """A sweep that is interrupted (Ctrl-C, SIGTERM, or its consumer stops) terminates the running workers at
+    once, instead of waiting for their tasks: here a task of 120 s, stopped after the first result."""
+    import time
+
+    sweep = run_tasks(Engine("processes", workers=2), time.sleep, [(0.0,), (120.0,)], _lost)
+    assert next(sweep) is None  # the short task
+    t0 = time.monotonic()
+    sweep.close()
+    assert time.monotonic() - t0 < 30
+
+
 def test_engine_refuses_bad_settings():
     with pytest.raises(EngineError, match="--engine"):
         Engine("slurm")

@@ -77,13 +77,31 @@ def run_tasks(engine: Engine, fn: Callable[..., Any], tasks: Sequence[Task],
         return
     os.environ.update(engine.env)  # spawned workers inherit it before they import numpy
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=engine.workers, mp_context=context) as pool:
+    pool = ProcessPoolExecutor(max_workers=engine.workers, mp_context=context)
+    try:
         futures = {pool.submit(fn, *t): t for t in tasks}
         for fut in as_completed(futures):
             try:
                 yield fut.result()
             except Exception as exc:  # noqa: BLE001 - a lost worker loses its task, not the sweep
                 yield on_error(futures[fut], exc)
+    except BaseException:
+        # Ctrl-C, SIGTERM (po4ao.cli turns it into an exception) or a consumer that stops: the workers stop too.
+        # Leaving the pool's ``with`` block would wait for every running task to finish, for hours.
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and terminate the worker processes of ``pool`` at once."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public way to terminate them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in processes:
+        proc.join(timeout=10)
 
 
 def _call(fn: Callable[..., Any], *args: Any) -> Any:
