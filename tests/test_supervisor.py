@@ -299,7 +299,7 @@ def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250):
 def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_tiny):
     """A kick the non-modulated pyramid cannot recapture (measured: 1042 nm over the last 50 of 250 frames,
     from a level of 51.8 nm): its measurement stays at the usual level while the command's KL modes leave their
-    range (49.9x their usual power); the supervisor sees the command, flattens the mirror, closes with the modulated
+    range (50.6x their usual power); the supervisor sees the command, flattens the mirror, closes with the modulated
     pyramid, and the loop is back at its level (51.8 nm). No recapture where the integrator holds or recovers by
     itself."""
     env = non_modulated_tiny

@@ -145,12 +145,16 @@ class AOEnv(gym.Env):
                              "modulated or supervisor.recapture_frames > 0 builds one)")
         self._modulated = bool(on)
 
-    def _observe(self, noisy: bool = True) -> np.ndarray:
-        rng = self._noise_rng() if noisy else None
+    def _reconstruct(self, rng: np.random.Generator | None) -> np.ndarray:
+        """The command (m) that reproduces this frame's residual, as the sensor in use measures it (the modulated
+        pyramid while :attr:`modulated`); noiseless when ``rng`` is None."""
         if self._modulated:
             assert self._bootstrap_rec is not None
-            return (self._bootstrap_rec @ self.bench.bootstrap_wfs.measure(self._residual, rng)) / NM
-        return (self._rec @ self.bench.measure(self._residual, rng)) / NM
+            return self._bootstrap_rec @ self.bench.bootstrap_wfs.measure(self._residual, rng)
+        return self._rec @ self.bench.measure(self._residual, rng)
+
+    def _observe(self, noisy: bool = True) -> np.ndarray:
+        return self._reconstruct(self._noise_rng() if noisy else None) / NM
 
     def noiseless_observation(self) -> np.ndarray:
         """This frame's observation as a noiseless sensor would give it (grid image, nm): for diagnostics
@@ -196,20 +200,15 @@ class AOEnv(gym.Env):
         photon noise (its own draws). Then the modulation is off: frame 0 is measured by the run's sensor, the
         commands in flight stay in flight, and the turbulence goes on from where the bootstrap left it."""
         loop = self.cfg.loop
-        assert self._bootstrap_rec is not None  # checked in __init__
-        stroke = self.cfg.dm.stroke_m
-        sensor = self.bench.bootstrap_wfs
         self._v = np.zeros(self.bench.n_actuators)
         self._delay = deque(self._v.copy() for _ in range(loop.delay_frames - 1))
         self._residual = self.bench.residual_opd(self._v)
-        for k in range(1, loop.bootstrap_frames + 1):
-            w = sensor.measure(self._residual, np.random.default_rng([self._seed, k, 1]))
-            self._v = np.clip(loop.leak * self._v + loop.bootstrap_gain * (self._bootstrap_rec @ w), -stroke, stroke)
-            self._delay.append(self._v.copy())
-            applied = self._delay.popleft()
-            self.bench.evolve_until(k / loop.frame_rate_hz)
-            self._residual = self.bench.residual_opd(applied)
-        self._t0 = loop.bootstrap_frames
+        self._modulated = True
+        for _ in range(loop.bootstrap_frames):
+            rng = np.random.default_rng([self._seed, self._t + 1, 1])  # not the run's draws of the same frame
+            self._advance(loop.bootstrap_gain * self._reconstruct(rng))
+        self._modulated = False
+        self._t0, self._t = self._t, 0
         self.bootstrap_residual_rms_nm = self.bench.rms_nm(self._residual)
 
     def _bootstrap_command(self) -> np.ndarray:
@@ -228,15 +227,20 @@ class AOEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise NonFiniteAction(f"action: contains NaN or infinite values at frame {self._t + 1} "
                                   "(a diverged controller?)")
+        self._advance(self.from_grid(a) * NM)
+        o = self._observe()
+        return self.to_grid(o), self._reward(o), False, False, self._info()
+
+    def _advance(self, increment_m: np.ndarray) -> None:
+        """One frame: ``v <- leak v + increment`` clipped to the stroke, through the delay line; the turbulence
+        moves on and the residual is that of the command the delay brings to the mirror."""
         stroke = self.cfg.dm.stroke_m
-        self._v = np.clip(self.cfg.loop.leak * self._v + self.from_grid(a) * NM, -stroke, stroke)
+        self._v = np.clip(self.cfg.loop.leak * self._v + increment_m, -stroke, stroke)
         self._delay.append(self._v.copy())
         applied = self._delay.popleft()
         self._t += 1
         self.bench.evolve_until((self._t0 + self._t) / self.cfg.loop.frame_rate_hz)
         self._residual = self.bench.residual_opd(applied)
-        o = self._observe()
-        return self.to_grid(o), self._reward(o), False, False, self._info()
 
     def step_instantaneous(self, iterations: int | None = None):
         """The 'no noise, no temporal error' reference frame.

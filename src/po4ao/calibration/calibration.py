@@ -237,8 +237,9 @@ def bootstrap_cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Pa
 def build_bootstrap_reconstructor(cfg: Config, bench: Bench, cal: Calibration, progress: bool = False) -> np.ndarray:
     """Push-pull of the controlled KL modes through the modulated pyramid (:attr:`Bench.bootstrap_wfs`) and
     its modal reconstructor, (n_act, n_signals) float32: the same modes as the main loop, another sensor."""
-    im = push_pull(bench.bootstrap_calibration_signal, cal.controlled_modes, cfg.loop.poke_amplitude_m, progress,
-                   desc="bootstrap interaction matrix (modulated)")
+    sensor = bench.bootstrap_wfs
+    im = push_pull(lambda c: bench.calibration_signal(c, sensor), cal.controlled_modes, cfg.loop.poke_amplitude_m,
+                   progress, desc="bootstrap interaction matrix (modulated)")
     return modal_reconstructor(im, cal.kl_modes, cal.n_controlled)
 
 

@@ -447,8 +447,8 @@ class Supervisor:
 
     def _start_recapture(self) -> np.ndarray:
         """Flatten the mirror and ask for the modulated pyramid; the next frames are the recapture's."""
-        assert self._command is not None
-        score = self._score(np.square(self._coefficients(self._command))) or float("nan")
+        assert self._command is not None and self._look is not None
+        score = self._score(self._look)  # the look that found the loop lost
         self.recaptures += 1
         text = (f"loop lost (the command's modes at {score:.1f}x their usual power for {self.cfg.lost_frames} frames): mirror "
                 f"flattened, modulation on for {self.cfg.recapture_frames} frames")

@@ -87,9 +87,10 @@ class Bench:
         """Sensor signal for a residual path (noiseless when ``rng`` is None)."""
         return self.wfs.measure(opd, rng)
 
-    def calibration_signal(self, command: np.ndarray) -> np.ndarray:
-        """Noiseless signal of the calibration-registration mirror shape alone (no turbulence)."""
-        return self.wfs.measure(self.dm_calibration.opd(command), None)
+    def calibration_signal(self, command: np.ndarray, wfs: WavefrontSensor | None = None) -> np.ndarray:
+        """Noiseless signal of the calibration-registration mirror shape alone (no turbulence), through ``wfs``
+        (default: the loop's sensor; e.g. :attr:`bootstrap_wfs`)."""
+        return (wfs or self.wfs).measure(self.dm_calibration.opd(command), None)
 
     @property
     def bootstrap_wfs(self) -> WavefrontSensor:
@@ -103,10 +104,6 @@ class Bench:
                           modulation_steps=loop.bootstrap_modulation_steps)
             self._bootstrap_wfs = make_sensor(wfs, self.pupil, lambda: self.fit)
         return self._bootstrap_wfs
-
-    def bootstrap_calibration_signal(self, command: np.ndarray) -> np.ndarray:
-        """:meth:`calibration_signal` through :attr:`bootstrap_wfs`."""
-        return self.bootstrap_wfs.measure(self.dm_calibration.opd(command), None)
 
     def rms_nm(self, opd: np.ndarray) -> float:
         """Piston-removed RMS of a pupil optical path (nm), from the path itself (never from a wrapped phase)."""
