@@ -31,3 +31,13 @@ def tiny_env(tiny_cfg, _calibration_cache):
     from po4ao.env import make_env
 
     return make_env(tiny_cfg)
+
+
+SHORT_HANDOVER = ("--set", "po4ao.handover_dynamics_iterations=20", "--set", "po4ao.handover_policy_iterations=10")
+SHORT_EVAL = ("--set", "eval.frames=100", "--set", "eval.settle_frames=30", "--set", "eval.gain_search_frames=90",
+              "--set", "eval.gain_candidates=[0.4,0.7,1.0]")
+QUICK = ("--frames", "400", "--set", "po4ao.warmup_episodes=1", *SHORT_HANDOVER, *SHORT_EVAL)
+"""A two-episode protocol (one warm-up, one policy episode, a short hand-over fit, three gains tried, short
+evaluations) for the tests of an
+experiment's plumbing: its files, its report and its resumption. What the learning reaches is tested on the
+full `tiny` protocol elsewhere (test_cli, test_po4ao, test_supervisor)."""

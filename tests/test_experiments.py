@@ -1,8 +1,10 @@
 """`po4ao experiment`: the robustness grid on one `tiny` point, its files, and a re-run that skips it."""
 
 import json
+import shlex
 
 import pytest
+from conftest import QUICK, SHORT_EVAL, SHORT_HANDOVER
 
 from po4ao.cli import main
 
@@ -13,7 +15,7 @@ def test_robustness_grid_point_and_resume(tmp_path, capsys):
     # as in the full suite: this process has already run torch's thread pools before the grid starts workers
     torch.nn.functional.conv2d(torch.randn(8, 4, 32, 32), torch.randn(8, 4, 3, 3)).sum().item()
     out = tmp_path / "grid"
-    argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", "--frames", "1200",
+    argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", *QUICK,
             "--conditions", "mag5", "--workers", "2", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
@@ -29,9 +31,20 @@ def test_robustness_grid_point_and_resume(tmp_path, capsys):
     assert "magnitude: 5" in cfg
     assert "| mag5 | 0 |" in (out / "report.md").read_text()
     before = (out / "mag5__seed0" / "summary.json").stat().st_mtime_ns
-    assert main(argv) == 0  # done: skipped, not re-run
+    # the report's command is the one that ran (the frames and every --set): run again, it finds the run done
+    command = shlex.split(res["command"])
+    assert command[:3] == ["po4ao", "experiment", "robustness"] and "--frames" in command
+    assert "po4ao.handover_policy_iterations=10" in command and f"`{res['command']}`" in (out / "report.md").read_text()
+    assert main([*command[1:], "--out", str(out), "--quiet"]) == 0  # done: skipped, not re-run
     assert (out / "mag5__seed0" / "summary.json").stat().st_mtime_ns == before
     assert json.loads((out / "results.json").read_text())["runs"][0]["reward_ratio"] == run["reward_ratio"]
+    capsys.readouterr()
+    # a finished run made with other settings is not passed off as this command's, nor overwritten
+    for changed, named in ((["--set", "po4ao.policy_lr=0.002"], "po4ao.policy_lr"), (["--frames", "600"], "--frames")):
+        assert main([*argv, *changed]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and named in err and "mag5__seed0" in err, err
+    assert (out / "mag5__seed0" / "summary.json").stat().st_mtime_ns == before
 
 
 def test_experiment_list_and_bad_names(capsys):
@@ -57,8 +70,7 @@ def test_paper_experiment_ideal_wfs_on_tiny(tmp_path):
     """A paper experiment end to end: the ideal sensor (piston-free, every mode controlled) trains and the
     report sets the paper's value beside ours."""
     out = tmp_path / "ideal"
-    argv = ["experiment", "ideal-wfs", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--out", str(out),
-            "--quiet"]
+    argv = ["experiment", "ideal-wfs", "--preset", "tiny", "--seeds", "0", *QUICK, "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     (run,) = res["runs"]
@@ -79,8 +91,7 @@ def test_experiment_default_presets(capsys):
 
 def test_data_mismatch_on_tiny(tmp_path):
     out = tmp_path / "dm"
-    argv = ["experiment", "data-mismatch", "--preset", "tiny", "--seeds", "0", "--frames", "1000", "--out", str(out),
-            "--quiet"]
+    argv = ["experiment", "data-mismatch", "--preset", "tiny", "--seeds", "0", *QUICK, "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     (run,) = res["runs"]
@@ -102,8 +113,7 @@ def test_optical_gain_on_tiny(tmp_path):
     """The measured modal optical gains follow the physics: below 1 on a closed-loop residual, and lower at
     600 nm than at 850 nm (the same optical path is a larger phase); PO4AO's shadow gains are recorded."""
     out = tmp_path / "og"
-    argv = ["experiment", "optical-gain", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--out", str(out),
-            "--quiet"]
+    argv = ["experiment", "optical-gain", "--preset", "tiny", "--seeds", "0", *QUICK, "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     by_wl = {r["wavelength_nm"]: r for r in res["runs"]}
@@ -118,20 +128,20 @@ def test_cnn_table_on_tiny(tmp_path):
     """Table 3 end to end on one design: the design's networks are the ones trained, its inference time is
     measured at VLT and ELT size, and the report sets the paper's numbers beside ours."""
     out = tmp_path / "cnn"
-    argv = ["experiment", "cnn-table", "--preset", "tiny", "--seeds", "0", "--frames", "1200", "--conditions", "cnn5",
+    argv = ["experiment", "cnn-table", "--preset", "tiny", "--seeds", "0", *QUICK, "--conditions", "cnn1",
             "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     (run,) = res["runs"]
-    assert run["condition"] == "cnn5" and run["aborted"] is None and run["train_seconds_per_episode"] > 0
-    cfg = (out / "cnn5__seed0" / "config.yaml").read_text()
-    assert "filters: 64" in cfg and "history_obs: 10" in cfg and "history_act: 10" in cfg
-    t = res["timing"]["designs"]["cnn5"]
+    assert run["condition"] == "cnn1" and run["aborted"] is None and run["train_seconds_per_episode"] > 0
+    cfg = (out / "cnn1__seed0" / "config.yaml").read_text()  # tiny's own networks have 16 filters and k = m = 4
+    assert "filters: 32" in cfg and "history_obs: 10" in cfg and "history_act: 10" in cfg
+    t = res["timing"]["designs"]["cnn1"]
     assert res["timing"]["grids"] == {"vlt": 41, "elt": 121}
     # the cost grows with the image: 121x121 is 8.7x the pixels of 41x41
     assert 0 < t["inference_ms_vlt"] < t["inference_ms_elt"]
     report = (out / "report.md").read_text()
-    assert "| cnn5 | 64 | 10 | 0.30 / 0.67 |" in report and "95.60 / -4002" in report
+    assert "| cnn1 | 32 | 10 | 0.29 / 0.35 |" in report and "95.61 / -4101" in report
 
 
 def test_cnn_table_inference_grows_with_filters():
@@ -146,7 +156,7 @@ def test_elt_scale_on_tiny(tmp_path, capsys):
     protocol's shortened warm-up and the user's --set winning over it, and a re-run does not train again."""
     out, cache = tmp_path / "elt", tmp_path / "cache"
     argv = ["experiment", "elt-scale", "--preset", "tiny", "--seeds", "0", "--cache-dir", str(cache),
-            "--set", "eval.frames=100", "--out", str(out)]
+            *SHORT_EVAL, *SHORT_HANDOVER, "--out", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "no cached calibration" in printed and "push-pull sensor passes" in printed

@@ -6,6 +6,7 @@ import operator
 import os
 
 import pytest
+from conftest import QUICK
 
 from po4ao.cli import main
 from po4ao.sweep import Engine, EngineError, run_tasks
@@ -60,7 +61,7 @@ def test_engine_refuses_bad_settings():
 def test_ray_sweep_two_seeds_two_workers_on_tiny(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "sweep"
-    argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", "1", "--frames", "1200",
+    argv = ["experiment", "robustness", "--preset", "tiny", "--seeds", "0", "1", *QUICK,
             "--conditions", "mag5", "--engine", "ray", "--workers", "2", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())

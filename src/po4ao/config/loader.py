@@ -267,6 +267,11 @@ def _leaves(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def flat_fields(cfg: Config) -> dict[str, Any]:
+    """Every field of ``cfg`` by its dotted name (``wfs.magnitude``), as ``--set`` names it."""
+    return _leaves(cfg.to_dict())
+
+
 def changed_config(cfg: Config, config_file: str | Path | None, overrides: Sequence[str],
                    allowed: Sequence[str] = CHANGEABLE_ON_CHECKPOINT) -> Config:
     """``cfg`` (a checkpoint's) with a file and ``--set`` lines applied, refusing any change outside ``allowed``

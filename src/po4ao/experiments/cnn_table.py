@@ -106,7 +106,7 @@ def _report(res: dict[str, Any]) -> str:
               f"the policy network at batch 1 on {t['grids']['vlt']}x{t['grids']['vlt']} (vlt) and "
               f"{t['grids']['elt']}x{t['grids']['elt']} (elt) grids, on this CPU with {t['torch_threads']} torch "
               f"thread(s); the paper's are on a laptop GPU. The paper's Strehl and reward are on its 8 m VLT, "
-              f"ours on `{res['preset']}`."), "",
+              f"ours on `{res['preset']}`. Command: `{res['command']}`."), "",
              ("| design | filters | k = m | paper: inference VLT / ELT (ms, GPU) | ours (ms, CPU) | paper: training "
               "s / episode (VLT) | ours (s, this bench) | paper: Strehl % / reward | ours: Strehl % int / PO4AO "
               "| reward ratio | runs |"), "|---|---|---|---|---|---|---|---|---|---|---|"]

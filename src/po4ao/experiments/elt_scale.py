@@ -35,7 +35,7 @@ from ..optics import Bench
 from ..runner_po4ao import build_learner, run_training
 from ..threads import apply_threads
 from .cost import duration, measure_costs, median_seconds, run_seconds
-from .grid import fmt, metrics, write_results
+from .grid import command_line, fmt, is_done, metrics, write_results
 
 DESCRIPTION = "the 40 m bench: calibration built once (cached), PO4AO's inference and training time, a short loop"
 
@@ -131,9 +131,9 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
     rows = []
     for seed in seeds:
         folder = out / f"seed{seed}"
-        done = folder / "summary.json"
-        summary = json.loads(done.read_text()) if done.is_file() else run_training(cfg, seed, episodes, folder,
-                                                                                    cache_dir, progress, env=env)
+        done = is_done(folder, cfg, episodes)
+        summary = (json.loads((folder / "summary.json").read_text()) if done
+                   else run_training(cfg, seed, episodes, folder, cache_dir, progress, env=env))
         rows.append({"seed": seed, "folder": str(folder), **metrics(summary),
                      "episodes": summary["episodes"], "warmup_episodes": summary["warmup_episodes"]})
         if progress:
@@ -142,6 +142,8 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
                   f"{fmt(r['residual_rms_nm_po4ao'], '.1f')} nm, reward ratio {fmt(r['reward_ratio'])}, "
                   f"{fmt(r['train_seconds_per_episode'], '.1f')} s of training per episode", flush=True)
     return write_results(out, {"experiment": "elt-scale", "preset": preset, "seeds": seeds, "episodes": episodes,
+                               "command": command_line("elt-scale", preset, seeds, episodes, cfg.po4ao.episode_frames,
+                                                       base_overrides, config_file),
                                "overrides": [*SHORT, *base_overrides], "calibration": cal, "timing": times,
                                "paper": PAPER, "runs": rows}, _report)
 
@@ -154,8 +156,7 @@ def _report(res: dict[str, Any]) -> str:
     lines = [f"# `elt-scale` on `{res['preset']}`", "", DESCRIPTION[0].upper() + DESCRIPTION[1:] + ".", "",
              (f"{cal['n_actuators']} active actuators, {cal['n_controlled_modes']} controlled KL modes, "
               f"{cal['n_signals']} sensor signals; calibration {how}. {res['date']}, {res['machine']}; "
-              f"torch on {t['device']} with {t['torch_threads']} thread(s). Command: `po4ao experiment elt-scale "
-              f"--preset {res['preset']} --seeds {' '.join(map(str, res['seeds']))}`; overrides (the protocol's, then --set): "
+              f"torch on {t['device']} with {t['torch_threads']} thread(s). Command: `{res['command']}`; overrides (the protocol's, then --set): "
               f"{', '.join(res['overrides'])}."), "",
              "| quantity | paper | ours (median / p99) |", "|---|---|---|"]
 

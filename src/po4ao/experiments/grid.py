@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import ConfigError, load_config
+from ..config import Config, ConfigError, config_from_dict, flat_fields, load_config, read_yaml_file
 from ..io import atomic_write_text
 from ..metrics import contrast_gain
 from ..runner_po4ao import run_training
@@ -94,9 +95,38 @@ def _run_one(preset: str, config_file: str | None, base_overrides: tuple[str, ..
                 "wall_seconds": time.perf_counter() - t0}
 
 
-def _load_done(folder: Path, cond: Condition, seed: int) -> dict[str, Any] | None:
+def is_done(folder: Path, cfg: Config, episodes: int) -> bool:
+    """Whether ``folder`` holds a finished run of ``cfg`` over ``episodes`` episodes (its ``summary.json``), so that
+    a re-run may keep it. A finished run made with other settings is refused with a :class:`ConfigError` that names
+    the folder and the first field that differs: kept, it would be reported as this command's. The thread pools
+    are not compared (they change how fast, not what)."""
+    if not (folder / "summary.json").is_file():
+        return False
+    where = f"--out: {folder} holds a finished run"
+    try:
+        saved = config_from_dict(read_yaml_file(folder / "config.yaml"))
+        ran = json.loads((folder / "summary.json").read_text()).get("episodes", episodes)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{where} whose config.yaml or summary.json cannot be read ({exc}); remove the folder "
+                          "or choose another --out") from None
+    before, now = _fields(saved), _fields(cfg)
+    for key in sorted(set(before) | set(now)):
+        if before.get(key) != now.get(key):
+            raise ConfigError(f"{where} made with {key} = {before.get(key)!r}, where this command has "
+                              f"{now.get(key)!r}; re-run with that run's settings or choose another --out")
+    if ran != episodes:
+        raise ConfigError(f"{where} of {ran} episodes, where this command trains {episodes} (--frames); re-run "
+                          "with that run's settings or choose another --out")
+    return True
+
+
+def _fields(cfg: Config) -> dict[str, Any]:
+    return {k: v for k, v in flat_fields(cfg).items() if not k.startswith("threads.")}
+
+
+def _load_done(folder: Path, cond: Condition, seed: int, cfg: Config, episodes: int) -> dict[str, Any] | None:
     path = folder / f"{cond.name}__seed{seed}" / "summary.json"
-    if not path.is_file():
+    if not is_done(path.parent, cfg, episodes):
         return None
     try:
         return {"condition": cond.name, "seed": seed, "folder": str(path.parent),
@@ -131,6 +161,8 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
     """Run (or complete) ``grid`` x ``seeds``, ``workers`` points at once on ``engine`` (:mod:`po4ao.sweep`);
     returns what ``results.json`` holds."""
     cfg = load_config(preset, config_file, base_overrides)
+    command = command_line(experiment, preset, seeds, episodes, cfg.po4ao.episode_frames, base_overrides, config_file,
+                           [c.name for c in grid])
     if cfg.threads.training == 0 and (workers > 1 or engine != "processes"):
         # "one torch thread per core" in every one of several tasks oversubscribes the cores: give each its share
         share = 1 if address else max(1, (os.cpu_count() or 1) // max(1, workers))
@@ -143,14 +175,15 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
     results: list[dict[str, Any]] = []
     todo = []
     for cond in grid:
+        point = load_config(preset, config_file, (*base_overrides, *cond.overrides))
         for seed in seeds:
-            done = _load_done(out, cond, seed)
+            done = _load_done(out, cond, seed, point, episodes)
             if done is not None:
                 results.append(done)
             else:
                 todo.append((cond, seed))
     header = {"experiment": experiment, "preset": preset, "seeds": seeds, "episodes": episodes,
-              "conditions_run": [c.name for c in grid], **(extra or {})}
+              "conditions_run": [c.name for c in grid], "command": command, **(extra or {})}
     if progress:
         print(f"{experiment} on {preset}: {len(grid)} conditions x {len(seeds)} seeds, {len(results)} done, "
               f"{len(todo)} to run on {runner.describe()}, {episodes} episodes each")
@@ -207,6 +240,23 @@ def _write(out: Path, header: dict[str, Any], rows: list[dict[str, Any]], report
         by_cond.setdefault(r["condition"], []).append(r)
     return write_results(out, {**header, "runs": rows, "conditions": {c: aggregate(v) for c, v in by_cond.items()}},
                          report)
+
+
+def command_line(experiment: str, preset: str, seeds: Sequence[int], episodes: int, episode_frames: int,
+                 overrides: Sequence[str] = (), config_file: str | None = None,
+                 conditions: Sequence[str] | None = None) -> str:
+    """The ``po4ao experiment`` command that runs this experiment again as it ran: every flag that changes a
+    number (the frames always explicit, the user's ``--set`` in their order), none that only changes where or
+    how fast (``--workers``, ``--engine``, ``--out``)."""
+    argv = ["po4ao", "experiment", experiment, "--preset", preset, "--seeds", *map(str, seeds),
+            "--frames", str(episodes * episode_frames)]
+    if conditions:
+        argv += ["--conditions", ",".join(conditions)]
+    if config_file:
+        argv += ["--config", config_file]
+    for o in overrides:
+        argv += ["--set", o]
+    return shlex.join(argv)
 
 
 def write_results(out: Path, result: dict[str, Any], report: Report) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from ..runner_po4ao import (
     write_outputs,
 )
 from ..threads import apply_threads
-from .grid import fmt, write_results
+from .grid import command_line, fmt, is_done, write_results
 
 PAPER = "PO4AO still better than the integrator close to the star; more wind-driven halo further out (Fig. mismatch)"
 
@@ -57,7 +57,7 @@ def run_one(preset: str, seed: int, episodes: int, recover_episodes: int, capaci
     train_cfg = load_config(preset, config_file, (*base_overrides, *mismatched(
         original.atmosphere.wind_speeds_mps, original.atmosphere.wind_directions_deg)))
     trained, evaluated, recovered = out / "trained", out / "evaluated", out / "recovered"
-    if not (trained / "summary.json").is_file():
+    if not is_done(trained, train_cfg, episodes):
         run_training(train_cfg, seed, episodes, trained, cache_dir, progress, evaluate=False)
     saved = read_training(trained)
     own_log = saved.meta["log"]
@@ -107,7 +107,10 @@ def run_mismatch(preset: str, seeds: list[int], episodes: int, out: Path, recove
             r = rows[-1]
             print(f"  seed {seed}: contrast gain 2-6 {fmt(r['contrast_gain_2_6'])}, outer "
                   f"{fmt(r['contrast_gain_outer'])}; frames to recover {r['frames_to_recover']}", flush=True)
+    frames = load_config(preset, config_file, base_overrides).po4ao.episode_frames
     return write_results(out, {"experiment": "data-mismatch", "preset": preset, "seeds": seeds, "episodes": episodes,
+                               "command": command_line("data-mismatch", preset, seeds, episodes, frames, base_overrides,
+                                                       config_file),
                                "recover_episodes": recover_episodes, "paper": PAPER, "runs": rows}, _report)
 
 
@@ -116,7 +119,7 @@ def _report(res: dict[str, Any]) -> str:
              (f"Trained with the wind speeds halved and directions turned by 90 degrees ({res['episodes']} episodes), "
              f"evaluated on the preset's winds against the integrator tuned on them, then trained on for "
              f"{res['recover_episodes']} episodes on the preset's winds. {res['date']}, {res['machine']}. Command: "
-             f"`po4ao experiment data-mismatch --preset {res['preset']} --seeds {' '.join(map(str, res['seeds']))}`."),
+             f"`{res['command']}`."),
              "", f"Paper: {res['paper']}.", "",
              ("| seed | contrast gain 2-6 lambda/D | contrast gain 6 lambda/D to control radius | residual int / PO4AO (nm) | "
              "power ratio on its own winds | power ratio per episode after the switch | frames to recover |"),

@@ -30,7 +30,7 @@ from ..env import NM, AOEnv, make_env
 from ..io import save_npz
 from ..runner_po4ao import read_training, resume_state, run_training
 from ..threads import apply_threads
-from .grid import fmt, write_results
+from .grid import command_line, fmt, is_done, write_results
 
 PAPER = ("PO4AO's modal gain std(a)/std(o) is higher at the shorter WFS wavelength, where the optical gains are "
          "lower: it compensates them (Fig. og)")
@@ -104,7 +104,7 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
             cfg = load_config(preset, config_file, (*base_overrides, f"wfs.wavelength_m={wl * 1e-9:g}"))
             apply_threads(cfg.threads)
             folder = out / f"wfs{wl:g}nm__seed{seed}"
-            if not (folder / "trained" / "summary.json").is_file():
+            if not is_done(folder / "trained", cfg, episodes):
                 run_training(cfg, seed, episodes, folder / "trained", cache_dir, progress, evaluate=False)
             saved = read_training(folder / "trained")
             env = make_env(cfg, cache_dir)
@@ -120,7 +120,10 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
             if progress:
                 print(f"  {wl:g} nm seed {seed}: effective gain {rows[-1]['effective_gain']}, optical gain "
                       f"{rows[-1]['optical_gain']}", flush=True)
+    frames = load_config(preset, config_file, base_overrides).po4ao.episode_frames
     res = write_results(out, {"experiment": "optical-gain", "preset": preset, "seeds": seeds, "episodes": episodes,
+                              "command": command_line("optical-gain", preset, seeds, episodes, frames, base_overrides,
+                                                      config_file),
                               "wavelengths_nm": list(wavelengths_nm), "probe_nm": probe_nm, "paper": PAPER,
                               "runs": rows}, _report)
     _figure(out, res)
@@ -131,8 +134,7 @@ def _report(res: dict[str, Any]) -> str:
     lines = [f"# `optical-gain` on `{res['preset']}`", "",
              (f"PO4AO trained at each WFS wavelength ({res['episodes']} episodes), then run in shadow beside the "
               f"integrator; optical gains probed with {res['probe_nm']:g} nm RMS push-pulls on the closed-loop "
-              f"residual. {res['date']}, {res['machine']}. Command: `po4ao experiment optical-gain --preset "
-              f"{res['preset']} --seeds {' '.join(map(str, res['seeds']))}`."), "", f"Paper: {res['paper']}.", "",
+              f"residual. {res['date']}, {res['machine']}. Command: `{res['command']}`."), "", f"Paper: {res['paper']}.", "",
              "| seed | WFS wavelength (nm) | band | PO4AO effective gain std(a)/std(o) | measured optical gain |",
              "|---|---|---|---|---|"]
     for r in res["runs"]:

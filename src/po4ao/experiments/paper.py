@@ -74,17 +74,11 @@ def run_paper(name: str, preset: str | None, seeds: list[int], episodes: int, ou
                                      for n, p in points.items()}}, engine=engine, address=address)
 
 
-def _subset(exp: PaperExperiment, res: dict[str, Any]) -> str:
-    run, every = res.get("conditions_run", []), [p.condition.name for p in exp.points]
-    return "" if not run or run == every else f" --conditions {','.join(run)}"
-
-
 def _report(exp: PaperExperiment, points: dict[str, PaperPoint], res: dict[str, Any]) -> str:
     lines = [f"# `{exp.name}` on `{res['preset']}`", "", exp.description + ".", "",
              (f"PO4AO against the integrator with its gain searched on each condition, same turbulence and noise; "
              f"{res['episodes']} episodes per run, seeds {res['seeds']}; {res['date']}, {res['machine']}. "
-             f"Command: `po4ao experiment {exp.name} --preset {res['preset']} --seeds "
-             f"{' '.join(map(str, res['seeds']))}{_subset(exp, res)}`."), "",
+             f"Command: `{res['command']}`."), "",
              ("| paper | condition | metric | paper's value | ours: mean [min, max] | runs | residual int / PO4AO (nm) "
              "| reward ratio | trips |"), "|---|---|---|---|---|---|---|---|---|"]
     for name, agg in res["conditions"].items():

@@ -49,7 +49,7 @@ def run_robustness(preset: str, seeds: list[int], episodes: int, out: Path, work
 def _report(res: dict[str, Any]) -> str:
     intro = (f"PO4AO against the integrator tuned for each condition (gain search on that condition), same "
              f"turbulence and noise. {res['episodes']} episodes per run, seeds {res['seeds']}; "
-             f"{res['date']}, {res['machine']}.")
+             f"{res['date']}, {res['machine']}. Command: `{res['command']}`.")
     targets = (f"Targets: no run aborts; worst episode after warm-up <= {TARGETS['worst_episode_rms_ratio']}x the "
                f"integrator's residual; reward ratio >= {TARGETS['reward_ratio']} where the integrator holds the "
                f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset. The reward ratio is the issue's: observed power, "
