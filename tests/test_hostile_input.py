@@ -225,6 +225,9 @@ META_CASES = {
     "deep nesting in events": (_deep, "log.events"),
     "bad config inside": (lambda m: m["config"]["wfs"].update(magnitude="bright"), "wfs.magnitude"),
     "missing gain": (lambda m: m.__delitem__("gain"), "gain"),
+    "verified a list": (lambda m: m.update(verified=[1]), "verified"),
+    "verified score negative": (lambda m: m.update(verified={"version": 1, "episode": 1, "segment": 1, "score": -1.0}),
+                                "verified.score"),
 }
 
 

@@ -27,6 +27,7 @@ from .control.po4ao import (
     EpisodeBuffer,
     PO4AOAgent,
     PO4AOLearner,
+    PolicySnapshot,
     load_checkpoint,
     save_checkpoint,
 )
@@ -80,6 +81,20 @@ class TrainingLog:
 
 
 @dataclass
+class Verified:
+    """The policy version that drove the best episode of a training segment: the whole episode on the policy
+    (no fallback frame, no trip, no recapture), scored by its observed power over the integrator baseline's on the
+    same turbulence and noise, so a segment's luck in the turbulence cancels. What the RTC sees, nothing more."""
+
+    snapshot: PolicySnapshot
+    episode: int
+    score: float
+    """Observed power ratio, PO4AO / integrator, of that episode (lower is better)."""
+    segment: int
+    """The training segment it was scored in; a later segment (maybe on other conditions) starts a new choice."""
+
+
+@dataclass
 class TrainingState:
     cfg: Config
     seed: int
@@ -94,6 +109,14 @@ class TrainingState:
     """The policy has earned the loop at least once (passed its check and its probation)."""
     integrator_level_nm2: float | None = None
     """The supervisor's last measured integrator level (mean ||o_t||^2), carried to evaluations."""
+    verified: Verified | None = None
+    """What the final evaluation deploys; None until a policy has driven a whole episode (then the newest)."""
+
+    def deployed(self) -> PolicySnapshot:
+        """The policy to deploy: the verified one, else the newest. The newest version comes out of the last
+        training round and has never driven the loop; a round can regress (measured: one round in about 45 on
+        the ideal sensor, 32 -> 40 nm)."""
+        return self.verified.snapshot if self.verified is not None else self.learner.snapshot()
 
 
 def _mean_episode(tel: Telemetry, start: int, frames: int) -> tuple[float, float, float]:
@@ -158,6 +181,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     # The segment counts as begun: a checkpoint written during it resumes on a new realisation, never by
     # replaying this one's turbulence again.
     state.segments += 1
+    segment = state.segments
     start = state.episodes_done
     science_every = cfg.science.strehl_every
     learner, buffer = state.learner, state.buffer
@@ -203,6 +227,7 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
         log.po4ao_rms_nm.append(rms)
         log.fallback_frames.append(float(np.sum(sup.fallback_frames[first_frame:])))
         log.trips.append(float(len(sup.trips) - first_trip))
+        _verify(state, sup, ep, data, r / ri if ri < 0 else float("inf"), segment)
         log.dynamics_loss.append(stats.dynamics_loss)
         log.policy_loss.append(stats.policy_loss)
         log.validation_loss.append(float(np.mean(stats.validation_loss)) if stats.validation_loss else float("nan"))
@@ -230,15 +255,30 @@ def train_po4ao(state: TrainingState, env: AOEnv, episodes: int, progress: bool 
     return state
 
 
+def _verify(state: TrainingState, sup: Supervisor, ep: int, data: Episode, score: float, segment: int) -> None:
+    """Keep the primary's version as verified if it drove all of episode ``ep`` and scored best this segment."""
+    if (ep < state.cfg.po4ao.warmup_episodes or not data.usable or state.log.fallback_frames[-1] > 0
+            or state.log.trips[-1] > 0 or not math.isfinite(score) or not isinstance(sup.primary, PO4AOAgent)):
+        return
+    v = state.verified
+    if v is None or v.segment != segment or score < v.score:
+        state.verified = Verified(sup.primary.snapshot(), ep, score, segment)
+
+
 def write_checkpoint(state: TrainingState, path: Path) -> None:
     tensors = {"policy": state.learner.policy.state_dict(), "dynamics": state.learner.dynamics.state_dict(),
                "policy_optimizer": state.learner.pol_opt.state_dict(),
                "dynamics_optimizer": state.learner.dyn_opt.state_dict()}
+    v = state.verified
+    if v is not None:
+        tensors["verified_policy"] = v.snapshot.weights
     meta = {"config": state.cfg.to_dict(), "seed": state.seed, "gain": state.gain,
             "gain_scores": {str(k): v for k, v in state.gain_scores.items()}, "scale_nm": state.learner.scale,
             "episodes_done": state.episodes_done, "segments": state.segments, "log": state.log.to_dict(),
             "policy_version": state.learner.version, "handed_over": state.handed_over,
             "integrator_level_nm2": state.integrator_level_nm2,
+            "verified": None if v is None else {"version": v.snapshot.version, "episode": v.episode, "score": v.score,
+                                                "segment": v.segment},
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
                         "episode_ids": list(state.buffer.ids)}}
     save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
@@ -303,6 +343,15 @@ def validate_meta(meta: Any, where: str) -> None:
     level = meta.get("integrator_level_nm2")
     if level is not None and not (_finite_number(level) and level > 0):
         raise bad("integrator_level_nm2", f"must be null or a finite number > 0, got {str(level)[:40]!r}")
+    ver = meta.get("verified")
+    if ver is not None:
+        if not isinstance(ver, dict):
+            raise bad("verified", "must be null or a mapping")
+        for key in ("version", "episode", "segment"):
+            if not (_is_int(ver.get(key)) and 0 <= ver[key] <= 10**7):
+                raise bad(f"verified.{key}", f"must be an integer in [0, 1e7], got {str(ver.get(key))[:40]!r}")
+        if not (_finite_number(ver.get("score")) and ver["score"] > 0):
+            raise bad("verified.score", f"must be a finite number > 0, got {str(ver.get('score'))[:40]!r}")
     log = meta["log"]
     if not isinstance(log, dict):
         raise bad("log", "must be a mapping of lists")
@@ -351,7 +400,8 @@ def read_training(path: str | Path) -> SavedTraining:
         cfg = config_from_dict(_with_old_defaults(meta["config"]))
     except ConfigError as exc:
         raise CheckpointError(f"{where}: config: {exc}") from None
-    for group in ("policy", "dynamics", "policy_optimizer", "dynamics_optimizer"):
+    groups = ["policy", "dynamics", "policy_optimizer", "dynamics_optimizer"]
+    for group in groups + (["verified_policy"] if meta.get("verified") is not None else []):
         if group not in tensors:
             raise CheckpointError(f"{path}: weights.pt lacks {group!r}")
     bad = _non_finite(tensors)
@@ -397,6 +447,16 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
     learner.scale = float(meta["scale_nm"])
     learner.version = int(meta.get("policy_version", 0))
     learner.mark_good()
+    verified = None
+    if meta.get("verified") is not None:
+        ver = meta["verified"]
+        snap = PolicySnapshot(t["verified_policy"], learner.scale, int(ver["version"]))
+        try:  # the same network as the policy's: it must fit this bench as the policy does
+            PO4AOAgent(learner.policy, learner.scale, env.grid_shape).load(snap)
+        except (RuntimeError, ValueError, TypeError) as exc:
+            raise CheckpointError(f"weights.pt: verified_policy does not fit this bench "
+                                  f"({str(exc).splitlines()[0][:160]})") from None
+        verified = Verified(snap, int(ver["episode"]), float(ver["score"]), int(ver["segment"]))
     if saved.data is not None:
         try:
             buffer.load_arrays(saved.data, env.grid_shape)
@@ -414,7 +474,7 @@ def resume_state(saved: SavedTraining, env: AOEnv) -> TrainingState:
                          learner, buffer, log,
                          episodes_done=int(meta["episodes_done"]), segments=segments,
                          handed_over=bool(meta.get("handed_over", False)),
-                         integrator_level_nm2=meta.get("integrator_level_nm2"))
+                         integrator_level_nm2=meta.get("integrator_level_nm2"), verified=verified)
 
 
 def integrator_level(env: AOEnv, gain: float, seed: int, frames: int) -> float:
@@ -445,7 +505,7 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
     sup.initial_command_nm = env.command_image_nm
     if state.handed_over:
-        sup.offer(state.learner.snapshot())
+        sup.offer(state.deployed())
     results, arrays = {}, {}
     for ctrl in (make_controller("integrator", state.gain), sup, make_controller("ideal", state.gain)):
         tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
@@ -473,6 +533,9 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
         "last_episode": {"po4ao_residual_rms_nm": log.po4ao_rms_nm[-1] if log.po4ao_rms_nm else None,
                          "integrator_residual_rms_nm": log.integrator_rms_nm[-1] if log.integrator_rms_nm else None},
         "worst_episode_rms_ratio": max(ratios) if ratios else None,
+        "deployed_policy": ({"version": state.verified.snapshot.version, "verified_on_episode": state.verified.episode,
+                             "power_ratio_to_integrator": state.verified.score} if state.verified is not None
+                            else {"version": state.learner.version, "verified_on_episode": None}),
         "supervisor": {
             "handed_over": state.handed_over,
             "first_policy_episode": next((e for e in range(W, len(log.fallback_frames))

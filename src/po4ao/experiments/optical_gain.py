@@ -111,6 +111,7 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
             state = resume_state(saved, env)
             agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
                                state.learner.version)
+            agent.load(state.deployed())  # the version the loop would run: the verified one
             g = shadow_gains(env, agent, state.gain, seed + cfg.eval.seed_offset, cfg.eval.frames,
                              cfg.eval.settle_frames, probes, probe_nm)
             save_npz(folder / "modal_gains.npz", g)

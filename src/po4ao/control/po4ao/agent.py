@@ -81,6 +81,11 @@ class PO4AOAgent:
         self.scale = float(snapshot.scale)
         self.version = int(snapshot.version)
 
+    def snapshot(self) -> PolicySnapshot:
+        """The version this agent runs, copied: what drove the loop."""
+        weights = {k: v.detach().clone().cpu() for k, v in self.policy.state_dict().items()}
+        return PolicySnapshot(weights, self.scale, self.version)
+
     def reset(self) -> None:
         self.obs_ring.clear()
         self.act_ring.clear()
