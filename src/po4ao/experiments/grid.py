@@ -169,15 +169,14 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
         base_overrides = (*base_overrides, f"threads.training={share}")
         cfg = load_config(preset, config_file, base_overrides)
     runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
-    for cond in grid:  # every point's config is valid before any work
-        load_config(preset, config_file, (*base_overrides, *cond.overrides))
+    # every point's config is valid before any work
+    points = {cond.name: load_config(preset, config_file, (*base_overrides, *cond.overrides)) for cond in grid}
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict[str, Any]] = []
     todo = []
     for cond in grid:
-        point = load_config(preset, config_file, (*base_overrides, *cond.overrides))
         for seed in seeds:
-            done = _load_done(out, cond, seed, point, episodes)
+            done = _load_done(out, cond, seed, points[cond.name], episodes)
             if done is not None:
                 results.append(done)
             else:

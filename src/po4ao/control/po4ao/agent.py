@@ -47,6 +47,11 @@ class PolicySnapshot:
     scale: float
     version: int
 
+    @classmethod
+    def of(cls, policy: torch.nn.Module, scale: float, version: int) -> PolicySnapshot:
+        """``policy``'s weights, copied to the CPU."""
+        return cls({k: v.detach().clone().cpu() for k, v in policy.state_dict().items()}, scale, version)
+
 
 class PO4AOAgent:
     """Runs the policy at frame rate, on its own copy of the network. Implements
@@ -83,8 +88,7 @@ class PO4AOAgent:
 
     def snapshot(self) -> PolicySnapshot:
         """The version this agent runs, copied: what drove the loop."""
-        weights = {k: v.detach().clone().cpu() for k, v in self.policy.state_dict().items()}
-        return PolicySnapshot(weights, self.scale, self.version)
+        return PolicySnapshot.of(self.policy, self.scale, self.version)
 
     def reset(self) -> None:
         self.obs_ring.clear()

@@ -168,8 +168,7 @@ class PO4AOLearner:
 
     def snapshot(self) -> PolicySnapshot:
         """The current policy version, copied, for an agent (possibly in another process)."""
-        weights = {k: v.detach().clone().cpu() for k, v in self.policy.state_dict().items()}
-        return PolicySnapshot(weights, self.scale, self.version)
+        return PolicySnapshot.of(self.policy, self.scale, self.version)
 
     def set_scale(self, observations: np.ndarray) -> None:
         mask = self.dynamics.mask[0, 0].cpu().numpy() > 0
