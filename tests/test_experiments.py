@@ -3,6 +3,7 @@
 import json
 import shlex
 
+import numpy as np
 import pytest
 from conftest import QUICK, SHORT_EVAL, SHORT_HANDOVER
 
@@ -81,6 +82,18 @@ def test_paper_experiment_ideal_wfs_on_tiny(tmp_path):
     assert run["residual_rms_nm_integrator"] < 60
     report = (out / "report.md").read_text()
     assert "20-90x" in report and "| ideal |" in report
+    # the paper's "20-90x" is a range over separation: the per-annulus extremes over the corrected band, from the
+    # evaluation's own profiles, agree with the training summary and are in the report
+    summary = json.loads((out / "ideal__seed0" / "summary.json").read_text())
+    ev, cr = summary["evaluation"], summary["control_radius_lambda_over_d"]
+    sep = np.array(ev["integrator"]["contrast_profile"]["separation_lambda_over_d"])
+    gain = (np.array(ev["integrator"]["contrast_profile"]["raw_contrast"])
+            / np.array(ev["po4ao"]["contrast_profile"]["raw_contrast"]))[(sep >= 1) & (sep <= 0.75 * cr)]
+    assert gain.size >= 3
+    assert run["contrast_gain_band_min"] == pytest.approx(gain.min()) and run["contrast_gain_band_max"] == pytest.approx(gain.max())
+    band = summary["contrast_gain_range"]
+    assert (band["min"], band["max"], band["to_lambda_over_d"]) == (run["contrast_gain_band_min"], run["contrast_gain_band_max"], 0.75 * cr)
+    assert f"| {res['conditions']['ideal']['contrast_gain_band_min']['mean']:.1f}-" in report
 
 
 def test_experiment_default_presets(capsys):

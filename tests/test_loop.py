@@ -126,6 +126,19 @@ def test_contrast_gain_is_the_median_ratio_in_range():
     assert contrast_gain(ref, cand, 6, 5) is None and contrast_gain(ref, cand, 8, 9) is None
 
 
+def test_contrast_gain_range_is_the_per_annulus_extremes_in_range():
+    from po4ao.metrics import contrast_gain_range, corrected_band
+
+    sep = [0.5, 1.5, 2.5, 3.5, 6.5]
+    ref = {"separation_lambda_over_d": sep, "raw_contrast": [90.0, 4.0, 6.0, 10.0, 1.0]}
+    cand = {"separation_lambda_over_d": sep, "raw_contrast": [1.0, 1.0, 2.0, float("nan"), 1.0]}
+    assert corrected_band(8) == (1.0, 6.0)
+    # 0.5 (in the core) and 6.5 (near the control radius) are outside; the NaN annulus is skipped
+    assert contrast_gain_range(ref, cand, *corrected_band(8)) == (3.0, 4.0)
+    assert contrast_gain_range(ref, cand, 0, 7) == (1.0, 90.0)
+    assert contrast_gain_range(ref, cand, 3, 3.4) is None
+
+
 def test_a_kick_adds_its_shape_and_the_integrator_recovers(tiny_env):
     """``AOEnv.kick`` adds a mirror shape to the command: once through the delay line the residual carries it
     (a KL mode of 40 nm RMS adds in quadrature, within 25 %), and the closed loop, in the pyramid's linear

@@ -295,6 +295,10 @@ def _print_summary(s: dict) -> None:
               f"reference {s['strehl_ideal']:.4f}")
         print(f"  reward ratio (integrator/PO4AO residual power) {s['reward_ratio']:.2f}; contrast gain "
               + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
+        band = s.get("contrast_gain_range")
+        if band and band["min"] is not None:
+            print(f"  per-annulus contrast gain {band['min']:.1f}-{band['max']:.1f}x over "
+                  f"{band['from_lambda_over_d']:g}-{band['to_lambda_over_d']:g} lambda/D")
     sv = s["supervisor"]
     print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
           f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv.get('recaptures', 0)} recaptures, "

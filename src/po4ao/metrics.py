@@ -41,6 +41,27 @@ def contrast_gain(reference: dict, candidate: dict, lo: float, hi: float, key: s
     return None if not np.isfinite(value) else value
 
 
+def corrected_band(control_radius: float) -> tuple[float, float]:
+    """The separations (lambda/D) where the mirror corrects fully: from 1 lambda/D (outside the coronagraph's
+    core) to 3/4 of the control radius. Closer to the control radius every controller's correction rolls off (the
+    reference's own gain over the integrator falls below 10x there on `small`), so the gains PO4AO can show
+    live inside this band, as the paper's ranges "inside the control radius" do."""
+    return 1.0, 0.75 * float(control_radius)
+
+
+def contrast_gain_range(reference: dict, candidate: dict, lo: float, hi: float,
+                        key: str = "raw_contrast") -> tuple[float, float] | None:
+    """The smallest and largest per-annulus gain (``reference``'s ``key`` profile over ``candidate``'s) over the
+    annuli whose centres lie in ``lo..hi`` (lambda/D): the paper's "20-90x" and "4-7x" are such ranges over
+    separation, where :func:`contrast_gain` is one median. None if no finite annulus is in the range."""
+    sep = np.asarray(reference["separation_lambda_over_d"], dtype=float)
+    ratio = np.asarray(reference[key], dtype=float) / np.asarray(candidate[key], dtype=float)
+    sel = (sep >= lo) & (sep <= hi) & np.isfinite(ratio)
+    if not sel.any():
+        return None
+    return float(ratio[sel].min()), float(ratio[sel].max())
+
+
 def mean_image(image_sum: np.ndarray, n: int) -> np.ndarray:
     """Mean of ``n`` accumulated images (e.g. the raw contrast: coronagraphic images over the unaberrated
     peak, averaged over the science frames)."""

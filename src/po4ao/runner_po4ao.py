@@ -37,7 +37,7 @@ from .control.registry import make_controller
 from .control.supervisor import Supervisor, kl_coefficients
 from .env import NM, AOEnv, make_env
 from .io import atomic_write_text, save_npz
-from .metrics import contrast_gain, flat_metrics
+from .metrics import contrast_gain, contrast_gain_range, corrected_band, flat_metrics
 from .runner import Telemetry, bench_facts, evaluate, gain_search, rollout, summarise
 
 SEGMENT_STRIDE = 100_003
@@ -560,6 +560,7 @@ def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eva
             "contrast_gain": {"2-6_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"], 2, 6),
                               f"6-{cr:g}_lambda_over_d": contrast_gain(it["contrast_profile"], po["contrast_profile"],
                                                                        6, cr)},
+            "contrast_gain_range": _gain_range(it["contrast_profile"], po["contrast_profile"], cr),
             "strehl_integrator": it["strehl"], "strehl_po4ao": po["strehl"], "strehl_ideal": ideal["strehl"],
             "residual_rms_nm_integrator": it["residual_rms_nm"], "residual_rms_nm_ideal": ideal["residual_rms_nm"],
             "evaluation": evaluation,
@@ -600,6 +601,13 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     training_figures(out)
 
+
+
+def _gain_range(integrator: dict, po4ao: dict, control_radius: float) -> dict[str, Any]:
+    """The per-annulus raw-contrast gain's smallest and largest value over :func:`~po4ao.metrics.corrected_band`."""
+    lo, hi = corrected_band(control_radius)
+    r = contrast_gain_range(integrator, po4ao, lo, hi)
+    return {"from_lambda_over_d": lo, "to_lambda_over_d": hi, "min": r and r[0], "max": r and r[1]}
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
                  progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..config import Config, ConfigError, config_from_dict, flat_fields, load_config, read_yaml_file
 from ..io import atomic_write_text
-from ..metrics import contrast_gain
+from ..metrics import contrast_gain, contrast_gain_range, corrected_band
 from ..runner_po4ao import run_training
 from ..sweep import Engine, run_tasks
 from ..threads import apply_threads, cpus_per_task, thread_environment
@@ -43,6 +43,8 @@ Report = Callable[[dict[str, Any]], str]
 """Writes ``report.md`` from what ``results.json`` holds."""
 
 AGGREGATED = ("reward_ratio", "reward_ratio_noiseless", "contrast_gain_2_6", "contrast_gain_outer", "speckle_variance_gain_2_6",
+              "contrast_gain_band_min", "contrast_gain_band_max", "speckle_variance_gain_band_min",
+              "speckle_variance_gain_band_max",
               "worst_episode_rms_ratio", "trips", "residual_rms_nm_integrator", "residual_rms_nm_po4ao",
               "strehl_integrator", "strehl_po4ao", "train_seconds_per_episode")
 
@@ -57,6 +59,21 @@ def _speckle_gain(s: dict[str, Any], lo: float = 2.0, hi: float = 6.0) -> float 
         return None
 
 
+def _band_gains(s: dict[str, Any]) -> dict[str, float | None]:
+    """The per-annulus gains' extremes (raw contrast, speckle variance) over :func:`~po4ao.metrics.corrected_band`,
+    from the evaluation's profiles (so older summaries get them too)."""
+    out: dict[str, float | None] = {}
+    for name, key in (("contrast_gain_band", "raw_contrast"), ("speckle_variance_gain_band", "speckle_variance")):
+        try:
+            ev = s["evaluation"]
+            r = contrast_gain_range(ev["integrator"]["contrast_profile"], ev["po4ao"]["contrast_profile"],
+                                    *corrected_band(s["control_radius_lambda_over_d"]), key=key)
+        except (KeyError, TypeError, ValueError):
+            r = None
+        out[f"{name}_min"], out[f"{name}_max"] = r if r else (None, None)
+    return out
+
+
 def metrics(s: dict[str, Any]) -> dict[str, Any]:
     """The per-run numbers a grid reports, from a training's ``summary.json``."""
     cg = s.get("contrast_gain") or {}
@@ -65,7 +82,7 @@ def metrics(s: dict[str, Any]) -> dict[str, Any]:
     return {"aborted": None, "gain": s["gain"], "reward_ratio": s.get("reward_ratio"),
             "reward_ratio_noiseless": s.get("reward_ratio_noiseless"),
             "contrast_gain_2_6": cg.get("2-6_lambda_over_d"), "contrast_gain_outer": outer,
-            "speckle_variance_gain_2_6": _speckle_gain(s),
+            "speckle_variance_gain_2_6": _speckle_gain(s), **_band_gains(s),
             "residual_rms_nm_integrator": s.get("residual_rms_nm_integrator"),
             "residual_rms_nm_po4ao": s.get("residual_rms_nm"),
             "strehl_integrator": s.get("strehl_integrator"), "strehl_po4ao": s.get("strehl_po4ao"),

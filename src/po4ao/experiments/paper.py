@@ -38,6 +38,9 @@ METRIC_NAMES = {"contrast_gain_2_6": "raw-contrast gain, median 2-6 lambda/D (in
                 "contrast_gain_outer": "raw-contrast gain, median 6 lambda/D to the control radius",
                 "speckle_variance_gain_2_6": "temporal speckle variance gain behind the Lyot, median 2-6 lambda/D"}
 
+BAND_METRICS = {"contrast_gain_2_6": "contrast_gain_band", "speckle_variance_gain_2_6": "speckle_variance_gain_band"}
+"""A median metric -> the prefix of its per-annulus extremes over the corrected band (:func:`.grid.metrics`)."""
+
 PAPER = {e.name: e for e in (
     PaperExperiment("ideal-wfs", "ideal sensor, no noise, no KL filtering (paper Fig. 'nowfs': 20-90x contrast)",
                     "small", (
@@ -79,15 +82,22 @@ def _report(exp: PaperExperiment, points: dict[str, PaperPoint], res: dict[str, 
              (f"PO4AO against the integrator with its gain searched on each condition, same turbulence and noise; "
              f"{res['episodes']} episodes per run, seeds {res['seeds']}; {res['date']}, {res['machine']}. "
              f"Command: `{res['command']}`."), "",
-             ("| paper | condition | metric | paper's value | ours: mean [min, max] | runs | residual int / PO4AO (nm) "
-             "| reward ratio | trips |"), "|---|---|---|---|---|---|---|---|---|"]
+             ("The paper states its gains as ranges over separation. Beside our median over a band, the last "
+              "gain column gives the smallest and largest per-annulus gain from 1 lambda/D to 3/4 of the control "
+              "radius, where the mirror corrects fully (`po4ao.metrics.corrected_band`), the mean over seeds of each."),
+             "",
+             ("| paper | condition | metric | paper's value | ours: mean [min, max] | ours: per-annulus range | runs "
+             "| residual int / PO4AO (nm) | reward ratio | trips |"), "|---|---|---|---|---|---|---|---|---|---|"]
     for name, agg in res["conditions"].items():
         p = points[name]
         m = agg.get(p.metric)
         ours = "n/a" if m is None else f"{m['mean']:.2f} [{m['min']:.2f}, {m['max']:.2f}]"
+        band = BAND_METRICS.get(p.metric)
+        lo, hi = (agg.get(f"{band}_min"), agg.get(f"{band}_max")) if band else (None, None)
+        spread = "n/a" if lo is None or hi is None else f"{lo['mean']:.1f}-{hi['mean']:.1f}x"
         ri, rp = agg.get("residual_rms_nm_integrator"), agg.get("residual_rms_nm_po4ao")
         rr, tr = agg.get("reward_ratio"), agg.get("trips")
-        lines.append(f"| {p.figure} | {name} | {METRIC_NAMES.get(p.metric, p.metric)} | {p.paper} | {ours} | "
+        lines.append(f"| {p.figure} | {name} | {METRIC_NAMES.get(p.metric, p.metric)} | {p.paper} | {ours} | {spread} | "
                      f"{agg['runs']} ({agg['aborted']} aborted) | "
                      f"{fmt(ri and ri['mean'], '.1f')} / {fmt(rp and rp['mean'], '.1f')} | "
                      f"{fmt(rr and rr['mean'])} | {fmt(tr and tr['mean'], '.1f')} |")
