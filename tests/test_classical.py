@@ -188,6 +188,13 @@ def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuni
     assert table["integrator"]["residual_rms_nm"]["mean"] == pytest.approx(direct["residual_rms_nm"], rel=1e-9)
     assert table["ideal"]["residual_rms_nm"]["mean"] < table["eof"]["residual_rms_nm"]["mean"]
     assert table["eof"]["power_vs_integrator"]["mean"] < 0.9
+    # the gains over the integrator on the same seed: 1 for the integrator itself; the reference's is the larger
+    assert table["integrator"]["contrast_gain_2-6"]["mean"] == pytest.approx(1.0)
+    assert table["integrator"]["contrast_gain_band_min"]["mean"] == pytest.approx(1.0)
+    assert table["ideal"]["contrast_gain_2-6"]["mean"] > table["eof"]["contrast_gain_2-6"]["mean"] > 1
+    eof = table["eof"]
+    assert eof["contrast_gain_band_min"]["mean"] <= eof["contrast_gain_band_max"]["mean"]
+    assert f"| {eof['contrast_gain_band_min']['mean']:.1f}-{eof['contrast_gain_band_max']['mean']:.1f}x |" in report
     # a re-run finds the seed done and leaves its record as it was
     before = (out / "seed0" / "results.json").read_text()
     assert main(args) == 0

@@ -29,7 +29,7 @@ from .control.tuning import record_pol, warmup_frames
 from .env import NonFiniteAction, make_env
 from .experiments.grid import fmt, write_results
 from .io import atomic_write_text
-from .metrics import median_in_range
+from .metrics import contrast_gain, contrast_gain_range, corrected_band, median_in_range
 from .runner import evaluate, gain_search, summarise
 from .runner_po4ao import run_training
 
@@ -132,6 +132,18 @@ def _load_seed(folder: Path, controllers: Sequence[str]) -> dict[str, Any] | Non
     return done if isinstance(done, dict) and done.get("controllers") == list(controllers) else None
 
 
+def _gains_over_integrator(results: dict[str, Any], name: str, control_radius: float) -> dict[str, float | None]:
+    """``name``'s raw-contrast gain over the integrator on the same seed: the median over 2-6 lambda/D and the
+    per-annulus extremes over :func:`~po4ao.metrics.corrected_band` (None where a profile is missing)."""
+    it = results.get("integrator", {}).get("contrast_profile")
+    own = results[name].get("contrast_profile")
+    if it is None or own is None or "diverged" in results.get("integrator", {}):
+        return {"contrast_gain_2-6": None, "contrast_gain_band_min": None, "contrast_gain_band_max": None}
+    band = contrast_gain_range(it, own, *corrected_band(control_radius))
+    return {"contrast_gain_2-6": contrast_gain(it, own, 2.0, 6.0),
+            "contrast_gain_band_min": band and band[0], "contrast_gain_band_max": band and band[1]}
+
+
 def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: bool) -> dict[str, Any]:
     """Mean and spread (sample standard deviation) over seeds of each controller's metrics, its residual power
     relative to the integrator's on the same seeds, and its seed-mean contrast profile."""
@@ -147,6 +159,7 @@ def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: boo
         for row, s in zip(rows, ran):
             it = s["results"].get("integrator", {}).get("residual_rms_nm")
             row["power_vs_integrator"] = (row["residual_rms_nm"] / it) ** 2 if it else None
+            row.update(_gains_over_integrator(s["results"], name, cr))
         for key in rows[0]:
             vals = [float(v) for r in rows if (v := r.get(key)) is not None]
             if vals:
@@ -183,9 +196,11 @@ def report(result: dict[str, Any]) -> str:
                                                                ".2f"),
             (f"Strehl at {result['science_wavelength_um']:.2f} um", "strehl", ".4f"),
             ("raw contrast 2-6 lambda/D", "raw_contrast_2-6", ".2e"),
-            (f"raw contrast 6-{cr:g} lambda/D", f"raw_contrast_6-{cr:g}", ".2e")]
+            (f"raw contrast 6-{cr:g} lambda/D", f"raw_contrast_6-{cr:g}", ".2e"),
+            ("raw-contrast gain over the integrator, median 2-6 lambda/D", "contrast_gain_2-6", ".2f")]
     if lyot:
         cols.append(("speckle variance 2-6 lambda/D", "speckle_variance_2-6", ".2e"))
+    band_lo, band_hi = corrected_band(cr)
     lines = [f"# Controllers compared on `{result['preset']}`", "",
              (f"One turbulence and noise per seed for all controllers (evaluation seed = seed + "
              f"{result['seed_offset']}); seeds {result['seeds']}; {result['eval_frames']} evaluation frames after "
@@ -193,17 +208,23 @@ def report(result: dict[str, Any]) -> str:
              f"the tuned controllers recorded {result['warmup_frames']} integrator frames (PO4AO's warm-up). "
              f"Mean +- standard deviation over seeds. {result['date']}, {result['machine']}."), "",
              f"Command: `{result['command']}`", "",
-             "| controller | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+             "| controller | " + " | ".join(c[0] for c in cols) + f" | per-annulus gain {band_lo:g}-{band_hi:g} lambda/D |",
+             "|---" * (len(cols) + 2) + "|"]
     for name, stats in result["table"].items():
         cells = []
         for _, key, spec in cols:
             s = stats.get(key)
             cells.append("n/a" if s is None else f"{fmt(s['mean'], spec)} +- {fmt(s['std'], spec)}")
+        lo, hi = stats.get("contrast_gain_band_min"), stats.get("contrast_gain_band_max")
+        cells.append("n/a" if lo is None or hi is None else f"{lo['mean']:.1f}-{hi['mean']:.1f}x")
         diverged = stats.get("diverged_on_seeds")
         lines.append(f"| {label(name)}" + (f" (diverged on seeds {diverged})" if diverged else "") + " | "
                      + " | ".join(cells) + " |")
     lines += ["", ("Residual power / integrator: the true residual's mean square over the integrator's on the same "
-                  "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual)."), "",
+                  "seed (PO4AO's 'reward ratio' is its inverse, on the observed residual). Per-annulus gain: the "
+                  "smallest and largest raw-contrast gain over the integrator on the same seed among the 0.5 lambda/D "
+                  "annuli of the band where the mirror corrects fully (`po4ao.metrics.corrected_band`), each the mean "
+                  "over seeds."), "",
               "Tuning, per seed (the integrator gain; what the tuned controllers chose on the bench):", ""]
     for seed, t in result.get("tuning", {}).items():
         lines.append(f"- seed {seed}: " + "; ".join(f"{k} {v}" for k, v in t.items()))
