@@ -204,7 +204,8 @@ def report(result: dict[str, Any]) -> str:
     lines = [f"# Controllers compared on `{result['preset']}`", "",
              (f"One turbulence and noise per seed for all controllers (evaluation seed = seed + "
              f"{result['seed_offset']}); seeds {result['seeds']}; {result['eval_frames']} evaluation frames after "
-             f"{result['settle_frames']} of integrator settling; PO4AO trained {result['episodes']} episodes; "
+             f"{result['settle_frames']} of integrator settling; "
+             + (f"PO4AO trained {result['episodes']} episodes; " if "po4ao" in result["controllers"] else "") +
              f"the tuned controllers recorded {result['warmup_frames']} integrator frames (PO4AO's warm-up). "
              f"Mean +- standard deviation over seeds. {result['date']}, {result['machine']}."), "",
              f"Command: `{result['command']}`", "",
