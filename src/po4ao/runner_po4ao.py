@@ -516,6 +516,13 @@ def final_evaluation(state: TrainingState, env: AOEnv, frames: int, progress: bo
     return results, arrays
 
 
+def _gain_range(integrator: dict, po4ao: dict, control_radius: float) -> dict[str, Any]:
+    """The per-annulus raw-contrast gain's smallest and largest value over :func:`~po4ao.metrics.corrected_band`."""
+    lo, hi = corrected_band(control_radius)
+    r = contrast_gain_range(integrator, po4ao, lo, hi)
+    return {"from_lambda_over_d": lo, "to_lambda_over_d": hi, "min": r and r[0], "max": r and r[1]}
+
+
 def build_summary(state: TrainingState, env: AOEnv, evaluation: dict | None, eval_frames: int) -> dict:
     cfg, log = state.cfg, state.log
     W, T = cfg.po4ao.warmup_episodes, cfg.po4ao.episode_frames
@@ -601,13 +608,6 @@ def write_outputs(out: Path, state: TrainingState, summary: dict, arrays: dict[s
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     training_figures(out)
 
-
-
-def _gain_range(integrator: dict, po4ao: dict, control_radius: float) -> dict[str, Any]:
-    """The per-annulus raw-contrast gain's smallest and largest value over :func:`~po4ao.metrics.corrected_band`."""
-    lo, hi = corrected_band(control_radius)
-    r = contrast_gain_range(integrator, po4ao, lo, hi)
-    return {"from_lambda_over_d": lo, "to_lambda_over_d": hi, "min": r and r[0], "max": r and r[1]}
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
                  progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,
