@@ -23,8 +23,8 @@ from _common import machine, write_json
 
 from po4ao.config import load_config
 from po4ao.control.integrator import Integrator
-from po4ao.env import make_env
 from po4ao.runner import rollout
+from po4ao.sim import make_env
 from po4ao.threads import apply_threads
 
 
@@ -56,7 +56,7 @@ def main() -> None:
         if mode >= k.shape[1]:
             raise SystemExit(f"--modes: {mode} is not a controlled mode (0..{k.shape[1] - 1})")
         for kick in args.kicks_nm:
-            r = after_kick(env, gain, k[:, mode] * kick * 1e-9, args.seed, args.frames)
+            r = after_kick(env, gain, k[:, mode] * kick, args.seed, args.frames)  # nm
             last = float(np.mean(r[-100:]))
             rows.append({"mode": mode, "kick_nm": kick, "residual_peak_nm": float(r[:10].max()),
                          "residual_at_100_nm": float(np.mean(r[80:120])), "residual_last100_nm": last,

@@ -21,6 +21,7 @@ from _common import machine, timeit, write_json
 
 from po4ao.config import load_config
 from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline
+from po4ao.loop import ActuatorGrid
 from po4ao.optics import active_actuators, make_pupil, valid_subapertures
 
 
@@ -45,11 +46,11 @@ def run_case(g: dict, device: torch.device, repeats: int) -> dict:
     left = torch.as_tensor(rng.normal(size=(n_act, width)).astype(np.float32) / np.sqrt(n_act))
     right = torch.as_tensor(rng.normal(size=(width, n_act)).astype(np.float32) / np.sqrt(width))
     idx = torch.as_tensor(np.flatnonzero(g["active"].ravel()))
-    proj = KLProjection(left, right, idx, g["grid"], complement)
+    proj = KLProjection(left, right, idx, (g["grid"], g["grid"]), complement)
     policy = Policy(g["k"], g["m"], g["filters"], 3, 0.01, proj).to(device).eval()
     agent = PO4AOAgent(policy, 1.0, (g["grid"], g["grid"]), device)
-    rec = (rng.normal(size=(n_act, g["n_signals"])) / np.sqrt(g["n_signals"]) * 1e-9).astype(np.float32)
-    pipe = RealTimePipeline(agent, rec, g["active"])
+    rec = (rng.normal(size=(n_act, g["n_signals"])) / np.sqrt(g["n_signals"])).astype(np.float32)  # nm per signal
+    pipe = RealTimePipeline(agent, rec, ActuatorGrid(g["active"]))
     w = torch.as_tensor(rng.normal(size=g["n_signals"]).astype(np.float32), device=device)
     x = torch.zeros(1, g["k"] + g["m"], g["grid"], g["grid"], device=device)
     img = torch.zeros(1, g["grid"], g["grid"], device=device)

@@ -21,18 +21,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, timeit, write_json
 from control_latency import geometry
 
-from po4ao.control.eof import EOFController, LinearPredictor, fit_predictor
+from po4ao.control.eof import EOFLaw, LinearPredictor, fit_predictor
 from po4ao.control.modal import ModalBasis
+from po4ao.loop import ActuatorGrid
 
 
 def run_case(preset: str, history: int, repeats: int, fit: bool) -> dict:
     g = geometry(preset)
     rng = np.random.default_rng(0)
     n_act, n_c = g["n_actuators"], g["n_controlled"]
-    basis = ModalBasis(rng.normal(size=(n_act, n_c)) / np.sqrt(n_act), np.eye(n_act), g["active"].ravel(),
-                       (g["grid"], g["grid"]))
+    modes = rng.normal(size=(n_act, n_c)) / np.sqrt(n_act)
+    basis = ModalBasis(modes, np.linalg.pinv(modes), ActuatorGrid(g["active"]))
     weights = rng.normal(size=(n_c, n_c * history)) / (n_c * history)
-    ctrl = EOFController(basis, LinearPredictor(weights, history, 2, 1e-4), 0.5, 2, 1.0, refit_every_frames=0)
+    ctrl = EOFLaw(basis, LinearPredictor(weights, history, 2, 1e-4), 0.5, 2, 1.0, refit_every_frames=0)
     obs = rng.normal(size=(g["grid"], g["grid"])).astype(np.float32) * g["active"]
     for _ in range(history):
         ctrl.act(obs)

@@ -23,7 +23,7 @@ from control_latency import geometry
 
 from po4ao.config import load_config
 from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner
-from po4ao.types import ProjectionFactors
+from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
 def main() -> None:
@@ -41,7 +41,7 @@ def main() -> None:
         n_act, n_c = g["n_actuators"], g["n_controlled"]
         proj = ProjectionFactors(rng.normal(size=(n_act, n_c)).astype(np.float32) / np.sqrt(n_act),
                                  rng.normal(size=(n_c, n_act)).astype(np.float32) / np.sqrt(n_c), False)
-        learner = PO4AOLearner(cfg, active, proj, seed=0, device=args.device)
+        learner = PO4AOLearner(cfg, ActuatorGrid(active), proj, seed=0, device=args.device)
         buf = EpisodeBuffer(cfg.history_obs, cfg.history_act, cfg.ensemble_size, seed=0)
         T, n = cfg.episode_frames, g["grid"]
         for _ in range(2):

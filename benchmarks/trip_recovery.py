@@ -32,10 +32,9 @@ from _common import machine, write_json
 
 from po4ao.config import load_config
 from po4ao.control.integrator import Integrator
-from po4ao.control.supervisor import Supervisor
-from po4ao.env import NM, make_env
+from po4ao.control.supervisor import Supervisor, command_coefficients
 from po4ao.runner import rollout
-from po4ao.runner_po4ao import lost_loop_coefficients
+from po4ao.sim import NM, make_env
 from po4ao.threads import apply_threads
 
 
@@ -71,8 +70,8 @@ def run(env, cfg, gain: float, direction: np.ndarray | None, step_nm: float, res
                                   recapture_frames=recapture_frames)
     rogue = Rogue(gain, np.zeros_like(obs) if direction is None else direction, step_nm)
     sup = Supervisor(rogue, Integrator(gain), sup_cfg, cfg.dm.stroke_m / NM, cfg.loop.leak, cfg.loop.delay_frames,
-                     cfg.loop.bootstrap_gain, lost_loop_coefficients(env))
-    sup.reset(command_nm=env.command_image_nm)
+                     cfg.supervisor.recapture_gain, command_coefficients(env.model))
+    sup.reset(command=env.command_image)
     tel, obs = rollout(env, sup, settle, obs)  # nothing offered yet: the integrator drives
     sup.primed_level = float(np.mean(np.asarray(tel.reward[settle // 3:]) * -1.0))
     if direction is not None:

@@ -28,7 +28,7 @@ def tiny_cfg():
 
 @pytest.fixture(scope="session")
 def tiny_env(tiny_cfg, _calibration_cache):
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     return make_env(tiny_cfg)
 

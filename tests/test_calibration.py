@@ -6,8 +6,8 @@ import pytest
 from po4ao.calibration import CacheError, cache_path, get_calibration, load_calibration, save_calibration
 from po4ao.config import load_config
 from po4ao.control import Integrator
-from po4ao.env import make_env
 from po4ao.runner import rollout
+from po4ao.sim import make_env
 
 
 def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
@@ -103,14 +103,14 @@ def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
     from astropy.io import fits
 
     from po4ao.calibration import bootstrap_cache_path, get_bootstrap_reconstructor
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     cfg = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
                                          "loop.bootstrap=modulated"])
     env = make_env(cfg, tmp_path)
     path = bootstrap_cache_path(cfg, tmp_path)
     assert path.is_file()
-    rec = env._bootstrap_rec
+    rec = env.loop._bootstrap_rec
     assert rec.shape == (env.n_actuators, env.bench.wfs.n_signals) and np.all(np.isfinite(rec))
     np.testing.assert_array_equal(get_bootstrap_reconstructor(cfg, env.bench, env.calibration, tmp_path), rec)
     other = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",

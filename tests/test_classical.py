@@ -7,12 +7,12 @@ import pytest
 
 from po4ao.cli import main
 from po4ao.control import Integrator
-from po4ao.control.eof import EOFController, regressors, search_predictor
+from po4ao.control.eof import EOFLaw, regressors, search_predictor
 from po4ao.control.modal import ModalBasis, radial_orders
 from po4ao.control.modal_integrator import ModalIntegrator, optimal_group_gains, replay_residual_power
-from po4ao.control.registry import Setup, build
-from po4ao.control.tuning import record_pol, warmup_frames
-from po4ao.runner import evaluate, gain_search, summarise
+from po4ao.registry import Setup, build
+from po4ao.runner import evaluate, summarise
+from po4ao.tuning import gain_search, record_pol, warmup_frames
 
 
 def frozen_flow(frames: int, seed: int = 1, noise: float = 0.01) -> np.ndarray:
@@ -83,8 +83,8 @@ def test_radial_orders_are_zernike_like():
 
 @pytest.fixture(scope="module")
 def tiny_tuning(tiny_env):
-    gain, _ = gain_search(tiny_env, 0, tiny_env.cfg.eval.gain_candidates, tiny_env.cfg.eval.gain_search_frames)
-    return gain, record_pol(tiny_env, 0, gain, warmup_frames(tiny_env))
+    gain = gain_search(tiny_env, 0, tiny_env.cfg.eval.gain_candidates, tiny_env.cfg.eval.gain_search_frames).gain
+    return gain, record_pol(tiny_env, 0, gain, warmup_frames(tiny_env.cfg))
 
 
 def _evaluate(env, ctrl, gain):
@@ -97,12 +97,12 @@ def test_modal_integrator_with_equal_gains_is_the_integrator(tiny_env, tiny_tuni
     the intensity, so a rounding difference of 1e-8 can flip one photon and the runs part; their means agree."""
     from dataclasses import replace
 
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     gain, _ = tiny_tuning
     quiet = make_env(replace(tiny_cfg, wfs=replace(tiny_cfg.wfs, photon_noise=False)))
     for env, rtol in ((quiet, 1e-5), (tiny_env, None)):
-        basis = ModalBasis.of(env)
+        basis = ModalBasis.of(env.model)
         a = _evaluate(env, Integrator(gain), gain)
         b = _evaluate(env, ModalIntegrator(basis, np.full(basis.n_modes, gain)), gain)
         if rtol is not None:
@@ -112,7 +112,7 @@ def test_modal_integrator_with_equal_gains_is_the_integrator(tiny_env, tiny_tuni
 
 
 def test_modal_integrator_applies_each_modes_gain(tiny_env):
-    basis = ModalBasis.of(tiny_env)
+    basis = ModalBasis.of(tiny_env.model)
     gains = np.linspace(0.1, 0.9, basis.n_modes)
     c = np.random.default_rng(0).standard_normal(basis.n_modes)
     action = ModalIntegrator(basis, gains).act(basis.image(c))
@@ -123,14 +123,14 @@ def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
     """Same realisation (evaluation seed), same noise draws: the tuned EOF leaves less residual."""
     gain, pol = tiny_tuning
     integ = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)
-    setup = Setup(gain, tiny_env, 0, record=pol)
+    setup = Setup(gain, tiny_env, tiny_env.cfg, 0, record=pol)
     eof = build("eof", setup)
-    assert isinstance(eof, EOFController)
+    assert isinstance(eof, EOFLaw)
     result = summarise(_evaluate(tiny_env, eof, gain), tiny_env)
     assert result["residual_rms_nm"] < 0.9 * integ["residual_rms_nm"]  # measured 40 nm against 54 nm
-    assert setup.tuning["held_out_prediction_power_nm2"] < setup.tuning["held_out_integrator_power_nm2"]
+    assert setup.tuning["held_out_prediction_power"] < setup.tuning["held_out_integrator_power"]
     assert setup.tuning["history_frames"] in tiny_env.cfg.eof.history_candidates
-    scores = setup.tuning["bench_scores_nm"]
+    scores = setup.tuning["observed_scores"]
     assert setup.tuning["chosen"] == min(scores, key=scores.get) != "integrator"
 
 
@@ -138,23 +138,23 @@ def test_eof_predictive_gain_moves_the_command_part_way(tiny_env):
     """v <- (1 - g) v + g p_hat: with a filter that predicts zero, g = 0.5 halves the command each frame."""
     from po4ao.control.eof import LinearPredictor
 
-    basis = ModalBasis.of(tiny_env)
+    basis = ModalBasis.of(tiny_env.model)
     n = basis.n_modes
-    ctrl = EOFController(basis, LinearPredictor(np.zeros((n, n)), 1, 2, 1e-3), 0.5, 2, 1.0, refit_every_frames=0,
+    ctrl = EOFLaw(basis, LinearPredictor(np.zeros((n, n)), 1, 2, 1e-3), 0.5, 2, 1.0, refit_every_frames=0,
                          predictive_gain=0.5)
     c0 = np.random.default_rng(0).standard_normal(n)
-    ctrl.initial_command_nm = basis.image(c0)
+    ctrl.initial_command = basis.image(c0)
     action = ctrl.act(np.zeros(basis.grid_shape, dtype=np.float32))
     np.testing.assert_allclose(basis.coefficients(action), -0.5 * c0, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="predictive_gain"):
-        EOFController(basis, None, 0.5, 2, 1.0, predictive_gain=1.5)
+        EOFLaw(basis, None, 0.5, 2, 1.0, predictive_gain=1.5)
 
 
 def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):
     gain, pol = tiny_tuning
     from po4ao.control.eof import fit_predictor
 
-    ctrl = EOFController(ModalBasis.of(tiny_env), fit_predictor(pol, 2, 2, 1e-4), gain, 2, 1.0,
+    ctrl = EOFLaw(ModalBasis.of(tiny_env.model), fit_predictor(pol, 2, 2, 1e-4), gain, 2, 1.0,
                          refit_every_frames=100, buffer_frames=400)
     ctrl.buffer.extend(pol[-400:])
     before = ctrl.predictor.weights.copy()
@@ -168,7 +168,7 @@ def test_run_cli_tunes_and_records(tmp_path, capsys):
     assert main(["run", "--preset", "tiny", "--controller", "eof", "--frames", "300", "--out", str(out),
                  "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["controller"] == "eof" and "held_out_error_nm2" in summary["tuning"]
+    assert summary["controller"] == "eof" and "held_out_error" in summary["tuning"]
     assert "eof on tiny" in capsys.readouterr().out
 
 

@@ -122,21 +122,24 @@ def test_evaluate_and_resume(trained, tmp_path):
 
 
 def test_the_deployed_policy_is_the_one_that_drove_the_best_episode(trained):
-    """Training keeps the version that drove its best whole episode (observed power over the integrator's on
-    the same frames); a last round that regressed, and never drove the loop, is not what gets evaluated."""
-    from po4ao.env import make_env
-    from po4ao.runner_po4ao import final_evaluation, read_training, resume_state
+    """Training keeps the version that drove its best whole episode (its observed power over the integrator level
+    the supervisor measured: no replayed baseline, which a bench would not have); a last round that regressed,
+    and never drove the loop, is not what gets evaluated."""
+    from po4ao.sim import make_env
+    from po4ao.training import read_training, resume_state
+    from po4ao.training.bench import final_evaluation
 
     saved = read_training(trained / "checkpoint")
     log, ver, W = saved.meta["log"], saved.meta["verified"], saved.cfg.po4ao.warmup_episodes
     whole = [e for e in range(W, len(log["po4ao_reward"])) if log["fallback_frames"][e] == 0 and log["trips"][e] == 0]
-    scores = {e: log["po4ao_reward"][e] / log["integrator_reward"][e] for e in whole}
+    scores = {e: -log["po4ao_reward"][e] / log["integrator_level"][e] for e in whole}
     assert whole and ver["episode"] == min(scores, key=scores.get) and ver["score"] == pytest.approx(scores[ver["episode"]])
     s = json.loads((trained / "summary.json").read_text())
     assert s["deployed_policy"]["verified_on_episode"] == ver["episode"]
-    assert s["deployed_policy"]["power_ratio_to_integrator"] < 1  # it beat the integrator on its own episode
-    env = make_env(saved.cfg)
-    state = resume_state(saved, env)
+    assert s["deployed_policy"]["power_ratio_to_integrator_level"] < 1  # it beat the integrator on its own episode
+    cfg = saved.cfg
+    env = make_env(cfg)
+    state = resume_state(saved, env.model)
     assert state.verified is not None and state.deployed().version == ver["version"]
     # a round that regressed: the newest weights turned into a controller that opens the loop
     with torch.no_grad():
@@ -144,7 +147,7 @@ def test_the_deployed_policy_is_the_one_that_drove_the_best_episode(trained):
             p.mul_(-40.0)
     newest = state.learner.snapshot()
     assert any(not torch.equal(newest.weights[k], w) for k, w in state.deployed().weights.items())
-    evaluation, _ = final_evaluation(state, env, 100, False)
+    evaluation, _ = final_evaluation(state, env, cfg, 100, False)
     po, it = evaluation["po4ao"], evaluation["integrator"]
     assert not po["supervisor"]["trips"] and po["residual_rms_nm"] < it["residual_rms_nm"], (po, it)
 

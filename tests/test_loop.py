@@ -5,8 +5,9 @@ import pytest
 
 from po4ao.config import load_config
 from po4ao.control import InstantaneousReference, Integrator
-from po4ao.env import make_env
-from po4ao.runner import gain_search, rollout
+from po4ao.runner import rollout
+from po4ao.sim import make_env
+from po4ao.tuning import gain_search
 
 
 def test_check_env(tiny_cfg):
@@ -82,9 +83,50 @@ def test_reference_beats_integrator(tiny_env):
 
 def test_gain_search_finds_interior_optimum(tiny_env):
     cands = (0.05, 0.3, 0.6, 0.9, 1.4)
-    best, scores = gain_search(tiny_env, 3, cands, 150)
+    search = gain_search(tiny_env, 3, cands, 150)
+    best, scores = search.gain, search.scores
     assert best not in (cands[0], cands[-1])
-    assert scores[best] < scores[cands[0]] and scores[best] < scores[cands[-1]]
+    assert scores[best] < scores[cands[0]] and scores[best] < min(v for g, v in scores.items() if g > best)
+
+
+def test_gain_search_goes_past_the_list_to_the_stability_edge_and_keeps_a_margin(tiny_env):
+    """With the score still falling at the top of the list, the search goes on up (x1.15 a step) until the loop
+    turns unstable, then keeps the best gain at most 1/1.25 of the unstable one. On `tiny` (2-frame delay) the
+    integrator diverges a little above 1 (the delay's limit is 1 for a unit optical gain; the pyramid's is below)."""
+    search = gain_search(tiny_env, 3, (0.2, 0.4), 150)
+    tried = sorted(search.scores)
+    assert tried[:2] == [0.2, 0.4] and len(tried) > 2 and max(tried) > 0.4
+    assert search.unstable_from is not None or search.bracketed
+    if search.unstable_from is not None:
+        assert search.gain <= search.unstable_from / search.margin
+        assert not np.isfinite(search.scores[search.unstable_from])
+    assert search.gain > 0.4  # the list alone would have stopped at 0.4: an under-tuned integrator
+
+
+def test_gain_search_scores_observations_only(tiny_env):
+    """The search reads no truth: on a loop stripped of its diagnostics it picks the same gain."""
+    from po4ao.env import LoopEnv
+
+    class Blind:  # the same simulated loop, without the Diagnostics capability
+        replayable = True
+
+        def __init__(self, sim):
+            self.sim, self.model = sim, sim.model
+
+        def reset(self, seed=None):
+            return self.sim.reset(seed)
+
+        def step(self, command):
+            return self.sim.step(command)
+
+        @property
+        def command(self):
+            return self.sim.command
+
+    cands = (0.3, 0.6, 0.9)
+    seeing = gain_search(tiny_env, 3, cands, 150)
+    blind = gain_search(LoopEnv(Blind(tiny_env.loop)), 3, cands, 150)
+    assert blind.gain == seeing.gain and blind.scores == seeing.scores
 
 
 def test_leak_and_stroke(tiny_cfg):
@@ -97,11 +139,12 @@ def test_leak_and_stroke(tiny_cfg):
     a = np.zeros(env.grid_shape, dtype=np.float32)
     a[env.active_mask] = 80.0
     env.step(a)
-    np.testing.assert_allclose(env.command, 80e-9)
+    np.testing.assert_allclose(env.command, 80.0)  # nm
     env.step(a)
-    np.testing.assert_allclose(env.command, 100e-9)  # 0.5 * 80 + 80 = 120 nm, clipped to the stroke
+    np.testing.assert_allclose(env.command, 100.0)  # 0.5 * 80 + 80 = 120 nm, clipped to the stroke
     env.step(np.zeros_like(a))
-    np.testing.assert_allclose(env.command, 50e-9)
+    np.testing.assert_allclose(env.command, 50.0)
+    np.testing.assert_allclose(env.loop.command, 50.0)  # what the bench holds is what the stage sent
 
 
 def test_evaluation_exposes_every_frame_after_training_cadence(tiny_env):
@@ -140,7 +183,7 @@ def test_contrast_gain_range_is_the_per_annulus_extremes_in_range():
 
 
 def test_a_kick_adds_its_shape_and_the_integrator_recovers(tiny_env):
-    """``AOEnv.kick`` adds a mirror shape to the command: once through the delay line the residual carries it
+    """``SimEnv.kick`` adds a mirror shape to the command: once through the delay line the residual carries it
     (a KL mode of 40 nm RMS adds in quadrature, within 25 %), and the closed loop, in the pyramid's linear
     range, takes it out again."""
     env = tiny_env
@@ -148,7 +191,7 @@ def test_a_kick_adds_its_shape_and_the_integrator_recovers(tiny_env):
     obs, _ = env.reset(seed=7)
     tel, obs = rollout(env, Integrator(0.5), 150, obs)
     before = float(np.mean(tel.residual_rms_nm[-50:]))
-    env.kick(k[:, 3] * 40e-9)
+    env.kick(k[:, 3] * 40.0)
     after, obs = rollout(env, Integrator(0.5), 150, obs)
     peak = max(after.residual_rms_nm[:5])  # the kick reaches the mirror through the delay line
     assert peak == pytest.approx(np.hypot(before, 40.0), rel=0.25), (before, peak)

@@ -172,7 +172,7 @@ def frozen_flow_delay_error_nm(cfg):
 
 @pytest.fixture(scope="module")
 def ideal_small():
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     return make_env(load_config("small", overrides=["wfs.kind=ideal"]))
 
@@ -231,8 +231,8 @@ def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
     (numerically) nothing, and the integrator's whole residual is the frozen-flow error of the delay on the
     corrected band, within 1.5x, with no fitting term to subtract."""
     from po4ao.control.integrator import Integrator
-    from po4ao.env import make_env
     from po4ao.runner import rollout
+    from po4ao.sim import make_env
 
     env = make_env(load_config("small", overrides=["wfs.kind=ideal", "atmosphere.injection=dm"]))
     cfg = env.cfg
@@ -301,8 +301,8 @@ def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid()
 
 def test_non_modulated_loop_holds_from_open_loop():
     from po4ao.control.integrator import Integrator
-    from po4ao.env import make_env
     from po4ao.runner import rollout
+    from po4ao.sim import make_env
 
     env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
     obs, _ = env.reset(seed=2)
@@ -316,7 +316,7 @@ def test_non_modulated_loop_holds_from_open_loop():
 def test_noiseless_observation_is_the_observation_without_photon_noise(tiny_cfg, _calibration_cache):
     import dataclasses
 
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     for noise in (False, True):
         cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
@@ -339,8 +339,8 @@ def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg
     import dataclasses
 
     from po4ao.control import Integrator
-    from po4ao.env import make_env
     from po4ao.runner import evaluate, rollout, summarise
+    from po4ao.sim import make_env
 
     for noise in (False, True):
         cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
@@ -364,8 +364,8 @@ def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bum
     frames are, to float precision, the modulated loop's (same turbulence clock, same modes, another interaction matrix measured on them);
     then the non-modulated run starts where it ended, and its integrator holds that level."""
     from po4ao.control.integrator import Integrator
-    from po4ao.env import make_env
     from po4ao.runner import rollout
+    from po4ao.sim import make_env
 
     quiet = ["wfs.photon_noise=false"]
     modulated = make_env(load_config("tiny", overrides=quiet + SEPARATED))
@@ -388,7 +388,7 @@ def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bum
 
 
 def test_modulated_bootstrap_draws_its_own_photon_noise_and_is_reproducible():
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED + ["loop.bootstrap=modulated",
                                                                                "loop.bootstrap_frames=20"]))

@@ -22,7 +22,7 @@ from po4ao.control.po4ao import (
 
 def _learner(env, **kw):
     cfg = PO4AOConfig(history_obs=3, history_act=3, ensemble_size=3, filters=8, episode_frames=40, **kw)
-    return PO4AOLearner(cfg, env.active_mask, env.calibration.projection_factors(), seed=0)
+    return PO4AOLearner(cfg, env.grid, env.model.projection, seed=0)
 
 
 def test_batched_ensemble_equals_members():
@@ -225,7 +225,7 @@ def test_training_is_deterministic_with_a_seed(tiny_env):
 
 def test_projection_forms_agree(tiny_env):
     """The direct (K_c K_c^T G) and complement (I - K_r K_r^T G) forms are the same projection."""
-    from po4ao.types import ProjectionFactors
+    from po4ao.loop import ProjectionFactors
 
     cal = tiny_env.calibration
     k = cal.controlled_modes
@@ -244,7 +244,7 @@ def test_warmup_noise_lies_in_the_controlled_subspace(tiny_env):
     from po4ao.control.po4ao import NoisyIntegrator
 
     cal = tiny_env.calibration
-    noisy = NoisyIntegrator(0.5, 40.0, cal.projection_factors(), tiny_env.active_mask, np.random.default_rng(0))
+    noisy = NoisyIntegrator(0.5, 40.0, cal.projection_factors(), tiny_env.grid, np.random.default_rng(0))
     for _ in range(3):
         img = noisy.noise()
         assert np.all(img[~tiny_env.active_mask] == 0)
@@ -261,8 +261,8 @@ def test_bootstrap_fit_starts_a_closed_loop():
     first residual is far below open loop and the integrator holds it."""
     from po4ao.config import load_config
     from po4ao.control import Integrator
-    from po4ao.env import make_env
     from po4ao.runner import rollout
+    from po4ao.sim import make_env
 
     open_env = make_env(load_config("tiny"))
     fit_env = make_env(load_config("tiny", overrides=["loop.bootstrap=fit"]))
@@ -351,7 +351,7 @@ def test_rollout_noise_is_measured_and_the_check_is_repeatable(tiny_env):
 
 
 def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
-    from po4ao.runner_po4ao import _with_old_defaults
+    from po4ao.training.checkpoint import _with_old_defaults
 
     old = {"po4ao": {"history_obs": 15}, "loop": {"gain": 0.5}}
     got = _with_old_defaults(old)
@@ -360,23 +360,41 @@ def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
 
 
 def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
-    """Algorithm 1 adds every episode to the data set except one in which the supervisor recaptured a lost loop
+    """Algorithm 1 adds every episode to the data set except one in which the supervisor recovered a lost loop
     (another sensor's measurements, frames far off the working point), unless the data set is still empty."""
     from types import SimpleNamespace
 
-    from po4ao.control.po4ao.algorithm import Episode, run_po4ao
+    from po4ao.control.po4ao.algorithm import PO4AOTraining
     from po4ao.control.po4ao.buffer import EpisodeBuffer
     from po4ao.control.po4ao.trainer import RoundStats
+    from po4ao.loop import ActuatorGrid
 
     rng = np.random.default_rng(0)
-    usable = [False, True, False, True]
+    recovered = [True, False, True, False]  # a recovery inside episodes 0 and 2
     seen: list[tuple[int, bool, int]] = []
     buffer = EpisodeBuffer(k=2, m=2, members=1)
-    learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise_nm=0.0), scale=1.0,
-                              train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0))
-    sup = SimpleNamespace(set_fallback=lambda controller, clean: None, primary=SimpleNamespace(version=0))
-    episodes = iter(Episode(rng.normal(size=(21, 3, 3)), rng.normal(size=(20, 3, 3)), usable=u) for u in usable)
-    run_po4ao(learner, buffer, sup, lambda s: next(episodes), 0, len(usable), 0.5, None, np.ones((3, 3), bool), rng,
-              callbacks=(lambda ep, data, stats: seen.append((ep, data.added, len(buffer))),))
-    # the first has a recapture but the data set is empty: kept (and said so); the third is left out
+    learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise_nm=0.0, episode_frames=20),
+                              scale=1.0, train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0))
+
+    class Sup:
+        frame, trips, events, recaptures, recoveries = 0, [], [], 0, 0
+        primary = SimpleNamespace(version=0)
+        modulation_request = False
+
+        def set_fallback(self, controller, clean):
+            pass
+
+        def act(self, obs):
+            self.frame += 1
+            if self.frame % 20 == 10 and recovered[(self.frame - 1) // 20]:
+                self.recoveries += 1
+            return rng.normal(size=(3, 3))
+
+    algo = PO4AOTraining(learner, buffer, Sup(), 0.5, None, ActuatorGrid(np.ones((3, 3), bool)), rng)
+    algo.callbacks.append(lambda ep, data, stats: seen.append((ep, data.added, len(buffer))))
+    obs = rng.normal(size=(3, 3))
+    for _ in range(80):
+        algo.act(obs)
+    algo.finish(obs)
+    # the first has a recovery but the data set is empty: kept (and said so); the third is left out
     assert seen == [(0, True, 1), (1, True, 2), (2, False, 2), (3, True, 3)]

@@ -7,10 +7,10 @@ import torch
 
 from po4ao.config import SupervisorConfig
 from po4ao.control import Integrator
-from po4ao.control.supervisor import Supervisor
-from po4ao.env import NM
-from po4ao.runner import gain_search, rollout
-from po4ao.runner_po4ao import lost_loop_coefficients
+from po4ao.control.supervisor import Supervisor, command_coefficients
+from po4ao.runner import rollout
+from po4ao.sim import NM
+from po4ao.tuning import gain_search
 
 
 class _BadPolicy:
@@ -54,7 +54,7 @@ class _BadPolicy:
 
 @pytest.fixture(scope="module")
 def tiny_gain(tiny_env):
-    return gain_search(tiny_env, 0, (0.4, 0.8), 150)[0]
+    return gain_search(tiny_env, 0, (0.4, 0.8), 150).gain
 
 
 def _run(env, gain, mode, frames=900, start=450, **cfg):
@@ -62,7 +62,7 @@ def _run(env, gain, mode, frames=900, start=450, **cfg):
     policy = _BadPolicy(gain, mode, start)
     sup = Supervisor(policy, Integrator(gain), sup_cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak)
     obs, _ = env.reset(seed=5)
-    sup.reset(command_nm=env.to_grid(env.command / NM))
+    sup.reset(command=env.command_image)
     sup.offer(1)
     actions = []
     tel, _ = rollout(env, sup, frames, obs, hook=lambda o, a, r, n: actions.append(a))
@@ -132,7 +132,7 @@ def test_rollback_on_a_non_finite_loss(tiny_env):
     from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner
 
     cfg = PO4AOConfig(history_obs=3, history_act=3, ensemble_size=3, filters=8, episode_frames=40)
-    learner = PO4AOLearner(cfg, tiny_env.active_mask, tiny_env.calibration.projection_factors(), base_gain=0.5)
+    learner = PO4AOLearner(cfg, tiny_env.grid, tiny_env.model.projection, base_gain=0.5)
     rng = np.random.default_rng(0)
     n = tiny_env.grid_shape[0]
     buf = EpisodeBuffer(3, 3, 3, seed=0, validation_fraction=0.2)
@@ -205,8 +205,8 @@ def _walk_off(restore_frames, bad_powers, delay=2, push_scale=3.0):
     rng = np.random.default_rng(0)
     push = push_scale * rng.normal(size=(n, n)).astype(np.float32)
     cfg = SupervisorConfig(reference_frames=30, probation_frames=50, restore_frames=restore_frames)
-    sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, stroke_nm=1e6, leak=1.0, delay_frames=delay)
-    sup.reset(command_nm=np.zeros((n, n)))
+    sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, stroke=1e6, leak=1.0, delay_frames=delay)
+    sup.reset(command=np.zeros((n, n)))
     sup.primed_level = float(n * n)  # an observation of ones is at the level
     commands = [np.zeros((n, n))]
     for p in [1.0] * 35 + list(bad_powers):
@@ -248,7 +248,7 @@ def _ramp_on_tiny(env, gain, restore_frames):
     sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
                      env.cfg.loop.delay_frames)
     obs, _ = env.reset(seed=5)
-    sup.reset(command_nm=env.command_image_nm)
+    sup.reset(command=env.command_image)
     tel, obs = rollout(env, sup, 300, obs)
     sup.offer(1)
     tel, _ = rollout(env, sup, 60, obs)
@@ -275,23 +275,23 @@ _NON_MODULATED_TINY = ["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1
 @pytest.fixture(scope="module")
 def non_modulated_tiny():
     from po4ao.config import load_config
-    from po4ao.env import make_env
+    from po4ao.sim import make_env
 
     return make_env(load_config("tiny", overrides=_NON_MODULATED_TINY + ["supervisor.recapture_frames=60"]))
 
 
-def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250):
+def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250, recover_lost=True):
     """The integrator (gain 0.9) closes the non-modulated `tiny` loop under the supervisor for 200 frames; then
     KL mode ``mode`` is kicked onto the mirror. Residual of the frames after the kick, and the supervisor."""
-    cfg = SupervisorConfig(reference_frames=100, recapture_frames=recapture_frames)
+    cfg = SupervisorConfig(reference_frames=100, recapture_frames=recapture_frames, recover_lost=recover_lost)
     sup = Supervisor(_BadPolicy(0.9, "nan"), Integrator(0.9), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
-                     env.cfg.loop.delay_frames, env.cfg.loop.bootstrap_gain, lost_loop_coefficients(env))
+                     env.cfg.loop.delay_frames, env.cfg.supervisor.recapture_gain, command_coefficients(env.model))
     obs, _ = env.reset(seed=2)
-    sup.reset(command_nm=env.command_image_nm)
+    sup.reset(command=env.command_image)
     obs = rollout(env, sup, 200, obs)[1]
     if amplitude_nm:
-        env.kick(env.calibration.controlled_modes[:, mode] * amplitude_nm * NM)
-        sup.sync_command(env.command_image_nm)
+        env.kick(env.calibration.controlled_modes[:, mode] * amplitude_nm)
+        sup.sync_command(env.command_image)
     tel, _ = rollout(env, sup, frames, obs)
     return sup, np.asarray(tel.residual_rms_nm)
 
@@ -305,8 +305,8 @@ def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_t
     env = non_modulated_tiny
     _, calm = _kicked(env, 60, 0, 0.0)
     level = calm[-50:].mean()
-    lost, r_lost = _kicked(env, 0, 40, 400.0)
-    assert r_lost[-50:].mean() > 4 * level and lost.recaptures == 0
+    lost, r_lost = _kicked(env, 0, 40, 400.0, recover_lost=False)  # nothing watches the loop
+    assert r_lost[-50:].mean() > 4 * level and lost.recoveries == 0
     back, r_back = _kicked(env, 60, 40, 400.0)
     assert back.recaptures == 1 and any(e.startswith("loop lost") for _, e in back.events)
     assert not back.modulation_request and not env.modulated  # the modulation is off again
@@ -319,11 +319,9 @@ def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_t
 def test_the_lost_loop_coordinates_are_the_commands_kl_coefficients_in_nm_rms(tiny_env):
     """A command image of KL mode i at ``a`` nm RMS over the pupil has coefficient ``a`` on mode i and 0 on the
     others (pupil-orthonormal modes); the supervisor scores each in units of its own usual mean square."""
-    from po4ao.control.supervisor import kl_coefficients
-
     cal = tiny_env.calibration
     n = cal.n_controlled
-    coefficients = kl_coefficients(cal.controlled_modes, cal.gram, tiny_env.active_mask)
+    coefficients = command_coefficients(tiny_env.model)
     for mode in (0, n // 2, n - 1):
         command = tiny_env.to_grid(cal.controlled_modes[:, mode] * 30.0)
         assert tiny_env.bench.rms_nm(tiny_env.bench.dm.opd(cal.controlled_modes[:, mode] * 30e-9)) \

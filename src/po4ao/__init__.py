@@ -1,3 +1,66 @@
-"""po4ao: Policy Optimization for Adaptive Optics (Nousiainen et al. 2022) on a simulated XAO bench."""
+"""po4ao: Policy Optimization for Adaptive Optics (Nousiainen et al. 2022), on your loop or on our simulated bench.
 
-__version__ = "0.1.0"
+The public API (what users write against; everything else may move):
+
+* :class:`ActuatorGrid`: an RTC's actuator vector <-> the policy's 2-D image.
+* :class:`LoopModel`: the loop's calibration and timing (reconstructor, modal basis, delay, leak, stroke, rate).
+* :class:`AOLoop`: the protocol a loop implements (``reset``, ``step(command) -> signals``, ``command``), with the
+  optional capabilities :class:`Modulation` and :class:`Diagnostics`.
+* :class:`PO4AOController`: Algorithm 1 with its supervisor, ``command = ctl.step(signals)`` once a frame.
+* :class:`IntegratorController`, :class:`ModalIntegratorController`, :class:`LoopController`: the classical
+  controllers in the same shape; :func:`gain_search` tunes the integrator on observations; :func:`run_loop` drives
+  any loop with any of them.
+
+Names are imported on first use, so ``import po4ao`` stays light.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.2.0"
+
+_EXPORTS = {
+    "ActuatorGrid": "po4ao.loop", "LoopModel": "po4ao.loop", "AOLoop": "po4ao.loop", "Modulation": "po4ao.loop",
+    "Diagnostics": "po4ao.loop", "ProjectionFactors": "po4ao.loop", "LoopModelError": "po4ao.loop",
+    "GridError": "po4ao.loop",
+    "LoopController": "po4ao.controllers", "IntegratorController": "po4ao.controllers",
+    "ModalIntegratorController": "po4ao.controllers", "SignalError": "po4ao.controllers",
+    "PO4AOController": "po4ao.training", "LoopEnv": "po4ao.env", "gain_search": "po4ao.tuning",
+    "run_loop": "po4ao.drive", "LoopRecord": "po4ao.drive",
+    "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config",
+}
+
+__all__ = ["AOLoop", "ActuatorGrid", "Diagnostics", "GridError", "IntegratorController", "LoopController",
+           "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
+           "PO4AOConfig", "PO4AOController", "ProjectionFactors", "SignalError", "SupervisorConfig", "gain_search",
+           "run_loop"]
+
+if TYPE_CHECKING:
+    from .config import PO4AOConfig, SupervisorConfig
+    from .controllers import IntegratorController, LoopController, ModalIntegratorController, SignalError
+    from .drive import LoopRecord, run_loop
+    from .env import LoopEnv
+    from .loop import (
+        ActuatorGrid,
+        AOLoop,
+        Diagnostics,
+        GridError,
+        LoopModel,
+        LoopModelError,
+        Modulation,
+        ProjectionFactors,
+    )
+    from .training import PO4AOController
+    from .tuning import gain_search
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'po4ao' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

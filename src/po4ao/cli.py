@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
-from .control.registry import DEFAULT_COMPARISON, runnable
 from .io import check_output_dir, remove_stale, save_npz, staged_dir
+from .registry import DEFAULT_COMPARISON, runnable
 from .sweep import ENGINES, Engine, EngineError
 
 
@@ -199,10 +199,12 @@ def _write_summary(path: Path, summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
-    from .control.registry import CONTROLLERS, Setup, build
-    from .env import NonFiniteAction, make_env
+    from .env import NonFiniteAction
+    from .registry import CONTROLLERS, Setup, build
     from .report import run_figures
-    from .runner import bench_facts, gain_search, run_controller, run_dir
+    from .runner import bench_facts, run_controller, run_dir
+    from .sim import make_env
+    from .tuning import gain_search
 
     _positive("frames", args.frames)
     cfg = _load_cfg(args)
@@ -218,21 +220,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
     with staged_dir(target, error=CLIError) as tmp:
         env = make_env(cfg, args.cache_dir)
-        scores = None
+        scores, details = None, None
         if CONTROLLERS[args.controller].needs_gain:
             if gain is None:
-                gain, scores = gain_search(env, args.seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames,
-                                           progress=not args.quiet)
+                search = gain_search(env, args.seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames,
+                                     progress=not args.quiet)
+                gain, scores, details = search.gain, {str(k): v for k, v in search.scores.items()}, search.describe()
         else:
             gain = None
-        setup = Setup(gain if gain is not None else cfg.loop.gain, env, args.seed, not args.quiet)
+        setup = Setup(gain if gain is not None else cfg.loop.gain, env, cfg, args.seed, not args.quiet)
         controller = build(args.controller, setup)  # the tuned ones record and fit on this seed first
         try:
-            tel, summ = run_controller(cfg, env, controller, args.frames, args.seed, progress=not args.quiet)
+            tel, summ = run_controller(env, controller, args.frames, args.seed, cfg.eval.frames,
+                                       progress=not args.quiet)
         except NonFiniteAction as exc:
             raise CLIError(f"{args.controller} diverged: {exc}; nothing was written") from None
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
-                   "gain": gain, "gain_search": scores, **({"tuning": setup.tuning} if setup.tuning else {}),
+                   "gain": gain, "gain_search": scores, **({"gain_search_details": details} if details else {}),
+                   **({"tuning": setup.tuning} if setup.tuning else {}),
                    **summ, **bench_facts(env)}
         (tmp / "config.yaml").write_text(dump_config(cfg))
         save_npz(tmp / "telemetry.npz", tel.arrays(""))
@@ -248,8 +253,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from .config import load_config
     from .runner import run_dir
-    from .runner_po4ao import read_training, run_training
     from .threads import apply_threads
+    from .training import read_training
+    from .training.bench import run_training
 
     _positive("frames", args.frames)
     progress = not args.quiet
@@ -301,8 +307,9 @@ def _print_summary(s: dict) -> None:
                   f"{band['from_lambda_over_d']:g}-{band['to_lambda_over_d']:g} lambda/D")
     sv = s["supervisor"]
     print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
-          f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv.get('recaptures', 0)} recaptures, "
-          f"{sv['rollbacks']} rollbacks; worst episode after warm-up "
+          f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv.get('recoveries', 0)} lost loops recovered "
+          f"({sv.get('recaptures', 0)} with modulation), {sv.get('frames_lost_after_handover', 0)} frames lost after "
+          f"the hand-over, {sv['rollbacks']} rollbacks; worst episode after warm-up "
           f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
           f"the integrator's residual")
     print(f"  first episode beating the integrator: "
@@ -311,17 +318,11 @@ def _print_summary(s: dict) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .config import changed_config
-    from .env import make_env
-    from .runner_po4ao import (
-        build_summary,
-        conditions_changed,
-        final_evaluation,
-        integrator_level,
-        read_training,
-        resume_state,
-        write_outputs,
-    )
+    from .sim import make_env
     from .threads import apply_threads
+    from .training import read_training, resume_state
+    from .training.bench import conditions_changed, final_evaluation, integrator_level
+    from .training.summary import build_summary, write_outputs
 
     _positive("frames", args.frames)
     saved = read_training(args.checkpoint)
@@ -330,18 +331,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     apply_threads(cfg.threads)
     _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)
-    state = resume_state(saved, env)
+    state = resume_state(saved, env.model)
     if conditions_changed(trained, cfg):  # the supervisor's reference: the integrator on these conditions
-        state.integrator_level_nm2 = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
+        state.integrator_level = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
     frames = args.frames or cfg.eval.frames
     src = Path(args.checkpoint)
     if src.name == "checkpoint":
         src = src.parent
     target = Path(args.out) if args.out else src / "evaluation"
     with staged_dir(target, allow_existing=args.out is None, error=CLIError) as tmp:
-        evaluation, arrays = final_evaluation(state, env, frames, not args.quiet)
-        summary = build_summary(state, env, evaluation, frames)
-        write_outputs(tmp, state, summary, arrays)
+        evaluation, arrays = final_evaluation(state, env, cfg, frames, not args.quiet)
+        summary = build_summary(state, cfg, env, evaluation, frames)
+        write_outputs(tmp, state, cfg, summary, arrays)
     _print_summary(summary)
     print(f"report: {target}")
     return 0

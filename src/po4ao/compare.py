@@ -6,7 +6,7 @@ Per seed S, on the bench of the config:
 2. PO4AO, if asked, is trained on seed S (a ``po4ao train`` run folder under ``seed{S}/po4ao``), and its final
    evaluation (under its supervisor) is taken as it is;
 3. the tuned classical controllers record the integrator at that gain on seed S for PO4AO's warm-up budget and
-   fit on the record (modal gains, the EOF filter: :mod:`po4ao.control.tuning`);
+   fit on the record (modal gains, the EOF filter: :mod:`po4ao.tuning`);
 4. every classical controller is evaluated as PO4AO's final evaluation is: seed ``S + eval.seed_offset``,
    ``eval.settle_frames`` of the integrator, then ``eval.frames`` with the science path on every frame. Same
    seed, same turbulence and, frame by frame, the same noise draws for all.
@@ -24,14 +24,15 @@ from typing import Any
 import numpy as np
 
 from .config import Config, dump_config
-from .control.registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
-from .control.tuning import record_pol, warmup_frames
-from .env import NonFiniteAction, make_env
-from .experiments.grid import fmt, write_results
+from .env import NonFiniteAction
+from .experiments.grid import excess_removed, fmt, write_results
 from .io import atomic_write_text
-from .metrics import contrast_gain, contrast_gain_range, corrected_band, median_in_range
-from .runner import evaluate, gain_search, summarise
-from .runner_po4ao import run_training
+from .metrics import contrast_gains, corrected_band, median_in_range
+from .registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
+from .runner import evaluate, summarise
+from .sim import make_env
+from .training.bench import run_training
+from .tuning import gain_search, record_pol, warmup_frames
 
 DEFAULT_CONTROLLERS = DEFAULT_COMPARISON
 
@@ -55,7 +56,9 @@ def _bands(control_radius: float) -> dict[str, tuple[float, float]]:
 
 def scalar_metrics(result: dict[str, Any], control_radius: float, lyot: bool) -> dict[str, float | None]:
     """The table's numbers of one controller's evaluation."""
-    out: dict[str, float | None] = {"residual_rms_nm": result["residual_rms_nm"], "strehl": result["strehl"],
+    out: dict[str, float | None] = {"residual_rms_nm": result["residual_rms_nm"],
+                                    "residual_controlled_rms_nm": result.get("residual_controlled_rms_nm"),
+                                    "strehl": result["strehl"],
                                     "observed_power_nm2": -result["reward_mean"]}
     prof = result.get("contrast_profile")
     profiles = ("raw_contrast", "speckle_variance") if lyot else ("raw_contrast",)
@@ -73,7 +76,8 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
     """One seed of the comparison; writes and returns ``folder/results.json``'s content."""
     folder.mkdir(parents=True, exist_ok=True)
     env = make_env(cfg, cache_dir)
-    gain, scores = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    search = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    gain, scores = search.gain, search.scores
     results: dict[str, Any] = {}
     if "po4ao" in controllers:
         summary = _finished_training(folder / "po4ao", episodes)  # a comparison killed after training resumes here
@@ -84,16 +88,16 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
             "train_seconds_per_episode": summary["train_seconds_per_episode"],
             "worst_episode_rms_ratio": summary["worst_episode_rms_ratio"]}}
     tuned = [n for n in controllers if n in ("modal-integrator", "eof")]
-    record = record_pol(env, seed, gain, warmup_frames(env), progress) if tuned else None
+    record = record_pol(env, seed, gain, warmup_frames(cfg), progress) if tuned else None
     eval_seed = seed + cfg.eval.seed_offset
     for name in controllers:
         if name == "po4ao":
             continue
-        setup = Setup(gain, env, seed, progress, record=record)
+        setup = Setup(gain, env, cfg, seed, progress, record=record)
         ctrl = build(name, setup)
         env.reset(seed=eval_seed)
-        if hasattr(ctrl, "initial_command_nm"):  # the bench's starting command is known to the controller
-            ctrl.initial_command_nm = env.command_image_nm
+        if hasattr(ctrl, "initial_command"):  # the bench's starting command is known to the controller
+            ctrl.initial_command = env.command_image
         try:
             tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
         except NonFiniteAction as exc:  # recorded as what it is; the other controllers still run
@@ -105,8 +109,8 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
         if hasattr(ctrl, "describe"):
             results[name]["after_evaluation"] = ctrl.describe()
     out = {"seed": seed, "eval_seed": eval_seed, "gain": gain, "gain_search": {str(k): v for k, v in scores.items()},
-           "warmup_frames": warmup_frames(env), "controllers": list(controllers), "results": results,
-           "control_radius_lambda_over_d": env.control_radius_lambda_over_d}
+           "gain_search_details": search.describe(), "warmup_frames": warmup_frames(cfg), "controllers": list(controllers), "results": results,
+           "control_radius_lambda_over_d": env.loop.control_radius_lambda_over_d}
     atomic_write_text(folder / "results.json", json.dumps(out, indent=2))
     return out
 
@@ -139,9 +143,9 @@ def _gains_over_integrator(results: dict[str, Any], name: str, control_radius: f
     own = results[name].get("contrast_profile")
     if it is None or own is None or "diverged" in results.get("integrator", {}):
         return {"contrast_gain_2-6": None, "contrast_gain_band_min": None, "contrast_gain_band_max": None}
-    band = contrast_gain_range(it, own, *corrected_band(control_radius))
-    return {"contrast_gain_2-6": contrast_gain(it, own, 2.0, 6.0),
-            "contrast_gain_band_min": band and band[0], "contrast_gain_band_max": band and band[1]}
+    g = contrast_gains(it, own, control_radius)
+    return {"contrast_gain_2-6": g.median_2_6, "contrast_gain_band_min": g.band_min,
+            "contrast_gain_band_max": g.band_max}
 
 
 def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: bool) -> dict[str, Any]:
@@ -159,6 +163,8 @@ def aggregate(seeds: list[dict[str, Any]], controllers: Sequence[str], lyot: boo
         for row, s in zip(rows, ran):
             it = s["results"].get("integrator", {}).get("residual_rms_nm")
             row["power_vs_integrator"] = (row["residual_rms_nm"] / it) ** 2 if it else None
+            ref = s["results"].get("ideal", {}).get("residual_rms_nm")
+            row["excess_removed"] = excess_removed(it, row["residual_rms_nm"], ref)
             row.update(_gains_over_integrator(s["results"], name, cr))
         for key in rows[0]:
             vals = [float(v) for r in rows if (v := r.get(key)) is not None]
@@ -192,8 +198,10 @@ def _choices(seed_result: dict[str, Any]) -> dict[str, Any]:
 def report(result: dict[str, Any]) -> str:
     cr = result["control_radius_lambda_over_d"]
     lyot = result["lyot"]
-    cols = [("residual RMS (nm)", "residual_rms_nm", ".1f"), ("residual power / integrator", "power_vs_integrator",
-                                                               ".2f"),
+    cols = [("residual RMS (nm)", "residual_rms_nm", ".1f"),
+            ("in the controlled modes (nm)", "residual_controlled_rms_nm", ".1f"),
+            ("residual power / integrator", "power_vs_integrator", ".2f"),
+            ("share of the excess over the reference removed", "excess_removed", ".2f"),
             (f"Strehl at {result['science_wavelength_um']:.2f} um", "strehl", ".4f"),
             ("raw contrast 2-6 lambda/D", "raw_contrast_2-6", ".2e"),
             (f"raw contrast 6-{cr:g} lambda/D", f"raw_contrast_6-{cr:g}", ".2e"),

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 
@@ -60,6 +63,41 @@ def contrast_gain_range(reference: dict, candidate: dict, lo: float, hi: float,
     if not sel.any():
         return None
     return float(ratio[sel].min()), float(ratio[sel].max())
+
+
+@dataclass(frozen=True)
+class ContrastGains:
+    """A candidate's gain over a reference, per separation band, from two ``contrast_profile`` dicts."""
+
+    median_2_6: float | None
+    """Median over 2-6 lambda/D of the per-annulus ratio reference / candidate."""
+    median_outer: float | None
+    """The same over 6 lambda/D to the control radius (None when the control radius is within 6)."""
+    band: tuple[float, float]
+    """:func:`corrected_band` of the control radius (lambda/D)."""
+    band_min: float | None
+    """The smallest per-annulus gain over ``band``."""
+    band_max: float | None
+    control_radius: float
+
+    def medians(self) -> dict[str, float | None]:
+        """``{"2-6_lambda_over_d": .., "6-CR_lambda_over_d": ..}`` as ``summary.json`` writes them."""
+        return {"2-6_lambda_over_d": self.median_2_6, f"6-{self.control_radius:g}_lambda_over_d": self.median_outer}
+
+    def band_range(self) -> dict[str, Any]:
+        return {"from_lambda_over_d": self.band[0], "to_lambda_over_d": self.band[1], "min": self.band_min,
+                "max": self.band_max}
+
+
+def contrast_gains(reference: dict, candidate: dict, control_radius: float,
+                   key: str = "raw_contrast") -> ContrastGains:
+    """``candidate``'s gain over ``reference`` on the ``key`` profile (``raw_contrast`` or ``speckle_variance``):
+    the medians over 2-6 lambda/D and beyond, and the per-annulus extremes over the corrected band."""
+    band = corrected_band(control_radius)
+    r = contrast_gain_range(reference, candidate, *band, key=key)
+    return ContrastGains(contrast_gain(reference, candidate, 2.0, 6.0, key),
+                         contrast_gain(reference, candidate, 6.0, control_radius, key), band,
+                         r[0] if r else None, r[1] if r else None, float(control_radius))
 
 
 def mean_image(image_sum: np.ndarray, n: int) -> np.ndarray:

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .control.registry import CONTROLLERS
+from .registry import CONTROLLERS
 
 COLORS = {name: spec.color for name, spec in CONTROLLERS.items()}
 STYLES = {name: spec.style for name, spec in CONTROLLERS.items()}

@@ -1,7 +1,8 @@
-"""Episodes, the gain search, evaluations and the PO4AO training loop (Algorithm 1).
+"""Rollouts, evaluations and their telemetry, on any loop.
 
-Everything here talks to the bench through :class:`~po4ao.env.AOEnv` and to controllers through
-:class:`~po4ao.control.Controller`, so the integrator, the reference and PO4AO are run alike.
+Everything here talks to the loop through :class:`~po4ao.env.LoopEnv` (any :class:`~po4ao.loop.AOLoop`) and to
+controllers through :class:`~po4ao.control.Controller`, so the integrator, the reference and PO4AO are run alike.
+The truth a simulator reports (``info``) is recorded as telemetry and never handed to a controller.
 """
 
 from __future__ import annotations
@@ -14,10 +15,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import Config
 from .control import BenchDriver, Controller, Integrator
-from .control.tuning import bench_score
-from .env import AOEnv
+from .env import LoopEnv
+from .loop import Diagnostics
 from .metrics import mean_image, temporal_variance
 
 StepHook = Callable[[np.ndarray, np.ndarray, float, np.ndarray], None]
@@ -29,7 +29,11 @@ class Telemetry:
     """Per-frame loop telemetry and accumulated science images."""
 
     residual_rms_nm: list[float] = field(default_factory=list)
+    residual_controlled_rms_nm: list[float] = field(default_factory=list)
+    """The true residual's RMS in the controlled modes (science frames; NaN elsewhere)."""
     reward: list[float] = field(default_factory=list)
+    power: list[float] = field(default_factory=list)
+    """Observed power in the loop model's inner product (``info['observed_power']``)."""
     strehl: list[float] = field(default_factory=list)
     reward_noiseless: list[float] = field(default_factory=list)
     """The reward a noiseless sensor would have given (science frames; NaN elsewhere): the residual's share
@@ -73,7 +77,7 @@ class Telemetry:
         return out
 
 
-def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: np.ndarray, *, science_every: int = 0,
+def rollout(env: LoopEnv, controller: Controller | BenchDriver, frames: int, obs: np.ndarray, *, science_every: int = 0,
             telemetry: Telemetry | None = None, hook: StepHook | None = None, progress: bool = False,
             desc: str = "") -> tuple[Telemetry, np.ndarray]:
     """Run ``frames`` loop frames from observation ``obs``; returns the telemetry and the last observation.
@@ -91,7 +95,7 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
                 action = np.zeros_like(obs)
             else:
                 action = controller.act(obs)
-                # a controller may ask for the pyramid's modulation (the supervisor's recapture of a lost loop)
+                # a controller may ask for the sensor's recapture mode (the supervisor's recapture of a lost loop)
                 want = getattr(controller, "modulation_request", None)
                 if want is not None and want != env.modulated:
                     env.set_modulated(want)
@@ -100,7 +104,9 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
                 hook(obs, action, reward, nxt)
             # simulator diagnostics (truth): a hardware backend leaves them out, and they are never fed back
             tel.residual_rms_nm.append(info.get("residual_rms_nm", np.nan))
+            tel.residual_controlled_rms_nm.append(info.get("residual_controlled_rms_nm", np.nan))
             tel.reward.append(reward)
+            tel.power.append(info.get("observed_power", -reward))
             tel.strehl.append(info.get("strehl", np.nan))
             tel.reward_noiseless.append(info.get("reward_noiseless", np.nan))
             if "science" in info:
@@ -111,17 +117,7 @@ def rollout(env: AOEnv, controller: Controller | BenchDriver, frames: int, obs: 
     return tel, obs
 
 
-def gain_search(env: AOEnv, seed: int, candidates: tuple[float, ...], frames: int,
-                progress: bool = False) -> tuple[float, dict[float, float]]:
-    """Run the integrator at each gain on the same turbulence and noise; return the gain with the lowest
-    mean residual RMS over the last two thirds of the run (the first third is the closing transient)."""
-    scores = {float(g): bench_score(env, Integrator(g), seed, frames)
-              for g in tqdm(candidates, desc="gain search", disable=not progress, leave=False)}
-    best = min(scores, key=lambda k: scores[k])
-    return best, scores
-
-
-def evaluate(env: AOEnv, controller: Controller | BenchDriver, seed: int, frames: int, settle_frames: int, settle_gain: float,
+def evaluate(env: LoopEnv, controller: Controller | BenchDriver, seed: int, frames: int, settle_frames: int, settle_gain: float,
              progress: bool = False) -> Telemetry:
     """Reset to ``seed``, close the loop with the integrator for ``settle_frames``, then run ``controller``
     for ``frames`` with the science path on every frame. Every controller gets the same start."""
@@ -135,7 +131,7 @@ def evaluate(env: AOEnv, controller: Controller | BenchDriver, seed: int, frames
     return tel
 
 
-def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
+def summarise(tel: Telemetry, env: LoopEnv, window: slice | None = None) -> dict:
     """Scalar summary and the contrast profile of a telemetry record."""
     from .metrics import radial_profile
 
@@ -144,14 +140,18 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
     rew = np.asarray(tel.reward)[window]
     st = np.asarray(tel.strehl)[window]
     clean = np.asarray(tel.reward_noiseless)[window]
+    inband = np.asarray(tel.residual_controlled_rms_nm)[window]
     out: dict = {
-        "residual_rms_nm": float(np.mean(rms)),
+        # truth, where the loop reports it (a simulator); None on a bench
+        "residual_rms_nm": float(np.mean(rms)) if rms.size and np.isfinite(rms).all() else None,
+        "residual_controlled_rms_nm": float(np.nanmean(inband)) if np.isfinite(inband).any() else None,
         "strehl": float(np.nanmean(st)) if np.isfinite(st).any() else None,
         "reward_mean": float(np.mean(rew)),
+        "power_mean": float(np.mean(np.asarray(tel.power)[window])),
         "reward_mean_noiseless": float(np.nanmean(clean)) if np.isfinite(clean).any() else None,
     }
     contrast, variance = tel.raw_contrast, tel.speckle_variance
-    sci = env.science
+    sci = science_camera(env)
     if contrast is not None and variance is not None and sci is not None:
         sep, prof = radial_profile(contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
         _, var = radial_profile(variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
@@ -160,15 +160,19 @@ def summarise(tel: Telemetry, env: AOEnv, window: slice | None = None) -> dict:
     return out
 
 
-def bench_facts(env: AOEnv) -> dict:
-    """The bench's geometry and timing facts that every ``summary.json`` carries."""
-    sci = env.science
-    return {"n_actuators": env.n_actuators, "n_controlled_modes": env.calibration.n_controlled,
-            "control_radius_lambda_over_d": env.control_radius_lambda_over_d,
-            "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
-            "frame_rate_hz": env.cfg.loop.frame_rate_hz, "bootstrap": env.cfg.loop.bootstrap,
-            # the true residual the last ``modulated`` bootstrap left before frame 0 (None for the other starts)
-            "bootstrap_residual_rms_nm": env.bootstrap_residual_rms_nm}
+def science_camera(env: LoopEnv):  # type: ignore[no-untyped-def]
+    """The loop's science camera (its geometry), if it has one (a simulator's, for reports)."""
+    return getattr(env.loop, "science", None) if isinstance(env.loop, Diagnostics) else None
+
+
+def bench_facts(env: LoopEnv) -> dict:
+    """The loop's geometry and timing facts that every ``summary.json`` carries (and a simulator's own)."""
+    m = env.model
+    facts = {"n_actuators": m.n_actuators, "n_controlled_modes": m.n_controlled, "frame_rate_hz": m.frame_rate_hz,
+             "delay_frames": m.delay_frames, "command_unit": m.unit}
+    if isinstance(env.loop, Diagnostics):
+        facts.update(env.loop.facts())
+    return facts
 
 
 def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> Path:
@@ -183,11 +187,12 @@ def science_window(frames: int, eval_frames: int) -> slice:
     return slice(frames - min(eval_frames, max(frames // 2, 1)), frames)
 
 
-def run_controller(cfg: Config, env: AOEnv, controller: Controller | BenchDriver, frames: int, seed: int,
+def run_controller(env: LoopEnv, controller: Controller | BenchDriver, frames: int, seed: int, eval_frames: int,
                    progress: bool = False) -> tuple[Telemetry, dict]:
-    """One closed-loop run from open loop; the science path runs in the summarised window only."""
+    """One closed-loop run from the loop's start; the science path runs in the summarised window only (the last
+    ``eval_frames``, at most the second half)."""
     obs, _ = env.reset(seed=seed)
-    win = science_window(frames, cfg.eval.frames)
+    win = science_window(frames, eval_frames)
     tel, obs = rollout(env, controller, win.start, obs, progress=progress, desc=f"{controller.name} (closing)")
     tel, _ = rollout(env, controller, frames - win.start, obs, science_every=1, telemetry=tel, progress=progress,
                      desc=f"{controller.name} (science)")

@@ -1,6 +1,6 @@
 """Calibration: KL basis, interaction matrix, reconstructors and their FITS cache."""
 
-from ..types import ProjectionFactors
+from ..loop import ProjectionFactors
 from .calibration import (
     CacheError,
     Calibration,

@@ -20,8 +20,8 @@ from astropy.io.fits.verify import VerifyError
 
 from ..config import Config
 from ..io import atomic_write
+from ..loop import ProjectionFactors
 from ..optics import Bench
-from ..types import ProjectionFactors
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
 from .kl import kl_basis
 
@@ -63,20 +63,9 @@ class Calibration:
 
     def projection_factors(self) -> ProjectionFactors:
         """The pupil-orthogonal projection of a command onto the controlled KL modes (``B^+ B`` of the paper)
-        as two thin float32 factors, never a dense n_act^2 matrix.
-
-        ``P = K_c K_c^T G``. When more than half the modes are kept and the KL set spans every mirror
-        shape but piston, the cheaper, equal form ``P = I - K_r K_r^T G`` is used, with ``K_r`` the
-        filtered modes plus the pupil-normalised piston.
-        """
-        n_act, n_modes = self.kl_modes.shape
-        n_rest = n_modes - self.n_controlled + 1
-        if n_modes == n_act - 1 and n_rest < self.n_controlled:
-            p = self.piston / np.sqrt(self.piston @ self.gram @ self.piston)
-            k = np.concatenate([self.kl_modes[:, self.n_controlled:], p[:, None]], axis=1)
-            return ProjectionFactors((self.gram @ k).astype(np.float32), k.T.astype(np.float32), True)
-        k = self.controlled_modes
-        return ProjectionFactors((self.gram @ k).astype(np.float32), k.T.astype(np.float32), False)
+        as two thin float32 factors, never a dense n_act^2 matrix (the complement form, through the filtered modes
+        and piston, when that is cheaper: :meth:`ProjectionFactors.from_basis`)."""
+        return ProjectionFactors.from_basis(self.kl_modes, self.n_controlled, self.gram, self.piston)
 
 
 def calibration_key(cfg: Config) -> str:

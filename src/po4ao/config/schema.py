@@ -387,6 +387,13 @@ class PO4AOConfig:
     handover_margin: float = 0.02
     """A policy version is offered to the loop only if its predicted residual power over the planning horizon,
     on held-out windows, is below ``(1 - margin)`` times the integrator's through the same models."""
+    objective: str = "model"
+    """The residual power the policy minimises through the model: ``model`` (in the loop model's inner product,
+    the mean square over the pupil of the residual's mirror shape for our bench) or ``euclidean`` (the paper's
+    ``||o||^2`` over the actuators). The two agree where actuator values weigh like optical path; where they do not
+    (a basis whose poorly seen modes move little optical path per unit command), a policy minimising the Euclidean
+    power trades the optical path for the noise of those modes: measured on a loop with a hexagonal mirror and a
+    Shack-Hartmann sensor, 0.5x the integrator's Euclidean power and 3.5x its true residual power."""
 
     def __post_init__(self) -> None:
         _finite(self, "po4ao")
@@ -414,6 +421,8 @@ class PO4AOConfig:
                f"must be 'pol' or 'state', got {self.dynamics_input!r:.40}")
         _check(0 < self.validation_fraction < 0.5, "po4ao.validation_fraction", "must be in (0, 0.5)")
         _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
+        _check(self.objective in ("model", "euclidean"), "po4ao.objective",
+               f"must be 'model' or 'euclidean', got {self.objective!r:.40}")
 
 
 @dataclass(frozen=True)
@@ -424,8 +433,8 @@ class SupervisorConfig:
     enabled: bool = True
     """Arm the supervisor (off: the policy drives unchecked once offered, as in the paper)."""
     reference_frames: int = 300
-    """Integrator level: mean observed residual power ``||o_t||^2`` over the last this many frames the plain
-    integrator drove."""
+    """Integrator level: mean observed residual power (in the loop model's inner product) over the last this many
+    frames the plain integrator drove."""
     ema_frames: int = 20
     """Time constant (frames) of the running residual power compared with the integrator level."""
     trip_ratio: float = 2.0
@@ -439,9 +448,10 @@ class SupervisorConfig:
     command_ratio: float = 2.0
     """Trip when the command's RMS exceeds this multiple of its RMS while the integrator drove. This catches
     a command walking off in a direction the sensor sees poorly (a pyramid's optical gain collapses at large
-    residuals, so the observed power alone can stay low while the true residual grows). On the stroke trip
-    (a saturated mirror the integrator may not recover) the mirror is put back on the last command the
-    integrator left it at; every other trip hands over bumpless, unless the mirror is restored (``restore_frames``)."""
+    residuals, so the observed power alone can stay low while the true residual grows). A stroke trip (a mirror
+    near saturation is not a state the integrator is known to hold) puts the mirror back on the last good command
+    if there is a fresh one (``restore_frames``), else flattens it and closes the loop again; every other trip hands
+    over bumpless, unless the mirror is restored."""
     probation_frames: int = 100
     """A newly offered policy drives this many frames on probation before it is accepted."""
     probation_ratio: float = 1.05
@@ -461,11 +471,21 @@ class SupervisorConfig:
     """A move is *usual* if its RMS is at most this multiple of the RMS by which the plain integrator's own
     command moves over as many frames (the turbulence's share of a change). A restore from a command the
     present one has not walked off from would cost more in temporal error than the learned actions did."""
+    recover_lost: bool = True
+    """Judge the loop while the fallback drives: when the running observed power (time constant ``ema_frames``)
+    stays above ``trip_ratio`` times the integrator's level, or an actuator at ``stroke_fraction`` of the stroke,
+    for ``lost_frames`` frames in a row, the loop is lost (the integrator cannot bring it back: measured on a
+    coarse-pitch 8 m bench, a walk-off to 1.1 um stayed there for 1500 frames). The mirror is flattened and the
+    loop closed again (with ``recapture_frames`` of the modulated pyramid where set), and the integrator's level is
+    measured anew."""
     recapture_frames: int = 0
-    """Recapture a lost loop (0: never): the mirror is flattened and an integrator at ``loop.bootstrap_gain``
-    closes the loop with the pyramid modulated (``loop.bootstrap_modulation_*``, its own interaction matrix)
-    for this many frames; then the modulation goes off and the fallback drives. What a real non-modulated
-    pyramid does when it has lost its loop; needs ``wfs.kind: pyramid``."""
+    """Close a lost loop again with the sensor's recapture mode (0: with the sensor as it is): the mirror is
+    flattened and an integrator at ``recapture_gain`` closes the loop with the pyramid modulated
+    (``loop.bootstrap_modulation_*``, its own interaction matrix) for this many frames; then the modulation goes
+    off and the fallback drives. What a real non-modulated pyramid does when it has lost its loop (it does not
+    close from a flat mirror); needs ``wfs.kind: pyramid``. Also judges the command's modes (``lost_ratio``)."""
+    recapture_gain: float = 0.5
+    """The integrator gain of a recapture, on the modulated pyramid."""
     lost_ratio: float = 2.0
     """The loop counts as lost when, for ``lost_frames`` frames in a row under the fallback, the command's
     controlled KL coefficients, squared and each in units of its mean square while the plain integrator held the
@@ -491,6 +511,8 @@ class SupervisorConfig:
                f"must be an integer in [0, 1e4], got {self.restore_frames}")
         _check(isinstance(self.recapture_frames, int) and 0 <= self.recapture_frames <= 10**5,
                "supervisor.recapture_frames", f"must be an integer in [0, 1e5], got {self.recapture_frames}")
+        _check(0 < self.recapture_gain <= 2, "supervisor.recapture_gain",
+               f"must be in (0, 2], got {self.recapture_gain}")
         _check(1 < self.lost_ratio <= 1e6, "supervisor.lost_ratio", f"must be in (1, 1e6], got {self.lost_ratio}")
         _check(isinstance(self.lost_frames, int) and 1 <= self.lost_frames <= 10**5, "supervisor.lost_frames",
                f"must be an integer in [1, 1e5], got {self.lost_frames}")

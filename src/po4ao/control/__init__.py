@@ -1,9 +1,10 @@
-"""Controllers: one small interface (:class:`Controller`) for the integrator, the reference and PO4AO."""
+"""Controller laws on the actuator grid's image: one small interface (:class:`Controller`) for the integrator, the
+modal integrator, the EOF predictor, the reference and PO4AO. They need the loop model only, never a simulator."""
 
 from .base import BenchDriver, Controller
-from .eof import EOFController
+from .eof import EOFLaw
 from .ideal import InstantaneousReference
 from .integrator import Integrator
 from .modal_integrator import ModalIntegrator
 
-__all__ = ["BenchDriver", "Controller", "EOFController", "InstantaneousReference", "Integrator", "ModalIntegrator"]
+__all__ = ["BenchDriver", "Controller", "EOFLaw", "InstantaneousReference", "Integrator", "ModalIntegrator"]

@@ -7,12 +7,15 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 if TYPE_CHECKING:  # the environment is only named in a signature
-    from ..env import AOEnv
+    from ..env import LoopEnv
 
 
 @runtime_checkable
 class Controller(Protocol):
-    """Maps the observation ``o_t`` (actuator-grid image, nm) to the differential command ``a_t`` (nm)."""
+    """Maps the observation ``o_t`` (actuator-grid image, command units) to the differential command ``a_t``.
+
+    A controller that asks the loop for its sensor's recapture mode has a ``modulation_request`` attribute (the
+    supervisor); whoever steps the loop passes it on."""
 
     name: str
 
@@ -39,5 +42,5 @@ class BenchDriver(Protocol):
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """As :meth:`Controller.observe` (a reference without history ignores it)."""
 
-    def drive(self, env: AOEnv) -> tuple[np.ndarray, float, dict[str, Any]]:
+    def drive(self, env: LoopEnv) -> tuple[np.ndarray, float, dict[str, Any]]:
         """Advance the bench one frame; return (observation, reward, info) as ``env.step`` does."""

@@ -105,7 +105,7 @@ def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], re
     return fit_predictor(pol, best[1], delay, best[2], neighbours), scores
 
 
-class EOFController:
+class EOFLaw:
     """POL linear predictive control with a rolling buffer and periodic refits.
 
     Parameters
@@ -140,11 +140,11 @@ class EOFController:
         self.reset()
 
     @property
-    def initial_command_nm(self) -> np.ndarray:
+    def initial_command(self) -> np.ndarray:
         return self.basis.image(self.track.initial)
 
-    @initial_command_nm.setter
-    def initial_command_nm(self, image: np.ndarray) -> None:
+    @initial_command.setter
+    def initial_command(self, image: np.ndarray) -> None:
         """The command the bench starts from (a bootstrapped loop), so the POL coefficients are absolute."""
         self.track.initial = self.basis.coefficients(image)
         self.track.reset()

@@ -1,7 +1,8 @@
 """KL-modal views of the actuator-grid observations and commands, shared by the modal controllers.
 
-Units: a KL coefficient ``c = K^T G v`` of a command ``v`` in nm is the nm RMS over the pupil of that mode's
-part of the mirror shape (``K^T G K = I``, :class:`~po4ao.calibration.Calibration`).
+Units: a coefficient ``c = A v`` of a command ``v`` (``A`` the dual of the controlled modes in the loop model's inner
+product, :attr:`~po4ao.loop.LoopModel.analysis`) is in the command's unit; for our bench's KL modes, orthonormal in
+the pupil Gram matrix, it is the nm RMS over the pupil of that mode's part of the mirror shape.
 """
 
 from __future__ import annotations
@@ -11,47 +12,46 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..loop import ActuatorGrid
+
 if TYPE_CHECKING:
-    from ..env import AOEnv
+    from ..loop import LoopModel
 
 
 class ModalBasis:
-    """Projection of grid images onto the controlled KL modes and back.
+    """Projection of grid images onto the controlled modes and back.
 
     Parameters
     ----------
-    modes : (n_act, n_modes) controlled KL command vectors, pupil-orthonormal.
-    gram : (n_act, n_act) pupil-mean Gram matrix of the influence functions.
-    active : (n*n,) boolean mask of the active actuators on the grid.
-    grid_shape : (n, n).
+    modes : (n_act, n_modes) controlled mode commands.
+    analysis : (n_modes, n_act) their dual (``analysis @ modes = I``).
+    grid : the actuator grid (:class:`~po4ao.loop.ActuatorGrid`).
     """
 
-    def __init__(self, modes: np.ndarray, gram: np.ndarray, active: np.ndarray, grid_shape: tuple[int, int]) -> None:
+    def __init__(self, modes: np.ndarray, analysis: np.ndarray, grid: ActuatorGrid) -> None:
         self.modes = np.asarray(modes, dtype=np.float64)
-        self.analysis = self.modes.T @ np.asarray(gram, dtype=np.float64)
-        self.active_flat = np.flatnonzero(np.asarray(active).reshape(-1))
-        self.grid_shape = tuple(grid_shape)
-        if self.active_flat.size != self.modes.shape[0]:
-            raise ValueError(f"modes: {self.modes.shape[0]} rows for {self.active_flat.size} active actuators")
+        self.analysis = np.asarray(analysis, dtype=np.float64)
+        self.grid = grid
+        self.grid_shape = grid.shape
+        if grid.n_active != self.modes.shape[0] or self.analysis.shape != self.modes.shape[::-1]:
+            raise ValueError(f"modes: {self.modes.shape} and analysis {self.analysis.shape} do not fit "
+                             f"{grid.n_active} actuators")
 
     @classmethod
-    def of(cls, env: AOEnv) -> ModalBasis:
-        cal = env.calibration
-        return cls(cal.controlled_modes, cal.gram, cal.active, env.grid_shape)
+    def of(cls, model: LoopModel) -> ModalBasis:
+        return cls(model.controlled_modes, model.analysis, model.grid)
 
     @property
     def n_modes(self) -> int:
         return int(self.modes.shape[1])
 
     def coefficients(self, image: np.ndarray) -> np.ndarray:
-        """Grid image (nm) -> KL coefficients (nm RMS)."""
-        return self.analysis @ np.asarray(image, dtype=np.float64).reshape(-1)[self.active_flat]
+        """Grid image -> mode coefficients."""
+        return self.analysis @ self.grid.to_vector(np.asarray(image, dtype=np.float64))
 
     def image(self, coefficients: np.ndarray) -> np.ndarray:
-        """KL coefficients (nm RMS) -> grid image (nm, float32)."""
-        img = np.zeros(self.grid_shape[0] * self.grid_shape[1], dtype=np.float32)
-        img[self.active_flat] = self.modes @ coefficients
-        return img.reshape(self.grid_shape)
+        """Mode coefficients -> grid image (float32)."""
+        return self.grid.to_image(self.modes @ coefficients)
 
 
 def radial_orders(n_modes: int) -> np.ndarray:

@@ -16,8 +16,8 @@ import numpy as np
 
 from ..config import Config
 from ..control.po4ao import EpisodeBuffer, PO4AOLearner
+from ..loop import ActuatorGrid, ProjectionFactors
 from ..optics import Bench
-from ..types import ProjectionFactors
 
 HOURS = 3600.0
 
@@ -74,7 +74,7 @@ def measure_costs(cfg: Config, repeats: int = 3, bench: Bench | None = None) -> 
     width = max(1, n_act // 2)
     proj = ProjectionFactors(rng.normal(size=(n_act, width)).astype(np.float32) / np.sqrt(n_act),
                              rng.normal(size=(width, n_act)).astype(np.float32) / np.sqrt(width), False)
-    learner = PO4AOLearner(pc, active, proj, seed=0, delay=cfg.loop.delay_frames)
+    learner = PO4AOLearner(pc, ActuatorGrid(active), proj, seed=0, delay=cfg.loop.delay_frames)
     buffer = EpisodeBuffer(pc.history_obs, pc.history_act, pc.ensemble_size, seed=0)
     frames = max(pc.history_obs, pc.history_act) + pc.planning_horizon + 64
     buffer.add_episode(rng.normal(size=(frames + 1, n, n)).astype(np.float32) * active,

@@ -30,10 +30,12 @@ from ..calibration import cache_path, get_bootstrap_reconstructor, get_calibrati
 from ..config import Config, load_config
 from ..control import Integrator
 from ..control.po4ao import PO4AOAgent
-from ..env import AOEnv, needs_modulated_reconstructor
+from ..env import LoopEnv
 from ..optics import Bench
-from ..runner_po4ao import build_learner, run_training
+from ..sim import SimulatedLoop, needs_modulated_reconstructor
 from ..threads import apply_threads
+from ..training.bench import run_training
+from ..training.state import build_learner
 from .cost import duration, measure_costs, median_seconds, run_seconds
 from .grid import command_line, fmt, is_done, metrics, write_results
 
@@ -56,7 +58,7 @@ def _quantiles(seconds: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "repeats": int(ms.size)}
 
 
-def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[AOEnv, dict[str, Any]]:
+def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[LoopEnv, dict[str, Any]]:
     """The calibrated bench, with what the calibration cost (or that it came from the cache)."""
     t0 = time.perf_counter()
     bench = Bench(cfg)
@@ -83,10 +85,10 @@ def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[AOEnv
     boot = None
     if needs_modulated_reconstructor(cfg):
         boot = get_bootstrap_reconstructor(cfg, bench, cal, cache_dir, progress=progress)
-    return AOEnv(cfg, bench, cal, bootstrap_reconstructor=boot), info
+    return LoopEnv(SimulatedLoop(cfg, bench, cal, bootstrap_reconstructor=boot)), info
 
 
-def timing(env: AOEnv, cfg: Config, seed: int, frames: int = 20, repeats: int = 50) -> dict[str, Any]:
+def timing(env: LoopEnv, cfg: Config, seed: int, frames: int = 20, repeats: int = 50) -> dict[str, Any]:
     """Loop frame, integrator step and PO4AO step (untrained weights: the cost does not depend on them)."""
     obs, _ = env.reset(seed=seed)
     integrator = Integrator(cfg.loop.gain)
@@ -99,7 +101,7 @@ def timing(env: AOEnv, cfg: Config, seed: int, frames: int = 20, repeats: int = 
         act.append(t1 - t0)
         step.append(time.perf_counter() - t1)
         seen.append(obs)
-    learner, _ = build_learner(cfg, env, seed, cfg.loop.gain, segments=0)
+    learner, _ = build_learner(env.model, cfg.po4ao, seed, cfg.loop.gain, segments=0)
     learner.set_scale(np.stack(seen))  # as training fixes it from the first episode
     agent = PO4AOAgent(learner.policy, learner.scale, env.grid_shape, learner.device, learner.version)
     agent.act(obs)  # warm the allocator
@@ -123,7 +125,7 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
     env, cal = calibrate(cfg, cache_dir, progress)
     times = timing(env, cfg, seeds[0])
     if progress:
-        per_seed = run_seconds(measure_costs(cfg, bench=env.bench), cfg, episodes)
+        per_seed = run_seconds(measure_costs(cfg, bench=env.loop.bench), cfg, episodes)  # type: ignore[attr-defined]
         print(f"elt-scale: one loop frame {times['frame']['median_ms']:.0f} ms, PO4AO's control step "
               f"{times['po4ao_step']['median_ms']:.1f} ms here; the short loop ({episodes} episodes of "
               f"{cfg.po4ao.episode_frames} frames, training and evaluation) takes about {duration(per_seed)} "

@@ -25,10 +25,10 @@ import numpy as np
 
 from ..config import Config, ConfigError, config_from_dict, flat_fields, load_config, read_yaml_file
 from ..io import atomic_write_text
-from ..metrics import contrast_gain, contrast_gain_range, corrected_band
-from ..runner_po4ao import run_training
+from ..metrics import contrast_gains
 from ..sweep import Engine, run_tasks
 from ..threads import apply_threads, cpus_per_task, thread_environment
+from ..training.bench import run_training
 from .cost import HOURS, Costs, duration, measure_costs, run_seconds
 
 
@@ -46,32 +46,36 @@ AGGREGATED = ("reward_ratio", "reward_ratio_noiseless", "contrast_gain_2_6", "co
               "contrast_gain_band_min", "contrast_gain_band_max", "speckle_variance_gain_band_min",
               "speckle_variance_gain_band_max",
               "worst_episode_rms_ratio", "trips", "residual_rms_nm_integrator", "residual_rms_nm_po4ao",
+              "excess_removed", "frames_lost_after_handover", "worst_episode_after_handover",
               "strehl_integrator", "strehl_po4ao", "train_seconds_per_episode")
 
 
-def _speckle_gain(s: dict[str, Any], lo: float = 2.0, hi: float = 6.0) -> float | None:
-    """Median over ``lo..hi`` lambda/D of the integrator's temporal speckle variance over PO4AO's."""
-    try:
-        ev = s["evaluation"]
-        return contrast_gain(ev["integrator"]["contrast_profile"], ev["po4ao"]["contrast_profile"], lo, hi,
-                             key="speckle_variance")
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
-def _band_gains(s: dict[str, Any]) -> dict[str, float | None]:
-    """The per-annulus gains' extremes (raw contrast, speckle variance) over :func:`~po4ao.metrics.corrected_band`,
-    from the evaluation's profiles (so older summaries get them too)."""
+def _gains(s: dict[str, Any]) -> dict[str, float | None]:
+    """The evaluation's gains over the integrator (:func:`~po4ao.metrics.contrast_gains`): raw contrast and speckle
+    variance, the median over 2-6 lambda/D and the per-annulus extremes over the corrected band (from the profiles,
+    so older summaries get them too)."""
     out: dict[str, float | None] = {}
-    for name, key in (("contrast_gain_band", "raw_contrast"), ("speckle_variance_gain_band", "speckle_variance")):
+    for name, key in (("contrast_gain", "raw_contrast"), ("speckle_variance_gain", "speckle_variance")):
         try:
             ev = s["evaluation"]
-            r = contrast_gain_range(ev["integrator"]["contrast_profile"], ev["po4ao"]["contrast_profile"],
-                                    *corrected_band(s["control_radius_lambda_over_d"]), key=key)
+            g = contrast_gains(ev["integrator"]["contrast_profile"], ev["po4ao"]["contrast_profile"],
+                               s["control_radius_lambda_over_d"], key=key)
+            out[f"{name}_band_min"], out[f"{name}_band_max"] = g.band_min, g.band_max
+            if key == "speckle_variance":
+                out["speckle_variance_gain_2_6"] = g.median_2_6
         except (KeyError, TypeError, ValueError):
-            r = None
-        out[f"{name}_min"], out[f"{name}_max"] = r if r else (None, None)
+            out[f"{name}_band_min"] = out[f"{name}_band_max"] = None
+            if key == "speckle_variance":
+                out["speckle_variance_gain_2_6"] = None
     return out
+
+
+def excess_removed(integrator: float | None, controller: float | None, reference: float | None) -> float | None:
+    """The share of the integrator's excess residual power over the reference that a controller removes:
+    ``(int^2 - ctrl^2) / (int^2 - ref^2)`` (residual RMS in, None where one is missing or there is no excess)."""
+    if integrator is None or controller is None or reference is None or integrator <= reference:
+        return None
+    return (integrator**2 - controller**2) / (integrator**2 - reference**2)
 
 
 def metrics(s: dict[str, Any]) -> dict[str, Any]:
@@ -82,9 +86,15 @@ def metrics(s: dict[str, Any]) -> dict[str, Any]:
     return {"aborted": None, "gain": s["gain"], "reward_ratio": s.get("reward_ratio"),
             "reward_ratio_noiseless": s.get("reward_ratio_noiseless"),
             "contrast_gain_2_6": cg.get("2-6_lambda_over_d"), "contrast_gain_outer": outer,
-            "speckle_variance_gain_2_6": _speckle_gain(s), **_band_gains(s),
+            **_gains(s),
             "residual_rms_nm_integrator": s.get("residual_rms_nm_integrator"),
             "residual_rms_nm_po4ao": s.get("residual_rms_nm"),
+            "residual_rms_nm_reference": s.get("residual_rms_nm_ideal"),
+            "excess_removed": excess_removed(s.get("residual_rms_nm_integrator"), s.get("residual_rms_nm"),
+                                             s.get("residual_rms_nm_ideal")),
+            "frames_lost_after_handover": sv.get("frames_lost_after_handover"),
+            "recoveries": sv.get("recoveries", 0),
+            "worst_episode_after_handover": (sv.get("worst_episode_after_handover") or {}).get("residual_rms_ratio"),
             "strehl_integrator": s.get("strehl_integrator"), "strehl_po4ao": s.get("strehl_po4ao"),
             "worst_episode_rms_ratio": s["worst_episode_rms_ratio"], "trips": sv["trips"],
             "fallback_frames_after_warmup": sv["fallback_frames_after_warmup"], "handed_over": sv["handed_over"],

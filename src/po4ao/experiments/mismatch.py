@@ -20,20 +20,13 @@ from typing import Any
 import numpy as np
 
 from ..config import load_config
-from ..env import make_env
-from ..metrics import contrast_gain
-from ..runner import gain_search
-from ..runner_po4ao import (
-    build_summary,
-    final_evaluation,
-    integrator_level,
-    read_training,
-    resume_state,
-    run_training,
-    train_po4ao,
-    write_outputs,
-)
+from ..metrics import contrast_gains
+from ..sim import make_env
 from ..threads import apply_threads
+from ..training import read_training, resume_state
+from ..training.bench import controller_for, final_evaluation, integrator_level, run_training, train_segment
+from ..training.summary import build_summary, write_outputs
+from ..tuning import gain_search
 from .grid import command_line, fmt, is_done, write_results
 
 PAPER = "PO4AO still better than the integrator close to the star; more wind-driven halo further out (Fig. mismatch)"
@@ -66,28 +59,28 @@ def run_one(preset: str, seed: int, episodes: int, recover_episodes: int, capaci
     eval_cfg = dataclasses.replace(eval_cfg, po4ao=dataclasses.replace(eval_cfg.po4ao, capacity_episodes=capacity))
     saved.cfg = eval_cfg
     env = make_env(eval_cfg, cache_dir)
-    state = resume_state(saved, env)
-    state.gain, _ = gain_search(env, seed, eval_cfg.eval.gain_candidates, eval_cfg.eval.gain_search_frames, progress)
+    state = resume_state(saved, env.model)
+    state.gain = gain_search(env, seed, eval_cfg.eval.gain_candidates, eval_cfg.eval.gain_search_frames, progress).gain
     # the supervisor compares with the integrator on the true winds, not with the level of the training winds
-    state.integrator_level_nm2 = integrator_level(env, state.gain, seed, eval_cfg.supervisor.reference_frames)
-    evaluation, arrays = final_evaluation(state, env, eval_cfg.eval.frames, progress)
-    summary = build_summary(state, env, evaluation, eval_cfg.eval.frames)
+    state.integrator_level = integrator_level(env, state.gain, seed, eval_cfg.supervisor.reference_frames)
+    evaluation, arrays = final_evaluation(state, env, eval_cfg, eval_cfg.eval.frames, progress)
+    summary = build_summary(state, eval_cfg, env, evaluation, eval_cfg.eval.frames)
     evaluated.mkdir(parents=True, exist_ok=True)
-    write_outputs(evaluated, state, summary, arrays)
+    write_outputs(evaluated, state, eval_cfg, summary, arrays)
 
     start = state.episodes_done
-    train_po4ao(state, env, recover_episodes, progress, checkpoint_dir=recovered / "checkpoint")
-    rec = build_summary(state, env, None, eval_cfg.eval.frames)
+    ctl = controller_for(eval_cfg, env, state)
+    train_segment(ctl, env, eval_cfg, recover_episodes, progress, checkpoint_dir=recovered / "checkpoint")
+    rec = build_summary(state, eval_cfg, env, None, eval_cfg.eval.frames)
     recovered.mkdir(parents=True, exist_ok=True)
-    write_outputs(recovered, state, rec, {})
+    write_outputs(recovered, state, eval_cfg, rec, {})
     log = state.log.to_dict()
     ratios = [_ratio(log, e) for e in range(start, state.episodes_done)]
     back = next((i for i, r in enumerate(ratios) if own_ratio is not None and r >= 0.9 * own_ratio), None)
-    ev_int, ev_po = evaluation["integrator"]["contrast_profile"], evaluation["po4ao"]["contrast_profile"]
-    control = env.control_radius_lambda_over_d
+    gains = contrast_gains(evaluation["integrator"]["contrast_profile"], evaluation["po4ao"]["contrast_profile"],
+                           env.loop.control_radius_lambda_over_d)
     return {"seed": seed, "integrator_gain_on_true_winds": state.gain,
-            "contrast_gain_2_6": contrast_gain(ev_int, ev_po, 2.0, 6.0),
-            "contrast_gain_outer": contrast_gain(ev_int, ev_po, 6.0, control),
+            "contrast_gain_2_6": gains.median_2_6, "contrast_gain_outer": gains.median_outer,
             "residual_rms_nm_integrator": evaluation["integrator"]["residual_rms_nm"],
             "residual_rms_nm_po4ao": evaluation["po4ao"]["residual_rms_nm"],
             "ratio_on_own_winds": own_ratio, "recovery_ratios": ratios,

@@ -26,10 +26,12 @@ import numpy as np
 from ..config import load_config
 from ..control.integrator import Integrator
 from ..control.po4ao import PO4AOAgent
-from ..env import NM, AOEnv, make_env
+from ..env import LoopEnv
 from ..io import save_npz
-from ..runner_po4ao import read_training, resume_state, run_training
+from ..sim import NM, make_env
 from ..threads import apply_threads
+from ..training import read_training, resume_state
+from ..training.bench import run_training
 from .grid import command_line, fmt, is_done, write_results
 
 PAPER = ("PO4AO's modal gain std(a)/std(o) is higher at the shorter WFS wavelength, where the optical gains are "
@@ -38,11 +40,11 @@ BANDS = (("low order", 0.0, 0.25), ("mid order", 0.25, 0.6), ("high order", 0.6,
 """Bands of the controlled KL modes, as shares of their count."""
 
 
-def shadow_gains(env: AOEnv, agent: PO4AOAgent, gain: float, seed: int, frames: int, settle: int,
+def shadow_gains(env: LoopEnv, agent: PO4AOAgent, gain: float, seed: int, frames: int, settle: int,
                  probes: int, probe_nm: float) -> dict[str, np.ndarray]:
     """The integrator drives; the policy proposes in shadow. Returns per controlled mode the effective gains
     and the measured optical gains (mean over ``probes`` residual snapshots)."""
-    cal = env.calibration
+    cal = env.loop.calibration  # type: ignore[attr-defined]  # probes the simulated bench
     k = cal.controlled_modes
     gk = cal.gram @ k  # coefficient of a command vector on mode i: (G K)_i . v (K^T G K = I)
     integrator = Integrator(gain)
@@ -69,10 +71,11 @@ def shadow_gains(env: AOEnv, agent: PO4AOAgent, gain: float, seed: int, frames: 
             "optical_gain": np.mean(og, axis=0)}
 
 
-def _optical_gains(env: AOEnv, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
+def _optical_gains(env: LoopEnv, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
     """Push-pull of every controlled mode on top of the current closed-loop residual (noiseless)."""
-    bench, rec = env.bench, env.calibration.reconstructor
-    res = env.residual_opd
+    sim = env.loop
+    bench, rec = sim.bench, sim.calibration.reconstructor  # type: ignore[attr-defined]
+    res = sim.residual_opd  # type: ignore[attr-defined]
     amp = probe_nm * NM
     out = np.empty(k.shape[1])
     for i in range(k.shape[1]):
@@ -108,9 +111,8 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
                 run_training(cfg, seed, episodes, folder / "trained", cache_dir, progress, evaluate=False)
             saved = read_training(folder / "trained")
             env = make_env(cfg, cache_dir)
-            state = resume_state(saved, env)
-            agent = PO4AOAgent(state.learner.policy, state.learner.scale, env.grid_shape, state.learner.device,
-                               state.learner.version)
+            state = resume_state(saved, env.model)
+            agent = state.agent(env.model)
             agent.load(state.deployed())  # the version the loop would run: the verified one
             g = shadow_gains(env, agent, state.gain, seed + cfg.eval.seed_offset, cfg.eval.frames,
                              cfg.eval.settle_frames, probes, probe_nm)

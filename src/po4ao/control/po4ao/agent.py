@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ...loop import ActuatorGrid
 from .models import Policy
 
 
@@ -139,17 +140,18 @@ class RealTimePipeline:
     device with preallocated tensors: what a real-time computer would run each frame (used by the
     latency benchmark)."""
 
-    def __init__(self, agent: PO4AOAgent, reconstructor: np.ndarray, active_mask: np.ndarray) -> None:
+    def __init__(self, agent: PO4AOAgent, reconstructor: np.ndarray, grid: ActuatorGrid) -> None:
+        """``reconstructor``: signals -> command units (the loop model's); ``grid``: its actuator grid."""
         self.agent = agent
         dev = agent.device
-        self.rec = torch.as_tensor(reconstructor / (agent.scale * 1e-9), dtype=torch.float32, device=dev)
-        self.index = torch.as_tensor(np.flatnonzero(active_mask.ravel()), device=dev)
-        self.n = active_mask.shape[0]
-        self._obs = torch.zeros(self.n * self.n, dtype=torch.float32, device=dev)
+        self.rec = torch.as_tensor(reconstructor / agent.scale, dtype=torch.float32, device=dev)
+        self.index = torch.as_tensor(grid.index, device=dev)
+        self.shape = grid.shape
+        self._obs = torch.zeros(grid.mask.size, dtype=torch.float32, device=dev)
         self._vec = torch.zeros(self.rec.shape[0], dtype=torch.float32, device=dev)
 
     @torch.inference_mode()
     def __call__(self, signal: torch.Tensor) -> torch.Tensor:
         torch.mv(self.rec, signal, out=self._vec)
         self._obs.index_copy_(0, self.index, self._vec)
-        return self.agent.step_normalised(self._obs.view(self.n, self.n))
+        return self.agent.step_normalised(self._obs.view(*self.shape))

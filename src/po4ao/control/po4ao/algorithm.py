@@ -1,28 +1,31 @@
-"""Algorithm 1 of the paper (PO4AO), with the safe hand-over, in one place.
+"""Algorithm 1 of the paper (PO4AO), with the safe hand-over, frame by frame, in one place.
 
     initialise policy and dynamics randomly                       PO4AOLearner (policy = integrator + 0)
     while episodes remain:
-        run the behaviour for T frames, append to D               run_episode(supervisor); buffer.add_episode
+        run the behaviour for T frames, append to D               act(): the supervisor drives; the episode is kept
             (warm-up: the integrator plus binary noise; then the policy under the supervisor)
-        fit the dynamics (Adam, bootstrap per member)             learner.train_round: fit_dynamics
-        improve the policy through the frozen model, H steps      learner.train_round: improve_policy
+        fit the dynamics (Adam, bootstrap per member)             _end_episode: learner.train_round (fit_dynamics)
+        improve the policy through the frozen model, H steps      learner.train_round (improve_policy)
         offer the new version if the models, on held-out          supervisor.offer(learner.snapshot())
             windows, predict it beats the integrator
 
-The loop is continuous: turbulence and mirror carry on across episodes (training happens between frames,
-as in the paper's simulations). The environment is reached only through ``run_episode``, and logging,
-checkpoints and progress through per-episode callbacks, so this file knows nothing of the simulator.
+:class:`PO4AOTraining` is a controller (it implements :class:`~po4ao.control.Controller`): whoever runs the loop
+calls ``act(o_t)`` every frame and sends the increment it returns; after every T frames the episode is closed at
+the next call (its last observation is the next episode's first), the round trains (the loop waits: training
+happens between frames, as in the paper's simulations), and per-episode callbacks log and checkpoint. It knows
+nothing of where the loop is: our simulator, a user's simulation or a bench.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ...types import ProjectionFactors
+from ...config import PO4AOConfig
+from ...loop import ActuatorGrid, ProjectionFactors
 from ..integrator import Integrator
 from ..supervisor import Supervisor
 from .buffer import EpisodeBuffer
@@ -32,44 +35,133 @@ from .warmup import NoisyIntegrator, warmup_sigma
 
 @dataclass
 class Episode:
-    """One episode as the loop saw it: ``obs`` o_0..o_T and ``act`` a_0..a_{T-1} (nm), and whatever the
-    caller's ``run_episode`` wants its callbacks to see (telemetry)."""
+    """One episode as the loop saw it: ``obs`` o_0..o_T and ``act`` a_0..a_{T-1} (command units)."""
 
     obs: np.ndarray
     act: np.ndarray
-    extra: Any = None
     usable: bool = True
-    """False for an episode that is not data for the dynamics (the supervisor recaptured a lost loop in it);
-    it is kept only while the data set is empty."""
+    """False for an episode that is not data for the dynamics (the supervisor recaptured a lost loop in it, or
+    recovered one); it is kept only while the data set is empty."""
     added: bool = False
-    """Set by :func:`run_po4ao`: whether the episode went into the data set."""
+    """Whether the episode went into the data set."""
+    first_frame: int = 0
+    """The supervisor's frame count when the episode began (its record of trips and events is indexed by it)."""
+    first_trip: int = 0
+    first_event: int = 0
 
 
 EpisodeCallback = Callable[[int, Episode, RoundStats], None]
 """Called after each episode's training round with (episode index, episode, round statistics)."""
 
 
-def run_po4ao(learner: PO4AOLearner, buffer: EpisodeBuffer, supervisor: Supervisor,
-              run_episode: Callable[[Supervisor], Episode], first_episode: int, episodes: int, gain: float,
-              projection: ProjectionFactors, active_mask: np.ndarray, noise_rng: np.random.Generator,
-              callbacks: Sequence[EpisodeCallback] = ()) -> None:
-    """Run episodes ``first_episode .. first_episode + episodes - 1`` of Algorithm 1."""
-    cfg = learner.cfg
-    warmup = cfg.warmup_episodes
-    for ep in range(first_episode, first_episode + episodes):
-        sigma = warmup_sigma(ep, warmup, cfg.warmup_noise_nm)
-        fallback = (NoisyIntegrator(gain, sigma, projection, active_mask, noise_rng) if sigma > 0
-                    else Integrator(gain))
-        supervisor.set_fallback(fallback, clean=sigma == 0)
-        data = run_episode(supervisor)
+class PO4AOTraining:
+    """Algorithm 1 driven by the loop's frames. Implements :class:`~po4ao.control.Controller`.
+
+    Parameters
+    ----------
+    learner, buffer, supervisor
+        The two models and their optimisers, the data set, and the supervisor whose primary is the agent that
+        runs the policy (``supervisor.primary``).
+    gain
+        The tuned integrator gain: the warm-up's behaviour and the supervisor's fallback.
+    projection, grid
+        The controlled modes' projection and the actuator grid (for the warm-up's exploration noise).
+    noise_rng
+        The warm-up noise's generator.
+    first_episode
+        Episodes already done (a resumed training continues the warm-up schedule where it stopped).
+    """
+
+    name = "po4ao"
+
+    def __init__(self, learner: PO4AOLearner, buffer: EpisodeBuffer, supervisor: Supervisor, gain: float,
+                 projection: ProjectionFactors, grid: ActuatorGrid, noise_rng: np.random.Generator,
+                 first_episode: int = 0) -> None:
+        self.learner, self.buffer, self.supervisor = learner, buffer, supervisor
+        self.gain, self.projection, self.grid, self.noise_rng = float(gain), projection, grid, noise_rng
+        self.cfg: PO4AOConfig = learner.cfg
+        self.episode = int(first_episode)
+        """Index of the episode in progress."""
+        self.callbacks: list[EpisodeCallback] = []
+        self._obs: list[np.ndarray] = []
+        self._act: list[np.ndarray] = []
+        self._marks: tuple[int, int, int, int] = (0, 0, 0, 0)
+        self._begin_episode()
+
+    # -- the controller ---------------------------------------------------------------------------------
+    @property
+    def modulation_request(self) -> bool:
+        """The supervisor's request for the sensor's recapture mode (passed on by whoever steps the loop)."""
+        return self.supervisor.modulation_request
+
+    @property
+    def initial_command(self) -> np.ndarray | None:
+        """The command image the supervisor starts from at a reset (None: unknown)."""
+        return self.supervisor.initial_command
+
+    @initial_command.setter
+    def initial_command(self, image: np.ndarray | None) -> None:
+        self.supervisor.initial_command = image
+
+    @property
+    def frames_in_episode(self) -> int:
+        return len(self._act)
+
+    def reset(self) -> None:
+        """A new run of the loop: the episode in progress is dropped (its frames are not data any more)."""
+        self.supervisor.reset()
+        self._begin_episode()
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        self.supervisor.observe(obs, action)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if len(self._act) == self.cfg.episode_frames:
+            self.finish(obs)
+        self._obs.append(np.asarray(obs, dtype=np.float32))
+        action = self.supervisor.act(obs)
+        self._act.append(np.asarray(action, dtype=np.float32))
+        return action
+
+    def finish(self, obs: np.ndarray) -> RoundStats | None:
+        """Close the episode in progress with its last observation ``obs`` if it has run its T frames: the data
+        set takes it, the round trains, the callbacks run, the next episode begins. None if it had not."""
+        if len(self._act) < self.cfg.episode_frames:
+            return None
+        self._obs.append(np.asarray(obs, dtype=np.float32))
+        return self._end_episode()
+
+    # -- episodes ---------------------------------------------------------------------------------------
+    def _begin_episode(self) -> None:
+        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise_nm)
+        fallback: Any = (NoisyIntegrator(self.gain, sigma, self.projection, self.grid, self.noise_rng)
+                         if sigma > 0 else Integrator(self.gain))
+        sup = self.supervisor
+        sup.set_fallback(fallback, clean=sigma == 0)
+        self._obs, self._act = [], []
+        self._marks = (sup.frame, len(sup.trips), len(sup.events), sup.recaptures + sup.recoveries)
+
+    def _end_episode(self) -> RoundStats:
+        sup, learner, buffer = self.supervisor, self.learner, self.buffer
+        frame, trip, event, interventions = self._marks
+        # a recapture's frames are another sensor's measurements, and a lost loop's far off the working point:
+        # such an episode is not data for the dynamics
+        usable = sup.recaptures + sup.recoveries == interventions
+        data = Episode(np.stack(self._obs), np.stack(self._act), usable, first_frame=frame, first_trip=trip,
+                       first_event=event)
         data.added = data.usable or len(buffer) == 0
         if data.added:
             buffer.add_episode(data.obs, data.act)
         if learner.scale == 0.0:
             learner.set_scale(data.obs)
+        ep = self.episode
+        warmup = self.cfg.warmup_episodes
         stats = learner.train_round(buffer, handover=ep == warmup - 1)
         if ep >= warmup - 1 and stats.check is not None and stats.check.passed \
-                and stats.version != supervisor.primary.version:
-            supervisor.offer(learner.snapshot())
-        for callback in callbacks:
+                and stats.version != sup.primary.version:
+            sup.offer(learner.snapshot())
+        for callback in self.callbacks:
             callback(ep, data, stats)
+        self.episode += 1
+        self._begin_episode()
+        return stats

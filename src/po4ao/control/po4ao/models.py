@@ -137,17 +137,19 @@ class KLProjection(nn.Module):
     right: torch.Tensor
     active_index: torch.Tensor
 
-    def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: int,
+    def __init__(self, left: torch.Tensor, right: torch.Tensor, active_index: torch.Tensor, grid: tuple[int, int],
                  complement: bool = False) -> None:
+        """``active_index``: the flat cell of each actuator of the vector (:attr:`ActuatorGrid.index`); ``grid``:
+        the image's (ny, nx)."""
         super().__init__()
         self.complement = complement
         self.register_buffer("left", left.to(torch.float32))
         self.register_buffer("right", right.to(torch.float32))
         self.register_buffer("active_index", active_index.to(torch.long))
-        self.grid = grid
+        self.grid = (int(grid[0]), int(grid[1]))
 
     def forward(self, img: torch.Tensor) -> torch.Tensor:
-        """(B, n, n) -> (B, n, n), projected and zero off the active actuators."""
+        """(B, ny, nx) -> (B, ny, nx), projected and zero off the active actuators."""
         b = img.shape[0]
         flat = img.reshape(b, -1)
         vec = flat.index_select(1, self.active_index)
@@ -156,7 +158,7 @@ class KLProjection(nn.Module):
             proj = vec - proj
         out = torch.zeros_like(flat)
         out.index_copy_(1, self.active_index, proj)
-        return out.reshape(b, self.grid, self.grid)
+        return out.reshape(b, *self.grid)
 
 
 class Policy(nn.Module):

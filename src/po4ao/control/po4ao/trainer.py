@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ...config import PO4AOConfig
-from ...types import ProjectionFactors
+from ...loop import ActuatorGrid, ProjectionFactors
 from .agent import PolicySnapshot
 from .buffer import EpisodeBuffer
 from .models import DynamicsEnsemble, KLProjection, Policy
@@ -26,6 +26,39 @@ def shift_state(state: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, k:
     o_block = torch.cat([state[:, 1:k], obs.unsqueeze(1)], dim=1)
     a_block = torch.cat([state[:, k + 1:], action.unsqueeze(1)], dim=1)
     return torch.cat([o_block, a_block], dim=1)
+
+
+class ResidualPower:
+    """The power of a batch of images ``(B, ny, nx) -> (B,)``, normalised per actuator: ``v^T W v / n_act`` over the
+    actuator vector ``v`` (``W`` the loop model's metric, trace ``n_act``), or ``||v||^2 / n_act`` (the paper's).
+
+    ``W`` is held dense up to 4096 actuators and as a sparse CSR tensor beyond (the Gram matrix of local influence
+    functions has about a hundred non-zeros a row, so the ELT's costs 1e6 products instead of 1e8)."""
+
+    def __init__(self, index: torch.Tensor, n_active: int, metric: np.ndarray | None, device: torch.device) -> None:
+        self.index = index.to(device)
+        self.n_active = n_active
+        self.w: torch.Tensor | None = None
+        if metric is not None:
+            w = np.asarray(metric, dtype=np.float32)
+            if w.shape[0] > 4096:
+                import warnings
+
+                import scipy.sparse as sp
+
+                m = sp.csr_matrix(np.where(np.abs(w) > 1e-7 * float(np.abs(w).max()), w, 0.0))
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)  # torch's sparse CSR is marked beta
+                    self.w = torch.sparse_csr_tensor(torch.tensor(m.indptr), torch.tensor(m.indices),
+                                                     torch.tensor(m.data), size=m.shape, device=device)
+            else:
+                self.w = torch.tensor(w, device=device)
+
+    def __call__(self, img: torch.Tensor) -> torch.Tensor:
+        if self.w is None:
+            return (img**2).sum(dim=(-2, -1)) / self.n_active
+        v = img.reshape(img.shape[0], -1).index_select(1, self.index)
+        return ((self.w @ v.T).T * v).sum(dim=1) / self.n_active
 
 
 class ModelRolloutLoss:
@@ -45,14 +78,16 @@ class ModelRolloutLoss:
     """
 
     def __init__(self, dynamics: DynamicsEnsemble, policy: Policy, horizon: int, action_penalty: float,
-                 n_active: int, disagreement_penalty: float = 0.0) -> None:
+                 n_active: int, disagreement_penalty: float = 0.0, power: ResidualPower | None = None) -> None:
         self.dynamics, self.policy = dynamics, policy
         self.horizon, self.action_penalty, self.n_active = horizon, action_penalty, n_active
         self.disagreement_penalty = disagreement_penalty
+        self.power = power
+        """The residual's power (None: the paper's ``||o||^2 / n_act``)."""
         self.noise_std: torch.Tensor | None = None
 
-    def __call__(self, state: torch.Tensor) -> torch.Tensor:
-        return self.rollout(state, self.policy)[0]
+    def __call__(self, state: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.rollout(state, self.policy, generator)[0]
 
     def rollout(self, state: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -69,7 +104,7 @@ class ModelRolloutLoss:
             a = policy(state)
             members = self.dynamics.members_on(state, a)
             o = members.mean(dim=1)
-            power = (o**2).sum(dim=(1, 2)) / self.n_active
+            power = self.power(o) if self.power is not None else (o**2).sum(dim=(1, 2)) / self.n_active
             powers.append(power)
             total = total + power.mean()
             if self.disagreement_penalty and members.shape[1] > 1:
@@ -119,28 +154,39 @@ class PO4AOLearner:
     integrator on held-out windows before the loop is offered it (:meth:`check_handover`).
     """
 
-    def __init__(self, cfg: PO4AOConfig, active_mask: np.ndarray, projection: ProjectionFactors,
-                 seed: int = 0, device: str | torch.device = "cpu", base_gain: float = 0.0, delay: int = 0) -> None:
-        """``delay``: the loop's delay in frames, for the dynamics' built-in loop (``po4ao.dynamics_input``)."""
+    def __init__(self, cfg: PO4AOConfig, grid: ActuatorGrid, projection: ProjectionFactors,
+                 seed: int = 0, device: str | torch.device = "cpu", base_gain: float = 0.0, delay: int = 0,
+                 metric: np.ndarray | None = None) -> None:
+        """``delay``: the loop's delay in frames, for the dynamics' built-in loop (``po4ao.dynamics_input``).
+        ``metric``: the loop model's inner product normalised to trace ``n_act``
+        (:meth:`~po4ao.loop.LoopModel.metric`), the policy's objective with ``po4ao.objective = model``.
+        ``seed`` fixes the networks' initial weights and the learner's own random draws (its
+        :attr:`generator`); the global generators are left alone."""
         self.cfg = cfg
         self.device = torch.device(device)
-        torch.manual_seed(seed)
-        n = active_mask.shape[0]
-        mask = torch.as_tensor(active_mask, dtype=torch.float32)
-        self.n_active = int(active_mask.sum())
-        self.dynamics = DynamicsEnsemble(cfg.ensemble_size, cfg.history_obs, cfg.history_act, cfg.filters,
-                                         cfg.layers, cfg.leaky_slope, mask,
-                                         delay if cfg.dynamics_input == "pol" else 0).to(self.device)
-        proj = KLProjection(torch.as_tensor(projection.left), torch.as_tensor(projection.right),
-                            torch.as_tensor(np.flatnonzero(active_mask.ravel())), n, projection.complement)
+        self.grid = grid
+        mask = torch.tensor(grid.mask, dtype=torch.float32)
+        self.n_active = grid.n_active
+        self.generator = torch.Generator(self.device).manual_seed(int(seed) + 1)
+        """The learner's draws (the rollouts' observation noise)."""
         self.base_gain = float(base_gain)
-        self.policy = Policy(cfg.history_obs, cfg.history_act, cfg.filters, cfg.layers, cfg.leaky_slope,
-                             proj, base_gain=self.base_gain if cfg.policy_base == "integrator" else 0.0
-                             ).to(self.device)
+        with torch.random.fork_rng(devices=[]):  # initial weights from the seed, the global state untouched
+            torch.manual_seed(seed)
+            self.dynamics = DynamicsEnsemble(cfg.ensemble_size, cfg.history_obs, cfg.history_act, cfg.filters,
+                                             cfg.layers, cfg.leaky_slope, mask,
+                                             delay if cfg.dynamics_input == "pol" else 0).to(self.device)
+            proj = KLProjection(torch.as_tensor(projection.left), torch.as_tensor(projection.right),
+                                torch.tensor(grid.index), grid.shape, projection.complement)
+            self.policy = Policy(cfg.history_obs, cfg.history_act, cfg.filters, cfg.layers, cfg.leaky_slope,
+                                 proj, base_gain=self.base_gain if cfg.policy_base == "integrator" else 0.0
+                                 ).to(self.device)
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.dynamics_lr)
         self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
+        power = None
+        if cfg.objective == "model" and metric is not None:
+            power = ResidualPower(torch.tensor(grid.index), self.n_active, metric, self.device)
         self.loss = ModelRolloutLoss(self.dynamics, self.policy, cfg.planning_horizon, cfg.action_penalty,
-                                     self.n_active, cfg.disagreement_penalty)
+                                     self.n_active, cfg.disagreement_penalty, power)
         self.scale = 0.0
         """Normalisation (nm) of every network input and output; set from the first episode."""
         self.version = 0
@@ -171,8 +217,8 @@ class PO4AOLearner:
         return PolicySnapshot.of(self.policy, self.scale, self.version)
 
     def set_scale(self, observations: np.ndarray) -> None:
-        mask = self.dynamics.mask[0, 0].cpu().numpy() > 0
-        rms = float(np.sqrt(np.mean(np.asarray(observations, dtype=np.float64)[:, mask] ** 2)))
+        """The networks' unit: the RMS of ``observations`` ((T, ny, nx) images) over the valid actuators."""
+        rms = float(np.sqrt(np.mean(self.grid.to_vector(np.asarray(observations, dtype=np.float64)) ** 2)))
         if not np.isfinite(rms) or rms <= 0:
             raise ValueError("observations: cannot set the PO4AO scale from non-finite or all-zero data")
         self.scale = rms
@@ -215,7 +261,7 @@ class PO4AOLearner:
         try:
             for _ in range(iterations or self.cfg.policy_iterations):
                 state = self._t(buffer.sample_states(self.cfg.batch_size))
-                loss = self.loss(state)
+                loss = self.loss(state, self.generator)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"the policy loss is not finite ({loss.item()})")
                 self.pol_opt.zero_grad(set_to_none=True)

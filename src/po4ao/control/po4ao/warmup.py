@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...types import ProjectionFactors
+from ...loop import ActuatorGrid, ProjectionFactors
 
 
 def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:
@@ -20,13 +20,13 @@ def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:
 class NoisyIntegrator:
     """``a_t = g o_t + sigma P x_t``. Implements :class:`~po4ao.control.Controller`."""
 
-    def __init__(self, gain: float, sigma_nm: float, projection: ProjectionFactors,
-                 active_mask: np.ndarray, rng: np.random.Generator) -> None:
+    def __init__(self, gain: float, sigma: float, projection: ProjectionFactors, grid: ActuatorGrid,
+                 rng: np.random.Generator) -> None:
+        """``sigma``: the noise amplitude per actuator before the projection (command units)."""
         self.name = "noisy integrator"
-        self.gain, self.sigma = float(gain), float(sigma_nm)
+        self.gain, self.sigma = float(gain), float(sigma)
         self.projection = projection
-        self.index = np.flatnonzero(active_mask.ravel())
-        self.shape = active_mask.shape
+        self.grid = grid
         self.rng = rng
 
     def reset(self) -> None:
@@ -36,10 +36,8 @@ class NoisyIntegrator:
         pass
 
     def noise(self) -> np.ndarray:
-        x = self.rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.index.size)
-        img = np.zeros(self.shape[0] * self.shape[1], dtype=np.float32)
-        img[self.index] = self.projection.apply(x)
-        return self.sigma * img.reshape(self.shape)
+        x = self.rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.grid.n_active)
+        return self.sigma * self.grid.to_image(self.projection.apply(x))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         a = (self.gain * np.asarray(obs)).astype(np.float32)

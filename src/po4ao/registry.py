@@ -1,8 +1,8 @@
 """One name -> controller registry for the CLI, the comparisons and the report labels.
 
 A new classical controller is one file and one line here. A controller is built from a :class:`Setup`: the
-integrator gain (searched or given) and, for the tuned ones (modal gains, EOF), the bench and the seed of the
-turbulence they are tuned on. ``trained`` controllers (PO4AO) are built by their training command and only
+integrator gain (searched or given) and, for the tuned ones (modal gains, EOF), the loop, the config and the seed
+of the turbulence they are tuned on. ``trained`` controllers (PO4AO) are built by their training command and only
 need their label.
 """
 
@@ -12,12 +12,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from .base import BenchDriver, Controller
-from .ideal import InstantaneousReference
-from .integrator import Integrator
+from .control.base import BenchDriver, Controller
+from .control.ideal import InstantaneousReference
+from .control.integrator import Integrator
 
 if TYPE_CHECKING:
-    from ..env import AOEnv
+    from .config import Config
+    from .env import LoopEnv
 
 
 @dataclass
@@ -25,23 +26,24 @@ class Setup:
     """What a controller factory may use."""
 
     gain: float
-    env: AOEnv | None = None
+    env: LoopEnv | None = None
+    cfg: Config | None = None
     seed: int = 0
     progress: bool = False
     tuning: dict[str, Any] = field(default_factory=dict)
     """Filled by tuned factories: what they chose and the scores behind it (for the summary)."""
     record: Any = None
-    """An integrator POL record (:func:`~po4ao.control.tuning.record_pol`) tuned factories may share."""
+    """An integrator POL record (:func:`~po4ao.tuning.record_pol`) tuned factories may share."""
 
 
 def _tuned(kind: str) -> Callable[[Setup], Controller]:
     def make(setup: Setup) -> Controller:
         from . import tuning
 
-        if setup.env is None:
-            raise ValueError(f"controller {kind!r} is tuned on a bench: give the environment")
+        if setup.env is None or setup.cfg is None:
+            raise ValueError(f"controller {kind!r} is tuned on a loop: give the environment and the config")
         tune = tuning.tune_eof if kind == "eof" else tuning.tune_modal_integrator
-        ctrl, info = tune(setup.env, setup.seed, setup.gain, setup.record, setup.progress)
+        ctrl, info = tune(setup.env, setup.cfg, setup.seed, setup.gain, setup.record, setup.progress)
         setup.tuning.update(info)
         return ctrl
 
@@ -85,9 +87,9 @@ def runnable() -> tuple[str, ...]:
     return tuple(n for n, s in CONTROLLERS.items() if s.make is not None)
 
 
-def make_controller(name: str, gain: float, env: AOEnv | None = None, seed: int = 0,
+def make_controller(name: str, gain: float, env: LoopEnv | None = None, cfg: Config | None = None, seed: int = 0,
                     progress: bool = False) -> Controller | BenchDriver:
-    return build(name, Setup(gain, env, seed, progress))
+    return build(name, Setup(gain, env, cfg, seed, progress))
 
 
 def build(name: str, setup: Setup) -> Controller | BenchDriver:

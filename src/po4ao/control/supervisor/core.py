@@ -1,0 +1,429 @@
+"""A safety supervisor between a learned controller and the mirror.
+
+It runs the loop as one :class:`~po4ao.control.Controller` and decides, frame by frame, who drives: the learned
+controller (the *primary*, e.g. PO4AO) or the integrator (the *fallback*). Because both output *differential*
+commands (``v_t = leak v_{t-1} + a_t``), switching between them in the middle of a frame is bumpless: the mirror
+keeps its shape and only the increment changes hands.
+
+What it watches, using only what a real-time computer has (the observation ``o_t``, the actions and the command it
+sent; never simulation truth):
+
+* the proposed action: non-finite values, an RMS far beyond the integrator's, a command beyond the stroke or with an
+  RMS far beyond the integrator's command (when the command is known);
+* the observed residual power ``||o_t||^2``: one frame far above the integrator's level (a spike), or a running mean
+  (time constant ``ema_frames``) above ``trip_ratio`` times that level (a slow divergence);
+* the loop itself while the fallback drives (:mod:`.watch`): a loop that stays above the integrator's level, or
+  with the mirror at its stroke, or (a non-modulated pyramid) with the command's modes beyond their usual range, is
+  *lost*: the integrator cannot bring it back, so the supervisor flattens the mirror and closes the loop again (with
+  the sensor's recapture mode where the loop has one), then measures the integrator's level anew.
+
+The integrator's level is the mean ``||o_t||^2`` over the last frames the *plain* integrator drove (no exploration
+noise); it is ready once the loop has been closed for a while after a reset.
+
+Hand-over: the primary drives only after it is *offered* a policy version that has passed a check (:meth:`offer`),
+then on probation for ``probation_frames``: it is accepted if its mean residual power is at most ``probation_ratio``
+times the integrator level. A trip hands the loop back in the same frame and is logged with its reason. When the
+command is known, a trip also puts the mirror back on the last *good* command (:mod:`.memory`) if that is at most
+``restore_frames`` old and the mirror has walked off from it; a stroke trip without such a command flattens the
+mirror and closes the loop again (a saturated mirror is a state the integrator is not known to hold). Before any
+version has been accepted, only a new version can try again; after the hand-over has been earned once, the loaded
+version is given back after a hold-off that doubles with every further trip of that version (or earlier, when a new
+version is offered).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from ...config import SupervisorConfig
+from ..base import Controller
+from .memory import CommandMemory
+from .watch import LOOK_EVERY, CommandLooks, PowerWatch
+
+
+class Supervisable(Protocol):
+    """What the supervisor needs from a learned controller (PO4AO's agent implements it)."""
+
+    name: str
+    version: int
+
+    def reset(self) -> None: ...
+
+    def propose(self, obs: np.ndarray) -> np.ndarray:
+        """The action for ``o_t``; the observation enters the history, the action does not (yet)."""
+
+    def commit(self, action: np.ndarray) -> None:
+        """The action actually applied after :meth:`propose` (the proposal, or the fallback's)."""
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        """A frame another controller drove (history only)."""
+
+    def load(self, snapshot: Any) -> None:
+        """Load a new policy version."""
+
+
+@dataclass(frozen=True)
+class Trip:
+    """One hand-back to the integrator."""
+
+    frame: int
+    reason: str
+    version: int
+    mode: str
+    """``probation`` or ``accepted``: what the primary was doing when it tripped."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+FALLBACK, PROBATION, ACCEPTED = "fallback", "probation", "accepted"
+"""Who drives: the fallback, or the primary on probation or accepted. A recovery is a fallback frame."""
+
+
+class Supervisor:
+    """Runs ``primary`` under watch, ``fallback`` otherwise. Implements :class:`~po4ao.control.Controller`.
+
+    Parameters
+    ----------
+    primary, fallback
+        The learned controller and the integrator (any controller; see :meth:`set_fallback`).
+    cfg
+        Thresholds (:class:`~po4ao.config.SupervisorConfig`).
+    stroke, leak
+        The mirror's stroke (command units) and the loop's leak, to predict the command.
+    delay_frames
+        The loop's delay: the observation of frame t measures the command sent ``delay_frames - 1`` frames
+        earlier, which tells which command a good measurement vouches for.
+    recapture_gain
+        The integrator gain of a recapture, on the sensor's recapture mode.
+    command_coefficients
+        What a lost non-modulated loop is judged on (``recapture_frames`` > 0): a command image -> a vector of its
+        coordinates (:func:`~po4ao.control.supervisor.command_coefficients`: its controlled modes). Default:
+        every pixel of the image.
+    """
+
+    def __init__(self, primary: Supervisable, fallback: Controller, cfg: SupervisorConfig, stroke: float,
+                 leak: float = 1.0, delay_frames: int = 2, recapture_gain: float = 0.5,
+                 command_coefficients: Callable[[np.ndarray], np.ndarray] | None = None,
+                 power: Callable[[np.ndarray], float] | None = None) -> None:
+        self.primary, self.fallback, self.cfg = primary, fallback, cfg
+        self.power = power or (lambda img: float(np.sum(np.square(img, dtype=np.float64))))
+        """The power of an observation or action image (the loop model's metric; default the sum of squares)."""
+        self.name = primary.name
+        self.stroke, self.leak = float(stroke), float(leak)
+        self.delay = int(delay_frames)
+        self.recapture_gain = float(recapture_gain)
+        self.memory = CommandMemory(cfg, leak, stroke, delay_frames)
+        self.power_watch = PowerWatch(cfg, stroke)
+        self.looks = CommandLooks(cfg, command_coefficients)
+        self.restores = 0
+        """Trips on which the mirror was put back on the last good command."""
+        self.recoveries = 0
+        """Lost loops the supervisor flattened and closed again (recaptures included)."""
+        self.recaptures = 0
+        """Recoveries closed with the sensor's recapture mode (the modulated pyramid)."""
+        self.modulation_request = False
+        """True while a recapture wants the sensor's recapture mode; whoever steps the loop passes it on
+        (:func:`po4ao.runner.rollout` calls ``env.set_modulated``)."""
+        self.fallback_clean = True
+        self.trips: list[Trip] = []
+        self.events: list[tuple[int, str]] = []
+        """(frame, text) of every change of driver, for the log."""
+        self.fallback_frames: list[bool] = []
+        """Per frame since construction: True where the fallback drove."""
+        self.lost_flags: list[bool] = []
+        """Per frame since construction: True where the fallback drove a loop above the integrator's level (or the
+        mirror at its stroke), or a recovery was under way."""
+        self.frame = 0
+        self.accepted_once = False
+        self._refs: deque[float] = deque(maxlen=cfg.reference_frames)
+        self._cmd_refs: deque[float] = deque(maxlen=cfg.reference_frames)
+        self._offered: int | None = None
+        self._failed: int | None = None
+        self._trip_count = 0
+        self._holdoff_until = 0
+        self.primed_level: float | None = None
+        """An integrator level (unit^2) measured earlier, used until this run has measured its own."""
+        self.initial_command: np.ndarray | None = None
+        """The command image at a reset without one (None: unknown, and the command checks are off)."""
+        self.reset()
+
+    # -- set-up -------------------------------------------------------------------------------------
+    def reset(self, command: np.ndarray | None = None) -> None:
+        """A new run: the integrator closes the loop, the reference is measured anew; ``command`` (image) is the
+        mirror's (default :attr:`initial_command`)."""
+        self.primary.reset()
+        self.fallback.reset()
+        self.mode = FALLBACK
+        self.memory.reset(command if command is not None else self.initial_command)
+        self._hold = 0
+        """Frames left whose measurement is of a command the last restore or flattening undid: the fallback holds."""
+        self._recapture_left = 0
+        """Frames left of a recapture (the recapture mode's measurements, the recapture integrator drives)."""
+        self._settle_until = 0
+        """Frame (since the reset) before which a recovered loop is left to close: no probation, no judgement."""
+        self._look: np.ndarray | None = None
+        self._primary_frame = -(10**9)
+        """The last frame (since the reset) the primary drove."""
+        self.modulation_request = False
+        self._refs.clear()
+        self._cmd_refs.clear()
+        self.looks.clear()
+        self.power_watch.reset()
+        self._since_reset = 0
+        self._ema = 0.0
+        self._prob_sum, self._prob_n = 0.0, 0
+
+    def sync_command(self, command: np.ndarray) -> None:
+        """The mirror's command was changed outside the loop (an offload, a disturbance test): track this one
+        from now on. No earlier command is vouched for any more."""
+        self.memory.sync(command, self._since_reset - 1)
+
+    def set_fallback(self, controller: Controller, clean: bool = True) -> None:
+        """Swap the fallback (e.g. the warm-up's noisy integrator). Only frames of a ``clean`` fallback (no
+        exploration noise) feed the integrator level."""
+        self.fallback, self.fallback_clean = controller, clean
+
+    def offer(self, snapshot: Any) -> None:
+        """A policy version that passed its check: load it; it goes on probation at the next chance."""
+        self.primary.load(snapshot)
+        self._offered = self.primary.version
+        self._trip_count = 0
+        if self.mode != FALLBACK:
+            self._start_probation(self.mode)
+
+    # -- state --------------------------------------------------------------------------------------
+    @property
+    def reference(self) -> float | None:
+        """The integrator's mean observed power (unit^2, :attr:`power`), or None while it is not measured yet."""
+        ready = self._since_reset >= 2 * self.cfg.reference_frames and len(self._refs) == self.cfg.reference_frames
+        return float(np.mean(self._refs)) if ready else self.primed_level
+
+    @property
+    def driving(self) -> str:
+        return self.mode
+
+    @property
+    def recovering(self) -> bool:
+        return self._recapture_left > 0 or self._hold > 0 or self._since_reset < self._settle_until
+
+    def _start_probation(self, previous: str) -> None:
+        self.mode = PROBATION
+        self._prob_sum, self._prob_n = 0.0, 0
+        self._ema = self.reference or 0.0
+        self.events.append((self.frame, f"probation of policy v{self.primary.version} (from {previous})"))
+
+    def _may_drive(self) -> bool:
+        if self.reference is None or self._offered is None or self.recovering:
+            return False
+        if self._failed != self._offered:
+            return True  # a version that has not failed yet
+        return self.accepted_once and self.frame >= self._holdoff_until
+
+    def _trip(self, reason: str) -> None:
+        v = self.primary.version
+        self.trips.append(Trip(self.frame, reason, v, self.mode))
+        self.events.append((self.frame, f"trip ({reason}) of policy v{v}: integrator drives"))
+        self._failed = v
+        self._trip_count += 1
+        self._holdoff_until = self.frame + self.cfg.holdoff_frames * 2 ** (self._trip_count - 1)
+        self.mode = FALLBACK
+        self.power_watch.reset()
+
+    # -- the loop -----------------------------------------------------------------------------------
+    def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
+        cfg = self.cfg
+        if not np.all(np.isfinite(action)):
+            return "non-finite action"
+        if not cfg.enabled:
+            return None
+        if obs_power > cfg.spike_ratio * ref:
+            return "residual spike"
+        if self._ema > cfg.trip_ratio * ref:
+            return "residual power"
+        if self.power(action) > cfg.action_ratio**2 * ref:
+            return "action size"
+        command = self.memory.command
+        if command is not None:
+            nxt = self.leak * command + action
+            if float(np.max(np.abs(nxt))) > cfg.stroke_fraction * self.stroke:
+                return "stroke"
+            if self._cmd_refs and float(np.sum(np.square(nxt))) > cfg.command_ratio**2 * float(np.mean(self._cmd_refs)):
+                return "command size"
+        return None
+
+    def _closed(self) -> bool:
+        """The loop has been closed long enough after a reset for its command to be the integrator's usual one."""
+        return self._since_reset >= self.cfg.reference_frames // 3
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        """A frame another controller drove (e.g. the evaluation's settling integrator, the plain integrator: its
+        command's size is what a lost loop is judged against)."""
+        mem = self.memory
+        mem.vouch(self.power(obs), self.reference, self._since_reset)
+        self.primary.observe(obs, action)
+        if self.cfg.recapture_frames and mem.command is not None and self._closed() \
+                and self._since_reset % LOOK_EVERY == 0:
+            self.looks.keep(self.looks.look(self.leak * mem.command + action))
+        mem.advance(action, self._since_reset)
+        if self._closed():
+            mem.remember_integrator()
+        self._since_reset += 1
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self._look = None
+        if self._recapture_left > 0:
+            return self._recapture_step(obs)
+        p = self.power(obs)
+        mem = self.memory
+        mem.vouch(p, self.reference, self._since_reset)
+        if self.mode == FALLBACK and self._may_drive():
+            self._start_probation(FALLBACK)
+        action = None
+        by_fallback, restored, lost = True, False, False
+        if self.mode != FALLBACK:
+            ref = self.reference
+            assert ref is not None  # probation starts only with a reference
+            self._ema += (min(p, self.cfg.spike_ratio * ref) - self._ema) / self.cfg.ema_frames
+            proposal = self.primary.propose(obs)
+            reason = self._check(p, proposal, ref)
+            if reason is not None:
+                self._trip(reason)
+                fb = self.fallback.act(obs)
+                target = mem.restore_target(self._since_reset)
+                if target is not None and mem.command is not None:
+                    self.restores += 1
+                    self.events.append((self.frame, target[1]))
+                    fb, restored = (target[0] - self.leak * mem.command).astype(np.float32), True
+                    self._hold = self.delay - 1
+                elif reason == "stroke" and mem.command is not None:
+                    fb, lost = self._start_recovery("a command at the stroke"), True
+                self.primary.commit(fb)
+                action = fb
+            else:
+                self.primary.commit(proposal)
+                action = proposal
+                by_fallback = False
+                self._primary_frame = self._since_reset
+                if self.mode == PROBATION:
+                    self._probation_step(p, ref)
+        if action is None and self._hold > 0:
+            # this measurement is of a command the restore undid: acting on it would undo the walk-off twice
+            self._hold -= 1
+            action = np.zeros_like(obs, dtype=np.float32)
+            self.primary.observe(obs, action)
+            restored = True
+        if action is None:
+            action = self.fallback.act(obs)
+            why = self._judge(p, action)
+            if why is not None:
+                action, lost = self._start_recovery(why), True
+            elif self.fallback_clean and self.looks.run == 0 and self.power_watch.run == 0:
+                self._refs.append(p)
+            self.primary.observe(obs, action)
+        self.fallback_frames.append(by_fallback)
+        self.lost_flags.append(by_fallback and (lost or self.recovering or self.power_watch.run > 0))
+        mem.advance(action, self._since_reset)
+        if mem.command is not None and by_fallback and not lost:
+            usual = self.looks.run == 0 and self.power_watch.run == 0 and not self.recovering
+            if self.fallback_clean and usual and self._since_reset >= self.cfg.reference_frames:
+                self._cmd_refs.append(float(np.sum(np.square(mem.command))))
+            # this frame's look at the command (the clip aside, the same), once the loop has closed after a reset,
+            # and not in the first lost_frames after the primary drove: the loop it left may be lost already
+            settled = self._since_reset - self._primary_frame > self.cfg.lost_frames
+            if self.fallback_clean and usual and self._look is not None and settled and self._closed():
+                self.looks.keep(self._look)
+            if self.fallback_clean and usual and not restored and self._closed():
+                mem.remember_integrator()
+        self._since_reset += 1
+        self.frame += 1
+        return action
+
+    # -- the loop judged, and recovered ---------------------------------------------------------------
+    def _judge(self, power: float, action: np.ndarray) -> str | None:
+        """Whether the loop the fallback drives is lost (after this frame's ``action``), and why; None if not."""
+        ref = self.reference
+        mem = self.memory
+        if self.recovering:
+            return None
+        if self.cfg.recapture_frames and mem.command is not None and self._since_reset % LOOK_EVERY == 0:
+            self._look = self.looks.look(self.leak * mem.command + action)
+            lost, score = self.looks.judge(self._look)
+            if lost:
+                return f"the command's modes at {score:.1f}x their usual power for {self.cfg.lost_frames} frames"
+        if self.cfg.enabled and self.cfg.recover_lost and ref is not None and self._closed():
+            self.power_watch.update(power, ref, None if mem.command is None else mem.next_command(action))
+            if self.power_watch.lost:
+                return (f"above {self.cfg.trip_ratio:g}x the integrator's level or at the stroke for "
+                        f"{self.cfg.lost_frames} frames under the integrator")
+        return None
+
+    def _start_recovery(self, why: str) -> np.ndarray:
+        """Flatten the mirror and close the loop again: hold for the measurements of the commands the flattening
+        undid, then (with ``recapture_frames``) integrate the sensor's recapture mode for as long, then the fallback
+        drives. The integrator's level is measured anew once the loop has closed."""
+        mem = self.memory
+        assert mem.command is not None
+        self.recoveries += 1
+        recapture = self.cfg.recapture_frames > 0
+        if recapture:
+            self.recaptures += 1
+            self._recapture_left = self.cfg.recapture_frames
+            self.modulation_request = True
+            how = f"modulation on for {self.cfg.recapture_frames} frames"
+        else:
+            how = "the integrator closes it again"
+        self.events.append((self.frame, f"loop lost ({why}): mirror flattened, {how}"))
+        self._hold = self.delay - 1
+        self._settle_until = self._since_reset + self._hold + self._recapture_left + self.cfg.lost_frames
+        mem.good = None
+        self.looks.run = 0
+        self.power_watch.reset()
+        self._refs.clear()  # the level is measured again, on the loop closed anew
+        return (-self.leak * mem.command).astype(np.float32)
+
+    def _recapture_step(self, obs: np.ndarray) -> np.ndarray:
+        """One frame of a recapture: hold for the flattened commands' measurements, then integrate the recapture
+        mode's measurement; at the last frame the modulation goes off."""
+        self._recapture_left -= 1
+        if self._hold > 0:
+            self._hold -= 1
+            action = np.zeros_like(obs, dtype=np.float32)
+        else:
+            action = (self.recapture_gain * np.asarray(obs, dtype=np.float32)).astype(np.float32)
+        if self._recapture_left == 0:
+            self.modulation_request = False
+            self.events.append((self.frame, "recapture done: modulation off, integrator drives"))
+        self.primary.observe(obs, action)
+        self.fallback_frames.append(True)
+        self.lost_flags.append(True)
+        self.memory.advance(action, self._since_reset)
+        self._since_reset += 1
+        self.frame += 1
+        return action
+
+    def _probation_step(self, power: float, ref: float) -> None:
+        self._prob_sum += power
+        self._prob_n += 1
+        if self._prob_n < self.cfg.probation_frames:
+            return
+        ratio = self._prob_sum / self._prob_n / ref
+        if self.cfg.enabled and ratio > self.cfg.probation_ratio:
+            self._trip(f"probation ({ratio:.2f}x the integrator's power)")
+            return
+        self.mode = ACCEPTED
+        self.accepted_once = True
+        self._trip_count = 0
+        self.events.append((self.frame, f"policy v{self.primary.version} accepted ({ratio:.2f}x the integrator's power)"))
+
+    def summary(self) -> dict[str, Any]:
+        return {"trips": [t.to_dict() for t in self.trips], "fallback_frames": int(np.sum(self.fallback_frames)),
+                "frames": self.frame, "accepted": self.accepted_once, "restores": self.restores,
+                "recoveries": self.recoveries, "recaptures": self.recaptures,
+                "frames_lost": int(np.sum(self.lost_flags)),
+                "events": [{"frame": f, "event": e} for f, e in self.events]}

@@ -1,0 +1,110 @@
+"""Controllers for your own loop: sensor signals in, the absolute mirror command out, once a frame.
+
+Every controller of the package (the integrator, the optimised modal integrator, the EOF predictor, PO4AO under its
+supervisor) computes an *increment* from the observation image; :class:`LoopController` wraps one into what a
+real-time computer runs::
+
+    o_t = R s_t                      the observation (the loop model's reconstructor)
+    a_t = law(o_t)                   the controller's increment, on the actuator grid's image
+    v_t = clip(leak v_{t-1} + a_t)   the command stage (:class:`~po4ao.loop.CommandStage`)
+
+so ``command = ctl.step(signals)``. The same arithmetic drives our simulated bench (:class:`~po4ao.env.LoopEnv`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .control.base import Controller
+from .control.integrator import Integrator
+from .control.modal import ModalBasis
+from .control.modal_integrator import ModalIntegrator
+from .loop import CommandStage, LoopModel
+
+
+class SignalError(ValueError):
+    """Signals or an observation the controller cannot use (wrong length, NaN): nothing is sent."""
+
+
+class LoopController:
+    """A controller law at frame rate on a loop described by ``model``.
+
+    Parameters
+    ----------
+    model
+        The loop's calibration and timing.
+    law
+        The increment law (:class:`~po4ao.control.Controller`): ``act(o_t) -> a_t`` on grid images.
+    command
+        The command on the mirror when the loop starts (flat if None).
+    """
+
+    def __init__(self, model: LoopModel, law: Controller, command: np.ndarray | None = None) -> None:
+        self.model = model
+        self.law = law
+        self.name = law.name
+        self.stage = CommandStage(model, command)
+        self.observation: np.ndarray | None = None
+        """The last observation (n_act,) the controller acted on (command units)."""
+        self._recapture = False
+
+    @property
+    def command(self) -> np.ndarray:
+        """The command last returned (n_act,), in the model's unit."""
+        return self.stage.command
+
+    @property
+    def modulation_request(self) -> bool:
+        """Whether the controller asks the loop for its sensor's recapture mode from the next frame on (the
+        supervisor's recapture of a lost non-modulated loop). Pass it on to a loop that has the capability; the
+        next signals are then read with ``model.recapture_reconstructor``."""
+        return bool(getattr(self.law, "modulation_request", False))
+
+    def reset(self, command: np.ndarray | None = None) -> None:
+        """A new run: the law forgets its history; ``command`` is the one on the mirror (flat if None)."""
+        self.stage.reset(command)
+        if hasattr(self.law, "initial_command"):
+            self.law.initial_command = self.model.grid.to_image(self.stage.command)
+        self.law.reset()
+        self._recapture = False
+        self.observation = None
+
+    def step(self, signals: np.ndarray) -> np.ndarray:
+        """One frame: the sensor's ``signals`` -> the absolute command to send now."""
+        s = np.asarray(signals)
+        expected = self.model.n_signals
+        rec = self.model.recapture_reconstructor
+        if self._recapture and rec is not None:
+            expected = rec.shape[1]
+        if s.shape != (expected,):
+            raise SignalError(f"signals: expected {expected} values, got shape {s.shape}")
+        return self.step_observation(self.model.observe(s, recapture=self._recapture and rec is not None))
+
+    def step_observation(self, observation: np.ndarray) -> np.ndarray:
+        """One frame from the observation ``o_t`` ((n_act,), command units) instead of the signals."""
+        o = np.asarray(observation, dtype=np.float32)
+        if o.shape != (self.model.n_actuators,):
+            raise SignalError(f"observation: expected {self.model.n_actuators} values, got shape {o.shape}")
+        if not np.all(np.isfinite(o)):
+            raise SignalError("signals: hold NaN or infinite values (the sensor, or its read-out?); nothing sent")
+        self.observation = o
+        grid = self.model.grid
+        action = self.law.act(grid.to_image(o))
+        command = self.stage.apply(grid.to_vector(np.asarray(action, dtype=np.float64)))
+        self._recapture = self.modulation_request
+        return command
+
+
+class IntegratorController(LoopController):
+    """The classical integrator ``v_t = leak v_{t-1} + g R s_t``."""
+
+    def __init__(self, model: LoopModel, gain: float, command: np.ndarray | None = None) -> None:
+        super().__init__(model, Integrator(gain), command)
+        self.gain = float(gain)
+
+
+class ModalIntegratorController(LoopController):
+    """An integrator with one gain per controlled mode: ``v_t = leak v_{t-1} + K diag(g) A R s_t``."""
+
+    def __init__(self, model: LoopModel, gains: np.ndarray, command: np.ndarray | None = None) -> None:
+        super().__init__(model, ModalIntegrator(ModalBasis.of(model), gains), command)

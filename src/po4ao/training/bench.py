@@ -1,0 +1,156 @@
+"""PO4AO on our simulated bench: ``po4ao train`` and ``po4ao evaluate``.
+
+The training itself is :class:`~po4ao.training.controller.PO4AOController`, the same object a user drives on their
+own loop; here it is driven through :class:`~po4ao.env.LoopEnv` by the runner's rollouts. What the bench adds is
+truth, for the report only: each ``train`` call is one *segment* on its own turbulence seed, and the integrator is
+first run on that very realisation (the simulator can replay it), so that the training curve compares the two
+controllers like for like; the true residual and the Strehl ratio of every episode are recorded beside the
+observed power. ``--resume`` starts a new segment. Nothing recorded here is fed back to the training.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from ..config import Config
+from ..control import Integrator
+from ..control.ideal import InstantaneousReference
+from ..control.po4ao.algorithm import Episode
+from ..control.po4ao.trainer import RoundStats
+from ..env import LoopEnv
+from ..runner import Telemetry, evaluate, rollout, summarise
+from ..sim import make_env
+from ..tuning import gain_search
+from .checkpoint import SavedTraining, resume_state
+from .controller import PO4AOController, deployed_supervisor
+from .state import TrainingState
+from .summary import build_summary, write_outputs
+
+SEGMENT_STRIDE = 100_003
+
+
+def new_controller(cfg: Config, env: LoopEnv, seed: int, progress: bool) -> tuple[PO4AOController, dict[str, Any]]:
+    """A new training on ``env``, the integrator gain searched on observations first; returns it and the search."""
+    search = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    state = TrainingState.new(env.model, cfg.po4ao, cfg.supervisor, search.gain, seed)
+    state.gain_scores = dict(search.scores)
+    return controller_for(cfg, env, state), search.describe()
+
+
+def resumed_controller(cfg: Config, env: LoopEnv, saved: SavedTraining) -> PO4AOController:
+    return controller_for(cfg, env, resume_state(saved, env.model))
+
+
+def controller_for(cfg: Config, env: LoopEnv, state: TrainingState) -> PO4AOController:
+    """The controller that goes on with ``state`` on ``env`` (a new segment), checkpoints storing ``cfg``."""
+    seg_seed = state.seed + SEGMENT_STRIDE * state.segments
+    ctl = PO4AOController(env.model, state.gain, state=state, noise_seed=[seg_seed, 7])
+    ctl.saved_config = cfg.to_dict()
+    return ctl
+
+
+def segment_seed(ctl: PO4AOController) -> int:
+    """The turbulence seed of the controller's segment (a new realisation per segment)."""
+    return ctl.state.seed + SEGMENT_STRIDE * (ctl.segment - 1)
+
+
+def _mean(values: list[float], start: int, frames: int) -> float:
+    a = np.asarray(values[start:start + frames], dtype=float)
+    return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
+
+
+def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int, progress: bool = False,
+                  checkpoint_dir: Path | None = None) -> None:
+    """``episodes`` more episodes of Algorithm 1 on this segment's turbulence, after the integrator baseline for
+    the same frames on the same turbulence and noise (replayed: a simulator diagnostic)."""
+    T = cfg.po4ao.episode_frames
+    seed = segment_seed(ctl)
+    science_every = cfg.science.strehl_every
+    start = ctl.state.episodes_done
+    # Baseline first: the tuned integrator on this segment's realisation. Each episode's baseline entry is logged
+    # with the PO4AO episode on the same frames, so the record lines up at every checkpoint.
+    obs, _ = env.reset(seed=seed)
+    base, _ = rollout(env, Integrator(ctl.state.gain), episodes * T, obs, science_every=science_every,
+                      progress=progress, desc="integrator baseline")
+    obs, _ = env.reset(seed=seed)
+    ctl.reset(env.command)
+    tel = Telemetry()
+    bar = tqdm(total=episodes, desc="PO4AO episodes", disable=not progress)
+
+    def truth(ep: int, data: Episode, stats: RoundStats) -> None:
+        log, k = ctl.state.log, (ep - start) * T
+        log.po4ao_rms_nm[-1] = _mean(tel.residual_rms_nm, k, T)
+        log.po4ao_strehl[-1] = _mean(tel.strehl, k, T)
+        log.integrator_reward[-1] = -_mean(base.power, k, T)
+        log.integrator_rms_nm[-1] = _mean(base.residual_rms_nm, k, T)
+        log.integrator_strehl[-1] = _mean(base.strehl, k, T)
+        bar.update()
+        bar.set_postfix(rms=f"{log.po4ao_rms_nm[-1]:.1f}nm", int_rms=f"{log.integrator_rms_nm[-1]:.1f}nm",
+                        fallback=int(log.fallback_frames[-1]), train=f"{stats.seconds:.1f}s")
+
+    ctl.on_episode(truth)
+    ctl.checkpoint = checkpoint_dir
+    _, last = rollout(env, ctl.training, episodes * T, obs, science_every=science_every, telemetry=tel)
+    ctl.training.finish(last)  # the last episode's round (and checkpoint)
+    bar.close()
+
+
+def integrator_level(env: LoopEnv, gain: float, seed: int, frames: int) -> float:
+    """The plain integrator's mean observed power ``||o_t||^2`` on ``env``'s conditions: ``frames`` frames after as
+    many to close the loop, on ``seed``'s turbulence. It is the supervisor's reference when the conditions changed
+    since training (other winds, another star): the level training measured belongs to the old ones, and a policy no
+    worse than the integrator on stronger turbulence would trip against it."""
+    obs, _ = env.reset(seed=seed)
+    tel, _ = rollout(env, Integrator(gain), 2 * frames, obs)
+    return float(-np.mean(tel.reward[frames:]))
+
+
+def conditions_changed(before: Config, after: Config) -> bool:
+    """Whether the turbulence, the star or the detector noise differ (what a checkpoint may change)."""
+    return before.atmosphere != after.atmosphere or before.wfs != after.wfs
+
+
+def final_evaluation(state: TrainingState, env: LoopEnv, cfg: Config, frames: int,
+                     progress: bool) -> tuple[dict, dict]:
+    """Integrator, PO4AO (the deployed policy under a fresh supervisor, as it would be deployed) and the reference
+    on the evaluation seed; same settling for all. The supervisor starts from the integrator level measured in
+    training; its trips and fallback frames are reported with PO4AO's result."""
+    seed = state.seed + cfg.eval.seed_offset
+    env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
+    sup = deployed_supervisor(state, env.model)
+    sup.initial_command = env.command_image
+    results, arrays = {}, {}
+    for ctrl in (Integrator(state.gain), sup, InstantaneousReference()):
+        tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
+        results[ctrl.name] = summarise(tel, env)
+        arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
+    results["po4ao"]["supervisor"] = sup.summary()  # it drove the evaluated frames only (settling is observed)
+    results["po4ao"]["supervisor"]["primed_level_nm2"] = state.integrator_level  # what it compared with
+    return results, arrays
+
+
+def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
+                 progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,
+                 env: LoopEnv | None = None) -> dict:
+    """One ``po4ao train``: build (or resume) the training, run ``episodes`` of Algorithm 1 with checkpoints in
+    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary. ``env``: ``cfg``'s calibrated
+    bench when the caller already has it (made here otherwise)."""
+    t0 = time.perf_counter()
+    env = env if env is not None else make_env(cfg, cache_dir)
+    search = None
+    if saved is not None:
+        ctl = resumed_controller(cfg, env, saved)
+    else:
+        ctl, search = new_controller(cfg, env, seed, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint")
+    evaluation, arrays = final_evaluation(ctl.state, env, cfg, cfg.eval.frames, progress) if evaluate else (None, {})
+    summary = build_summary(ctl.state, cfg, env, evaluation, cfg.eval.frames, search)
+    summary["wall_seconds"] = time.perf_counter() - t0
+    write_outputs(out, ctl.state, cfg, summary, arrays)
+    return summary

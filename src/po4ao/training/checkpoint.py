@@ -1,0 +1,278 @@
+"""A training on disk and back: the learner's weights and optimisers, the data set, the record, and the loop model
+it was trained on.
+
+``meta.json`` is checked field by field on load (types, ranges, the record's lengths); the weights and the data set
+are read as plain tensors and arrays (no pickle runs, :mod:`po4ao.control.po4ao.checkpoint`). A checkpoint is bound
+to its loop: the actuator grid, the controlled modes' span, the delay and the leak it was trained on are stored, and
+a loop model that differs is refused in one line naming the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..config import Config, ConfigError, config_from_dict
+from ..control.po4ao import CheckpointError, PO4AOAgent, PolicySnapshot, load_checkpoint, save_checkpoint
+from ..loop import LoopModel
+from .state import PER_EPISODE, TrainingLog, TrainingState, Verified, build_learner
+
+
+def loop_signature(model: LoopModel) -> dict[str, Any]:
+    """What a checkpoint's networks depend on in a loop model: the grid, the controlled modes' span (the squared
+    norms of its projection of 8 fixed random commands: unchanged by a sign flip or a rotation of the modes), the
+    delay and the leak."""
+    g = model.grid
+    grid_hash = hashlib.sha256(g.mask.tobytes() + g.index.tobytes()).hexdigest()[:16]
+    r = np.random.default_rng(20221).standard_normal((8, model.n_actuators)).astype(np.float32)
+    span = np.sum(model.projection.apply(r).astype(np.float64) ** 2, axis=1) / model.n_actuators
+    return {"grid": list(g.shape), "n_actuators": model.n_actuators, "grid_hash": grid_hash,
+            "n_controlled": model.n_controlled, "projection_signature": [float(x) for x in span],
+            "delay_frames": model.delay_frames, "leak": model.leak, "unit": model.unit}
+
+
+def check_loop(saved: dict[str, Any] | None, model: LoopModel, where: str) -> None:
+    """Refuse a loop model that is not the one the checkpoint was trained on (None: an older checkpoint, which
+    the weights' shapes still check)."""
+    if saved is None:
+        return
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"{where}: loop_model must be a mapping")
+    now = loop_signature(model)
+    for key in ("grid", "n_actuators", "grid_hash", "n_controlled", "delay_frames"):
+        if saved.get(key) != now[key]:
+            raise CheckpointError(f"{where}: loop_model.{key}: the checkpoint was trained with "
+                                  f"{str(saved.get(key))[:40]!r}, this loop has {str(now[key])[:40]!r}")
+    sig = saved.get("projection_signature")
+    if not (isinstance(sig, list) and len(sig) == 8 and all(_finite_number(x) for x in sig)) \
+            or not np.allclose(sig, now["projection_signature"], rtol=1e-3, atol=1e-6):
+        raise CheckpointError(f"{where}: loop_model.projection_signature: the controlled modes span another space "
+                              "than the checkpoint's")
+
+
+def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config: dict[str, Any] | None = None) -> None:
+    """Save ``state``; ``config``: the configuration to store (a simulated bench's whole config, so that it can be
+    rebuilt; by default the training's own sections)."""
+    tensors = {"policy": state.learner.policy.state_dict(), "dynamics": state.learner.dynamics.state_dict(),
+               "policy_optimizer": state.learner.pol_opt.state_dict(),
+               "dynamics_optimizer": state.learner.dyn_opt.state_dict()}
+    v = state.verified
+    if v is not None:
+        tensors["verified_policy"] = v.snapshot.weights
+    if config is None:
+        config = {"po4ao": asdict(state.po4ao), "supervisor": asdict(state.supervisor_cfg)}
+    meta = {"config": config, "seed": state.seed, "gain": state.gain,
+            "gain_scores": {str(k): v for k, v in state.gain_scores.items()}, "scale_nm": state.learner.scale,
+            "episodes_done": state.episodes_done, "segments": state.segments, "log": state.log.to_dict(),
+            "policy_version": state.learner.version, "handed_over": state.handed_over,
+            "integrator_level_nm2": state.integrator_level,
+            "verified": None if v is None else {"version": v.snapshot.version, "episode": v.episode, "score": v.score,
+                                                "segment": v.segment},
+            "loop_model": loop_signature(model),
+            "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
+                        "episode_ids": list(state.buffer.ids)}}
+    save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
+
+
+@dataclass
+class SavedTraining:
+    """A checkpoint read from disk, before it is attached to a loop."""
+
+    cfg: Config
+    meta: dict[str, Any]
+    tensors: dict[str, Any]
+    data: dict[str, np.ndarray] | None
+    where: str = "meta.json"
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite_number(v: Any) -> bool:
+    return _is_number(v) and math.isfinite(v)
+
+
+def validate_meta(meta: Any, where: str) -> None:
+    """Check a checkpoint's ``meta.json`` field by field (types, ranges, finiteness, lengths of the record);
+    raise :class:`CheckpointError` naming the first bad field."""
+
+    def bad(field_: str, why: str) -> CheckpointError:
+        return CheckpointError(f"{where}: {field_} {why}")
+
+    if not isinstance(meta, dict):
+        raise bad("meta.json", f"must hold a mapping, got {type(meta).__name__}")
+    for key in ("config", "seed", "gain", "gain_scores", "scale_nm", "episodes_done", "segments", "log"):
+        if key not in meta:
+            raise bad(key, "is missing")
+    if not isinstance(meta["config"], dict):
+        raise bad("config", "must be a mapping")
+    if not (_is_int(meta["seed"]) and 0 <= meta["seed"] < 2**31):
+        raise bad("seed", f"must be an integer in [0, 2^31), got {str(meta['seed'])[:40]!r}")
+    if not (_finite_number(meta["gain"]) and 0 < meta["gain"] <= 2):
+        raise bad("gain", f"must be a number in (0, 2], got {str(meta['gain'])[:40]!r}")
+    if not (_finite_number(meta["scale_nm"]) and meta["scale_nm"] > 0):
+        raise bad("scale_nm", f"must be a finite number > 0, got {str(meta['scale_nm'])[:40]!r}")
+    gs = meta["gain_scores"]
+    if not isinstance(gs, dict) or not all(_is_number(v) for v in gs.values()):
+        raise bad("gain_scores", "must map gains to numbers")
+    try:
+        if not all(math.isfinite(float(k)) for k in gs):
+            raise ValueError
+    except ValueError:
+        raise bad("gain_scores", "keys must be gains") from None
+    for key, low in (("episodes_done", 0), ("segments", 0), ("policy_version", 0)):
+        v = meta.get(key, 0)
+        if not (_is_int(v) and low <= v <= 10**7):
+            raise bad(key, f"must be an integer in [{low}, 1e7], got {str(v)[:40]!r}")
+    if not isinstance(meta.get("handed_over", False), bool):
+        raise bad("handed_over", "must be true or false")
+    level = meta.get("integrator_level_nm2")
+    if level is not None and not (_finite_number(level) and level > 0):
+        raise bad("integrator_level_nm2", f"must be null or a finite number > 0, got {str(level)[:40]!r}")
+    ver = meta.get("verified")
+    if ver is not None:
+        if not isinstance(ver, dict):
+            raise bad("verified", "must be null or a mapping")
+        for key in ("version", "episode", "segment"):
+            if not (_is_int(ver.get(key)) and 0 <= ver[key] <= 10**7):
+                raise bad(f"verified.{key}", f"must be an integer in [0, 1e7], got {str(ver.get(key))[:40]!r}")
+        if not (_finite_number(ver.get("score")) and ver["score"] > 0):
+            raise bad("verified.score", f"must be a finite number > 0, got {str(ver.get('score'))[:40]!r}")
+    log = meta["log"]
+    if not isinstance(log, dict):
+        raise bad("log", "must be a mapping of lists")
+    names = set(TrainingLog.__dataclass_fields__)
+    for key, values in log.items():
+        if key not in names:
+            raise bad(f"log.{str(key)[:40]}", "is not a field of the training record")
+        if not isinstance(values, list):
+            raise bad(f"log.{key}", "must be a list")
+        if key == "events":
+            if not all(isinstance(e, dict) for e in values):
+                raise bad("log.events", "must be a list of mappings")
+        elif key == "validation_loss_members":
+            if not all(isinstance(v, list) and all(_is_number(x) for x in v) for v in values):
+                raise bad(f"log.{key}", "must be a list of lists of numbers")
+        elif not all(_is_number(v) for v in values):
+            raise bad(f"log.{key}", "must be a list of numbers")
+    done = meta["episodes_done"]
+    per_episode = [k for k in PER_EPISODE if k in log or k.startswith("po4ao_")]
+    if meta.get("format_version") == 2:  # version 2 logged a segment's baseline up front (trimmed on resume)
+        per_episode = [k for k in per_episode if not k.startswith("integrator_")]
+    for key in per_episode:
+        if len(log.get(key, [])) != done:
+            raise bad(f"log.{key}", f"has {len(log.get(key, []))} entries for {done} episodes done")
+
+
+OLD_DEFAULTS = {"po4ao": {"dynamics_input": "state", "rollout_noise": False}}
+"""What a checkpoint saved before a field existed was trained with (the field's default has since changed)."""
+
+
+def _with_old_defaults(config: Any) -> Any:
+    if not isinstance(config, dict):
+        return config
+    out = dict(config)
+    for section, fields in OLD_DEFAULTS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**fields, **out[section]}
+    return out
+
+
+def read_training(path: str | Path) -> SavedTraining:
+    tensors, meta, data = load_checkpoint(path)
+    where = f"{path}/meta.json" if not str(path).endswith("meta.json") else str(path)
+    validate_meta(meta, where)
+    try:
+        cfg = config_from_dict(_with_old_defaults(meta["config"]))
+    except ConfigError as exc:
+        raise CheckpointError(f"{where}: config: {exc}") from None
+    groups = ["policy", "dynamics", "policy_optimizer", "dynamics_optimizer"]
+    for group in groups + (["verified_policy"] if meta.get("verified") is not None else []):
+        if group not in tensors:
+            raise CheckpointError(f"{path}: weights.pt lacks {group!r}")
+    bad = _non_finite(tensors)
+    if bad:
+        raise CheckpointError(f"{path}: weights.pt: {bad} holds NaN or infinite values")
+    return SavedTraining(cfg, meta, tensors, data, where)
+
+
+def _non_finite(obj: Any, name: str = "") -> str | None:
+    """The name of the first tensor in a nested state dict with a NaN or inf, else None."""
+    if isinstance(obj, torch.Tensor):
+        return name if obj.is_floating_point() and not bool(torch.isfinite(obj).all()) else None
+    if isinstance(obj, dict):
+        items: list[tuple[Any, Any]] = list(obj.items())
+    elif isinstance(obj, (list, tuple)):
+        items = list(enumerate(obj))
+    else:
+        return None
+    for k, v in items:
+        found = _non_finite(v, f"{name}.{k}" if name else str(k))
+        if found:
+            return found
+    return None
+
+
+def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") -> TrainingState:
+    """Rebuild the networks for ``model`` and load the checkpoint's weights, optimisers and data set."""
+    cfg, meta, t = saved.cfg, saved.meta, saved.tensors
+    check_loop(meta.get("loop_model"), model, saved.where)
+    seed = int(meta["seed"])
+    segments = int(meta["segments"])
+    learner, buffer = build_learner(model, cfg.po4ao, seed, float(meta["gain"]), segments, device)
+    try:
+        learner.policy.load_state_dict(t["policy"])
+        learner.dynamics.load_state_dict(t["dynamics"])
+        learner.pol_opt.load_state_dict(t["policy_optimizer"])
+        learner.dyn_opt.load_state_dict(t["dynamics_optimizer"])
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"weights do not fit this loop ({str(exc).splitlines()[0][:160]})") from None
+    policy_gain = float(learner.policy.base_gain)
+    if cfg.po4ao.policy_base == "integrator" and not math.isclose(policy_gain, float(meta["gain"]), rel_tol=1e-6):
+        raise CheckpointError(f"weights.pt: the policy's base gain {policy_gain:.4g} is not meta.json's gain "
+                              f"{float(meta['gain']):.4g}")
+    learner.scale = float(meta["scale_nm"])
+    learner.version = int(meta.get("policy_version", 0))
+    learner.mark_good()
+    verified = None
+    if meta.get("verified") is not None:
+        ver = meta["verified"]
+        snap = PolicySnapshot(t["verified_policy"], learner.scale, int(ver["version"]))
+        try:  # the same network as the policy's: it must fit this loop as the policy does
+            PO4AOAgent(learner.policy, learner.scale, model.grid.shape).load(snap)
+        except (RuntimeError, ValueError, TypeError) as exc:
+            raise CheckpointError(f"weights.pt: verified_policy does not fit this loop "
+                                  f"({str(exc).splitlines()[0][:160]})") from None
+        verified = Verified(snap, int(ver["episode"]), float(ver["score"]), int(ver["segment"]))
+    if saved.data is not None:
+        try:
+            buffer.load_arrays(saved.data, model.grid.shape)
+        except KeyError as exc:
+            raise CheckpointError(f"buffer.npz lacks {exc}") from None
+        except ValueError as exc:
+            raise CheckpointError(f"buffer.npz: {exc}") from None
+    done = int(meta["episodes_done"])
+    log = TrainingLog.from_dict(meta["log"], done)
+    if len(log.integrator_reward) > done:  # a version-2 checkpoint written inside a segment
+        for key in ("integrator_reward", "integrator_rms_nm", "integrator_strehl"):
+            setattr(log, key, getattr(log, key)[:done])
+        segments += 1  # that segment's turbulence is not replayed
+    for key in ("integrator_reward", "integrator_rms_nm", "integrator_strehl"):  # version 2, outside a segment
+        if len(getattr(log, key)) < done:
+            setattr(log, key, getattr(log, key) + [math.nan] * (done - len(getattr(log, key))))
+    level = meta.get("integrator_level_nm2")
+    return TrainingState(cfg.po4ao, cfg.supervisor, seed, float(meta["gain"]), learner, buffer, log,
+                         gain_scores={float(k): v for k, v in meta["gain_scores"].items()},
+                         episodes_done=done, segments=segments, handed_over=bool(meta.get("handed_over", False)),
+                         integrator_level=None if level is None else float(level), verified=verified)

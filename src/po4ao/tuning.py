@@ -1,0 +1,269 @@
+"""Tuning on observations: the integrator gain, the modal gains and the EOF predictor, on any loop.
+
+Every score here is what a real-time computer can measure: the mean observed residual power over the last two
+thirds of a trial (the first third is the transient), in the loop model's inner product (``o^T W o``: for our bench
+the mean square over the pupil of the observed residual's mirror shape; :meth:`~po4ao.loop.LoopModel.power`), and
+whether the trial stayed stable. On a
+replayable loop (a simulator) every candidate is tried from the same realisation, so their scores differ by the
+controller only; on a loop that cannot be rewound (a bench) the trials follow one another on the loop as it runs.
+No true residual is read: a simulator's truth is for reports.
+
+The integrator gain is searched upwards until the score's minimum is bracketed or the loop turns unstable, so
+that no learned controller is measured against an under-tuned integrator (:func:`gain_search`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import Config, ModalIntegratorConfig
+from .control.base import Controller
+from .control.eof import EOFLaw, search_predictor
+from .control.integrator import Integrator
+from .control.modal import CommandTrack, ModalBasis
+from .control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
+from .env import LoopEnv
+
+GROWTH = 2.0
+"""A trial is unstable when the mean observed power of its last third is more than this times that of the first
+third of its scored frames (the loop diverging), or when it produced a non-finite value."""
+ABORT_RATIO = 10.0
+"""A trial is stopped as unstable once its observed power, averaged over ``ABORT_FRAMES`` frames, exceeds this times
+the best score so far: on a bench, an unstable gain is not left to run its whole window."""
+ABORT_FRAMES = 20
+GAIN_STEP = 1.15
+"""Beyond the candidate list, the gain search goes up in steps of this factor."""
+MAX_GAIN = 2.0
+GAIN_MARGIN = 1.25
+"""The chosen gain is at most the lowest unstable gain tried over this (a gain margin of 1.25, about 2 dB)."""
+
+
+@dataclass
+class Trial:
+    score: float
+    """Mean observed power over the scored frames (unit^2, the model's inner product); inf if unstable."""
+    stable: bool
+    frames: int
+
+
+class Trials:
+    """Runs candidate controllers for a score: each from ``seed``'s realisation on a replayable loop, one after the
+    other on the loop as it runs otherwise (the first starts the loop)."""
+
+    def __init__(self, env: LoopEnv, seed: int | None) -> None:
+        self.env, self.seed = env, seed
+        self.replay = bool(getattr(env.loop, "replayable", False))
+        self.obs: np.ndarray | None = None
+
+    def run(self, controller: Controller, frames: int, skip: int | None = None,
+            abort_above: float | None = None) -> Trial:
+        env = self.env
+        if self.replay or self.obs is None:
+            obs, _ = env.reset(seed=self.seed)
+        else:
+            obs = self.obs
+        controller.reset()
+        if hasattr(controller, "initial_command"):  # a controller that follows the mirror starts from its command
+            controller.initial_command = env.command_image
+        skip = frames // 3 if skip is None else skip
+        powers: list[float] = []
+        stable = True
+        for t in range(frames):
+            action = controller.act(obs)
+            if not np.all(np.isfinite(action)):
+                stable = False
+                break
+            obs, _, *_ = env.step(action)
+            powers.append(float(env.model.power(env.from_grid(obs))))
+            if abort_above is not None and t >= skip + ABORT_FRAMES \
+                    and np.mean(powers[-ABORT_FRAMES:]) > ABORT_RATIO * abort_above:
+                stable = False
+                break
+        self.obs = obs
+        scored = np.asarray(powers[skip:])
+        if stable and (scored.size < 3 or not np.all(np.isfinite(scored))):
+            stable = scored.size >= 3 and bool(np.all(np.isfinite(scored)))
+        if stable:
+            third = max(scored.size // 3, 1)
+            stable = float(np.mean(scored[-third:])) <= GROWTH * float(np.mean(scored[:third]))
+        return Trial(float(np.mean(scored)) if stable else math.inf, stable, len(powers))
+
+
+@dataclass
+class GainSearch:
+    """What :func:`gain_search` tried and chose."""
+
+    gain: float
+    scores: dict[float, float] = field(default_factory=dict)
+    """Mean observed power (unit^2) of every gain tried; inf for an unstable one."""
+    unstable_from: float | None = None
+    """The lowest gain tried that was unstable (None: none was)."""
+    bracketed: bool = False
+    """Whether the score rose twice in a row past its minimum (the optimum is inside the range tried)."""
+    margin: float = GAIN_MARGIN
+
+    def describe(self) -> dict[str, Any]:
+        return {"gain": self.gain, "scores": {f"{g:g}": s for g, s in self.scores.items()},
+                "unstable_from": self.unstable_from, "bracketed": self.bracketed, "gain_margin": self.margin,
+                "score": "mean observed residual power (unit^2, in the loop model's inner product) over the last two "
+                         "thirds of each trial"}
+
+
+def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], frames: int, progress: bool = False,
+                step: float = GAIN_STEP, max_gain: float = MAX_GAIN, margin: float = GAIN_MARGIN) -> GainSearch:
+    """The integrator gain of least observed residual power, searched upwards.
+
+    The candidates are tried in increasing order; then, while the score's minimum is not bracketed (two rises in
+    a row after it), the gain goes on up in steps of ``step`` to at most ``max_gain``. A gain whose trial is
+    unstable ends the search. The choice is the best-scoring stable gain at most ``unstable_from / margin``.
+    """
+    gains = sorted({float(g) for g in candidates})
+    if not gains or gains[0] <= 0:
+        raise ValueError(f"candidates: need positive gains, got {list(candidates)}")
+    trials = Trials(env, seed)
+    result = GainSearch(gain=gains[0], margin=margin)
+    best, rises = math.inf, 0
+    bar = tqdm(desc="gain search", disable=not progress, leave=False)
+    g = gains[0]
+    i = 0
+    while True:
+        trial = trials.run(Integrator(g), frames, abort_above=best if math.isfinite(best) else None)
+        bar.update()
+        result.scores[g] = trial.score
+        if not trial.stable:
+            result.unstable_from = g
+            break
+        if trial.score < best:
+            best, rises = trial.score, 0
+        else:
+            rises += 1
+            if rises >= 2:
+                result.bracketed = True
+                break
+        i += 1
+        if i < len(gains):
+            g = gains[i]
+        elif g < max_gain:
+            g = min(max_gain, round(g * step, 3))
+        else:
+            break
+    bar.close()
+    limit = math.inf if result.unstable_from is None else result.unstable_from / margin
+    allowed = {k: v for k, v in result.scores.items() if math.isfinite(v) and k <= limit}
+    if not allowed:
+        raise ValueError(f"gain search: no stable integrator gain among {sorted(result.scores)} "
+                         f"(the lowest, {gains[0]:g}, was unstable); give lower candidates")
+    result.gain = min(allowed, key=lambda k: allowed[k])
+    return result
+
+
+def observed_score(env: LoopEnv, controller: Controller, seed: int | None, frames: int,
+                   skip: int | None = None) -> float:
+    """Mean observed residual power over ``frames`` after the first ``skip`` (default: a third), from ``seed``'s
+    realisation on a replayable loop (else on the loop as it runs); inf if the trial was unstable."""
+    return Trials(env, seed).run(controller, frames, skip).score
+
+
+def record_pol(env: LoopEnv, seed: int | None, gain: float, frames: int, progress: bool = False) -> np.ndarray:
+    """(frames, n_modes) pseudo-open-loop coefficients (command units) of an integrator loop of gain ``gain``, from
+    ``seed``'s realisation (a bench: from now)."""
+    basis = ModalBasis.of(env.model)
+    obs, _ = env.reset(seed=seed)
+    track = CommandTrack(env.model.delay_frames, env.model.leak, basis.n_modes)
+    track.initial = basis.coefficients(env.command_image)  # flat, or the bootstrap fit
+    track.reset()
+    integrator = Integrator(gain)
+    pol = np.empty((frames, basis.n_modes))
+    for t in tqdm(range(frames), desc="recording the integrator", disable=not progress, leave=False):
+        c = basis.coefficients(obs)
+        pol[t] = track.pol(c)
+        track.push(gain * c)  # the integrator's action, g * o, in modes
+        obs, *_ = env.step(integrator.act(obs))
+    return pol
+
+
+def steady(pol: np.ndarray) -> np.ndarray:
+    """A record without its first tenth: the loop closing from open loop, where the pyramid's optical gain is
+    far below its closed-loop value and the POL coefficients are wrong."""
+    return pol[pol.shape[0] // 10:]
+
+
+def warmup_frames(cfg: Config) -> int:
+    """PO4AO's warm-up budget: the frames every tuned classical controller may record first."""
+    return cfg.po4ao.warmup_episodes * cfg.po4ao.episode_frames
+
+
+def tune_modal_integrator(env: LoopEnv, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
+                          progress: bool = False) -> tuple[ModalIntegrator, dict[str, Any]]:
+    """Per-group gains by replay on the record, then the gain vector's scale by trials on the loop (the uniform
+    integrator at ``gain`` is one of the candidates, so the result is never worse there)."""
+    mc: ModalIntegratorConfig = cfg.modal_integrator
+    basis = ModalBasis.of(env.model)
+    delay, leak = env.model.delay_frames, env.model.leak
+    if pol is None:
+        pol = record_pol(env, seed, gain, warmup_frames(cfg), progress)
+    pol = steady(pol)
+    groups = mode_groups(basis.n_modes, mc.orders_per_group)
+    replayed = optimal_group_gains(pol, groups, mc.gain_candidates, delay, leak)
+    frames = cfg.eval.gain_search_frames
+    candidates = {f"x{s:g}": np.minimum(replayed * s, 2.0) for s in mc.scale_candidates}
+    candidates["uniform"] = np.full(basis.n_modes, float(gain))
+    trials = Trials(env, seed)
+    scores = {k: trials.run(ModalIntegrator(basis, g), frames).score
+              for k, g in tqdm(candidates.items(), desc="modal gains on the loop", disable=not progress, leave=False)}
+    best = min(scores, key=lambda k: scores[k])
+    ctrl = ModalIntegrator(basis, candidates[best], groups)
+    info = {"replayed_group_gains": [float(replayed[groups == k][0]) for k in range(int(groups.max()) + 1)],
+            "observed_scores": scores, "chosen": best, **ctrl.describe()}
+    return ctrl, info
+
+
+def tune_eof(env: LoopEnv, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
+             progress: bool = False) -> tuple[Controller, dict[str, Any]]:
+    """History and regulariser by the held-out prediction error on the record; the filter is then fitted on
+    all of it, and the rolling buffer starts with its last ``eof.buffer_frames`` frames. The predictive gain is
+    chosen by trials on the loop among ``eof.gain_candidates`` and the plain integrator (if the integrator wins, it
+    is what this returns, and the summary says so)."""
+    ec = cfg.eof
+    delay, leak = env.model.delay_frames, env.model.leak
+    if pol is None:
+        pol = record_pol(env, seed, gain, warmup_frames(cfg), progress)
+    pol = steady(pol)
+    predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
+                                         ec.validation_fraction, ec.neighbours)
+    basis = ModalBasis.of(env.model)
+
+    def make(g: float) -> EOFLaw:
+        ctrl = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames, ec.buffer_frames, ec.neighbours,
+                      predictive_gain=g, bootstrap_frames=ec.bootstrap_frames)
+        ctrl.buffer.extend(pol[-ec.buffer_frames:])
+        return ctrl
+
+    # each candidate from the loop's start: its bootstrap, then the search's frames, scored after their first third
+    frames = ec.bootstrap_frames + cfg.eval.gain_search_frames
+    skip = ec.bootstrap_frames + cfg.eval.gain_search_frames // 3
+    trials = Trials(env, seed)
+    observed: dict[str, float] = {"integrator": trials.run(Integrator(gain), frames, skip).score}
+    for g in tqdm(ec.gain_candidates, desc="EOF gain on the loop", disable=not progress, leave=False):
+        # scored with refits off: each candidate starts from the same filter and the same buffer
+        trial = make(g)
+        trial.refit_every = 0
+        observed[f"{g:g}"] = trials.run(trial, frames, skip).score
+    best = min(observed, key=lambda k: observed[k])
+    split = round(pol.shape[0] * (1 - ec.validation_fraction))
+    # the integrator's residual over the same held-out frames under the same linear-sensor model
+    integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+    info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
+                            "held_out_prediction_power": min(scores.values()), "observed_scores": observed,
+                            "chosen": best}
+    if best == "integrator":
+        return Integrator(gain), info
+    ctrl = make(float(best))
+    info.update(ctrl.describe())
+    return ctrl, info
