@@ -329,3 +329,154 @@ def test_the_lost_loop_coordinates_are_the_commands_kl_coefficients_in_nm_rms(ti
         expected = np.zeros(n)
         expected[mode] = 30.0
         np.testing.assert_allclose(coefficients(command), expected, atol=1e-3)
+
+
+_SATURABLE_TINY = ["atmosphere.wind_speeds_mps=[40,60]", "dm.stroke_m=2e-6"]
+"""`tiny` with fast winds and a 2 um stroke: a mirror walked 1 um RMS off along a mix of the controlled modes is
+out of the modulated pyramid's capture range, and the plain integrator at 0.8 does not bring it back (997 nm over
+the last 100 of 400 frames; 1463 nm from 1.5 um; 600 nm it recovers from; measured), as on the coarse-pitch 8 m
+bench of the issue (1.1 um held for 1500 frames at the stroke, 108 nm 50 frames after a flattening)."""
+
+
+@pytest.fixture(scope="module")
+def saturable_tiny():
+    from po4ao.config import load_config
+    from po4ao.sim import make_env
+
+    return make_env(load_config("tiny", overrides=_SATURABLE_TINY))
+
+
+def _mix(env):
+    cal = env.calibration
+    k = cal.controlled_modes
+    mix = k @ np.random.default_rng(0).normal(size=k.shape[1])
+    return mix / np.sqrt(mix @ cal.gram @ mix)  # 1 nm RMS over the pupil per nm
+
+
+class _Saturate(_BadPolicy):
+    """A policy that learned a wrong direction: a push of ``step`` nm RMS a frame along a fixed mix of the controlled
+    modes, whatever it observes."""
+
+    def __init__(self, direction, step):
+        super().__init__(0.8, "push")
+        self.direction, self.step = direction, step
+
+    def propose(self, obs):
+        return (self.step * self.direction).astype(np.float32)
+
+
+def _supervised(env, policy, frames, walk_off_nm=0.0, **cfg):
+    """The integrator (0.8) closes the loop under the supervisor for 300 frames; then either the mirror is walked
+    off by ``walk_off_nm`` RMS along the mix (what a policy left it at: the supervisor is told of the command) or
+    ``policy`` is offered. Residual per frame after that, the supervisor, the integrator's level."""
+    sup_cfg = SupervisorConfig(reference_frames=100, **cfg)
+    sup = Supervisor(policy, Integrator(0.8), sup_cfg, env.model.stroke, env.model.leak, env.model.delay_frames,
+                     power=lambda img: float(env.model.power(env.from_grid(img))))
+    obs, _ = env.reset(seed=5)
+    sup.reset(command=env.command_image)
+    tel, obs = rollout(env, sup, 300, obs)
+    level = float(np.mean(tel.residual_rms_nm[100:]))
+    if walk_off_nm:
+        env.kick(_mix(env) * walk_off_nm)
+        sup.sync_command(env.command_image)
+    else:
+        sup.offer(1)
+    tel, _ = rollout(env, sup, frames, obs)
+    return np.asarray(tel.residual_rms_nm), sup, level
+
+
+def test_a_lost_loop_under_the_fallback_is_flattened_and_closed_again(saturable_tiny):
+    """The issue's mechanism on a `tiny`-sized bench: the mirror walked out of the modulated pyramid's capture range,
+    and the integrator drives a loop it cannot bring back. Judged on what it observes (its running residual above
+    twice its level for 50 frames), the supervisor flattens the mirror and the integrator closes it again."""
+    env = saturable_tiny
+    held, plain, level = _supervised(env, _BadPolicy(0.8, "nan"), 400, 1000.0, recover_lost=False)
+    assert plain.recoveries == 0 and held[-100:].mean() > 4 * level  # without the loop watch it stays lost
+    back, sup, _ = _supervised(env, _BadPolicy(0.8, "nan"), 400, 1000.0)
+    assert sup.recoveries == 1 and any(e.startswith("loop lost") for _, e in sup.events)
+    lost_at = next(f for f, e in sup.events if e.startswith("loop lost")) - 300
+    assert lost_at <= sup.cfg.lost_frames + 5  # detected as soon as the running residual has been high long enough
+    recovered = lost_at + int(np.argmax(back[lost_at:] < 1.2 * level))
+    assert recovered - lost_at <= 60, (lost_at, recovered)  # back at the integrator's level within 60 frames
+    assert back[-100:].mean() < 1.2 * level
+    lost = np.asarray(sup.lost_flags[300:])
+    assert lost[5:lost_at + 1].all() and not lost[-50:].any()  # the lost frames are counted, the recovered ones not
+    assert sup.summary()["frames_lost"] == int(lost.sum()) and sup.summary()["recoveries"] == 1
+    # a walk-off the integrator recovers from by itself is left to it
+    small, calm, _ = _supervised(env, _BadPolicy(0.8, "nan"), 400, 600.0)
+    assert calm.recoveries == 0 and small[-100:].mean() < 1.2 * level
+
+
+def test_a_stroke_trip_leaves_the_mirror_where_the_integrator_holds_it(saturable_tiny):
+    """A policy drives the command to the stroke (only the stroke check is armed). The trip puts the mirror back on
+    the last good command while that is fresh, or flattens it and closes the loop again (never on an old command the
+    integrator once left); either way the loop is back at the integrator's level."""
+    env = saturable_tiny
+    loose = {"trip_ratio": 1e3, "spike_ratio": 1e4, "action_ratio": 1e3, "command_ratio": 1e3, "stroke_fraction": 1.0}
+    for restore_frames in (10, 0):
+        r, sup, level = _supervised(env, _Saturate(env.to_grid(_mix(env)), 100.0), 400, restore_frames=restore_frames,
+                                    **loose)
+        assert sup.trips and sup.trips[0].reason == "stroke", sup.trips
+        # at these winds the integrator's own command moves as much in 3 frames as the push did: the pushed commands
+        # are vouched for, no restore applies, and the mirror is flattened
+        assert sup.restores + sup.recoveries == 1 and (restore_frames > 0 or sup.recoveries == 1)
+        assert r[-100:].mean() < 1.2 * level, (restore_frames, r[-100:].mean(), level)
+
+
+def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episodes(saturable_tiny):
+    """In training, once the policy has earned the loop, it pushes the mirror along the mix (100 nm a frame, only
+    the stroke check armed) until the stroke trips it: the supervisor hands back a loop the integrator holds, and
+    no episode after the hand-over is worse than 1.5x the integrator's on the same turbulence (the record's truth)."""
+    from po4ao.config import load_config
+    from po4ao.training.bench import new_controller, train_segment
+    from po4ao.training.summary import build_summary
+
+    loose = ["supervisor.trip_ratio=1000", "supervisor.spike_ratio=10000", "supervisor.action_ratio=1000",
+             "supervisor.command_ratio=1000", "supervisor.stroke_fraction=1.0"]
+    cfg = load_config("tiny", overrides=_SATURABLE_TINY + loose + [
+        "po4ao.warmup_episodes=3", "po4ao.handover_dynamics_iterations=60", "po4ao.handover_policy_iterations=30",
+        "eval.gain_candidates=[0.4,0.6,0.8]", "eval.gain_search_frames=120"])
+    env = saturable_tiny
+    ctl, _ = new_controller(cfg, env, 3, False)
+    agent, push = ctl.supervisor.primary, 100.0 * env.to_grid(_mix(env))
+    fault = {"left": None}
+    propose = agent.propose
+
+    def pushing(obs):
+        action = propose(obs)
+        if fault["left"] is None and ctl.supervisor.driving == "accepted":
+            fault["left"] = 40
+        if fault["left"]:
+            fault["left"] -= 1
+            return (action + push).astype(np.float32)
+        return action
+
+    agent.propose = pushing
+    train_segment(ctl, env, cfg, 8)
+    s = build_summary(ctl.state, cfg, env, None, 0)["supervisor"]
+    assert fault["left"] is not None, "the policy never earned the loop"
+    assert any("trip (stroke)" in e["event"] for e in s["events"]), s["events"]
+    worst = s["worst_episode_after_handover"]
+    assert worst["residual_rms_ratio"] is not None and worst["residual_rms_ratio"] < 1.5, worst
+    assert s["frames_lost_after_handover"] < 100
+
+
+def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(tiny_env, tiny_gain):
+    """``integrator_window(n)``: the plain integrator drives the next n frames (no trip is recorded), the level is
+    measured on them, and the policy comes back through probation."""
+    sup_cfg = SupervisorConfig(reference_frames=100, probation_frames=50)
+    sup = Supervisor(_BadPolicy(tiny_gain, "drift", start=10**9), Integrator(tiny_gain), sup_cfg,
+                     tiny_env.model.stroke, tiny_env.model.leak)
+    obs, _ = tiny_env.reset(seed=5)
+    sup.reset(command=tiny_env.command_image)
+    sup.offer(1)
+    _, obs = rollout(tiny_env, sup, 400, obs)
+    assert sup.driving == "accepted"
+    before = list(sup._refs)
+    sup.integrator_window(100)
+    _, obs = rollout(tiny_env, sup, 100, obs)
+    assert all(sup.fallback_frames[-100:]) and not sup.trips
+    assert list(sup._refs) != before and len(sup._refs) == 100  # the level is the window's
+    _, obs = rollout(tiny_env, sup, 60, obs)
+    assert not any(sup.fallback_frames[-55:]) and sup.driving == "accepted"
+    assert any(e.startswith("integrator window") for _, e in sup.events)

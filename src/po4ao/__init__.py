@@ -29,16 +29,17 @@ _EXPORTS = {
     "ModalIntegratorController": "po4ao.controllers", "SignalError": "po4ao.controllers",
     "PO4AOController": "po4ao.training", "LoopEnv": "po4ao.env", "gain_search": "po4ao.tuning",
     "run_loop": "po4ao.drive", "LoopRecord": "po4ao.drive",
-    "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config",
+    "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
-__all__ = ["AOLoop", "ActuatorGrid", "Diagnostics", "GridError", "IntegratorController", "LoopController",
+__all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "GridError", "IntegratorController", "LoopController",
            "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
            "PO4AOConfig", "PO4AOController", "ProjectionFactors", "SignalError", "SupervisorConfig", "gain_search",
            "run_loop"]
 
 if TYPE_CHECKING:
     from .config import PO4AOConfig, SupervisorConfig
+    from .control.po4ao import CheckpointError
     from .controllers import IntegratorController, LoopController, ModalIntegratorController, SignalError
     from .drive import LoopRecord, run_loop
     from .env import LoopEnv

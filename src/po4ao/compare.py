@@ -83,10 +83,14 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
         summary = _finished_training(folder / "po4ao", episodes)  # a comparison killed after training resumes here
         if summary is None:
             summary = run_training(cfg, seed, episodes, folder / "po4ao", cache_dir, progress)
+        sv = summary["supervisor"]
         results["po4ao"] = {**summary["evaluation"]["po4ao"], "training": {
             "episodes": summary["episodes"], "frames": summary["frames"],
             "train_seconds_per_episode": summary["train_seconds_per_episode"],
-            "worst_episode_rms_ratio": summary["worst_episode_rms_ratio"]}}
+            "worst_episode_rms_ratio": summary["worst_episode_rms_ratio"],
+            "worst_episode_after_handover": sv.get("worst_episode_after_handover"),
+            "frames_lost_after_handover": sv.get("frames_lost_after_handover"), "recoveries": sv.get("recoveries"),
+            "trips": sv["trips"], "handed_over": sv["handed_over"], "reward_ratio": summary.get("reward_ratio")}}
     tuned = [n for n in controllers if n in ("modal-integrator", "eof")]
     record = record_pol(env, seed, gain, warmup_frames(cfg), progress) if tuned else None
     eval_seed = seed + cfg.eval.seed_offset

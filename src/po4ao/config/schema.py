@@ -486,6 +486,12 @@ class SupervisorConfig:
     close from a flat mirror); needs ``wfs.kind: pyramid``. Also judges the command's modes (``lost_ratio``)."""
     recapture_gain: float = 0.5
     """The integrator gain of a recapture, on the modulated pyramid."""
+    level_window_every: int = 0
+    """In training, every this many episodes after the warm-up the plain integrator drives the first
+    ``reference_frames`` frames of the episode, so that its level is measured anew (0: never; the level is then the
+    one measured when the integrator last drove). For conditions that drift (the seeing over a long training on
+    sky); on a simulator's stationary turbulence the level does not drift: on ``small`` the replayed integrator's
+    observed power varied by 5 % (CV) episode to episode around the level measured at the hand-over."""
     lost_ratio: float = 2.0
     """The loop counts as lost when, for ``lost_frames`` frames in a row under the fallback, the command's
     controlled KL coefficients, squared and each in units of its mean square while the plain integrator held the
@@ -516,6 +522,8 @@ class SupervisorConfig:
         _check(1 < self.lost_ratio <= 1e6, "supervisor.lost_ratio", f"must be in (1, 1e6], got {self.lost_ratio}")
         _check(isinstance(self.lost_frames, int) and 1 <= self.lost_frames <= 10**5, "supervisor.lost_frames",
                f"must be an integer in [1, 1e5], got {self.lost_frames}")
+        _check(isinstance(self.level_window_every, int) and 0 <= self.level_window_every <= 10**6,
+               "supervisor.level_window_every", f"must be an integer in [0, 1e6], got {self.level_window_every}")
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from .cnn_table import DESCRIPTION as CNN_TABLE
 from .elt_scale import DESCRIPTION as ELT_SCALE
 from .elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
 from .elt_scale import SHORT as ELT_SHORT
+from .geometry import DESCRIPTION as GEOMETRY
 from .paper import PAPER
 
 EXPERIMENTS = {
@@ -22,13 +23,15 @@ EXPERIMENTS = {
     "optical-gain": "PO4AO's effective modal gains at WFS 850 and 600 nm, beside the bench's measured optical gains",
     "cnn-table": CNN_TABLE,
     "elt-scale": ELT_SCALE,
+    "geometry": GEOMETRY,
 }
 
-GRIDS = ("robustness", "cnn-table", *PAPER)
+GRIDS = ("robustness", "cnn-table", "geometry", *PAPER)
 """The experiments that are a grid of conditions: they take ``--conditions`` and run ``--workers`` in parallel.
 The others (``data-mismatch``, ``optical-gain``, ``elt-scale``) follow one protocol per seed, in sequence."""
 
 DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", "cnn-table": "small",
+                   "geometry": "small",
                    "elt-scale": "elt", **{name: exp.preset for name, exp in PAPER.items()}}
 
 PROTOCOL_OVERRIDES = {"elt-scale": ELT_SHORT}
@@ -49,6 +52,10 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
         from .robustness import run_robustness
 
         return run_robustness(preset, seeds, episodes, out, **kw)
+    if name == "geometry":
+        from .geometry import run_geometry
+
+        return run_geometry(preset, seeds, episodes, out, **kw)
     if name == "cnn-table":
         from .cnn_table import run_cnn_table
 

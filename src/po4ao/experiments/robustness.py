@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, load_config
+from .geometry import coarse
 from .grid import Condition, fmt, run_grid, select
 
 TARGETS = {"worst_episode_rms_ratio": 1.5, "reward_ratio": 1.5, "reward_ratio_at_preset": 3.0}
@@ -32,6 +33,9 @@ def conditions(cfg: Config) -> list[Condition]:
         Condition("mag9", ("wfs.magnitude=9",)),
         Condition("r0_12cm+mag5", ("atmosphere.r0_m=0.12", "wfs.magnitude=5")),
         Condition("wind_x2+mag5", (winds(2.0), "wfs.magnitude=5")),
+        # the coarse-pitch 8 m geometry where the loop was once lost after the hand-over, at its winds and 2.5x
+        Condition("coarse8m", coarse(1.0)),
+        Condition("coarse8m_wind2.5", coarse(2.5)),
     ]
 
 
@@ -55,18 +59,24 @@ def _report(res: dict[str, Any]) -> str:
                f"loop, >= {TARGETS['reward_ratio_at_preset']} at the preset. The reward ratio is the issue's: observed power, "
                f"photon noise included, which caps it where noise dominates; 'noiseless' scores the same "
                f"evaluation frames as a noiseless sensor would (the residual's share only).")
-    header = ("| condition | seed | gain | residual int / PO4AO (nm) | reward ratio | reward ratio, noiseless | "
-              "contrast gain 2-6 | "
-              "worst episode / int | trips | frames on int. after warm-up | first episode the policy drove |")
-    lines = [f"# Robustness grid on `{res['preset']}`", "", intro, "", targets, "", header,
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    header = ("| condition | seed | gain | residual int / PO4AO / ref (nm) | excess removed | reward ratio | "
+              "reward ratio, noiseless | contrast gain 2-6 | worst episode / int | worst after hand-over | trips | "
+              "frames on int. after warm-up | frames lost after hand-over | recoveries | first episode the policy "
+              "drove |")
+    lines = [f"# Robustness grid on `{res['preset']}`", "", intro, "", targets, "",
+             ("Excess removed: the share of the integrator's excess residual power over the delay-free noiseless "
+              "reference that PO4AO removes, `(int^2 - po^2) / (int^2 - ref^2)`. Frames lost: frames the supervisor "
+              "judged the loop above the integrator's level (or the mirror at its stroke) while the integrator "
+              "drove, and those of a recovery."), "", header, "|---" * 15 + "|"]
     for r in res["runs"]:
         if r.get("aborted"):
-            lines.append(f"| {r['condition']} | {r['seed']} | ABORTED: {r['aborted']} ||||||||||")
+            lines.append(f"| {r['condition']} | {r['seed']} | ABORTED: {r['aborted']} " + "|" * 13)
             continue
         lines.append(f"| {r['condition']} | {r['seed']} | {fmt(r['gain'])} | "
-                     f"{fmt(r['residual_rms_nm_integrator'], '.1f')} / {fmt(r['residual_rms_nm_po4ao'], '.1f')} | "
+                     f"{fmt(r['residual_rms_nm_integrator'], '.1f')} / {fmt(r['residual_rms_nm_po4ao'], '.1f')} / "
+                     f"{fmt(r.get('residual_rms_nm_reference'), '.1f')} | {fmt(r.get('excess_removed'))} | "
                      f"{fmt(r['reward_ratio'])} | {fmt(r.get('reward_ratio_noiseless'))} | {fmt(r['contrast_gain_2_6'])} | "
-                     f"{fmt(r['worst_episode_rms_ratio'])} | {r['trips']} | {r['fallback_frames_after_warmup']} | "
-                     f"{fmt(r['first_policy_episode'], 'd')} |")
+                     f"{fmt(r['worst_episode_rms_ratio'])} | {fmt(r.get('worst_episode_after_handover'))} | {r['trips']} | "
+                     f"{r['fallback_frames_after_warmup']} | {fmt(r.get('frames_lost_after_handover'), 'd')} | "
+                     f"{r.get('recoveries', 0)} | {fmt(r['first_policy_episode'], 'd')} |")
     return "\n".join(lines) + "\n"

@@ -32,9 +32,9 @@ class ProjectionFactors(NamedTuple):
         e.g. the influence functions' pupil Gram matrix; None: the Euclidean product of actuator values).
 
         ``P = K_c (K_c^T W K_c)^-1 K_c^T W``, applied to rows as ``x @ (W K_c (K_c^T W K_c)^-1) @ K_c^T``. When
-        the basis with ``piston`` (the one shape it leaves out, if any) spans every command and fewer modes are
-        filtered than kept, the equal and cheaper ``I - P_rest`` is used instead, ``P_rest`` projecting on the
-        filtered modes and piston.
+        the basis with ``piston`` (the one shape it leaves out, if any) spans every command, its filtered modes are
+        orthogonal to the controlled ones in ``W`` (as KL modes are) and fewer modes are filtered than kept, the
+        equal and cheaper ``I - P_rest`` is used instead, ``P_rest`` projecting on the filtered modes and piston.
         """
         k = np.asarray(modal_basis, dtype=np.float64)
         n_act, n_modes = k.shape
@@ -44,9 +44,23 @@ class ProjectionFactors(NamedTuple):
         if piston is not None:
             rest = np.concatenate([rest, np.asarray(piston, dtype=np.float64).reshape(-1, 1)], axis=1)
         complete = n_modes + (piston is not None) == n_act
-        if complete and rest.shape[1] < n_controlled:
+        if complete and rest.shape[1] < n_controlled and _orthogonal(k[:, :n_controlled], rest, inner_product):
             return cls(*_factors(rest, inner_product), True)
         return cls(*_factors(k[:, :n_controlled], inner_product), False)
+
+
+def _orthogonal(a: np.ndarray, b: np.ndarray, w: np.ndarray | None, samples: int = 24) -> bool:
+    """Whether the columns of ``a`` and ``b`` are orthogonal in ``w``, checked on up to ``samples`` columns of each
+    (fixed draws: a basis built non-orthogonal fails on almost any pair)."""
+    rng = np.random.default_rng(0)
+    ia = rng.choice(a.shape[1], min(samples, a.shape[1]), replace=False)
+    ib = rng.choice(b.shape[1], min(samples, b.shape[1]), replace=False)
+    sa, sb = a[:, ia], b[:, ib]
+    wb = sb if w is None else w @ sb
+    cross = sa.T @ wb
+    na = np.sqrt(np.abs(np.sum(sa * (sa if w is None else w @ sa), axis=0)))
+    nb = np.sqrt(np.abs(np.sum(sb * wb, axis=0)))
+    return bool(np.max(np.abs(cross) / np.outer(na, nb)) < 1e-6)
 
 
 def _factors(k: np.ndarray, w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

@@ -47,9 +47,9 @@ def resumed_controller(cfg: Config, env: LoopEnv, saved: SavedTraining) -> PO4AO
 
 
 def controller_for(cfg: Config, env: LoopEnv, state: TrainingState) -> PO4AOController:
-    """The controller that goes on with ``state`` on ``env`` (a new segment), checkpoints storing ``cfg``."""
-    seg_seed = state.seed + SEGMENT_STRIDE * state.segments
-    ctl = PO4AOController(env.model, state.gain, state=state, noise_seed=[seg_seed, 7])
+    """The controller that goes on with ``state`` on ``env`` (a new segment), checkpoints storing ``cfg``: the same
+    object, with the same seeds, as a user's ``PO4AOController(model, gain, cfg.po4ao, cfg.supervisor, seed)``."""
+    ctl = PO4AOController(env.model, state.gain, state=state)
     ctl.saved_config = cfg.to_dict()
     return ctl
 

@@ -87,6 +87,13 @@ class PO4AOController(LoopController):
         if state.handed_over:
             sup.offer(state.learner.snapshot())  # drives again once the integrator has closed this run's loop
 
+    def finish(self, signals: np.ndarray) -> None:
+        """At the end of a run: close the episode in progress with the last frame's ``signals`` if it has run its
+        ``episode_frames`` (its round trains, as the next :meth:`step` would have done). No command is computed."""
+        o = self.model.observe(np.asarray(signals), recapture=self._recapture and
+                               self.model.recapture_reconstructor is not None)
+        self.training.finish(self.model.grid.to_image(o))
+
     # -- the record -----------------------------------------------------------------------------------
     def on_episode(self, callback: EpisodeCallback) -> None:
         """Call ``callback(episode, data, round)`` after each episode's round (after the record is updated)."""

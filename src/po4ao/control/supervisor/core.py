@@ -167,6 +167,8 @@ class Supervisor:
         """Frames left of a recapture (the recapture mode's measurements, the recapture integrator drives)."""
         self._settle_until = 0
         """Frame (since the reset) before which a recovered loop is left to close: no probation, no judgement."""
+        self._window_left = 0
+        """Frames left of an integrator window (:meth:`integrator_window`)."""
         self._look: np.ndarray | None = None
         self._primary_frame = -(10**9)
         """The last frame (since the reset) the primary drove."""
@@ -188,6 +190,13 @@ class Supervisor:
         """Swap the fallback (e.g. the warm-up's noisy integrator). Only frames of a ``clean`` fallback (no
         exploration noise) feed the integrator level."""
         self.fallback, self.fallback_clean = controller, clean
+
+    def integrator_window(self, frames: int) -> None:
+        """The plain integrator drives the next ``frames`` frames whatever the primary's standing (no trip), and
+        its level is measured on them; then the primary comes back through probation."""
+        self.mode = FALLBACK
+        self._window_left = int(frames)
+        self.events.append((self.frame, f"integrator window of {frames} frames: its level is measured anew"))
 
     def offer(self, snapshot: Any) -> None:
         """A policy version that passed its check: load it; it goes on probation at the next chance."""
@@ -219,7 +228,7 @@ class Supervisor:
         self.events.append((self.frame, f"probation of policy v{self.primary.version} (from {previous})"))
 
     def _may_drive(self) -> bool:
-        if self.reference is None or self._offered is None or self.recovering:
+        if self.reference is None or self._offered is None or self.recovering or self._window_left > 0:
             return False
         if self._failed != self._offered:
             return True  # a version that has not failed yet
@@ -326,6 +335,8 @@ class Supervisor:
             elif self.fallback_clean and self.looks.run == 0 and self.power_watch.run == 0:
                 self._refs.append(p)
             self.primary.observe(obs, action)
+        if by_fallback and self._window_left > 0:
+            self._window_left -= 1
         self.fallback_frames.append(by_fallback)
         self.lost_flags.append(by_fallback and (lost or self.recovering or self.power_watch.run > 0))
         mem.advance(action, self._since_reset)

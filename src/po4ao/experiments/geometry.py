@@ -1,0 +1,191 @@
+"""Learning on loops unlike our presets: one factor at a time around ``small`` (telescope and pitch, the wind's shift
+per frame, the sensor's sampling), plus a coarse-pitch 8 m geometry at its own winds and at 2.5x them.
+
+Each point is one ``po4ao compare`` seed (:func:`po4ao.compare.compare_seed`): the integrator gain searched on
+observations, PO4AO trained, the tuned EOF predictor and the delay-free noiseless reference, every controller
+evaluated on the same turbulence and noise. Reported per point: each one's true residual (total and in the
+controlled modes), the share of the integrator's excess residual power over the reference that PO4AO and the EOF
+remove, the contrast gain, and the turbulence's shift per frame in actuator pitches.
+
+Targets (checked where the integrator is at least 10 % above the reference): PO4AO removes at least the EOF's share,
+and at least half wherever the EOF removes half or more.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import Config, load_config
+from ..sweep import Engine, run_tasks
+from ..threads import apply_threads, cpus_per_task, thread_environment
+from .grid import Condition, command_line, excess_removed, fmt, select, write_results
+
+DESCRIPTION = ("PO4AO, the tuned EOF and the reference across telescope, pitch, wind and sensor sampling, one "
+               "factor at a time around small, plus a coarse 8 m geometry")
+CONTROLLERS = ("integrator", "eof", "po4ao", "ideal")
+
+_COARSE = ("telescope.diameter_m=8", "telescope.pupil_pixels=80", "wfs.subapertures=20",
+           "wfs.modulation_lambda_over_d=3", "wfs.modulation_steps=20", "dm.actuators_across=21", "dm.pitch_m=0.4",
+           "dm.coupling=0.35", "atmosphere.r0_m=0.15", "atmosphere.L0_m=25",
+           "atmosphere.heights_m=[0,1000,5000,10000,12000]", "atmosphere.cn2_fractions=[0.45,0.1,0.1,0.25,0.1]",
+           "atmosphere.wind_directions_deg=[0,45,90,180,270]", "wfs.magnitude=8", "wfs.photons_per_frame_0mag=3.6e8")
+"""An 8 m telescope with a 21x21 mirror at 0.4 m pitch, a 20x20 pyramid (3 lambda/D, 20 steps), five layers, 8 mag:
+a loop unlike our presets, where the wind moves the turbulence 1/40 to 1/20 of a pitch a frame."""
+COARSE_WINDS = (10.0, 12.0, 11.0, 15.0, 20.0)
+
+
+def coarse(factor: float = 1.0) -> tuple[str, ...]:
+    winds = ",".join(f"{v * factor:g}" for v in COARSE_WINDS)
+    return (*_COARSE, f"atmosphere.wind_speeds_mps=[{winds}]")
+
+
+def conditions(cfg: Config) -> list[Condition]:
+    winds = cfg.atmosphere.wind_speeds_mps
+
+    def scaled(f: float) -> str:
+        return "atmosphere.wind_speeds_mps=[" + ",".join(f"{v * f:g}" for v in winds) + "]"
+
+    return [
+        Condition("small", ()),
+        Condition("wind_x0.25", (scaled(0.25),)),
+        Condition("wind_x2", (scaled(2.0),)),
+        Condition("pitch_0.25m", ("telescope.diameter_m=4", "dm.pitch_m=0.25")),
+        Condition("pitch_0.4m", ("telescope.diameter_m=6.4", "dm.pitch_m=0.4")),
+        Condition("wfs_32x32", ("wfs.subapertures=32",)),
+        Condition("diameter_4m", ("telescope.diameter_m=4", "telescope.pupil_pixels=128", "dm.actuators_across=33",
+                                  "wfs.subapertures=32")),
+        Condition("coarse8m", coarse(1.0)),
+        Condition("coarse8m_wind2.5", coarse(2.5)),
+    ]
+
+
+def shift_per_frame(cfg: Config) -> dict[str, float]:
+    """How far the wind moves the turbulence in one frame, in actuator pitches (smallest, Cn2-weighted mean,
+    largest over the layers)."""
+    a = cfg.atmosphere
+    s = np.asarray(a.wind_speeds_mps) / cfg.loop.frame_rate_hz / cfg.dm.pitch_m
+    return {"min": float(s.min()), "weighted": float(np.dot(a.cn2_fractions, s)), "max": float(s.max())}
+
+
+def _point(preset: str, config_file: str | None, base: tuple[str, ...], cond: Condition, seed: int, episodes: int,
+           out: str, cache_dir: str | None) -> dict[str, Any]:
+    """One point in a worker process; never raises (an error is the result)."""
+    from ..compare import compare_seed
+
+    t0 = time.perf_counter()
+    folder = Path(out) / f"{cond.name}__seed{seed}"
+    try:
+        cfg = load_config(preset, config_file, (*base, *cond.overrides))
+        apply_threads(cfg.threads)
+        done = _finished(folder)
+        result = done if done is not None else compare_seed(cfg, seed, CONTROLLERS, episodes, folder, cache_dir)
+        return {"condition": cond.name, "seed": seed, "folder": str(folder), **metrics(result, cfg),
+                "wall_seconds": time.perf_counter() - t0}
+    except Exception as exc:  # noqa: BLE001 - a failed point is recorded, not fatal to the grid
+        last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        return {"condition": cond.name, "seed": seed, "folder": str(folder), "aborted": last,
+                "wall_seconds": time.perf_counter() - t0}
+
+
+def _finished(folder: Path) -> dict[str, Any] | None:
+    try:
+        r = json.loads((folder / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return r if isinstance(r, dict) and r.get("controllers") == list(CONTROLLERS) else None
+
+
+def metrics(result: dict[str, Any], cfg: Config) -> dict[str, Any]:
+    """The per-point numbers, from a compare seed's ``results.json``."""
+    from ..metrics import contrast_gains
+
+    res = result["results"]
+    cr = result["control_radius_lambda_over_d"]
+    out: dict[str, Any] = {"aborted": None, "gain": result["gain"], "shift_per_frame_pitch": shift_per_frame(cfg),
+                           "n_controlled_modes": None}
+    for name in CONTROLLERS:
+        r = res.get(name, {})
+        out[f"residual_rms_nm_{name}"] = r.get("residual_rms_nm")
+        out[f"residual_controlled_rms_nm_{name}"] = r.get("residual_controlled_rms_nm")
+    it, ref = out["residual_rms_nm_integrator"], out["residual_rms_nm_ideal"]
+    itc, refc = out["residual_controlled_rms_nm_integrator"], out["residual_controlled_rms_nm_ideal"]
+    for name in ("eof", "po4ao"):
+        out[f"excess_removed_{name}"] = excess_removed(it, out[f"residual_rms_nm_{name}"], ref)
+        out[f"excess_removed_controlled_{name}"] = excess_removed(itc, out[f"residual_controlled_rms_nm_{name}"], refc)
+        prof, base = res.get(name, {}).get("contrast_profile"), res.get("integrator", {}).get("contrast_profile")
+        out[f"contrast_gain_2_6_{name}"] = contrast_gains(base, prof, cr).median_2_6 if prof and base else None
+    out["integrator_over_reference"] = (it / ref) ** 2 if it and ref else None
+    po = res.get("po4ao", {})
+    out["po4ao_training"] = po.get("training")
+    judged = out["integrator_over_reference"] is not None and out["integrator_over_reference"] >= 1.1 ** 2
+    e, p = out["excess_removed_eof"], out["excess_removed_po4ao"]
+    out["target_met"] = None if not judged or e is None or p is None else bool(p >= e and (e < 0.5 or p >= 0.5))
+    return out
+
+
+def run_geometry(preset: str, seeds: list[int], episodes: int, out: Path, workers: int = 1,
+                 only: list[str] | None = None, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
+                 progress: bool = True, config_file: str | None = None, engine: str = "processes",
+                 address: str | None = None) -> dict[str, Any]:
+    cfg = load_config(preset, config_file, base_overrides)
+    grid = select(conditions(cfg), only)
+    for cond in grid:  # every point's config is valid before any work
+        load_config(preset, config_file, (*base_overrides, *cond.overrides))
+    runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
+    out.mkdir(parents=True, exist_ok=True)
+    header = {"experiment": "geometry", "preset": preset, "seeds": seeds, "episodes": episodes,
+              "controllers": list(CONTROLLERS), "conditions_run": [c.name for c in grid],
+              "command": command_line("geometry", preset, seeds, episodes, cfg.po4ao.episode_frames, base_overrides,
+                                      config_file, [c.name for c in grid])}
+    tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir) for c in grid for s in seeds]
+
+    def lost(task: tuple[Any, ...], exc: BaseException) -> dict[str, Any]:
+        return {"condition": task[3].name, "seed": task[4], "aborted": f"the worker was lost: {exc!s:.300}"}
+
+    rows: list[dict[str, Any]] = []
+    if progress:
+        print(f"geometry on {preset}: {len(grid)} points x {len(seeds)} seeds on {runner.describe()}", flush=True)
+    for r in run_tasks(runner, _point, tasks, lost):
+        rows.append(r)
+        if progress:
+            what = (f"aborted: {r['aborted']}" if r.get("aborted") else
+                    f"excess removed PO4AO {fmt(r['excess_removed_po4ao'])}, EOF {fmt(r['excess_removed_eof'])}")
+            print(f"  {r['condition']} seed {r['seed']}: {what}", flush=True)
+        result = write_results(out, {**header, "runs": sorted(rows, key=lambda x: (x["condition"], x["seed"]))},
+                               report)
+    return result if rows else write_results(out, {**header, "runs": []}, report)
+
+
+def report(res: dict[str, Any]) -> str:
+    lines = [f"# Learning across geometries, around `{res['preset']}`", "",
+             (f"Per point: one `po4ao compare` seed with {', '.join(res['controllers'])} on the same turbulence and "
+              f"noise; PO4AO trained {res['episodes']} episodes. {res['date']}, {res['machine']}. Command: "
+              f"`{res['command']}`."), "",
+             ("Excess removed: the share of the integrator's excess residual power over the delay-free noiseless "
+              "reference that a controller removes, `(int^2 - ctrl^2) / (int^2 - ref^2)`, on the true residual (all "
+              "of it, and in the controlled modes). Target, where the integrator is at least 10 % above the "
+              "reference: PO4AO's share at least the EOF's, and at least one half where the EOF's is."), "",
+             ("| point | seed | shift / frame (pitch) | gain | residual int / EOF / PO4AO / ref (nm) | in the "
+              "controlled modes (nm) | excess removed EOF / PO4AO | in the controlled modes | contrast gain 2-6 "
+              "EOF / PO4AO | target |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["runs"]:
+        if r.get("aborted"):
+            lines.append(f"| {r['condition']} | {r['seed']} | ABORTED: {r['aborted']} |||||||||")
+            continue
+        s = r["shift_per_frame_pitch"]
+        res_ = " / ".join(fmt(r[f"residual_rms_nm_{n}"], ".1f") for n in ("integrator", "eof", "po4ao", "ideal"))
+        ctl = " / ".join(fmt(r[f"residual_controlled_rms_nm_{n}"], ".1f") for n in ("integrator", "eof", "po4ao",
+                                                                                    "ideal"))
+        target = {None: "n/a (int within 10 % of ref)", True: "met", False: "NOT met"}[r["target_met"]]
+        lines.append(f"| {r['condition']} | {r['seed']} | {s['min']:.3f}-{s['max']:.3f} | {fmt(r['gain'])} | {res_} | "
+                     f"{ctl} | {fmt(r['excess_removed_eof'])} / {fmt(r['excess_removed_po4ao'])} | "
+                     f"{fmt(r['excess_removed_controlled_eof'])} / {fmt(r['excess_removed_controlled_po4ao'])} | "
+                     f"{fmt(r['contrast_gain_2_6_eof'])} / {fmt(r['contrast_gain_2_6_po4ao'])} | {target} |")
+    return "\n".join(lines) + "\n"
