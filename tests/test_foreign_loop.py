@@ -134,7 +134,7 @@ def test_the_supervisor_holds_the_foreign_loop_under_a_policy_fault(foreign):
 
 
 def test_a_saved_training_resumes_on_its_loop_only(foreign, tmp_path):
-    loop, model, _, ctl = foreign
+    _, model, _, ctl = foreign
     path = ctl.save(tmp_path / "ck")
     again = po4ao.PO4AOController.load(path, model)
     assert again.state.episodes_done == ctl.state.episodes_done and again.handed_over
@@ -145,3 +145,19 @@ def test_a_saved_training_resumes_on_its_loop_only(foreign, tmp_path):
         po4ao.PO4AOController.load(path, model.with_changes(delay_frames=3))
     with pytest.raises(po4ao.CheckpointError, match="loop_model.n_controlled"):
         po4ao.PO4AOController.load(path, model.with_changes(n_controlled=model.n_controlled - 5))
+
+
+def test_the_classical_controllers_take_the_same_shape(foreign):
+    """The modal integrator with equal gains is the integrator; an EOF predictor fitted on a recorded integrator
+    loop (pseudo-open-loop coefficients: observations and commands only) predicts the frozen flow and beats it."""
+    from po4ao.control.eof import search_predictor
+    from po4ao.tuning import record_pol, steady
+
+    loop, model, search, _ = foreign
+    integrator = true_power(loop, po4ao.IntegratorController(model, search.gain), EVAL_SEED).mean()
+    modal = po4ao.ModalIntegratorController(model, np.full(model.n_controlled, search.gain))
+    assert true_power(loop, modal, EVAL_SEED).mean() == pytest.approx(integrator, rel=1e-3)
+    pol = record_pol(po4ao.LoopEnv(loop), None, search.gain, 2000)
+    predictor, _ = search_predictor(steady(pol), model.delay_frames, (1, 2, 3), (1e-4, 1e-3, 1e-2), 0.2)
+    eof = po4ao.EOFController(model, predictor, search.gain, refit_every_frames=0)
+    assert true_power(loop, eof, EVAL_SEED).mean() < 0.9 * integrator

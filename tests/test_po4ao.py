@@ -380,6 +380,7 @@ def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
         frame, trips, events, recaptures, recoveries = 0, [], [], 0, 0
         primary = SimpleNamespace(version=0)
         modulation_request = False
+        cfg = SimpleNamespace(level_window_every=0, reference_frames=100)
 
         def set_fallback(self, controller, clean):
             pass

@@ -7,8 +7,8 @@ The public API (what users write against; everything else may move):
 * :class:`AOLoop`: the protocol a loop implements (``reset``, ``step(command) -> signals``, ``command``), with the
   optional capabilities :class:`Modulation` and :class:`Diagnostics`.
 * :class:`PO4AOController`: Algorithm 1 with its supervisor, ``command = ctl.step(signals)`` once a frame.
-* :class:`IntegratorController`, :class:`ModalIntegratorController`, :class:`LoopController`: the classical
-  controllers in the same shape; :func:`gain_search` tunes the integrator on observations; :func:`run_loop` drives
+* :class:`IntegratorController`, :class:`ModalIntegratorController`, :class:`EOFController`,
+  :class:`LoopController`: the classical controllers in the same shape; :func:`gain_search` tunes the integrator on observations; :func:`run_loop` drives
   any loop with any of them.
 
 Names are imported on first use, so ``import po4ao`` stays light.
@@ -27,12 +27,13 @@ _EXPORTS = {
     "GridError": "po4ao.loop",
     "LoopController": "po4ao.controllers", "IntegratorController": "po4ao.controllers",
     "ModalIntegratorController": "po4ao.controllers", "SignalError": "po4ao.controllers",
+    "EOFController": "po4ao.controllers",
     "PO4AOController": "po4ao.training", "LoopEnv": "po4ao.env", "gain_search": "po4ao.tuning",
     "run_loop": "po4ao.drive", "LoopRecord": "po4ao.drive",
     "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
-__all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "GridError", "IntegratorController", "LoopController",
+__all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFController", "GridError", "IntegratorController", "LoopController",
            "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
            "PO4AOConfig", "PO4AOController", "ProjectionFactors", "SignalError", "SupervisorConfig", "gain_search",
            "run_loop"]
@@ -40,7 +41,13 @@ __all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "GridErro
 if TYPE_CHECKING:
     from .config import PO4AOConfig, SupervisorConfig
     from .control.po4ao import CheckpointError
-    from .controllers import IntegratorController, LoopController, ModalIntegratorController, SignalError
+    from .controllers import (
+        EOFController,
+        IntegratorController,
+        LoopController,
+        ModalIntegratorController,
+        SignalError,
+    )
     from .drive import LoopRecord, run_loop
     from .env import LoopEnv
     from .loop import (

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .control.base import Controller
+from .control.eof import EOFLaw, LinearPredictor
 from .control.integrator import Integrator
 from .control.modal import ModalBasis
 from .control.modal_integrator import ModalIntegrator
@@ -108,3 +109,20 @@ class ModalIntegratorController(LoopController):
 
     def __init__(self, model: LoopModel, gains: np.ndarray, command: np.ndarray | None = None) -> None:
         super().__init__(model, ModalIntegrator(ModalBasis.of(model), gains), command)
+
+
+class EOFController(LoopController):
+    """The EOF predictor (Guyon & Males 2017) on the model's controlled modes: a linear filter of the last
+    ``history`` pseudo-open-loop coefficient vectors predicts them ``delay`` frames ahead, refitted from a rolling
+    buffer. ``predictor``: a fitted :class:`~po4ao.control.eof.LinearPredictor` (``fit_predictor`` or
+    ``search_predictor`` on a recorded integrator loop, :func:`po4ao.tuning.record_pol`; or
+    :func:`po4ao.tuning.tune_eof`, which also picks the predictive gain on the loop), or None to start as the
+    integrator and fit from the buffer."""
+
+    def __init__(self, model: LoopModel, predictor: LinearPredictor | None, gain: float, predictive_gain: float = 1.0,
+                 refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0, history: int = 2,
+                 bootstrap_frames: int = 0, command: np.ndarray | None = None) -> None:
+        law = EOFLaw(ModalBasis.of(model), predictor, gain, model.delay_frames, model.leak, refit_every_frames,
+                     buffer_frames, neighbours, history=history, predictive_gain=predictive_gain,
+                     bootstrap_frames=bootstrap_frames)
+        super().__init__(model, law, command)

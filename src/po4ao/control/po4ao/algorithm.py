@@ -138,7 +138,7 @@ class PO4AOTraining:
                          if sigma > 0 else Integrator(self.gain))
         sup = self.supervisor
         sup.set_fallback(fallback, clean=sigma == 0)
-        every = getattr(sup.cfg, "level_window_every", 0)
+        every = sup.cfg.level_window_every
         after = self.episode - self.cfg.warmup_episodes
         if every and after > 0 and after % every == 0:
             sup.integrator_window(sup.cfg.reference_frames)

@@ -1,0 +1,47 @@
+"""The documentation's code runs: the example of docs/your-loop.md, on the numpy-only loop of foreign_loop.py."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+from foreign_loop import ForeignLoop
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+def _python_blocks(page: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (DOCS / page).read_text(), flags=re.DOTALL)
+
+
+class _Bench:
+    """A user's hardware interface, as the example assumes one: read a frame's signals, send a command."""
+
+    def __init__(self, loop: ForeignLoop) -> None:
+        self.loop = loop
+        self.signals = loop.reset(7)
+
+    def read_signals(self) -> np.ndarray:
+        return self.signals
+
+    def send_command(self, command: np.ndarray) -> None:
+        self.signals = self.loop.step(command)
+
+    def current_command(self) -> np.ndarray:
+        return self.loop.command
+
+
+def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
+    torch.set_num_threads(1)
+    loop = ForeignLoop(r0_px=3.0, noise=0.005, wind=(0.8, 0.32))
+    cal = loop.calibrate()
+    namespace = {"actuator_xy": loop.positions, "reconstructor": cal["reconstructor"], "m2c": cal["modal_basis"],
+                 "n_controlled": cal["n_controlled"], "gram": cal["inner_product"], "stroke": 5.0,
+                 "bench": _Bench(loop), "workdir": tmp_path}
+    (block,) = _python_blocks("your-loop.md")
+    exec(compile(block, "docs/your-loop.md", "exec"), namespace)  # noqa: S102 - the project's own documentation
+    ctl = namespace["ctl"]
+    assert ctl.handed_over and ctl.state.episodes_done == 15
+    assert (tmp_path / "my_loop.fits").is_file() and (tmp_path / "po4ao" / "meta.json").is_file()
+    handed, ratio = capsys.readouterr().out.split()
+    assert handed == "True" and float(ratio) < 0.8  # the last episode well below the integrator's level
