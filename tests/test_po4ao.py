@@ -357,6 +357,8 @@ def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
     got = _with_old_defaults(old)
     assert got["po4ao"] == {"dynamics_input": "state", "rollout_noise": False, "history_obs": 15}
     assert _with_old_defaults({"po4ao": {"dynamics_input": "pol"}})["po4ao"]["dynamics_input"] == "pol"
+    # before format 4 the policy minimised the Euclidean power: a resumed old training keeps that objective
+    assert _with_old_defaults(old, 3)["po4ao"]["objective"] == "euclidean" and "objective" not in got["po4ao"]
 
 
 def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():

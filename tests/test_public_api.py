@@ -157,3 +157,29 @@ def test_the_bench_through_the_public_api_gives_the_cli_numbers(tmp_path):
     b = torch.load(out / "checkpoint" / "weights.pt", weights_only=True)["policy"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+
+
+def test_a_zonal_model_projects_as_the_identity_and_a_controller_checks_its_arguments(tmp_path):
+    """Every mode controlled (a zonal basis): the projection is the identity. A controller refuses a seed its
+    checkpoint could not hold, the default warm-up noise on a loop whose unit is not nm, NaN signals, and an unknown
+    setting on load; a training saved before its first episode loads back."""
+    rng = np.random.default_rng(3)
+    mask = np.ones((4, 4), bool)
+    zonal = po4ao.LoopModel(grid=mask, reconstructor=rng.normal(size=(16, 20)), modal_basis=np.eye(16),
+                            n_controlled=16)
+    x = rng.normal(size=(3, 16))
+    np.testing.assert_allclose(zonal.projection.apply(x), x)
+    settings = po4ao.PO4AOConfig(history_obs=2, history_act=2, ensemble_size=2, filters=4, episode_frames=20,
+                                 warmup_episodes=1)
+    with pytest.raises(ValueError, match="seed"):
+        po4ao.PO4AOController(zonal, 0.5, settings, seed=2**31)
+    with pytest.raises(ValueError, match="warmup_noise_nm"):
+        po4ao.PO4AOController(zonal.with_changes(unit="um"), 0.5, settings)
+    ctl = po4ao.PO4AOController(zonal, 0.5, settings)
+    with pytest.raises(po4ao.SignalError, match="signals"):
+        ctl.step(np.full(20, np.nan))
+    ctl.save(tmp_path / "early")
+    again = po4ao.PO4AOController.load(tmp_path / "early", zonal)
+    assert again.state.episodes_done == 0
+    with pytest.raises(TypeError, match="supervsior"):
+        po4ao.PO4AOController.load(tmp_path / "early", zonal, supervsior=None)

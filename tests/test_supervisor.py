@@ -480,3 +480,24 @@ def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(ti
     _, obs = rollout(tiny_env, sup, 60, obs)
     assert not any(sup.fallback_frames[-55:]) and sup.driving == "accepted"
     assert any(e.startswith("integrator window") for _, e in sup.events)
+
+
+def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
+    """The level carried from training (``primed_level``) can be stale: here a third of the loop's real one, as if
+    the seeing had worsened. The healthy loop looks lost against it once; when the recovered loop looks lost again,
+    the supervisor measures the level anew instead of flattening the mirror over and over."""
+    sup_cfg = SupervisorConfig(reference_frames=100)
+    sup = Supervisor(_BadPolicy(tiny_gain, "nan"), Integrator(tiny_gain), sup_cfg, tiny_env.model.stroke,
+                     tiny_env.model.leak, power=lambda img: float(tiny_env.model.power(tiny_env.from_grid(img))))
+    obs, _ = tiny_env.reset(seed=5)
+    sup.reset(command=tiny_env.command_image)
+    tel, obs = rollout(tiny_env, sup, 300, obs)
+    level = sup.reference
+    assert level is not None and sup.recoveries == 0
+    sup.primed_level = level / 3
+    sup._refs.clear()  # as at the start of an evaluation: only the primed level is known
+    tel, _ = rollout(tiny_env, sup, 1200, obs)
+    assert sup.recoveries <= 1
+    assert any("measured anew" in e for _, e in sup.events)
+    assert sup.primed_level is None and sup.reference > level / 2  # the stale level is gone, the loop's measured
+    assert np.mean(tel.residual_rms_nm[-200:]) < 1.2 * np.mean(tel.residual_rms_nm[:100])

@@ -332,7 +332,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env.model)
-    if conditions_changed(trained, cfg):  # the supervisor's reference: the integrator on these conditions
+    if conditions_changed(trained, cfg) or state.integrator_level is None:  # the supervisor's reference: the
+        # integrator on these conditions (an older checkpoint's level is in another metric)
         state.integrator_level = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
     frames = args.frames or cfg.eval.frames
     src = Path(args.checkpoint)

@@ -59,7 +59,7 @@ def scalar_metrics(result: dict[str, Any], control_radius: float, lyot: bool) ->
     out: dict[str, float | None] = {"residual_rms_nm": result["residual_rms_nm"],
                                     "residual_controlled_rms_nm": result.get("residual_controlled_rms_nm"),
                                     "strehl": result["strehl"],
-                                    "observed_power_nm2": -result["reward_mean"]}
+                                    "observed_power_nm2": result.get("power_mean", -result["reward_mean"])}
     prof = result.get("contrast_profile")
     profiles = ("raw_contrast", "speckle_variance") if lyot else ("raw_contrast",)
     for band, (lo, hi) in _bands(control_radius).items():

@@ -70,8 +70,17 @@ class LoopController:
         self._recapture = False
         self.observation = None
 
-    def step(self, signals: np.ndarray) -> np.ndarray:
-        """One frame: the sensor's ``signals`` -> the absolute command to send now."""
+    def sync(self, command: np.ndarray) -> None:
+        """The mirror's command was changed outside the controller (an offload, a test kick): go on from
+        ``command``. A law that tracks the mirror (the supervisor) is told too."""
+        self.stage.reset(command)
+        sync = getattr(self.law, "sync_command", None)
+        if sync is not None:
+            sync(self.model.grid.to_image(self.stage.command))
+
+    def observe_signals(self, signals: np.ndarray) -> np.ndarray:
+        """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
+        reconstructor while the controller has asked for the recapture mode."""
         s = np.asarray(signals)
         expected = self.model.n_signals
         rec = self.model.recapture_reconstructor
@@ -79,7 +88,13 @@ class LoopController:
             expected = rec.shape[1]
         if s.shape != (expected,):
             raise SignalError(f"signals: expected {expected} values, got shape {s.shape}")
-        return self.step_observation(self.model.observe(s, recapture=self._recapture and rec is not None))
+        if not np.all(np.isfinite(s)):
+            raise SignalError("signals: hold NaN or infinite values (the sensor, or its read-out?); nothing sent")
+        return self.model.observe(s, recapture=self._recapture and rec is not None)
+
+    def step(self, signals: np.ndarray) -> np.ndarray:
+        """One frame: the sensor's ``signals`` -> the absolute command to send now."""
+        return self.step_observation(self.observe_signals(signals))
 
     def step_observation(self, observation: np.ndarray) -> np.ndarray:
         """One frame from the observation ``o_t`` ((n_act,), command units) instead of the signals."""
@@ -87,7 +102,8 @@ class LoopController:
         if o.shape != (self.model.n_actuators,):
             raise SignalError(f"observation: expected {self.model.n_actuators} values, got shape {o.shape}")
         if not np.all(np.isfinite(o)):
-            raise SignalError("signals: hold NaN or infinite values (the sensor, or its read-out?); nothing sent")
+            raise SignalError("observation: holds NaN or infinite values (the signals, or the reconstructor?); "
+                              "nothing sent")
         self.observation = o
         grid = self.model.grid
         action = self.law.act(grid.to_image(o))

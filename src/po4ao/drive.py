@@ -21,8 +21,8 @@ from .loop import AOLoop, Diagnostics, Modulation
 
 @dataclass
 class LoopRecord:
-    """Per frame: the observed residual power ``||o_t||^2`` the controller acted on (unit^2), and the truth where the
-    loop reports it (a simulator; NaN elsewhere)."""
+    """Per frame: the observed residual power the controller acted on (unit^2, the loop model's inner product), and
+    the truth where the loop reports it (a simulator; NaN elsewhere)."""
 
     observed_power: list[float] = field(default_factory=list)
     residual_rms_nm: list[float] = field(default_factory=list)
@@ -45,7 +45,7 @@ def run_loop(loop: AOLoop, controller: LoopController, frames: int, signals: np.
     for _ in tqdm(range(frames), desc=controller.name, disable=not progress, leave=False, mininterval=0.5):
         command = controller.step(signals)
         o = controller.observation
-        rec.observed_power.append(float(np.dot(o, o)) if o is not None else float("nan"))
+        rec.observed_power.append(float(controller.model.power(o)) if o is not None else float("nan"))
         if switch is not None and controller.modulation_request != switch.modulated:
             switch.set_modulated(controller.modulation_request)
         signals = loop.step(command)

@@ -68,9 +68,9 @@ class Trials:
             obs, _ = env.reset(seed=self.seed)
         else:
             obs = self.obs
-        controller.reset()
         if hasattr(controller, "initial_command"):  # a controller that follows the mirror starts from its command
             controller.initial_command = env.command_image
+        controller.reset()
         skip = frames // 3 if skip is None else skip
         powers: list[float] = []
         stable = True
@@ -157,8 +157,9 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
     limit = math.inf if result.unstable_from is None else result.unstable_from / margin
     allowed = {k: v for k, v in result.scores.items() if math.isfinite(v) and k <= limit}
     if not allowed:
-        raise ValueError(f"gain search: no stable integrator gain among {sorted(result.scores)} "
-                         f"(the lowest, {gains[0]:g}, was unstable); give lower candidates")
+        raise ValueError(f"gain search: no stable integrator gain at most {limit:g} (the lowest unstable, "
+                         f"{result.unstable_from:g}, over the margin {margin:g}) among {sorted(result.scores)}; give "
+                         "lower candidates")
     result.gain = min(allowed, key=lambda k: allowed[k])
     return result
 

@@ -4,7 +4,7 @@ The gains are set per group of KL modes (by radial order, :func:`~po4ao.control.
 optimised on a recorded closed loop (:func:`replay_residual_power`): the pseudo-open-loop coefficients of the
 record are fed, mode by mode, through an integrator loop with the same delay at each candidate gain, and each
 group takes the gain of least residual power (with the sensor noise in the record, so the noise propagation is
-in the trade-off). The tuning on the bench is :func:`po4ao.control.tuning.tune_modal_integrator`.
+in the trade-off). The tuning on the bench is :func:`po4ao.tuning.tune_modal_integrator`.
 """
 
 from __future__ import annotations

@@ -44,6 +44,8 @@ class ProjectionFactors(NamedTuple):
         if piston is not None:
             rest = np.concatenate([rest, np.asarray(piston, dtype=np.float64).reshape(-1, 1)], axis=1)
         complete = n_modes + (piston is not None) == n_act
+        if complete and rest.shape[1] == 0:  # every mode controlled: the projection is the identity
+            return cls(np.zeros((n_act, 0), np.float32), np.zeros((0, n_act), np.float32), True)
         if complete and rest.shape[1] < n_controlled and _orthogonal(k[:, :n_controlled], rest, inner_product):
             return cls(*_factors(rest, inner_product), True)
         return cls(*_factors(k[:, :n_controlled], inner_product), False)

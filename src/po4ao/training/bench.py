@@ -101,13 +101,14 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
 
 
 def integrator_level(env: LoopEnv, gain: float, seed: int, frames: int) -> float:
-    """The plain integrator's mean observed power ``||o_t||^2`` on ``env``'s conditions: ``frames`` frames after as
-    many to close the loop, on ``seed``'s turbulence. It is the supervisor's reference when the conditions changed
-    since training (other winds, another star): the level training measured belongs to the old ones, and a policy no
-    worse than the integrator on stronger turbulence would trip against it."""
+    """The plain integrator's mean observed power (the loop model's metric, as the supervisor measures it) on
+    ``env``'s conditions: ``frames`` frames after as many to close the loop, on ``seed``'s turbulence. It is the
+    supervisor's reference when the conditions changed since training (other winds, another star): the level
+    training measured belongs to the old ones, and a policy no worse than the integrator on stronger turbulence would
+    trip against it."""
     obs, _ = env.reset(seed=seed)
     tel, _ = rollout(env, Integrator(gain), 2 * frames, obs)
-    return float(-np.mean(tel.reward[frames:]))
+    return float(np.mean(tel.power[frames:]))
 
 
 def conditions_changed(before: Config, after: Config) -> bool:

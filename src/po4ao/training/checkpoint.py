@@ -45,7 +45,7 @@ def check_loop(saved: dict[str, Any] | None, model: LoopModel, where: str) -> No
     if not isinstance(saved, dict):
         raise CheckpointError(f"{where}: loop_model must be a mapping")
     now = loop_signature(model)
-    for key in ("grid", "n_actuators", "grid_hash", "n_controlled", "delay_frames"):
+    for key in ("grid", "n_actuators", "grid_hash", "n_controlled", "delay_frames", "leak", "unit"):
         if saved.get(key) != now[key]:
             raise CheckpointError(f"{where}: loop_model.{key}: the checkpoint was trained with "
                                   f"{str(saved.get(key))[:40]!r}, this loop has {str(now[key])[:40]!r}")
@@ -61,7 +61,8 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
     rebuilt; by default the training's own sections)."""
     tensors = {"policy": state.learner.policy.state_dict(), "dynamics": state.learner.dynamics.state_dict(),
                "policy_optimizer": state.learner.pol_opt.state_dict(),
-               "dynamics_optimizer": state.learner.dyn_opt.state_dict()}
+               "dynamics_optimizer": state.learner.dyn_opt.state_dict(),
+               "learner_generator": state.learner.generator.get_state()}
     v = state.verified
     if v is not None:
         tensors["verified_policy"] = v.snapshot.weights
@@ -121,7 +122,8 @@ def validate_meta(meta: Any, where: str) -> None:
         raise bad("seed", f"must be an integer in [0, 2^31), got {str(meta['seed'])[:40]!r}")
     if not (_finite_number(meta["gain"]) and 0 < meta["gain"] <= 2):
         raise bad("gain", f"must be a number in (0, 2], got {str(meta['gain'])[:40]!r}")
-    if not (_finite_number(meta["scale_nm"]) and meta["scale_nm"] > 0):
+    unset = meta.get("episodes_done") == 0  # before the first episode the scale is not set yet (0)
+    if not (_finite_number(meta["scale_nm"]) and (meta["scale_nm"] > 0 or (unset and meta["scale_nm"] == 0))):
         raise bad("scale_nm", f"must be a finite number > 0, got {str(meta['scale_nm'])[:40]!r}")
     gs = meta["gain_scores"]
     if not isinstance(gs, dict) or not all(_is_number(v) for v in gs.values()):
@@ -177,15 +179,19 @@ def validate_meta(meta: Any, where: str) -> None:
 
 OLD_DEFAULTS = {"po4ao": {"dynamics_input": "state", "rollout_noise": False}}
 """What a checkpoint saved before a field existed was trained with (the field's default has since changed)."""
+BEFORE_4 = {"po4ao": {"objective": "euclidean"}}
+"""What a checkpoint of format 2 or 3 was trained with: the paper's Euclidean objective."""
 
 
-def _with_old_defaults(config: Any) -> Any:
+def _with_old_defaults(config: Any, format_version: Any = 4) -> Any:
     if not isinstance(config, dict):
         return config
     out = dict(config)
-    for section, fields in OLD_DEFAULTS.items():
-        if isinstance(out.get(section), dict):
-            out[section] = {**fields, **out[section]}
+    olds = [OLD_DEFAULTS] + ([BEFORE_4] if format_version in (2, 3) else [])
+    for defaults in olds:
+        for section, fields in defaults.items():
+            if isinstance(out.get(section), dict):
+                out[section] = {**fields, **out[section]}
     return out
 
 
@@ -194,7 +200,7 @@ def read_training(path: str | Path) -> SavedTraining:
     where = f"{path}/meta.json" if not str(path).endswith("meta.json") else str(path)
     validate_meta(meta, where)
     try:
-        cfg = config_from_dict(_with_old_defaults(meta["config"]))
+        cfg = config_from_dict(_with_old_defaults(meta["config"], meta.get("format_version")))
     except ConfigError as exc:
         raise CheckpointError(f"{where}: config: {exc}") from None
     groups = ["policy", "dynamics", "policy_optimizer", "dynamics_optimizer"]
@@ -244,6 +250,12 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") ->
                               f"{float(meta['gain']):.4g}")
     learner.scale = float(meta["scale_nm"])
     learner.version = int(meta.get("policy_version", 0))
+    if "learner_generator" in t:
+        try:
+            learner.generator.set_state(t["learner_generator"])
+        except (RuntimeError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"weights.pt: learner_generator is not a generator state ({str(exc)[:120]})") \
+                from None
     learner.mark_good()
     verified = None
     if meta.get("verified") is not None:
@@ -272,6 +284,8 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") ->
         if len(getattr(log, key)) < done:
             setattr(log, key, getattr(log, key) + [math.nan] * (done - len(getattr(log, key))))
     level = meta.get("integrator_level_nm2")
+    if meta.get("format_version") in (2, 3):
+        level = None  # measured as ||o||^2 over the actuators; the supervisor now watches the loop model's metric
     return TrainingState(cfg.po4ao, cfg.supervisor, seed, float(meta["gain"]), learner, buffer, log,
                          gain_scores={float(k): v for k, v in meta["gain_scores"].items()},
                          episodes_done=done, segments=segments, handed_over=bool(meta.get("handed_over", False)),

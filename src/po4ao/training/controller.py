@@ -30,7 +30,7 @@ from ..control.supervisor import Supervisor
 from ..controllers import LoopController
 from ..loop import LoopModel
 from .checkpoint import read_training, resume_state, write_checkpoint
-from .state import TrainingState, Verified, episode_power
+from .state import TrainingLog, TrainingState, Verified, episode_power
 
 EpisodeCallback = Callable[[int, Episode, RoundStats], None]
 
@@ -44,7 +44,8 @@ class PO4AOController(LoopController):
         The loop's calibration and timing (:class:`~po4ao.loop.LoopModel`).
     gain
         The tuned integrator's gain: the warm-up's behaviour, the policy's base and the supervisor's fallback
-        (:func:`po4ao.tuning.gain_search` tunes it on an :class:`~po4ao.loop.AOLoop` without any truth).
+        (:func:`po4ao.tuning.gain_search` tunes it on any loop, ``gain_search(LoopEnv(loop), ...)``, without any
+        truth).
     config, supervisor
         PO4AO's and the supervisor's settings (the defaults are the paper's Table 1 and the package's).
     seed
@@ -63,6 +64,13 @@ class PO4AOController(LoopController):
                  state: TrainingState | None = None, noise_seed: Any = None) -> None:
         if not 0 < float(gain) <= 2:
             raise ValueError(f"gain: must be in (0, 2], got {gain}")
+        if not (isinstance(seed, int) and 0 <= seed < 2**31):
+            raise ValueError(f"seed: must be an integer in [0, 2^31), got {seed!r:.40}")
+        if state is None and model.unit != "nm" and (config is None or config.warmup_noise_nm
+                                                       == PO4AOConfig.warmup_noise_nm):
+            raise ValueError(f"config.warmup_noise_nm: the warm-up's exploration noise is in the loop's command unit "
+                             f"({model.unit!r}); the default {PO4AOConfig.warmup_noise_nm:g} is nm for our benches: "
+                             "set it for your loop (a few % of the open-loop residual)")
         if state is None:
             state = TrainingState.new(model, config or PO4AOConfig(), supervisor or SupervisorConfig(), float(gain),
                                       int(seed), device)
@@ -90,9 +98,7 @@ class PO4AOController(LoopController):
     def finish(self, signals: np.ndarray) -> None:
         """At the end of a run: close the episode in progress with the last frame's ``signals`` if it has run its
         ``episode_frames`` (its round trains, as the next :meth:`step` would have done). No command is computed."""
-        o = self.model.observe(np.asarray(signals), recapture=self._recapture and
-                               self.model.recapture_reconstructor is not None)
-        self.training.finish(self.model.grid.to_image(o))
+        self.training.finish(self.model.grid.to_image(self.observe_signals(signals)))
 
     # -- the record -----------------------------------------------------------------------------------
     def on_episode(self, callback: EpisodeCallback) -> None:
@@ -100,7 +106,7 @@ class PO4AOController(LoopController):
         self._extra.append(callback)
 
     @property
-    def log(self):  # type: ignore[no-untyped-def]
+    def log(self) -> TrainingLog:
         """The training record (:class:`~po4ao.training.state.TrainingLog`)."""
         return self.state.log
 
@@ -177,6 +183,10 @@ class PO4AOController(LoopController):
         """Resume a training saved by :meth:`save` on ``model`` (refused, naming the field, if the checkpoint was
         trained on another grid, another set of controlled modes or another delay). ``settings`` may replace the
         checkpoint's ``config`` (:class:`PO4AOConfig`) and ``supervisor`` sections."""
+        unknown = set(settings) - {"config", "supervisor"}
+        if unknown:
+            raise TypeError(f"load: unknown setting {min(unknown)!r}; only 'config' and 'supervisor' replace "
+                            "the checkpoint's")
         saved = read_training(path)
         for name in ("config", "supervisor"):
             if name in settings and settings[name] is not None:

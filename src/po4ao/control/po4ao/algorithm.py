@@ -94,6 +94,10 @@ class PO4AOTraining:
         """The supervisor's request for the sensor's recapture mode (passed on by whoever steps the loop)."""
         return self.supervisor.modulation_request
 
+    def sync_command(self, command: np.ndarray) -> None:
+        """The mirror's command changed outside the loop: the supervisor tracks it from now on."""
+        self.supervisor.sync_command(command)
+
     @property
     def initial_command(self) -> np.ndarray | None:
         """The command image the supervisor starts from at a reset (None: unknown)."""

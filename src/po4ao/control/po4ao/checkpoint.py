@@ -21,11 +21,12 @@ import torch
 
 from ...io import atomic_write_text, make_temp_dir, save_npz
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 """2: the policy carries its integrator base gain; the data set its held-out windows. 3: the integrator
 baseline is logged with each episode (a checkpoint's record always lines up) and a segment counts from
-its start."""
-SUPPORTED_VERSIONS = (2, 3)
+its start. 4: the loop model's signature is stored, the integrator level is in the loop model's metric, the record
+has the level and the lost frames per episode, and the learner's generator is saved."""
+SUPPORTED_VERSIONS = (2, 3, 4)
 """Version 2 loads too: an interrupted one's record is trimmed to line up on resume."""
 MAX_META_BYTES = 64 << 20
 WEIGHTS, META, DATA = "weights.pt", "meta.json", "buffer.npz"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from array import array
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -103,9 +104,9 @@ class Supervisor:
         self.trips: list[Trip] = []
         self.events: list[tuple[int, str]] = []
         """(frame, text) of every change of driver, for the log."""
-        self.fallback_frames: list[bool] = []
-        """Per frame since construction: True where the fallback drove."""
-        self.lost_flags: list[bool] = []
+        self.fallback_frames = array("B")
+        """Per frame since construction (one byte each): 1 where the fallback drove."""
+        self.lost_flags = array("B")
         """Per frame since construction: True where the fallback drove a loop above the integrator's level (or the
         mirror at its stroke), or a recovery was under way."""
         self.frame = 0
@@ -138,6 +139,8 @@ class Supervisor:
         """Frame (since the reset) before which a recovered loop is left to close: no probation, no judgement."""
         self._window_left = 0
         """Frames left of an integrator window (:meth:`integrator_window`)."""
+        self._after_recovery = False
+        """A recovery happened and the loop has not yet held at the integrator's level for ``reference_frames``."""
         self._look: np.ndarray | None = None
         self._primary_frame = -(10**9)
         """The last frame (since the reset) the primary drove."""
@@ -301,8 +304,10 @@ class Supervisor:
             why = self._judge(p, action)
             if why is not None:
                 action, lost = self._start_recovery(why), True
-            elif self.fallback_clean and self.looks.run == 0 and self.power_watch.run == 0:
+            elif self.fallback_clean and self.looks.run == 0 and self.power_watch.run == 0 and not self.recovering:
                 self._refs.append(p)
+                if self._after_recovery and len(self._refs) == self.cfg.reference_frames:
+                    self._after_recovery = False  # the recovered loop held at its level: the recovery worked
             self.primary.observe(obs, action)
         if by_fallback and self._window_left > 0:
             self._window_left -= 1
@@ -339,6 +344,17 @@ class Supervisor:
         if self.cfg.enabled and self.cfg.recover_lost and ref is not None and self._closed():
             self.power_watch.update(power, ref, None if mem.command is None else mem.next_command(action))
             if self.power_watch.lost:
+                if self._after_recovery:
+                    # lost again before the recovered loop ever held at the level: the level is what is wrong (the
+                    # conditions changed since it was measured), not the loop; measure it anew instead
+                    self.primed_level = None
+                    self._refs.clear()
+                    self._after_recovery = False
+                    self.power_watch.reset()
+                    text = ("the loop stays above the integrator's level after a recovery: the level is measured "
+                            "anew (the conditions changed?)")
+                    self.events.append((self.frame, text))
+                    return None
                 return (f"above {self.cfg.trip_ratio:g}x the integrator's level or at the stroke for "
                         f"{self.cfg.lost_frames} frames under the integrator")
         return None
@@ -365,6 +381,7 @@ class Supervisor:
         self.looks.run = 0
         self.power_watch.reset()
         self._refs.clear()  # the level is measured again, on the loop closed anew
+        self._after_recovery = True
         return (-self.leak * mem.command).astype(np.float32)
 
     def _recapture_step(self, obs: np.ndarray) -> np.ndarray:
