@@ -204,3 +204,26 @@ def test_cost_estimate_counts_the_protocol(tiny_cfg):
     measured = measure_costs(tiny_cfg, repeats=1)
     assert all(v > 0 for v in (measured.frame, measured.science, measured.dynamics_step, measured.policy_step))
     assert (duration(42), duration(1020), duration(3.5 * 3600)) == ("42 s", "17 min", "3.5 h")
+
+
+def test_geometry_point_on_tiny(tmp_path):
+    """One point of the geometry grid: the integrator, the tuned EOF, PO4AO and the reference on the same turbulence,
+    the excess each removes computed from their residuals, the wind's shift per frame in pitches, and a re-run that
+    finds the point done."""
+    from po4ao.experiments.grid import excess_removed
+
+    out = tmp_path / "geo"
+    argv = ["experiment", "geometry", "--preset", "tiny", "--seeds", "0", *QUICK, "--conditions", "small",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    (run,) = json.loads((out / "results.json").read_text())["runs"]
+    assert run["aborted"] is None
+    r = {n: run[f"residual_rms_nm_{n}"] for n in ("integrator", "eof", "po4ao", "ideal")}
+    assert all(v is not None and v > 0 for v in r.values()) and r["ideal"] < r["integrator"]
+    assert run["excess_removed_po4ao"] == pytest.approx(excess_removed(r["integrator"], r["po4ao"], r["ideal"]))
+    assert run["shift_per_frame_pitch"]["min"] == pytest.approx(20 / 1000 / 0.125)  # tiny: 20 and 30 m/s, 0.125 m
+    assert run["residual_controlled_rms_nm_ideal"] < run["residual_controlled_rms_nm_integrator"]
+    assert "| small | 0 |" in (out / "report.md").read_text()
+    stamp = (out / "small__seed0" / "results.json").stat().st_mtime_ns
+    assert main(argv) == 0  # done: kept
+    assert (out / "small__seed0" / "results.json").stat().st_mtime_ns == stamp

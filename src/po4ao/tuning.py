@@ -40,8 +40,11 @@ ABORT_FRAMES = 20
 GAIN_STEP = 1.15
 """Beyond the candidate list, the gain search goes up in steps of this factor."""
 MAX_GAIN = 2.0
-GAIN_MARGIN = 1.25
-"""The chosen gain is at most the lowest unstable gain tried over this (a gain margin of 1.25, about 2 dB)."""
+GAIN_MARGIN = 1.1
+"""The chosen gain is at most the lowest unstable gain tried over this (a gain margin of 1.1, 0.8 dB): tuned for the
+least residual, as a comparison needs, yet not at the edge, where the evaluation's other turbulence realisation (and
+on sky the pyramid's changing optical gain) could tip it over. The edge is located to within one bisection of the
+ladder's step (about 7 %)."""
 
 
 @dataclass
@@ -121,7 +124,9 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
 
     The candidates are tried in increasing order; then, while the score's minimum is not bracketed (two rises in
     a row after it), the gain goes on up in steps of ``step`` to at most ``max_gain``. A gain whose trial is
-    unstable ends the search. The choice is the best-scoring stable gain at most ``unstable_from / margin``.
+    unstable ends the search, after one more trial half way (geometrically) from the last stable gain. The choice is
+    the best-scoring stable gain at most ``unstable_from / margin``; when the score was still falling at the largest
+    such gain tried, the limit itself is tried too.
     """
     gains = sorted({float(g) for g in candidates})
     if not gains or gains[0] <= 0:
@@ -138,6 +143,15 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
         result.scores[g] = trial.score
         if not trial.stable:
             result.unstable_from = g
+            stable = [k for k, v in result.scores.items() if math.isfinite(v)]
+            if stable:  # locate the edge better: one trial half way (geometrically) from the last stable gain
+                mid = round(math.sqrt(max(stable) * g), 3)
+                if max(stable) < mid < g:
+                    trial = trials.run(Integrator(mid), frames, abort_above=best if math.isfinite(best) else None)
+                    bar.update()
+                    result.scores[mid] = trial.score
+                    if not trial.stable:
+                        result.unstable_from = mid
             break
         if trial.score < best:
             best, rises = trial.score, 0
@@ -153,9 +167,19 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
             g = min(max_gain, round(g * step, 3))
         else:
             break
-    bar.close()
     limit = math.inf if result.unstable_from is None else result.unstable_from / margin
     allowed = {k: v for k, v in result.scores.items() if math.isfinite(v) and k <= limit}
+    if allowed and math.isfinite(limit):
+        top = max(allowed)
+        edge = round(limit, 3)
+        if min(allowed, key=lambda k: allowed[k]) == top and top < edge <= limit:
+            # the score still fell at the largest gain the margin allows: try the margin's limit itself
+            trial = trials.run(Integrator(edge), frames, abort_above=best if math.isfinite(best) else None)
+            bar.update()
+            result.scores[edge] = trial.score
+            if trial.stable:
+                allowed[edge] = trial.score
+    bar.close()
     if not allowed:
         raise ValueError(f"gain search: no stable integrator gain at most {limit:g} (the lowest unstable, "
                          f"{result.unstable_from:g}, over the margin {margin:g}) among {sorted(result.scores)}; give "
