@@ -106,8 +106,12 @@ def training_figures(run: str | Path) -> list[Path]:
         axes[0].plot(frames, r, "-o", ms=3, color=COLORS[name], label=LABELS[name])
         if s is not None and np.isfinite(s).any():
             axes[1].plot(frames, s, "-o", ms=3, color=COLORS[name], label=LABELS[name])
+    level = tel.get("train_integrator_level")
+    if level is not None and np.isfinite(level).any():  # what the training is judged against on any loop
+        axes[0].plot((np.arange(len(level)) + 1) * ep, -level, "--", color=COLORS["integrator"],
+                     label="integrator level (measured by the supervisor)")
     warm = summary.get("warmup_episodes", 0) * ep
-    for ax, lab in zip(axes, ("reward per frame (nm^2)", "Strehl")):
+    for ax, lab in zip(axes, ("minus the observed power per frame (nm^2)", "Strehl")):
         if warm:
             ax.axvline(warm, color="grey", ls="--", label="end of warm-up")
         ax.set_xlabel("frames")
