@@ -1,6 +1,8 @@
 """The safety supervisor on the real `tiny` loop: policies that return NaN, explode or slowly diverge never
 open the loop and never hand the environment a NaN; the learner rolls back a non-finite round."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -54,7 +56,12 @@ class _BadPolicy:
 
 @pytest.fixture(scope="module")
 def tiny_gain(tiny_env):
-    return gain_search(tiny_env, 0, (0.4, 0.8), 150).gain
+    """The integrator gain these tests run at: fixed, since they test the supervisor and not the gain search (the
+    walk-off and drift thresholds are sized against the integrator's own motion at this gain), and checked to be a
+    stable gain whose observed power is within 15 % of the searched optimum's."""
+    search = gain_search(tiny_env, 0, (0.4, 0.8), 150)
+    assert math.isfinite(search.scores[0.8]) and search.scores[0.8] <= 1.15 * search.scores[search.gain]
+    return 0.8
 
 
 def _run(env, gain, mode, frames=900, start=450, **cfg):
