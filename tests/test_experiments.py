@@ -224,6 +224,7 @@ def test_geometry_point_on_tiny(tmp_path):
     assert run["shift_per_frame_pitch"]["min"] == pytest.approx(20 / 1000 / 0.125)  # tiny: 20 and 30 m/s, 0.125 m
     assert run["residual_controlled_rms_nm_ideal"] < run["residual_controlled_rms_nm_integrator"]
     assert "| small | 0 |" in (out / "report.md").read_text()
+    assert isinstance(run["eof_kept_integrator"], bool)
     stamp = (out / "small__seed0" / "results.json").stat().st_mtime_ns
     assert main(argv) == 0  # done: kept
     assert (out / "small__seed0" / "results.json").stat().st_mtime_ns == stamp

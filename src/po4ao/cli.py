@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(preset=None)  # each experiment has its own default preset (see --list)
     p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1])
     p.add_argument("--frames", type=int, default=None,
-                   help="training frames per run including warm-up (default: warm-up + 5 episodes; elt-scale: + 2)")
+                   help="training frames per run including warm-up (default: warm-up + 5 episodes; elt-scale: + 2; geometry: + 20)")
     p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
     p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
     p.add_argument("--engine", choices=ENGINES, default="processes",

@@ -14,6 +14,7 @@ from .elt_scale import DESCRIPTION as ELT_SCALE
 from .elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
 from .elt_scale import SHORT as ELT_SHORT
 from .geometry import DESCRIPTION as GEOMETRY
+from .geometry import POLICY_EPISODES as GEOMETRY_POLICY_EPISODES
 from .paper import PAPER
 
 EXPERIMENTS = {
@@ -37,7 +38,7 @@ DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gai
 PROTOCOL_OVERRIDES = {"elt-scale": ELT_SHORT}
 """Overrides an experiment's protocol puts before the user's ``--set`` (so that the user's win)."""
 
-POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES}
+POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES, "geometry": GEOMETRY_POLICY_EPISODES}
 """Episodes after the warm-up when ``--frames`` is not given (5 for the others)."""
 
 

@@ -29,6 +29,11 @@ from .grid import Condition, command_line, excess_removed, fmt, select, write_re
 DESCRIPTION = ("PO4AO, the tuned EOF and the reference across telescope, pitch, wind and sensor sampling, one "
                "factor at a time around small, plus a coarse 8 m geometry")
 CONTROLLERS = ("integrator", "eof", "po4ao", "ideal")
+POLICY_EPISODES = 20
+"""PO4AO's episodes after the warm-up when ``--frames`` is not given. Measured at 10 (``--frames 10000``): on the
+faster-wind points the training curve still rose at the last episode, and PO4AO tied the EOF (``wind_x2``: 0.919
+against 0.920 of the excess removed; ``coarse8m_wind2.5``: 0.645 against a banded EOF's 0.649); ten more episodes
+took it to 0.929 and 0.671."""
 
 _COARSE = ("telescope.diameter_m=8", "telescope.pupil_pixels=80", "wfs.subapertures=20",
            "wfs.modulation_lambda_over_d=3", "wfs.modulation_steps=20", "dm.actuators_across=21", "dm.pitch_m=0.4",
@@ -121,6 +126,9 @@ def metrics(result: dict[str, Any], cfg: Config) -> dict[str, Any]:
         prof, base = res.get(name, {}).get("contrast_profile"), res.get("integrator", {}).get("contrast_profile")
         out[f"contrast_gain_2_6_{name}"] = contrast_gains(base, prof, cr).median_2_6 if prof and base else None
     out["integrator_over_reference"] = (it / ref) ** 2 if it and ref else None
+    # the EOF tuner keeps the integrator when no fitted predictor beats it on the loop (a full filter over-fits its
+    # recording on a large geometry: there the yardstick is the integrator, and a banded one, eof.neighbours, is not)
+    out["eof_kept_integrator"] = res.get("eof", {}).get("tuning", {}).get("chosen") == "integrator"
     po = res.get("po4ao", {})
     out["po4ao_training"] = po.get("training")
     judged = out["integrator_over_reference"] is not None and out["integrator_over_reference"] >= 1.1 ** 2
@@ -184,6 +192,8 @@ def report(res: dict[str, Any]) -> str:
         ctl = " / ".join(fmt(r[f"residual_controlled_rms_nm_{n}"], ".1f") for n in ("integrator", "eof", "po4ao",
                                                                                     "ideal"))
         target = {None: "n/a (int within 10 % of ref)", True: "met", False: "NOT met"}[r["target_met"]]
+        if r.get("eof_kept_integrator"):
+            target += " (the EOF tuner kept the integrator)"
         lines.append(f"| {r['condition']} | {r['seed']} | {s['min']:.3f}-{s['max']:.3f} | {fmt(r['gain'])} | {res_} | "
                      f"{ctl} | {fmt(r['excess_removed_eof'])} / {fmt(r['excess_removed_po4ao'])} | "
                      f"{fmt(r['excess_removed_controlled_eof'])} / {fmt(r['excess_removed_controlled_po4ao'])} | "
