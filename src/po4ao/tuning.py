@@ -135,23 +135,24 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
     result = GainSearch(gain=gains[0], margin=margin)
     best, rises = math.inf, 0
     bar = tqdm(desc="gain search", disable=not progress, leave=False)
+
+    def trial_at(gain: float) -> Trial:
+        trial = trials.run(Integrator(gain), frames, abort_above=best if math.isfinite(best) else None)
+        bar.update()
+        result.scores[gain] = trial.score
+        return trial
+
     g = gains[0]
     i = 0
     while True:
-        trial = trials.run(Integrator(g), frames, abort_above=best if math.isfinite(best) else None)
-        bar.update()
-        result.scores[g] = trial.score
+        trial = trial_at(g)
         if not trial.stable:
             result.unstable_from = g
             stable = [k for k, v in result.scores.items() if math.isfinite(v)]
             if stable:  # locate the edge better: one trial half way (geometrically) from the last stable gain
                 mid = round(math.sqrt(max(stable) * g), 3)
-                if max(stable) < mid < g:
-                    trial = trials.run(Integrator(mid), frames, abort_above=best if math.isfinite(best) else None)
-                    bar.update()
-                    result.scores[mid] = trial.score
-                    if not trial.stable:
-                        result.unstable_from = mid
+                if max(stable) < mid < g and not trial_at(mid).stable:
+                    result.unstable_from = mid
             break
         if trial.score < best:
             best, rises = trial.score, 0
@@ -174,9 +175,7 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
         edge = round(limit, 3)
         if min(allowed, key=lambda k: allowed[k]) == top and top < edge <= limit:
             # the score still fell at the largest gain the margin allows: try the margin's limit itself
-            trial = trials.run(Integrator(edge), frames, abort_above=best if math.isfinite(best) else None)
-            bar.update()
-            result.scores[edge] = trial.score
+            trial = trial_at(edge)
             if trial.stable:
                 allowed[edge] = trial.score
     bar.close()

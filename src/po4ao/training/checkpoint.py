@@ -181,13 +181,15 @@ OLD_DEFAULTS = {"po4ao": {"dynamics_input": "state", "rollout_noise": False}}
 """What a checkpoint saved before a field existed was trained with (the field's default has since changed)."""
 BEFORE_4 = {"po4ao": {"objective": "euclidean"}}
 """What a checkpoint of format 2 or 3 was trained with: the paper's Euclidean objective."""
+EUCLIDEAN_FORMATS = (2, 3)
+"""Checkpoint formats whose objective and integrator level are Euclidean (``||o||^2`` over the actuators)."""
 
 
 def _with_old_defaults(config: Any, format_version: Any = 4) -> Any:
     if not isinstance(config, dict):
         return config
     out = dict(config)
-    olds = [OLD_DEFAULTS] + ([BEFORE_4] if format_version in (2, 3) else [])
+    olds = [OLD_DEFAULTS] + ([BEFORE_4] if format_version in EUCLIDEAN_FORMATS else [])
     for defaults in olds:
         for section, fields in defaults.items():
             if isinstance(out.get(section), dict):
@@ -284,7 +286,7 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") ->
         if len(getattr(log, key)) < done:
             setattr(log, key, getattr(log, key) + [math.nan] * (done - len(getattr(log, key))))
     level = meta.get("integrator_level_nm2")
-    if meta.get("format_version") in (2, 3):
+    if meta.get("format_version") in EUCLIDEAN_FORMATS:
         level = None  # measured as ||o||^2 over the actuators; the supervisor now watches the loop model's metric
     return TrainingState(cfg.po4ao, cfg.supervisor, seed, float(meta["gain"]), learner, buffer, log,
                          gain_scores={float(k): v for k, v in meta["gain_scores"].items()},
