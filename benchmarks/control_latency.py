@@ -1,23 +1,41 @@
-"""Control-step latency at batch 1: reconstruction (C w), policy network and KL projection together.
+"""Control-step latency at batch 1, against the FLOP bound measured in the same run.
 
-    python benchmarks/control_latency.py [--device cpu|cuda] [--repeats 300]
+    python benchmarks/control_latency.py [--steps 100000] [--presets lab vlt elt] [--threads 1 2]
+                                         [--backends eager torchscript onnxruntime] [--device cpu|cuda]
 
-Geometries are those of the `lab`, `vlt` and `elt` presets (active actuators from the DM geometry, sensor
-signals from the pupil at the sensor's sampling); matrix values are random, which does not change the cost.
-Writes benchmarks/results/control_latency[_cuda].json.
+One step is what the RTC runs each frame: reconstruction ``o = R s``, the policy network on the last k observations
+and m actions, the KL projection, the histories updated. Three implementations of that step:
+
+* ``eager``: :class:`~po4ao.control.po4ao.RealTimePipeline` (PyTorch, preallocated ring buffers, inference mode), what
+  :class:`~po4ao.control.po4ao.PO4AOAgent` runs in the loop;
+* ``torchscript``: ``po4ao export``'s :class:`~po4ao.export.ExportedStep`, traced, frozen and optimised for inference,
+  its histories fed back as tensors;
+* ``onnxruntime``: the same step exported to ONNX, run by onnxruntime (the ``onnx`` extra) on numpy arrays.
+
+Each case times ``--steps`` consecutive steps one by one (median, p99, p99.9, worst). The step's FLOP count (the
+convolutions over the whole grid, the reconstructor and the projection as dense products) over the machine's float32
+GEMM rate (a 2048^3 ``torch.mm``, best of 5, measured at the same thread count just before the case) is its *bound*:
+what the step would take at the GEMM's rate. Geometries are those of the presets (active actuators, sensor signals);
+matrix values are random, which does not change the cost. Writes ``benchmarks/results/control_latency[_cuda].json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
+import tempfile
+import time
+import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, timeit, write_json
+from _common import machine, write_json
 
 from po4ao.config import load_config
 from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline
@@ -34,68 +52,187 @@ def geometry(preset: str) -> dict:
     return {"preset": preset, "grid": int(cfg.dm.actuators_across), "n_actuators": int(active.sum()),
             "n_signals": n_signals, "n_controlled": round(cfg.loop.kl_fraction * (active.sum() - 1)),
             "k": cfg.po4ao.history_obs, "m": cfg.po4ao.history_act, "filters": cfg.po4ao.filters,
-            "active": active}
+            "layers": cfg.po4ao.layers, "active": active}
 
 
-def run_case(g: dict, device: torch.device, repeats: int) -> dict:
+def build(g: dict, device: torch.device) -> tuple[Policy, SimpleNamespace]:
+    """A random policy of the preset's size and the loop model fields the step reads."""
     rng = np.random.default_rng(0)
     n_act, n_c = g["n_actuators"], g["n_controlled"]
-    # the cheaper of the two equal forms, as Calibration.projection_factors picks it
-    complement = (n_act - n_c) < n_c
+    complement = (n_act - n_c) < n_c  # the cheaper of the two equal forms, as the projection factors pick it
     width = n_act - n_c if complement else n_c
     left = torch.as_tensor(rng.normal(size=(n_act, width)).astype(np.float32) / np.sqrt(n_act))
     right = torch.as_tensor(rng.normal(size=(width, n_act)).astype(np.float32) / np.sqrt(width))
-    idx = torch.as_tensor(np.flatnonzero(g["active"].ravel()))
-    proj = KLProjection(left, right, idx, (g["grid"], g["grid"]), complement)
-    policy = Policy(g["k"], g["m"], g["filters"], 3, 0.01, proj).to(device).eval()
-    agent = PO4AOAgent(policy, 1.0, (g["grid"], g["grid"]), device)
-    rec = (rng.normal(size=(n_act, g["n_signals"])) / np.sqrt(g["n_signals"])).astype(np.float32)  # nm per signal
-    pipe = RealTimePipeline(agent, rec, ActuatorGrid(g["active"]))
-    w = torch.as_tensor(rng.normal(size=g["n_signals"]).astype(np.float32), device=device)
-    x = torch.zeros(1, g["k"] + g["m"], g["grid"], g["grid"], device=device)
-    img = torch.zeros(1, g["grid"], g["grid"], device=device)
+    grid = ActuatorGrid(g["active"])
+    proj = KLProjection(left, right, torch.as_tensor(grid.index), grid.shape, complement)
+    torch.manual_seed(0)
+    policy = Policy(g["k"], g["m"], g["filters"], g["layers"], 0.01, proj, base_gain=0.5)
+    with torch.no_grad():  # a trained-looking correction (the untrained last layer is zero)
+        for p in policy.net.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    rec = (rng.normal(size=(n_act, g["n_signals"])) / np.sqrt(g["n_signals"])).astype(np.float32)
+    model = SimpleNamespace(grid=grid, reconstructor=rec, n_actuators=n_act, n_signals=g["n_signals"])
+    g["projection_width"] = width
+    return policy.to(device).eval(), model
 
-    def sync(fn):
-        def wrapped():
-            fn()
+
+def flops(g: dict) -> dict:
+    """Multiply-adds x 2 of one step: convolutions over the whole grid, the reconstructor, the two projection
+    factors (the policy's integrator term, masks and copies are not counted)."""
+    n, cells = g["grid"], g["grid"] ** 2
+    widths = [g["k"] + g["m"]] + [g["filters"]] * (g["layers"] - 1) + [1]
+    conv = sum(2 * a * b * 9 * cells for a, b in itertools.pairwise(widths))
+    rec = 2 * g["n_actuators"] * g["n_signals"]
+    proj = 2 * 2 * g["n_actuators"] * g["projection_width"]
+    return {"conv": conv, "reconstruction": rec, "projection": proj, "total": conv + rec + proj, "grid": n}
+
+
+def gemm_rate(device: torch.device, size: int = 2048) -> float:
+    """Float32 GEMM rate (FLOP/s) of this machine at the current thread count: best of 5."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    best = float("inf")
+    for _ in range(6):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * size**3 / best
+
+
+def _stats(t_ns: np.ndarray) -> dict:
+    ms = t_ns / 1e6
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+            "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "mean_ms": float(ms.mean()),
+            "steps": int(ms.size)}
+
+
+def time_steps(step, steps: int, warmup: int, desc: str, max_seconds: float) -> dict:
+    """``steps`` consecutive steps timed one by one, stopping early after ``max_seconds`` (the count is reported)."""
+    for _ in range(warmup):
+        step()
+    t = np.empty(steps, dtype=np.int64)
+    clock = time.perf_counter_ns
+    stop = clock() + int(max_seconds * 1e9)
+    done = steps
+    for i in tqdm(range(steps), desc=desc, mininterval=2.0, leave=False):
+        t0 = clock()
+        step()
+        t1 = clock()
+        t[i] = t1 - t0
+        if t1 > stop:
+            done = i + 1
+            break
+    out = _stats(t[:done])
+    out["stopped_early"] = done < steps
+    return out
+
+
+def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.device, threads: int, tmp: Path):
+    """A no-argument function that runs one step with fresh-looking signals (state carried between calls)."""
+    rng = np.random.default_rng(1)
+    signals = rng.normal(size=(64, model.n_signals)).astype(np.float32)  # cycled through
+    counter = itertools.count()
+    if backend == "eager":
+        agent = PO4AOAgent(policy, 1.0, model.grid.shape, device)
+        pipe = RealTimePipeline(agent, model.reconstructor, model.grid)
+        s = torch.as_tensor(signals, device=device)
+
+        def step():
+            out = pipe(s[next(counter) % 64])
             if device.type == "cuda":
                 torch.cuda.synchronize()
-        return wrapped
+            return out
+        return step
+    from po4ao.export import ExportedStep
 
-    with torch.inference_mode():
-        out = {k: v for k, v in g.items() if k != "active"}
-        out["projection_form"] = "complement" if complement else "direct"
-        out["projection_width"] = width
-        out["full_step"] = timeit(sync(lambda: pipe(w)), repeats, warmup=20)
-        out["reconstruction_only"] = timeit(sync(lambda: torch.mv(pipe.rec, w)), repeats, warmup=20)
-        out["policy_network_only"] = timeit(sync(lambda: policy.net(x)), repeats, warmup=20)
-        out["kl_projection_only"] = timeit(sync(lambda: proj(img)), repeats, warmup=20)
-    out["device"] = str(device)
-    print(f"{g['preset']} ({g['grid']}x{g['grid']}, {n_act} act, {g['n_signals']} signals) on {device}: full step "
-          f"median {out['full_step']['median_ms']:.3f} ms, p99 {out['full_step']['p99_ms']:.3f} ms "
-          f"(rec {out['reconstruction_only']['median_ms']:.3f}, net {out['policy_network_only']['median_ms']:.3f}, "
-          f"proj {out['kl_projection_only']['median_ms']:.3f})")
-    return out
+    exported = ExportedStep(policy.cpu(), 1.0, model, "signals")
+    hist = [torch.zeros(policy.k, *model.grid.shape), torch.zeros(policy.m, *model.grid.shape)]
+    if backend == "torchscript":
+        with torch.no_grad():
+            traced = torch.jit.trace(exported, (torch.as_tensor(signals[0]), *hist))
+            traced = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+        s = torch.as_tensor(signals)
+        state = list(hist)
+
+        def step():
+            with torch.inference_mode():
+                inc, state[0], state[1] = traced(s[next(counter) % 64], state[0], state[1])
+            return inc
+        return step
+    if backend == "onnxruntime":
+        import onnxruntime as ort
+
+        path = tmp / f"step_{model.n_actuators}.onnx"
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notes
+            torch.onnx.export(exported, (torch.as_tensor(signals[0]), *hist), str(path), dynamo=False,
+                              input_names=["signals", "obs_history", "act_history"],
+                              output_names=["increment", "new_obs_history", "new_act_history"])
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        state_np = [h.numpy() for h in hist]
+
+        def step():
+            inc, state_np[0], state_np[1] = sess.run(None, {"signals": signals[next(counter) % 64],
+                                                            "obs_history": state_np[0], "act_history": state_np[1]})
+            return inc
+        return step
+    raise ValueError(f"backend: {backend}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=100_000, help="timed steps per case (lab and vlt)")
+    ap.add_argument("--elt-steps", type=int, default=2_000, help="timed steps per case at elt size")
     ap.add_argument("--presets", nargs="+", default=["lab", "vlt", "elt"])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--backends", nargs="+", default=["eager", "torchscript", "onnxruntime"])
+    ap.add_argument("--max-seconds", type=float, default=300.0, help="time limit of one case (steps done are reported)")
+    ap.add_argument("--out", default=None, help="result file name (default control_latency[_cuda].json)")
     args = ap.parse_args()
     device = torch.device(args.device)
+    backends = args.backends if device.type == "cpu" else ["eager"]
     results = []
-    geoms = [geometry(p) for p in args.presets]
-    for threads in (args.threads if device.type == "cpu" else [torch.get_num_threads()]):
-        torch.set_num_threads(threads)
-        for g in geoms:
-            r = run_case(g, device, args.repeats if g["grid"] < 100 else max(30, args.repeats // 10))
-            r["torch_threads"] = threads
-            results.append(r)
-    name = "control_latency.json" if device.type == "cpu" else f"control_latency_{device.type}.json"
-    write_json(name, {"machine": machine(), "results": results})
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in args.presets:
+            g = geometry(preset)
+            policy, model = build(g, device)
+            f = flops(g)
+            steps = args.elt_steps if preset == "elt" else args.steps
+            for threads in (args.threads if device.type == "cpu" else [torch.get_num_threads()]):
+                torch.set_num_threads(threads)
+                rate = gemm_rate(device)
+                for backend in backends:
+                    fn = stepper(backend, policy.to(device), model, device, threads, Path(tmp))
+                    r = time_steps(fn, steps, min(500, steps // 10 + 1), f"{preset} {backend} {threads}t",
+                                   args.max_seconds)
+                    bound_ms = f["total"] / rate * 1e3
+                    row = {"preset": preset, "backend": backend, "threads": threads, "device": str(device),
+                           **{k: v for k, v in g.items() if k != "active"}, "flops": f, "gemm_gflops": rate / 1e9,
+                           "bound_ms": bound_ms, "p99_over_bound": r["p99_ms"] / bound_ms,
+                           "achieved_gflops_median": f["total"] / (r["median_ms"] * 1e-3) / 1e9, **r}
+                    results.append(row)
+                    print(f"{preset:4s} {backend:12s} {threads}t: median {r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f}, "
+                          f"p99.9 {r['p999_ms']:.3f}, max {r['max_ms']:.3f} ms over {steps} steps; "
+                          f"{f['total'] / 1e6:.1f} MFLOP, GEMM {rate / 1e9:.1f} GFLOP/s -> bound {bound_ms:.3f} ms, "
+                          f"p99 {row['p99_over_bound']:.2f}x the bound", flush=True)
+    # two threads against one, per preset and backend (p99)
+    speedups = []
+    for (preset, backend), rows in itertools.groupby(sorted(results, key=lambda r: (r["preset"], r["backend"])),
+                                                     key=lambda r: (r["preset"], r["backend"])):
+        by = {r["threads"]: r for r in rows}
+        if 1 in by and 2 in by:
+            speedups.append({"preset": preset, "backend": backend,
+                             "p99_speedup_2_threads": by[1]["p99_ms"] / by[2]["p99_ms"],
+                             "median_speedup_2_threads": by[1]["median_ms"] / by[2]["median_ms"]})
+    name = args.out or ("control_latency.json" if device.type == "cpu" else f"control_latency_{device.type}.json")
+    write_json(name, {"machine": machine(), "results": results, "thread_speedups": speedups})
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Seconds per PO4AO training round (dynamics + policy iterations of one episode) at the `lab` and `vlt`
 grid sizes, with the presets' PO4AO parameters, on synthetic data of the right shape.
 
-    python benchmarks/training_time.py [--device cpu|cuda] [--rounds 3]
+    python benchmarks/training_time.py [--device cpu|cuda] [--rounds 3] [--presets lab vlt elt] [--out NAME]
 
 Writes benchmarks/results/training_time[_cuda].json. The paper's reference is 1.5 s per episode at VLT
 scale on a laptop GPU; real time would be the 0.5 s that one 500-frame episode lasts at 1 kHz.
@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--presets", nargs="+", default=["lab", "vlt"])
+    ap.add_argument("--out", default=None, help="result file name (default training_time[_cuda].json)")
     args = ap.parse_args()
     results = []
     for preset in args.presets:
@@ -42,7 +43,7 @@ def main() -> None:
         proj = ProjectionFactors(rng.normal(size=(n_act, n_c)).astype(np.float32) / np.sqrt(n_act),
                                  rng.normal(size=(n_c, n_act)).astype(np.float32) / np.sqrt(n_c), False)
         learner = PO4AOLearner(cfg, ActuatorGrid(active), proj, seed=0, device=args.device)
-        buf = EpisodeBuffer(cfg.history_obs, cfg.history_act, cfg.ensemble_size, seed=0)
+        buf = EpisodeBuffer(cfg.history_obs, cfg.history_act, cfg.ensemble_size, seed=0, device=args.device)
         T, n = cfg.episode_frames, g["grid"]
         for _ in range(2):
             buf.add_episode(rng.normal(size=(T + 1, n, n)).astype(np.float32) * active,
@@ -55,7 +56,7 @@ def main() -> None:
             learner.fit_dynamics(buf)
             t1 = time.perf_counter()
             learner.improve_policy(buf)
-            if args.device == "cuda":
+            if args.device.startswith("cuda"):
                 torch.cuda.synchronize()
             t2 = time.perf_counter()
             dyn.append(t1 - t0)
@@ -70,7 +71,7 @@ def main() -> None:
         print(f"{preset} ({n}x{n}): {r['seconds_per_round_median']:.2f} s per round "
               f"(dynamics {r['dynamics_seconds']:.2f} s, policy {r['policy_seconds']:.2f} s) on {args.device}")
         results.append(r)
-    name = "training_time.json" if args.device == "cpu" else f"training_time_{args.device}.json"
+    name = args.out or ("training_time.json" if args.device == "cpu" else "training_time_cuda.json")
     write_json(name, {"machine": machine(), "results": results})
 
 

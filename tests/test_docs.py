@@ -38,10 +38,36 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     namespace = {"actuator_xy": loop.positions, "reconstructor": cal["reconstructor"], "m2c": cal["modal_basis"],
                  "n_controlled": cal["n_controlled"], "gram": cal["inner_product"], "stroke": 5.0,
                  "bench": _Bench(loop), "workdir": tmp_path}
-    (block,) = _python_blocks("your-loop.md")
+    block = _python_blocks("your-loop.md")[0]
     exec(compile(block, "docs/your-loop.md", "exec"), namespace)  # noqa: S102 - the project's own documentation
     ctl = namespace["ctl"]
     assert ctl.handed_over and ctl.state.episodes_done == 15
     assert (tmp_path / "my_loop.fits").is_file() and (tmp_path / "po4ao" / "meta.json").is_file()
     handed, ratio = capsys.readouterr().out.split()
     assert handed == "True" and float(ratio) < 0.8  # the last episode well below the integrator's level
+
+
+def test_the_concurrent_example_starts_and_stops_its_learner():
+    """The second block (training beside the loop): the learner process starts with the controller and stops when the
+    block is left; a few frames are stepped in between."""
+    import po4ao
+
+    torch.set_num_threads(1)
+    loop = ForeignLoop(r0_px=3.0, noise=0.005, wind=(0.8, 0.32))
+    cal = loop.calibrate()
+    model = po4ao.LoopModel(grid=po4ao.ActuatorGrid.from_positions(loop.positions), reconstructor=cal["reconstructor"],
+                            modal_basis=cal["modal_basis"], n_controlled=cal["n_controlled"], delay_frames=2, unit="um",
+                            inner_product=cal["inner_product"])
+    frames = iter(range(5))
+    signals = loop.reset(1)
+    namespace = {"po4ao": po4ao, "model": model, "current_command": loop.command, "signals": signals}
+
+    class Running:  # `while running:` steps five frames
+        def __bool__(self) -> bool:
+            return next(frames, None) is not None
+
+    namespace["running"] = Running()
+    block = _python_blocks("your-loop.md")[1]
+    exec(compile(block, "docs/your-loop.md", "exec"), namespace)  # noqa: S102 - the project's own documentation
+    ctl = namespace["ctl"]
+    assert ctl.concurrent and len(ctl.frame_versions) == 5 and ctl.training.learning.process is None  # stopped

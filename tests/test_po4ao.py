@@ -82,7 +82,9 @@ def _filled_buffer(members=3, k=3, m=3, episodes=3, T=30, n=5):
 
 def test_windows_never_cross_episodes():
     buf = _filled_buffer()
-    batch = buf.sample_members(200)
+    batch = [x.numpy() for x in buf.sample_members(200)]  # tensors on the data set's device
+    assert buf.sample_members(1).state.device == buf.device
+    batch = type(buf.sample_members(1))(*batch)
     assert batch.state.shape == (200, 3, 6, 5, 5)
     for arr in (batch.state, batch.action[:, :, None], batch.next_obs[:, :, None]):
         ep = np.floor(arr[..., 0, 0] + 1e-6)  # the episode id is the integer part
@@ -92,7 +94,7 @@ def test_windows_never_cross_episodes():
     # time ordering inside a window: observations increase by one frame per channel
     frac = batch.state[..., :3, 0, 0] - np.floor(batch.state[..., :3, 0, 0])
     np.testing.assert_allclose(np.diff(frac, axis=-1), 1e-3, atol=1e-4)
-    states = buf.sample_states(100)
+    states = buf.sample_states(100).numpy()
     assert np.all(np.floor(states[:, :, 0, 0]) == np.floor(states[:, :1, 0, 0]))
 
 
@@ -103,7 +105,8 @@ def test_bootstrap_differs_per_member_and_capacity():
     for e in range(4):
         small.add_episode(np.full((31, 5, 5), e, np.float32), np.full((30, 5, 5), e, np.float32))
     assert len(small) == 2 and small.ids == [2, 3]
-    assert set(np.unique(small.sample_states(50)[:, 0, 0, 0])) <= {2.0, 3.0}
+    assert set(np.unique(small.sample_states(50)[:, 0, 0, 0].numpy())) <= {2.0, 3.0}
+    np.testing.assert_array_equal(small.obs[1][:, 0, 0], 3.0)  # the survivors' frames moved to the front intact
 
 
 def test_buffer_refuses_bad_episodes():
@@ -376,7 +379,8 @@ def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
     seen: list[tuple[int, bool, int]] = []
     buffer = EpisodeBuffer(k=2, m=2, members=1)
     learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise_nm=0.0, episode_frames=20),
-                              scale=1.0, train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0))
+                              scale=1.0, train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0),
+                              snapshot=lambda: None, version=0)
 
     class Sup:
         frame, trips, events, recaptures, recoveries = 0, [], [], 0, 0
@@ -384,11 +388,15 @@ def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
         modulation_request = False
         cfg = SimpleNamespace(level_window_every=0, reference_frames=100)
 
+        def __init__(self) -> None:
+            self.fallback_frames: list[bool] = []
+
         def set_fallback(self, controller, clean):
             pass
 
         def act(self, obs):
             self.frame += 1
+            self.fallback_frames.append(True)
             if self.frame % 20 == 10 and recovered[(self.frame - 1) // 20]:
                 self.recoveries += 1
             return rng.normal(size=(3, 3))

@@ -1,4 +1,4 @@
-"""Command line: ``po4ao presets | calibrate | run | train | evaluate | experiment | compare``.
+"""Command line: ``po4ao presets | calibrate | run | train | evaluate | export | experiment | compare``.
 
 Bad input (config values, files, checkpoints) prints one line naming the field or file and exits 2.
 Run folders are written to a temporary sibling and renamed into place at the end, so an interrupted
@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from .io import check_output_dir, remove_stale, save_npz, staged_dir
 from .registry import DEFAULT_COMPARISON, runnable
@@ -73,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    p.add_argument("--concurrent", action="store_true",
+                   help="train in a learner process beside the loop (po4ao.concurrent): the bench never pauses, the "
+                        "learner's time is charged in frames at loop.frame_rate_hz")
+    p.add_argument("--time-scale", type=float, default=None, metavar="S",
+                   help="with --concurrent: the simulated clock runs S times slower (po4ao.time_scale; default 1)")
+    p.add_argument("--device", default=None, help="where the networks train: auto, cpu, cuda, cuda:N (po4ao.device)")
 
     p = sub.add_parser("experiment", help="run an experiment (a grid of trainings); --list to see them")
     _common(p)
@@ -112,6 +118,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--quiet", action="store_true")
+
+    p = sub.add_parser("export", help="write a checkpoint's deployed policy as one real-time step (ONNX or "
+                                      "TorchScript) and its JSON sidecar")
+    p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
+    p.add_argument("--format", required=True, choices=("onnx", "torchscript"),
+                   help="onnx (needs the onnx extra) or torchscript")
+    p.add_argument("--out", required=True, metavar="PATH", help="the file to write; the sidecar is PATH.json")
+    p.add_argument("--model", default=None, metavar="LOOPMODEL_FILE",
+                   help="the loop model (FITS or npz) to run on (default: the checkpoint's simulated bench)")
+    p.add_argument("--input", choices=("signals", "observation"), default="signals",
+                   help="what the step takes: sensor signals (it reconstructs) or the observation o_t = R s_t")
+    p.add_argument("--cache-dir", default=None)
     return ap
 
 
@@ -250,6 +268,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_devices(cfg: Any) -> None:
+    """Refuse, before any work, a training or inference device this machine lacks (one line naming the field)."""
+    from .devices import inference_device, resolve_device
+
+    inference_device(cfg.po4ao.inference_device, resolve_device(cfg.po4ao.device))
+
+
+def _train_overrides(args: argparse.Namespace) -> list[str]:
+    """``train``'s own flags as ``--set`` overrides (after the user's, so the flags win)."""
+    extra = []
+    if args.concurrent:
+        extra.append("po4ao.concurrent=true")
+    if args.time_scale is not None:
+        if not args.concurrent:
+            raise CLIError("--time-scale: only with --concurrent (a paused training charges no time)")
+        extra.append(f"po4ao.time_scale={args.time_scale!r}")
+    if args.device is not None:
+        extra.append(f"po4ao.device={args.device}")
+    return list(args.overrides or []) + extra
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .config import load_config
     from .runner import run_dir
@@ -258,6 +297,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .training.bench import run_training
 
     _positive("frames", args.frames)
+    args.overrides = _train_overrides(args)
     progress = not args.quiet
     saved = None
     if args.resume:
@@ -280,6 +320,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if any(out.iterdir()):
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
     apply_threads(cfg.threads)
+    _check_devices(cfg)
     pc = cfg.po4ao
     episodes = _episodes(args.frames, 10 if args.resume else pc.warmup_episodes + 10, pc.episode_frames)
     _preflight(cfg, args.cache_dir, (episodes + (saved.meta["episodes_done"] if saved else 0)) * pc.episode_frames)
@@ -292,7 +333,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _print_summary(s: dict) -> None:
     print(f"PO4AO on {s['preset']}: {s['episodes']} episodes ({s['frames']} frames), integrator gain {s['gain']:.2f}, "
-          f"{s['train_seconds_per_episode']:.2f} s training per episode")
+          f"{s['train_seconds_per_episode']:.2f} s training per episode"
+          + (f", concurrent (time scale {s['time_scale']:g})" if s.get("training_mode") == "concurrent" else ""))
     if "reward_ratio" in s:
         cg = s["contrast_gain"]
         print(f"  residual RMS: integrator {s['residual_rms_nm_integrator']:.1f} nm, PO4AO {s['residual_rms_nm']:.1f} nm,"
@@ -329,6 +371,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     trained = saved.cfg
     cfg = saved.cfg = changed_config(saved.cfg, args.config, args.overrides)  # e.g. other winds
     apply_threads(cfg.threads)
+    _check_devices(cfg)
     _preflight(cfg, args.cache_dir)
     env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env.model)
@@ -346,6 +389,55 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         write_outputs(tmp, state, cfg, summary, arrays)
     _print_summary(summary)
     print(f"report: {target}")
+    return 0
+
+
+def _export_target(text: str) -> Path:
+    """``--out`` of an export: a file in an existing, writable folder (checked before any work)."""
+    import tempfile
+
+    out = Path(text)
+    if not text.strip() or out.name in ("", ".", ".."):
+        raise CLIError(f"--out {text!r}: name the file to write")
+    if out.is_dir():
+        raise CLIError(f"--out {out}: is a folder; name the file to write")
+    folder = out.parent
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise CLIError(f"--out {out}: {p} is not a folder")
+    if not folder.is_dir():
+        raise CLIError(f"--out {out}: the folder {folder} does not exist")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise CLIError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
+    return out
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import ExportError, check_format, export_checkpoint
+    from .loop import LoopModel, LoopModelError
+    from .training import read_training
+
+    try:
+        check_format(args.format)
+        out = _export_target(args.out)
+        model = None
+        if args.model is not None:
+            try:
+                model = LoopModel.load(args.model)
+            except LoopModelError as exc:
+                raise CLIError(f"--model {exc}") from None
+        saved = read_training(args.checkpoint)
+        if model is None:
+            _preflight(saved.cfg, args.cache_dir)
+        result = export_checkpoint(saved, out, args.format, model, args.cache_dir, args.input)
+    except ExportError as exc:
+        raise CLIError(str(exc)) from None
+    print(f"policy version {result.version} exported to {result.path} ({args.format}, input {args.input}, "
+          f"{result.bytes} bytes, {result.seconds:.2f} s)")
+    print(f"sidecar: {result.sidecar}")
     return 0
 
 
@@ -423,7 +515,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, "train": cmd_train,
-            "evaluate": cmd_evaluate, "compare": cmd_compare,
+            "evaluate": cmd_evaluate, "export": cmd_export, "compare": cmd_compare,
             "experiment": cmd_experiment}
 
 

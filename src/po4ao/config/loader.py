@@ -247,14 +247,17 @@ def _plain(obj: Any) -> Any:
 
 
 CHANGEABLE_ON_CHECKPOINT = ("atmosphere.", "wfs.magnitude", "wfs.photons_per_frame_0mag", "wfs.photon_noise",
-                            "wfs.read_noise_e", "loop.bootstrap", "eval.", "supervisor.", "threads.")
+                            "wfs.read_noise_e", "loop.bootstrap", "eval.", "supervisor.", "threads.",
+                            "po4ao.device", "po4ao.inference_device")
 """What a trained checkpoint may be evaluated or trained on with other values: the turbulence, the star and the
 detector noise, how a run starts (``loop.bootstrap*``), the evaluation, the supervisor and the thread pools. The
 grid, the mirror, the sensor's optics, the rest of the loop and the networks' shapes are what was trained."""
 TRAINING_RATES = tuple(f"po4ao.{k}" for k in ("dynamics_lr", "policy_lr", "dynamics_iterations", "policy_iterations",
                                                "batch_size", "action_penalty", "disagreement_penalty", "grad_clip",
-                                               "capacity_episodes", "handover_margin"))
-"""Also changeable when training goes on (``train --resume``): optimiser and data-set settings."""
+                                               "capacity_episodes", "handover_margin", "device", "inference_device",
+                                               "concurrent", "learner_threads", "learner_restarts", "time_scale"))
+"""Also changeable when training goes on (``train --resume``): optimiser and data-set settings, where the networks
+train and run, and whether training runs beside the loop."""
 
 
 def _leaves(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

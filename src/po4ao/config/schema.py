@@ -10,6 +10,7 @@ Each section validates itself in ``__post_init__`` and raises
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -394,6 +395,22 @@ class PO4AOConfig:
     (a basis whose poorly seen modes move little optical path per unit command), a policy minimising the Euclidean
     power trades the optical path for the noise of those modes: measured on a loop with a hexagonal mirror and a
     Shack-Hartmann sensor, 0.5x the integrator's Euclidean power and 3.5x its true residual power."""
+    device: str = "auto"
+    """Where the networks train: ``auto`` (the first CUDA device if torch sees one, else the CPU), ``cpu``,
+    ``cuda`` or ``cuda:N``. The data set lives there too."""
+    inference_device: str = "cpu"
+    """Where the policy runs in the loop (``auto``, ``cpu``, ``cuda[:N]``; ``same``: the training device). The CPU
+    by default: at batch 1 a small network's step is latency-bound, and a CUDA launch costs tens of microseconds."""
+    concurrent: bool = False
+    """Train beside the loop, in a learner process, instead of between its frames (the loop never waits for a
+    round: the frames that pass while one trains are driven by the previous version)."""
+    learner_threads: int = 1
+    """torch and BLAS threads of the learner process (``concurrent``)."""
+    learner_restarts: int = 3
+    """Times a learner process that died is started again, at the next episode, from the last round received."""
+    time_scale: float = 1.0
+    """A simulated loop only (``concurrent``): its clock runs this many times slower than the loop's frame rate
+    while charging the learner's time (2: a second of training costs half ``loop.frame_rate_hz`` frames)."""
 
     def __post_init__(self) -> None:
         _finite(self, "po4ao")
@@ -423,6 +440,14 @@ class PO4AOConfig:
         _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
         _check(self.objective in ("model", "euclidean"), "po4ao.objective",
                f"must be 'model' or 'euclidean', got {self.objective!r:.40}")
+        for name, extra in (("device", ""), ("inference_device", "|same")):
+            value = getattr(self, name)
+            _check(isinstance(value, str) and re.fullmatch(r"auto|cpu|cuda(:\d{1,2})?" + extra, value) is not None,
+                   f"po4ao.{name}", f"must be auto, cpu, cuda or cuda:N{', same' if extra else ''}; got {value!r:.40}")
+        _check(isinstance(self.concurrent, bool), "po4ao.concurrent", "must be true or false")
+        _within(self.learner_threads, 1, 256, "po4ao.learner_threads")
+        _within(self.learner_restarts, 0, 1000, "po4ao.learner_restarts")
+        _check(0.01 <= self.time_scale <= 1e4, "po4ao.time_scale", "must be in [0.01, 1e4]")
 
 
 @dataclass(frozen=True)

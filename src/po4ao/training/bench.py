@@ -21,6 +21,7 @@ from ..config import Config
 from ..control import Integrator
 from ..control.ideal import InstantaneousReference
 from ..control.po4ao.algorithm import Episode
+from ..control.po4ao.learning import SimulatedClock
 from ..control.po4ao.trainer import RoundStats
 from ..env import LoopEnv
 from ..runner import Telemetry, evaluate, rollout, summarise
@@ -49,7 +50,8 @@ def resumed_controller(cfg: Config, env: LoopEnv, saved: SavedTraining) -> PO4AO
 def controller_for(cfg: Config, env: LoopEnv, state: TrainingState) -> PO4AOController:
     """The controller that goes on with ``state`` on ``env`` (a new segment), checkpoints storing ``cfg``: the same
     object, with the same seeds, as a user's ``PO4AOController(model, gain, cfg.po4ao, cfg.supervisor, seed)``."""
-    ctl = PO4AOController(env.model, state.gain, state=state)
+    clock = SimulatedClock(env.model.frame_rate_hz, cfg.po4ao.time_scale) if cfg.po4ao.concurrent else None
+    ctl = PO4AOController(env.model, state.gain, state=state, clock=clock)
     ctl.saved_config = cfg.to_dict()
     return ctl
 
@@ -65,9 +67,11 @@ def _mean(values: list[float], start: int, frames: int) -> float:
 
 
 def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int, progress: bool = False,
-                  checkpoint_dir: Path | None = None) -> None:
+                  checkpoint_dir: Path | None = None) -> np.ndarray:
     """``episodes`` more episodes of Algorithm 1 on this segment's turbulence, after the integrator baseline for
-    the same frames on the same turbulence and noise (replayed: a simulator diagnostic)."""
+    the same frames on the same turbulence and noise (replayed: a simulator diagnostic). Returns the policy version
+    that drove each frame (-1: the integrator). A concurrent training's learner is stopped at the end, after its
+    last round."""
     T = cfg.po4ao.episode_frames
     seed = segment_seed(ctl)
     science_every = cfg.science.strehl_every
@@ -95,9 +99,15 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
 
     ctl.on_episode(truth)
     ctl.checkpoint = checkpoint_dir
-    _, last = rollout(env, ctl.training, episodes * T, obs, science_every=science_every, telemetry=tel)
-    ctl.training.finish(last)  # the last episode's round (and checkpoint)
-    bar.close()
+    first = len(ctl.frame_versions)
+    try:
+        _, last = rollout(env, ctl.training, episodes * T, obs, science_every=science_every, telemetry=tel)
+        ctl.training.finish(last)  # the last episode's round (and checkpoint)
+        ctl.close()  # concurrent: the rounds still training are taken and the checkpoint written with them
+    finally:
+        ctl.training.learning.close()  # interrupted: stop a learner process at once (the last checkpoint stands)
+        bar.close()
+    return ctl.frame_versions[first:]
 
 
 def integrator_level(env: LoopEnv, gain: float, seed: int, frames: int) -> float:
@@ -149,8 +159,9 @@ def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: st
     else:
         ctl, search = new_controller(cfg, env, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
-    train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint")
+    versions = train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint")
     evaluation, arrays = final_evaluation(ctl.state, env, cfg, cfg.eval.frames, progress) if evaluate else (None, {})
+    arrays["train_policy_version"] = versions
     summary = build_summary(ctl.state, cfg, env, evaluation, cfg.eval.frames, search)
     summary["wall_seconds"] = time.perf_counter() - t0
     write_outputs(out, ctl.state, cfg, summary, arrays)

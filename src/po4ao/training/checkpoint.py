@@ -75,7 +75,7 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
             "integrator_level_nm2": state.integrator_level,
             "verified": None if v is None else {"version": v.snapshot.version, "episode": v.episode, "score": v.score,
                                                 "segment": v.segment},
-            "loop_model": loop_signature(model),
+            "loop_model": loop_signature(model), "generator_device": state.learner.generator.device.type,
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
                         "episode_ids": list(state.buffer.ids)}}
     save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
@@ -232,8 +232,9 @@ def _non_finite(obj: Any, name: str = "") -> str | None:
     return None
 
 
-def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") -> TrainingState:
-    """Rebuild the networks for ``model`` and load the checkpoint's weights, optimisers and data set."""
+def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = None) -> TrainingState:
+    """Rebuild the networks for ``model`` on ``device`` (None: the configuration's ``po4ao.device``) and load the
+    checkpoint's weights, optimisers and data set."""
     cfg, meta, t = saved.cfg, saved.meta, saved.tensors
     check_loop(meta.get("loop_model"), model, saved.where)
     seed = int(meta["seed"])
@@ -252,7 +253,8 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str = "cpu") ->
                               f"{float(meta['gain']):.4g}")
     learner.scale = float(meta["scale_nm"])
     learner.version = int(meta.get("policy_version", 0))
-    if "learner_generator" in t:
+    # a generator's state fits a generator of its own device type only (older checkpoints: the CPU's)
+    if "learner_generator" in t and meta.get("generator_device", "cpu") == learner.generator.device.type:
         try:
             learner.generator.set_state(t["learner_generator"])
         except (RuntimeError, TypeError, ValueError) as exc:

@@ -18,13 +18,14 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
 from ..config import PO4AOConfig, SupervisorConfig
 from ..control.po4ao import PO4AOAgent
 from ..control.po4ao.algorithm import Episode, PO4AOTraining
+from ..control.po4ao.learning import ConcurrentLearning, SimulatedClock
 from ..control.po4ao.trainer import RoundStats
 from ..control.supervisor import Supervisor
 from ..controllers import LoopController
@@ -55,13 +56,23 @@ class PO4AOController(LoopController):
     checkpoint
         A folder to save the training to after every episode (None: only :meth:`save`).
     device
-        Where the networks train and run (``cpu``, ``cuda``, ``cuda:1``).
+        Where the networks train (``auto``, ``cpu``, ``cuda``, ``cuda:1``; None: ``config.device``). The policy runs
+        on ``config.inference_device``.
+    clock
+        A simulated loop's clock, with ``config.concurrent``: the learner's time is charged to the loop in frames
+        (:class:`~po4ao.control.po4ao.learning.SimulatedClock`). None on a real loop: a new version is taken at the
+        first frame after it arrives.
+
+    With ``config.concurrent`` the rounds train in a learner process beside the loop (:meth:`step` never waits for
+    one); call :meth:`close` at the end (or use the controller as a context manager) to take the last round and stop
+    the process.
     """
 
     def __init__(self, model: LoopModel, gain: float, config: PO4AOConfig | None = None,
                  supervisor: SupervisorConfig | None = None, seed: int = 0, command: np.ndarray | None = None,
-                 checkpoint: str | Path | None = None, device: str = "cpu", *,
-                 state: TrainingState | None = None, noise_seed: Any = None) -> None:
+                 checkpoint: str | Path | None = None, device: str | None = None, *,
+                 clock: SimulatedClock | None = None, state: TrainingState | None = None,
+                 noise_seed: Any = None) -> None:
         if not 0 < float(gain) <= 2:
             raise ValueError(f"gain: must be in (0, 2], got {gain}")
         if not (isinstance(seed, int) and 0 <= seed < 2**31):
@@ -81,8 +92,11 @@ class PO4AOController(LoopController):
         agent = state.agent(model)
         sup = state.supervisor(agent, model)
         rng = np.random.default_rng(noise_seed if noise_seed is not None else [state.seed, self.segment, 7])
+        pc = state.po4ao
+        learning = ConcurrentLearning(state.learner, state.buffer, clock, pc.learner_threads, pc.learner_restarts) \
+            if pc.concurrent else None
         self.training = PO4AOTraining(state.learner, state.buffer, sup, state.gain, model.projection, model.grid,
-                                      rng, first_episode=state.episodes_done)
+                                      rng, first_episode=state.episodes_done, learning=learning)
         self.supervisor: Supervisor = sup
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.saved_config: dict[str, Any] | None = None
@@ -94,6 +108,40 @@ class PO4AOController(LoopController):
         self.reset(command)
         if state.handed_over:
             sup.offer(state.learner.snapshot())  # drives again once the integrator has closed this run's loop
+
+    # -- the learner process ------------------------------------------------------------------------------
+    @property
+    def concurrent(self) -> bool:
+        """Whether the rounds train in a learner process beside the loop."""
+        return self.training.learning.concurrent
+
+    @property
+    def frame_versions(self) -> np.ndarray:
+        """Per frame this controller drove: the policy version that drove it (-1: the integrator); a copy."""
+        return np.array(self.training.frame_versions, dtype=np.int32)
+
+    def restart_learner(self) -> None:
+        """Start the learner process again now, from the last round received (a concurrent training only)."""
+        learning = self.training.learning
+        if not isinstance(learning, ConcurrentLearning):
+            raise RuntimeError("restart_learner: this training has no learner process (config.concurrent is false)")  # noqa: TRY004
+        learning.start()
+        learning.events.append(f"learner process restarted by the user from policy v{self.state.learner.version}")
+
+    def close(self) -> None:
+        """Take the rounds still training and stop the learner process (a concurrent training; otherwise nothing to
+        do). The checkpoint, if any, is written again with them."""
+        if not self.concurrent:
+            return
+        self.training.close()
+        if self.checkpoint is not None:
+            self.save(self.checkpoint)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def finish(self, signals: np.ndarray) -> None:
         """At the end of a run: close the episode in progress with the last frame's ``signals`` if it has run its
@@ -179,7 +227,8 @@ class PO4AOController(LoopController):
 
     @classmethod
     def load(cls, path: str | Path, model: LoopModel, command: np.ndarray | None = None,
-             checkpoint: str | Path | None = None, device: str = "cpu", **settings: Any) -> PO4AOController:
+             checkpoint: str | Path | None = None, device: str | None = None, clock: SimulatedClock | None = None,
+             **settings: Any) -> PO4AOController:
         """Resume a training saved by :meth:`save` on ``model`` (refused, naming the field, if the checkpoint was
         trained on another grid, another set of controlled modes or another delay). ``settings`` may replace the
         checkpoint's ``config`` (:class:`PO4AOConfig`) and ``supervisor`` sections."""
@@ -194,7 +243,7 @@ class PO4AOController(LoopController):
                 saved.cfg = type(saved.cfg)(**{**{f: getattr(saved.cfg, f) for f in saved.cfg.__dataclass_fields__},
                                                section: settings[name]})
         state = resume_state(saved, model, device)
-        ctl = cls(model, state.gain, command=command, checkpoint=checkpoint, state=state)
+        ctl = cls(model, state.gain, command=command, checkpoint=checkpoint, clock=clock, state=state)
         ctl.saved_config = saved.meta["config"] if isinstance(saved.meta.get("config"), dict) else None
         return ctl
 

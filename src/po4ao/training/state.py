@@ -18,6 +18,7 @@ from ..config import PO4AOConfig, SupervisorConfig
 from ..control.integrator import Integrator
 from ..control.po4ao import EpisodeBuffer, PO4AOAgent, PO4AOLearner, PolicySnapshot
 from ..control.supervisor import Supervisor, command_coefficients
+from ..devices import inference_device, resolve_device
 from ..loop import LoopModel
 
 PER_EPISODE = ("po4ao_reward", "po4ao_rms_nm", "po4ao_strehl", "integrator_reward", "integrator_rms_nm",
@@ -128,7 +129,8 @@ class TrainingState:
 
     @classmethod
     def new(cls, model: LoopModel, po4ao: PO4AOConfig, supervisor: SupervisorConfig, gain: float, seed: int,
-            device: str = "cpu") -> TrainingState:
+            device: str | None = None) -> TrainingState:
+        """``device``: where the networks train (None: ``po4ao.device``)."""
         learner, buffer = build_learner(model, po4ao, seed, gain, segments=0, device=device)
         return cls(po4ao, supervisor, seed, float(gain), learner, buffer, TrainingLog())
 
@@ -141,7 +143,8 @@ class TrainingState:
     def agent(self, model: LoopModel) -> PO4AOAgent:
         """An agent running the learner's current policy on ``model``'s grid."""
         lr = self.learner
-        return PO4AOAgent(lr.policy, lr.scale or 1.0, model.grid.shape, lr.device, lr.version)
+        device = inference_device(self.po4ao.inference_device, lr.device)
+        return PO4AOAgent(lr.policy, lr.scale or 1.0, model.grid.shape, device, lr.version)
 
     def supervisor(self, agent: PO4AOAgent, model: LoopModel) -> Supervisor:
         """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
@@ -154,12 +157,14 @@ class TrainingState:
 
 
 def build_learner(model: LoopModel, po4ao: PO4AOConfig, seed: int, gain: float, segments: int,
-                  device: str = "cpu") -> tuple[PO4AOLearner, EpisodeBuffer]:
-    """The one way to make the learner and its data set (new training and resume alike)."""
+                  device: str | None = None) -> tuple[PO4AOLearner, EpisodeBuffer]:
+    """The one way to make the learner and its data set (new training and resume alike), both on ``device``
+    (None: ``po4ao.device``)."""
+    where = resolve_device(device or po4ao.device, "po4ao.device" if device is None else "device")
     learner = PO4AOLearner(po4ao, model.grid, model.projection, seed=seed, base_gain=gain,
-                           delay=model.delay_frames, device=device, metric=model.metric())
+                           delay=model.delay_frames, device=where, metric=model.metric())
     buffer = EpisodeBuffer(po4ao.history_obs, po4ao.history_act, po4ao.ensemble_size, po4ao.capacity_episodes,
-                           seed=seed + 1 + segments, validation_fraction=po4ao.validation_fraction)
+                           seed=seed + 1 + segments, validation_fraction=po4ao.validation_fraction, device=where)
     return learner, buffer
 
 

@@ -11,13 +11,16 @@
 
 :class:`PO4AOTraining` is a controller (it implements :class:`~po4ao.control.Controller`): whoever runs the loop
 calls ``act(o_t)`` every frame and sends the increment it returns; after every T frames the episode is closed at
-the next call (its last observation is the next episode's first), the round trains (the loop waits: training
-happens between frames, as in the paper's simulations), and per-episode callbacks log and checkpoint. It knows
+the next call (its last observation is the next episode's first), the round trains, and per-episode callbacks log
+and checkpoint. Where the round trains is :attr:`PO4AOTraining.learning`'s choice (:mod:`.learning`): between frames,
+the loop waiting (the paper's simulations), or in a learner process beside the loop, whose new versions are taken at
+a frame boundary (:attr:`PO4AOTraining.frame_versions` records which version drove each frame). It knows
 nothing of where the loop is: our simulator, a user's simulation or a bench.
 """
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +32,7 @@ from ...loop import ActuatorGrid, ProjectionFactors
 from ..integrator import Integrator
 from ..supervisor import Supervisor
 from .buffer import EpisodeBuffer
+from .learning import ConcurrentLearning, InlineLearning, RoundResult
 from .trainer import PO4AOLearner, RoundStats
 from .warmup import NoisyIntegrator, warmup_sigma
 
@@ -70,14 +74,21 @@ class PO4AOTraining:
         The warm-up noise's generator.
     first_episode
         Episodes already done (a resumed training continues the warm-up schedule where it stopped).
+    learning
+        Where the rounds train (default: :class:`~.learning.InlineLearning`, the loop waits).
     """
 
     name = "po4ao"
 
     def __init__(self, learner: PO4AOLearner, buffer: EpisodeBuffer, supervisor: Supervisor, gain: float,
                  projection: ProjectionFactors, grid: ActuatorGrid, noise_rng: np.random.Generator,
-                 first_episode: int = 0) -> None:
+                 first_episode: int = 0, learning: InlineLearning | ConcurrentLearning | None = None) -> None:
         self.learner, self.buffer, self.supervisor = learner, buffer, supervisor
+        self.learning = learning if learning is not None else InlineLearning(learner, buffer)
+        self.frame_versions = array("i")
+        """Per frame driven: the policy version that drove it (-1: the integrator, the warm-up's or the
+        supervisor's fallback)."""
+        self._fresh: list[RoundResult] = []
         self.gain, self.projection, self.grid, self.noise_rng = float(gain), projection, grid, noise_rng
         self.cfg: PO4AOConfig = learner.cfg
         self.episode = int(first_episode)
@@ -122,10 +133,31 @@ class PO4AOTraining:
     def act(self, obs: np.ndarray) -> np.ndarray:
         if len(self._act) == self.cfg.episode_frames:
             self.finish(obs)
+        self._collect()
         self._obs.append(np.asarray(obs, dtype=np.float32))
-        action = self.supervisor.act(obs)
+        sup = self.supervisor
+        action = sup.act(obs)
+        self.frame_versions.append(-1 if sup.fallback_frames[-1] else int(sup.primary.version))
         self._act.append(np.asarray(action, dtype=np.float32))
         return action
+
+    def _collect(self) -> None:
+        """Take the rounds ready at this frame boundary: a version that passed its check is offered."""
+        for result in self.learning.poll(self.supervisor.frame):
+            self._take(result)
+
+    def _take(self, r: RoundResult) -> None:
+        sup, check = self.supervisor, r.stats.check
+        if r.episode >= self.cfg.warmup_episodes - 1 and check is not None and check.passed \
+                and r.stats.version != sup.primary.version:
+            sup.offer(r.snapshot)
+        self._fresh.append(r)
+
+    def close(self) -> None:
+        """Wait for the rounds still training (a learner process's), take them, and stop the learner."""
+        for result in self.learning.drain():
+            self._take(result)
+        self.learning.close()
 
     def finish(self, obs: np.ndarray) -> RoundStats | None:
         """Close the episode in progress with its last observation ``obs`` if it has run its T frames: the data
@@ -150,7 +182,7 @@ class PO4AOTraining:
         self._marks = (sup.frame, len(sup.trips), len(sup.events), sup.recaptures + sup.recoveries)
 
     def _end_episode(self) -> RoundStats:
-        sup, learner, buffer = self.supervisor, self.learner, self.buffer
+        sup, buffer = self.supervisor, self.buffer
         frame, trip, event, interventions = self._marks
         # a recapture's frames are another sensor's measurements, and a lost loop's far off the working point:
         # such an episode is not data for the dynamics
@@ -158,18 +190,24 @@ class PO4AOTraining:
         data = Episode(np.stack(self._obs), np.stack(self._act), usable, first_frame=frame, first_trip=trip,
                        first_event=event)
         data.added = data.usable or len(buffer) == 0
-        if data.added:
-            buffer.add_episode(data.obs, data.act)
-        if learner.scale == 0.0:
-            learner.set_scale(data.obs)
         ep = self.episode
-        warmup = self.cfg.warmup_episodes
-        stats = learner.train_round(buffer, handover=ep == warmup - 1)
-        if ep >= warmup - 1 and stats.check is not None and stats.check.passed \
-                and stats.version != sup.primary.version:
-            sup.offer(learner.snapshot())
+        self.learning.submit(data.obs, data.act, data.added, ep, ep == self.cfg.warmup_episodes - 1, sup.frame)
+        self._collect()  # inline: this episode's round; concurrent: whatever is ready now
+        stats = self._episode_stats()
         for callback in self.callbacks:
             callback(ep, data, stats)
         self.episode += 1
         self._begin_episode()
         return stats
+
+    def _episode_stats(self) -> RoundStats:
+        """The rounds taken during the episode that just ended, as one record: the newest round's losses and
+        check, the seconds of all of them, their events and the learner process's (none taken: NaN losses)."""
+        fresh, self._fresh = self._fresh, []
+        events = [e for r in fresh for e in r.stats.events] + self.learning.events
+        self.learning.events = []
+        if not fresh:
+            return RoundStats(float("nan"), float("nan"), 0.0, [], events, None, self.learner.version)
+        last = fresh[-1].stats
+        return RoundStats(last.dynamics_loss, last.policy_loss, float(sum(r.stats.seconds for r in fresh)),
+                          last.validation_loss, events, last.check, last.version)

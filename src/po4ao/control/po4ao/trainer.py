@@ -162,6 +162,9 @@ class PO4AOLearner:
         (:meth:`~po4ao.loop.LoopModel.metric`), the policy's objective with ``po4ao.objective = model``.
         ``seed`` fixes the networks' initial weights and the learner's own random draws (its
         :attr:`generator`); the global generators are left alone."""
+        self.spec = {"cfg": cfg, "grid": grid, "projection": projection, "seed": seed, "device": str(device),
+                     "base_gain": base_gain, "delay": delay, "metric": metric}
+        """The arguments this learner was made with: a copy of it (in a learner process) is made from them."""
         self.cfg = cfg
         self.device = torch.device(device)
         self.grid = grid
@@ -212,6 +215,36 @@ class PO4AOLearner:
         self._good_dynamics = self._save(self.dynamics, self.dyn_opt)
         self._good_policy = self._save(self.policy, self.pol_opt)
 
+    def state(self) -> dict[str, object]:
+        """Everything a copy of this learner needs to go on where it stands (weights, optimisers, the generator,
+        the scale, the version, the rollouts' noise), on the CPU."""
+        def cpu(tree: object) -> object:
+            if isinstance(tree, torch.Tensor):
+                return tree.detach().cpu().clone()
+            if isinstance(tree, dict):
+                return {k: cpu(v) for k, v in tree.items()}
+            if isinstance(tree, (list, tuple)):
+                return type(tree)(cpu(v) for v in tree)
+            return copy.deepcopy(tree)
+
+        return {"policy": cpu(self.policy.state_dict()), "dynamics": cpu(self.dynamics.state_dict()),
+                "policy_optimizer": cpu(self.pol_opt.state_dict()), "dynamics_optimizer": cpu(self.dyn_opt.state_dict()),
+                "generator": self.generator.get_state(), "generator_device": self.generator.device.type, "scale": self.scale, "version": self.version,
+                "noise_std": None if self.loss.noise_std is None else self.loss.noise_std.cpu().clone()}
+
+    def load_state(self, state: dict) -> None:
+        """Go on from :meth:`state` (another copy's); it becomes the state a later failure rolls back to."""
+        self.policy.load_state_dict(state["policy"])
+        self.dynamics.load_state_dict(state["dynamics"])
+        self.pol_opt.load_state_dict(state["policy_optimizer"])
+        self.dyn_opt.load_state_dict(state["dynamics_optimizer"])
+        if state.get("generator_device") == self.generator.device.type:  # a state of another device's kind differs
+            self.generator.set_state(state["generator"])
+        self.scale, self.version = float(state["scale"]), int(state["version"])
+        noise = state["noise_std"]
+        self.loss.noise_std = None if noise is None else noise.to(self.device)
+        self.mark_good()
+
     def snapshot(self) -> PolicySnapshot:
         """The current policy version, copied, for an agent (possibly in another process)."""
         return PolicySnapshot.of(self.policy, self.scale, self.version)
@@ -223,11 +256,15 @@ class PO4AOLearner:
             raise ValueError("observations: cannot set the PO4AO scale from non-finite or all-zero data")
         self.scale = rms
 
-    def _t(self, x: np.ndarray) -> torch.Tensor:
+    def _t(self, x: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Raw units -> the networks' (divided by :attr:`scale`), float32 on the training device."""
+        if isinstance(x, torch.Tensor):
+            return (x.to(self.device, torch.float32) / self.scale)
         return torch.as_tensor(x / self.scale, dtype=torch.float32, device=self.device)
 
     # -- the two phases ---------------------------------------------------------------------------------
-    def _dynamics_loss(self, state: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> torch.Tensor:
+    def _dynamics_loss(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
+                       next_obs: np.ndarray | torch.Tensor) -> torch.Tensor:
         """Per-member mean over the batch of the normalised squared error: ``(E,)``."""
         pred = self.dynamics.forward_members(self._t(state), self._t(action))
         err = (pred - self._t(next_obs) * self.dynamics.mask) ** 2
@@ -283,7 +320,7 @@ class PO4AOLearner:
             return []
         b = buffer.windows(pairs)
         e = self.cfg.ensemble_size
-        rep = (lambda x: np.repeat(x[:, None], e, axis=1))
+        rep = (lambda x: x.unsqueeze(1).expand(-1, e, *x.shape[1:]))
         return [float(v) for v in self._dynamics_loss(rep(b.state), rep(b.action), rep(b.next_obs))]
 
     @torch.no_grad()
