@@ -219,7 +219,7 @@ def main() -> None:
                            "achieved_gflops_median": f["total"] / (r["median_ms"] * 1e-3) / 1e9, **r}
                     results.append(row)
                     print(f"{preset:4s} {backend:12s} {threads}t: median {r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f}, "
-                          f"p99.9 {r['p999_ms']:.3f}, max {r['max_ms']:.3f} ms over {steps} steps; "
+                          f"p99.9 {r['p999_ms']:.3f}, max {r['max_ms']:.3f} ms over {r['steps']} steps; "
                           f"{f['total'] / 1e6:.1f} MFLOP, GEMM {rate / 1e9:.1f} GFLOP/s -> bound {bound_ms:.3f} ms, "
                           f"p99 {row['p99_over_bound']:.2f}x the bound", flush=True)
     # two threads against one, per preset and backend (p99)
