@@ -26,7 +26,6 @@ import itertools
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -145,7 +144,7 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
                 torch.cuda.synchronize()
             return out
         return step
-    from po4ao.export import ExportedStep
+    from po4ao.export import ExportedStep, _write_onnx
 
     exported = ExportedStep(policy.cpu(), 1.0, model, "signals")
     hist = [torch.zeros(policy.k, *model.grid.shape), torch.zeros(policy.m, *model.grid.shape)]
@@ -165,11 +164,7 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
         import onnxruntime as ort
 
         path = tmp / f"step_{model.n_actuators}.onnx"
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notes
-            torch.onnx.export(exported, (torch.as_tensor(signals[0]), *hist), str(path), dynamo=False,
-                              input_names=["signals", "obs_history", "act_history"],
-                              output_names=["increment", "new_obs_history", "new_act_history"])
+        _write_onnx(exported, str(path))  # as `po4ao export` writes it
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1

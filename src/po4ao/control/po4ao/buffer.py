@@ -90,8 +90,8 @@ class EpisodeBuffer:
         self.ids: list[int] = []
         self._lengths: list[int] = []
         """Per episode: its number of actions T."""
-        self._start = np.zeros((0, 2), dtype=np.int64)
-        """Per episode id: its first row in the observation and the action tensors (-1: not held)."""
+        self._start = np.zeros((0, 3), dtype=np.int64)
+        """Per episode id: its first row in the observation and the action tensors, and its T (-1: not held)."""
         self._next_id = 0
         self._boot: list[list[np.ndarray]] = [[] for _ in range(members)]
         self._val: list[np.ndarray] = []
@@ -157,10 +157,10 @@ class EpisodeBuffer:
         eid = split.episode_id
         self._next_id = eid + 1
         if self._start.shape[0] < self._next_id:
-            grown = np.full((max(2 * self._start.shape[0], self._next_id), 2), -1, dtype=np.int64)
+            grown = np.full((max(2 * self._start.shape[0], self._next_id), 3), -1, dtype=np.int64)
             grown[:self._start.shape[0]] = self._start
             self._start = grown
-        self._start[eid] = (self._obs.append(obs), self._act.append(act))
+        self._start[eid] = (self._obs.append(obs), self._act.append(act), act.shape[0])
         self.ids.append(eid)
         self._lengths.append(act.shape[0])
         self._val.append(np.asarray(split.val, dtype=np.int64))
@@ -178,7 +178,7 @@ class EpisodeBuffer:
         self._act.drop_front(t)
         self._start[eid] = -1
         held = self._start[:, 0] >= 0
-        self._start[held] -= (t + 1, t)
+        self._start[held] -= (t + 1, t, 0)
 
     def windows(self, pairs: np.ndarray) -> Batch:
         """Gather windows for an array of (episode_id, t) pairs, shaped (..., 2): one index gather per block."""
@@ -191,9 +191,7 @@ class EpisodeBuffer:
         missing = ~known | (start[:, 0] < 0)
         if missing.any():
             raise KeyError(f"episode {int(eid[missing][0])} is not in the data set")
-        length = np.asarray(self._lengths)[np.searchsorted(self.ids, eid)] if self.ids == sorted(self.ids) else \
-            np.asarray([self._lengths[self.ids.index(int(e))] for e in eid])
-        if ((t < self.t_min) | (t > length - 1)).any():
+        if ((t < self.t_min) | (t > start[:, 2] - 1)).any():
             raise ValueError(f"windows: times must be in [{self.t_min}, T-1] of their episode")
         o_rows = (start[:, 0] + t)[:, None] + np.arange(-self.k + 1, 2)  # o_{t-k+1} .. o_t, o_{t+1}
         a_rows = (start[:, 1] + t)[:, None] + np.arange(-self.m, 1)  # a_{t-m} .. a_{t-1}, a_t
@@ -279,7 +277,7 @@ class EpisodeBuffer:
                 boot_l[e].append(np.asarray(data[f"boot_{eid}_{e}"], dtype=np.int64))
         self._obs, self._act = _Frames(self.device), _Frames(self.device)
         self.ids, self._lengths, self._val, self._boot = [], [], [], [[] for _ in range(self.members)]
-        self._start = np.full((int(next_id), 2), -1, dtype=np.int64)
+        self._start = np.full((int(next_id), 3), -1, dtype=np.int64)
         capacity, self.capacity = self.capacity, 0  # a saved data set is restored whole
         try:
             for i, eid in enumerate(ids.tolist()):
