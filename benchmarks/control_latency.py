@@ -10,12 +10,21 @@ and m actions, the KL projection, the histories updated. Three implementations o
   :class:`~po4ao.control.po4ao.PO4AOAgent` runs in the loop;
 * ``torchscript``: ``po4ao export``'s :class:`~po4ao.export.ExportedStep`, traced, frozen and optimised for inference,
   its histories fed back as tensors;
-* ``onnxruntime``: the same step exported to ONNX, run by onnxruntime (the ``onnx`` extra) on numpy arrays.
+* ``onnxruntime``: the same step exported to ONNX, run by onnxruntime (the ``onnx`` extra) on numpy arrays;
+* ``numpy``: :class:`po4ao.runtime.NumpyStep` (``po4ao export --format npz``), each convolution one BLAS GEMM on
+  the padded image, the histories rings, numpy's BLAS pool limited to the case's threads;
+* ``numpy-split``: the same step with its frame split at the measurement: :meth:`~po4ao.runtime.NumpyStep.prepare`
+  (the first layer on the older frames) runs untimed between frames, as an RTC runs it while the next frame is read
+  out, and the time is that of :meth:`~po4ao.runtime.NumpyStep.finish`: signals in, command out (the latency).
 
 Each case times ``--steps`` consecutive steps one by one (median, p99, p99.9, worst). The step's FLOP count (the
 convolutions over the whole grid, the reconstructor and the projection as dense products) over the machine's float32
-GEMM rate (a 2048^3 ``torch.mm``, best of 5, measured at the same thread count just before the case) is its *bound*:
-what the step would take at the GEMM's rate. Geometries are those of the presets (active actuators, sensor signals);
+GEMM rate (a 2048^3 product, the faster of ``torch.mm`` and numpy's, best of 5, measured at the same thread count
+just before the case) is its *FLOP bound*: what the step would take at the GEMM's rate. The reconstruction and the
+projection are matrix-vector products, which read each matrix element once for two FLOPs: their floor is the memory
+read, so the *roofline bound* counts them at the rate a matrix-vector product of the reconstructor's size reads
+memory (best of 20, same threads) and the convolutions at the GEMM rate. ``numpy-split`` rows are against the
+bounds of what :meth:`~po4ao.runtime.NumpyStep.finish` computes. Geometries are those of the presets (active actuators, sensor signals);
 matrix values are random, which does not change the cost. Writes ``benchmarks/results/control_latency[_cuda].json``.
 """
 
@@ -31,6 +40,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -63,7 +73,7 @@ def build(g: dict, device: torch.device) -> tuple[Policy, SimpleNamespace]:
     left = torch.as_tensor(rng.normal(size=(n_act, width)).astype(np.float32) / np.sqrt(n_act))
     right = torch.as_tensor(rng.normal(size=(width, n_act)).astype(np.float32) / np.sqrt(width))
     grid = ActuatorGrid(g["active"])
-    proj = KLProjection(left, right, torch.as_tensor(grid.index), grid.shape, complement)
+    proj = KLProjection(left, right, torch.as_tensor(grid.index.copy()), grid.shape, complement)
     torch.manual_seed(0)
     policy = Policy(g["k"], g["m"], g["filters"], g["layers"], 0.01, proj, base_gain=0.5)
     with torch.no_grad():  # a trained-looking correction (the untrained last layer is zero)
@@ -83,21 +93,52 @@ def flops(g: dict) -> dict:
     conv = sum(2 * a * b * 9 * cells for a, b in itertools.pairwise(widths))
     rec = 2 * g["n_actuators"] * g["n_signals"]
     proj = 2 * 2 * g["n_actuators"] * g["projection_width"]
-    return {"conv": conv, "reconstruction": rec, "projection": proj, "total": conv + rec + proj, "grid": n}
+    first_old = 2 * (widths[0] - 1) * widths[1] * 9 * cells  # the first layer on all but the newest observation
+    return {"conv": conv, "reconstruction": rec, "projection": proj, "total": conv + rec + proj, "grid": n,
+            "prepare": first_old, "finish": conv - first_old + rec + proj}
+
+
+def bounds(g: dict, f: dict, gemm: float, gemv_bytes_s: float, split: bool) -> dict:
+    """The FLOP bound and the roofline bound (ms) of a step, or of its latency part (``split``)."""
+    conv = f["conv"] - (f["prepare"] if split else 0)
+    matrix_bytes = 4 * (g["n_actuators"] * g["n_signals"] + 2 * g["n_actuators"] * g["projection_width"])
+    flop = (conv + f["reconstruction"] + f["projection"]) / gemm
+    roof = conv / gemm + max(matrix_bytes / gemv_bytes_s, (f["reconstruction"] + f["projection"]) / gemm)
+    return {"bound_ms": flop * 1e3, "roofline_ms": roof * 1e3}
+
+
+def _best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def gemm_rate(device: torch.device, size: int = 2048) -> float:
-    """Float32 GEMM rate (FLOP/s) of this machine at the current thread count: best of 5."""
+    """Float32 GEMM rate (FLOP/s) of this machine at the current thread count: best of 5, the faster of torch's
+    and (on the CPU) numpy's BLAS."""
     a = torch.randn(size, size, device=device)
     b = torch.randn(size, size, device=device)
-    best = float("inf")
-    for _ in range(6):
-        t0 = time.perf_counter()
+
+    def torch_mm():
         torch.mm(a, b)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t0)
+    best = _best(torch_mm, 5)
+    if device.type == "cpu":
+        an, bn = a.numpy(), b.numpy()
+        best = min(best, _best(lambda: an @ bn, 5))
     return 2 * size**3 / best
+
+
+def gemv_rate(rows: int, cols: int) -> float:
+    """Bytes/s a float32 matrix-vector product of this shape reads (numpy's BLAS, best of 20; a fresh matrix)."""
+    a = np.random.default_rng(2).normal(size=(rows, cols)).astype(np.float32)
+    x = np.ones(cols, np.float32)
+    out = np.empty(rows, np.float32)
+    return a.nbytes / _best(lambda: np.matmul(a, x, out=out), 20)
 
 
 def _stats(t_ns: np.ndarray) -> dict:
@@ -107,15 +148,23 @@ def _stats(t_ns: np.ndarray) -> dict:
             "steps": int(ms.size)}
 
 
-def time_steps(step, steps: int, warmup: int, desc: str, max_seconds: float) -> dict:
-    """``steps`` consecutive steps timed one by one, stopping early after ``max_seconds`` (the count is reported)."""
+def time_steps(step, steps: int, warmup: int, desc: str, max_seconds: float, between=None) -> dict:
+    """``steps`` consecutive steps timed one by one, stopping early after ``max_seconds`` (the count is reported);
+    ``between`` (if any) runs before each step, timed apart (``prepare_*`` fields)."""
     for _ in range(warmup):
+        if between is not None:
+            between()
         step()
     t = np.empty(steps, dtype=np.int64)
+    tb = np.zeros(steps, dtype=np.int64)
     clock = time.perf_counter_ns
     stop = clock() + int(max_seconds * 1e9)
     done = steps
     for i in tqdm(range(steps), desc=desc, mininterval=2.0, leave=False):
+        if between is not None:
+            tb0 = clock()
+            between()
+            tb[i] = clock() - tb0
         t0 = clock()
         step()
         t1 = clock()
@@ -124,12 +173,15 @@ def time_steps(step, steps: int, warmup: int, desc: str, max_seconds: float) -> 
             done = i + 1
             break
     out = _stats(t[:done])
+    if between is not None:
+        out.update({f"prepare_{k}": v for k, v in _stats(tb[:done]).items() if k != "steps"})
     out["stopped_early"] = done < steps
     return out
 
 
 def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.device, threads: int, tmp: Path):
-    """A no-argument function that runs one step with fresh-looking signals (state carried between calls)."""
+    """(a no-argument function that runs one step with fresh-looking signals, state carried between calls; the part
+    that runs between frames, or None)."""
     rng = np.random.default_rng(1)
     signals = rng.normal(size=(64, model.n_signals)).astype(np.float32)  # cycled through
     counter = itertools.count()
@@ -143,10 +195,20 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
             if device.type == "cuda":
                 torch.cuda.synchronize()
             return out
-        return step
-    from po4ao.export import ExportedStep, _write_onnx
+        return step, None
+    from po4ao.export import ExportedStep, _write_npz, _write_onnx
 
     exported = ExportedStep(policy.cpu(), 1.0, model, "signals")
+    if backend in ("numpy", "numpy-split"):
+        from po4ao.runtime import NumpyStep
+
+        path = tmp / f"step_{model.n_actuators}.npz"
+        _write_npz(exported, str(path))  # as `po4ao export --format npz` writes it
+        runner = NumpyStep.load(path)
+        inc = np.empty(model.n_actuators, np.float32)
+        if backend == "numpy":
+            return (lambda: runner.step(signals[next(counter) % 64], inc)), None
+        return (lambda: runner.finish(signals[next(counter) % 64], inc)), runner.prepare
     hist = [torch.zeros(policy.k, *model.grid.shape), torch.zeros(policy.m, *model.grid.shape)]
     if backend == "torchscript":
         with torch.no_grad():
@@ -159,7 +221,7 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
             with torch.inference_mode():
                 inc, state[0], state[1] = traced(s[next(counter) % 64], state[0], state[1])
             return inc
-        return step
+        return step, None
     if backend == "onnxruntime":
         import onnxruntime as ort
 
@@ -176,7 +238,7 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
             inc, state_np[0], state_np[1] = sess.run(None, {"signals": signals[next(counter) % 64],
                                                             "obs_history": state_np[0], "act_history": state_np[1]})
             return inc
-        return step
+        return step, None
     raise ValueError(f"backend: {backend}")
 
 
@@ -187,7 +249,7 @@ def main() -> None:
     ap.add_argument("--elt-steps", type=int, default=2_000, help="timed steps per case at elt size")
     ap.add_argument("--presets", nargs="+", default=["lab", "vlt", "elt"])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--backends", nargs="+", default=["eager", "torchscript", "onnxruntime"])
+    ap.add_argument("--backends", nargs="+", default=["eager", "torchscript", "onnxruntime", "numpy", "numpy-split"])
     ap.add_argument("--max-seconds", type=float, default=300.0, help="time limit of one case (steps done are reported)")
     ap.add_argument("--out", default=None, help="result file name (default control_latency[_cuda].json)")
     args = ap.parse_args()
@@ -202,21 +264,30 @@ def main() -> None:
             steps = args.elt_steps if preset == "elt" else args.steps
             for threads in (args.threads if device.type == "cpu" else [torch.get_num_threads()]):
                 torch.set_num_threads(threads)
-                rate = gemm_rate(device)
-                for backend in backends:
-                    fn = stepper(backend, policy.to(device), model, device, threads, Path(tmp))
-                    r = time_steps(fn, steps, min(500, steps // 10 + 1), f"{preset} {backend} {threads}t",
-                                   args.max_seconds)
-                    bound_ms = f["total"] / rate * 1e3
-                    row = {"preset": preset, "backend": backend, "threads": threads, "device": str(device),
-                           **{k: v for k, v in g.items() if k != "active"}, "flops": f, "gemm_gflops": rate / 1e9,
-                           "bound_ms": bound_ms, "p99_over_bound": r["p99_ms"] / bound_ms,
-                           "achieved_gflops_median": f["total"] / (r["median_ms"] * 1e-3) / 1e9, **r}
-                    results.append(row)
-                    print(f"{preset:4s} {backend:12s} {threads}t: median {r['median_ms']:.3f} ms, p99 {r['p99_ms']:.3f}, "
-                          f"p99.9 {r['p999_ms']:.3f}, max {r['max_ms']:.3f} ms over {r['steps']} steps; "
-                          f"{f['total'] / 1e6:.1f} MFLOP, GEMM {rate / 1e9:.1f} GFLOP/s -> bound {bound_ms:.3f} ms, "
-                          f"p99 {row['p99_over_bound']:.2f}x the bound", flush=True)
+                with threadpool_limits(threads):  # numpy's BLAS: the numpy backends' products and the rates
+                    rate = gemm_rate(device)
+                    gemv = gemv_rate(g["n_actuators"], g["n_signals"])
+                    for backend in backends:
+                        fn, between = stepper(backend, policy.to(device), model, device, threads, Path(tmp))
+                        r = time_steps(fn, steps, min(500, steps // 10 + 1), f"{preset} {backend} {threads}t",
+                                       args.max_seconds, between)
+                        split = between is not None
+                        b = bounds(g, f, rate, gemv, split)
+                        work = f["finish"] if split else f["total"]
+                        row = {"preset": preset, "backend": backend, "threads": threads, "device": str(device),
+                               **{k: v for k, v in g.items() if k != "active"}, "flops": f,
+                               "gemm_gflops": rate / 1e9, "gemv_gb_s": gemv / 1e9, **b,
+                               "p99_over_bound": r["p99_ms"] / b["bound_ms"],
+                               "p99_over_roofline": r["p99_ms"] / b["roofline_ms"],
+                               "achieved_gflops_median": work / (r["median_ms"] * 1e-3) / 1e9, **r}
+                        results.append(row)
+                        print(f"{preset:4s} {backend:12s} {threads}t: median {r['median_ms']:.3f} ms, "
+                              f"p99 {r['p99_ms']:.3f}, p99.9 {r['p999_ms']:.3f}, max {r['max_ms']:.3f} ms over "
+                              f"{r['steps']} steps; {work / 1e6:.1f} MFLOP, GEMM {rate / 1e9:.1f} GFLOP/s, "
+                              f"matrix reads {gemv / 1e9:.1f} GB/s -> FLOP bound {b['bound_ms']:.3f} ms "
+                              f"(p99 {row['p99_over_bound']:.2f}x), roofline {b['roofline_ms']:.3f} ms "
+                              f"(p99 {row['p99_over_roofline']:.2f}x)"
+                              + (f"; prepare median {r['prepare_median_ms']:.3f} ms" if split else ""), flush=True)
     # two threads against one, per preset and backend (p99)
     speedups = []
     for (preset, backend), rows in itertools.groupby(sorted(results, key=lambda r: (r["preset"], r["backend"])),

@@ -45,6 +45,23 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     assert (tmp_path / "my_loop.fits").is_file() and (tmp_path / "po4ao" / "meta.json").is_file()
     handed, ratio = capsys.readouterr().out.split()
     assert handed == "True" and float(ratio) < 0.8  # the last episode well below the integrator's level
+    # the export block: the numpy step file drives the same bench, and its first increment is the policy's
+    bench = namespace["bench"]
+    first = bench.read_signals().copy()
+    snap = ctl.state.deployed()
+    from po4ao.control.po4ao import PO4AOAgent
+
+    agent = PO4AOAgent(ctl.state.learner.policy, snap.scale, ctl.model.grid.shape)
+    agent.load(snap)
+    grid = ctl.model.grid
+    want = grid.to_vector(agent.act(grid.to_image(ctl.model.observe(first))))
+    exec(compile(_python_blocks("your-loop.md")[2], "docs/your-loop.md", "exec"), namespace)  # noqa: S102
+    assert (tmp_path / "step.npz").is_file() and (tmp_path / "step.npz.json").is_file()
+    from po4ao.runtime import NumpyStep
+
+    again = NumpyStep.load(tmp_path / "step.npz").step(first)
+    assert np.abs(again - want).max() <= 1e-5 * np.abs(want).max() + 1e-9
+    assert np.isfinite(namespace["command"]).all() and np.abs(namespace["command"]).max() > 0
 
 
 def test_the_concurrent_example_starts_and_stops_its_learner():

@@ -1,4 +1,5 @@
-"""``po4ao export``: the exported real-time step (TorchScript, ONNX through onnxruntime) computes what the agent
+"""``po4ao export``: the exported real-time step (TorchScript, ONNX through onnxruntime, the numpy step file)
+computes what the agent
 computes, frame after frame, with its state carried by the caller; the sidecar says what an RTC needs; the CLI; and
 nothing half-written on any failure."""
 
@@ -24,7 +25,7 @@ FAST = ["--preset", "tiny", "--set", "po4ao.episode_frames=40", "--set", "po4ao.
         "--set", "po4ao.handover_dynamics_iterations=5", "--set", "po4ao.handover_policy_iterations=5",
         "--set", "threads.training=1", "--quiet", "--no-eval"]
 FRAMES = 1000
-FORMATS = ["torchscript", "onnx"]
+FORMATS = ["torchscript", "onnx", "npz"]
 
 
 def _needs(fmt):
@@ -129,9 +130,11 @@ def test_exported_step_matches_the_agent_over_1000_frames(trained, policy, seque
           f"{result.bytes} bytes, export {result.seconds:.2f} s")
     assert err <= 1e-5 * float(np.abs(want).max()) + 1e-6 * scale
     # the histories the RTC carries are the agent's own rings, in the command unit
+    # (to float32 precision of the largest value: the numpy step sums in another order than torch)
     agent = sequence["agent"]
-    np.testing.assert_allclose(oh, agent.obs_ring.window().numpy() * agent.scale, rtol=1e-5, atol=1e-5 * scale)
-    np.testing.assert_allclose(ah, agent.act_ring.window().numpy() * agent.scale, rtol=1e-5, atol=1e-5 * scale)
+    for have, ring in ((oh, agent.obs_ring), (ah, agent.act_ring)):
+        ref = ring.window().numpy() * agent.scale
+        np.testing.assert_allclose(have, ref, rtol=0, atol=1e-5 * float(np.abs(ref).max()) + 1e-5 * scale)
     ref = sequence["commands"]
     np.testing.assert_allclose(np.array(commands), ref, rtol=0, atol=1e-5 * float(np.abs(ref).max()) + 1e-6 * scale)
 
@@ -193,6 +196,9 @@ def test_cli_end_to_end(run, trained, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert str(out) in printed and f"{out}.json" in printed and str(out.stat().st_size) in printed
     assert f"version {state.deployed().version}" in printed
+    npz = tmp_path / "policy.npz"
+    assert main(["export", "--checkpoint", str(run), "--format", "npz", "--out", str(npz)]) == 0
+    assert json.loads((tmp_path / "policy.npz.json").read_text())["format"] == "npz"
     # on a loop model given as a file, reconstructing itself; the deployed policy, unperturbed, against the agent
     lm = model.save(tmp_path / "loop.npz")
     ts = tmp_path / "policy.pt"
@@ -307,10 +313,10 @@ def test_nothing_half_written_when_export_fails(trained, policy, tmp_path, monke
     wrong = copy.deepcopy(net)
     with torch.no_grad():
         wrong.net.convs[-1].bias.add_(1.0)
-    writer = ex._write_onnx if fmt == "onnx" else ex._write_torchscript
+    name = f"_write_{fmt}"
+    writer = getattr(ex, name)
     mp_step = ExportedStep(wrong, scale, model)
-    monkeypatch.setattr(ex, "_write_onnx" if fmt == "onnx" else "_write_torchscript",
-                        lambda step, tmp: writer(mp_step, tmp))
+    monkeypatch.setattr(ex, name, lambda step, tmp: writer(mp_step, tmp))
     agent.version += 1
     with pytest.raises(ExportError, match="differs"):
         export_policy(agent, model, path, fmt)

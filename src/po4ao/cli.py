@@ -119,11 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--quiet", action="store_true")
 
-    p = sub.add_parser("export", help="write a checkpoint's deployed policy as one real-time step (ONNX or "
-                                      "TorchScript) and its JSON sidecar")
+    p = sub.add_parser("export", help="write a checkpoint's deployed policy as one real-time step (ONNX, "
+                                      "TorchScript or a numpy step file) and its JSON sidecar")
     p.add_argument("--checkpoint", required=True, metavar="DIR", help="run folder or its checkpoint/ folder")
-    p.add_argument("--format", required=True, choices=("onnx", "torchscript"),
-                   help="onnx (needs the onnx extra) or torchscript")
+    p.add_argument("--format", required=True, choices=("onnx", "torchscript", "npz"),
+                   help="onnx (needs the onnx extra), torchscript, or npz (po4ao.runtime.NumpyStep: numpy only, the "
+                        "fastest on a CPU)")
     p.add_argument("--out", required=True, metavar="PATH", help="the file to write; the sidecar is PATH.json")
     p.add_argument("--model", default=None, metavar="LOOPMODEL_FILE",
                    help="the loop model (FITS or npz) to run on (default: the checkpoint's simulated bench)")

@@ -39,7 +39,7 @@ from .io import remove_stale, temp_prefix
 from .loop import LoopModel
 from .training import SavedTraining, read_training, resume_state
 
-FORMATS = ("onnx", "torchscript")
+FORMATS = ("onnx", "torchscript", "npz")
 INPUTS = ("signals", "observation")
 OPSET = 17
 """ONNX opset of the exported graph (onnxruntime 1.14 and later run it)."""
@@ -87,6 +87,8 @@ class ExportedStep(torch.nn.Module):
         for p in self.policy.parameters():
             p.requires_grad_(False)
         self.register_buffer("index", torch.tensor(np.array(grid.index), dtype=torch.long))
+        self.mask = torch.tensor(np.array(grid.mask), dtype=torch.float32)
+        """The active actuators' cells (1) on the grid: what a history the step writes can be non-zero on."""
         self.register_buffer("scale", torch.tensor(float(scale), dtype=torch.float32))
         if input == "signals":
             self.register_buffer("reconstructor", torch.tensor(np.array(model.reconstructor), dtype=torch.float32))
@@ -161,6 +163,44 @@ def _write_onnx(step: ExportedStep, path: str) -> None:
     onnx.checker.check_model(path)
 
 
+def numpy_arrays(step: ExportedStep) -> dict[str, np.ndarray]:
+    """The fields of a :class:`~po4ao.runtime.NumpyStep` running ``step``: the network's own weights, its scale,
+    base gain and projection, the grid and (input ``signals``) the reconstructor."""
+    from .runtime import FORMAT
+
+    policy = step.policy
+    proj = policy.projection
+    out: dict[str, np.ndarray] = {
+        "format": np.array(FORMAT), "k": np.array(step.k), "m": np.array(step.m),
+        "scale": np.array(float(step.scale)), "base_gain": np.array(float(policy.base_gain)),
+        "leaky_slope": np.array(float(policy.net.act.negative_slope)), "complement": np.array(bool(proj.complement)),
+        "grid_shape": np.array(step.shape, dtype=np.int64), "index": step.index.numpy().astype(np.int64),
+        "proj_left": proj.left.detach().cpu().numpy(), "proj_right": proj.right.detach().cpu().numpy()}
+    for i, conv in enumerate(policy.net.convs):
+        assert isinstance(conv, torch.nn.Conv2d) and conv.bias is not None
+        out[f"conv{i}_weight"] = conv.weight.detach().cpu().numpy()
+        out[f"conv{i}_bias"] = conv.bias.detach().cpu().numpy()
+    if step.input == "signals":
+        out["reconstructor"] = step.reconstructor.numpy()
+    return {name: np.array(v, order="C") for name, v in out.items()}  # (ascontiguousarray makes 0-d arrays 1-d)
+
+
+def numpy_step(source: PO4AOAgent | PolicySnapshot, model: LoopModel, input: str = "signals",
+               policy: Policy | None = None) -> Any:
+    """A :class:`~po4ao.runtime.NumpyStep` of ``source`` on ``model``'s loop, in memory (as :func:`export_policy`
+    takes its arguments)."""
+    from .runtime import NumpyStep
+
+    net, scale, _ = _source(source, policy)
+    return NumpyStep(numpy_arrays(ExportedStep(net, scale, model, input)), "policy")
+
+
+def _write_npz(step: ExportedStep, path: str) -> None:
+    from .runtime import NumpyStep
+
+    NumpyStep(numpy_arrays(step), "policy").save(path)
+
+
 def _write_torchscript(step: ExportedStep, path: str) -> None:
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # torch.jit is deprecated in recent torch; traced files still load
@@ -170,7 +210,19 @@ def _write_torchscript(step: ExportedStep, path: str) -> None:
 
 def load_step(path: str | Path, format: str) -> Any:
     """A written step as a callable on numpy arrays (``x, obs_history, act_history``) -> three float32 arrays:
-    through onnxruntime for ONNX, ``torch.jit.load`` for TorchScript."""
+    through onnxruntime for ONNX, ``torch.jit.load`` for TorchScript, :class:`~po4ao.runtime.NumpyStep` for npz
+    (histories set, one step, histories read back)."""
+    if format == "npz":
+        from .runtime import NumpyStep
+
+        runner = NumpyStep.load(path)
+
+        def run_npz(x: np.ndarray, obs: np.ndarray, act: np.ndarray) -> list[np.ndarray]:
+            runner.set_histories(obs, act)
+            inc = runner.step(x)
+            return [inc, *runner.histories()]
+
+        return run_npz
     if format == "onnx":
         ort = _need("onnxruntime")
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -199,7 +251,8 @@ def _check(step: ExportedStep, path: str, format: str) -> float:
     gen = torch.Generator().manual_seed(0)
     worst = 0.0
     for magnitude in (0.0, float(step.scale)):
-        inputs = step.example_inputs(gen, magnitude)
+        x, obs, act = step.example_inputs(gen, magnitude)
+        inputs = (x, obs * step.mask, act * step.mask)  # histories as the step writes them
         with torch.no_grad():
             want = [t.numpy() for t in step(*inputs)]
         got = run(*(t.numpy() for t in inputs))
@@ -219,6 +272,23 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def _source(source: PO4AOAgent | PolicySnapshot, policy: Policy | None) -> tuple[Policy, float, int]:
+    """(network, scale, version) of an agent, or of a snapshot loaded into a copy of ``policy``."""
+    if isinstance(source, PO4AOAgent):
+        return source.policy, float(source.scale), int(source.version)
+    if isinstance(source, PolicySnapshot):
+        if policy is None:
+            raise ExportError("policy: a snapshot needs the network its weights belong to")
+        net = copy.deepcopy(policy).cpu()
+        try:
+            net.load_state_dict(source.weights)
+        except (RuntimeError, KeyError, TypeError) as exc:
+            raise ExportError(f"policy: the snapshot's weights do not fit ({str(exc).splitlines()[0][:160]})") \
+                from None
+        return net, float(source.scale), int(source.version)
+    raise ExportError(f"source: must be a PO4AOAgent or a PolicySnapshot, got {type(source).__name__}")
+
+
 def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: str | Path, format: str = "onnx",
                   gain: float | None = None, input: str = "signals", policy: Policy | None = None) -> ExportResult:
     """Write the real-time step of ``source`` on ``model``'s loop to ``path`` (and its sidecar ``<path>.json``).
@@ -229,20 +299,7 @@ def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: s
     from . import __version__
 
     check_format(format)
-    if isinstance(source, PO4AOAgent):
-        net, scale, version = source.policy, source.scale, source.version
-    elif isinstance(source, PolicySnapshot):
-        if policy is None:
-            raise ExportError("policy: a snapshot needs the network its weights belong to")
-        net = copy.deepcopy(policy).cpu()
-        try:
-            net.load_state_dict(source.weights)
-        except (RuntimeError, KeyError, TypeError) as exc:
-            raise ExportError(f"policy: the snapshot's weights do not fit ({str(exc).splitlines()[0][:160]})") \
-                from None
-        scale, version = source.scale, source.version
-    else:
-        raise ExportError(f"source: must be a PO4AOAgent or a PolicySnapshot, got {type(source).__name__}")
+    net, scale, version = _source(source, policy)
     step = ExportedStep(net, float(scale), model, input)
     base_gain = float(net.base_gain)
     gain = base_gain if gain is None else float(gain)
@@ -259,7 +316,7 @@ def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: s
             fd, name = tempfile.mkstemp(dir=target.parent, prefix=temp_prefix(t))
             os.close(fd)
             temps.append(name)
-        (_write_onnx if format == "onnx" else _write_torchscript)(step, temps[0])
+        {"onnx": _write_onnx, "torchscript": _write_torchscript, "npz": _write_npz}[format](step, temps[0])
         error = _check(step, temps[0], format)
         size = os.path.getsize(temps[0])
         stroke = model.stroke if math.isfinite(model.stroke) else None
