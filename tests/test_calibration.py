@@ -106,7 +106,7 @@ def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
     from po4ao.sim import make_env
 
     cfg = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
-                                         "loop.bootstrap=modulated"])
+                                         "wfs.pupil_separation=1.5", "loop.bootstrap=modulated"])
     env = make_env(cfg, tmp_path)
     path = bootstrap_cache_path(cfg, tmp_path)
     assert path.is_file()
@@ -114,7 +114,8 @@ def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
     assert rec.shape == (env.n_actuators, env.bench.wfs.n_signals) and np.all(np.isfinite(rec))
     np.testing.assert_array_equal(get_bootstrap_reconstructor(cfg, env.bench, env.calibration, tmp_path), rec)
     other = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
-                                           "loop.bootstrap=modulated", "loop.bootstrap_modulation_lambda_over_d=4"])
+                                           "wfs.pupil_separation=1.5", "loop.bootstrap=modulated",
+                                           "loop.bootstrap_modulation_lambda_over_d=4"])
     assert bootstrap_cache_path(other, tmp_path) != path
     for bad in (b"not a fits file", np.full_like(rec, np.nan), rec[:, :-1]):
         if isinstance(bad, bytes):

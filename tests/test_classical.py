@@ -204,7 +204,7 @@ def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuni
 @pytest.mark.parametrize("argv, message", [
     (["--controllers", "integrator,foo"], "--controllers: unknown controller 'foo'"),
     (["--controllers", "eof,eof"], "--controllers: a controller is named twice"),
-    (["--seeds", "1", "1"], "--seeds: a seed is named twice"),
+    (["--seeds", "1", "1"], "--seeds: 1 named twice"),
     (["--set", "eof.history_candidates=[0]"], "eof.history_candidates"),
     (["--set", "modal_integrator.scale_candidates=[3]"], "modal_integrator.scale_candidates"),
 ])

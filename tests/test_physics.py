@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from po4ao.config import AtmosphereConfig, TelescopeConfig, load_config
+from po4ao.config import AtmosphereConfig, ConfigError, TelescopeConfig, load_config
 from po4ao.optics import Atmosphere, Bench, make_pupil, von_karman_structure_function
 from po4ao.optics.dm import actuator_grid_positions, gaussian_influence_matrix
 
@@ -293,9 +293,18 @@ SEPARATED = ["wfs.pupil_separation=1.5", "wfs.field_stop_lambda_over_d=8"]
 def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid():
     """The even (second-order) part of the signal at a 20 nm fitted residual: with the images touching,
     light spread outside each image interferes on its neighbours (measured 0.22 of the odd part on `tiny`);
-    1.5 diameters apart with a field stop, 0.09."""
-    touching = _even_odd(load_config("tiny", overrides=NON_MODULATED))
-    separated = _even_odd(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
+    1.5 diameters apart with a field stop, 0.09. (The config refuses the touching non-modulated pyramid for a loop:
+    here the sensor alone is measured, on a config put together without that check.)"""
+    import dataclasses
+
+    with pytest.raises(ConfigError, match="wfs.pupil_separation"):
+        load_config("tiny", overrides=NON_MODULATED)
+    separated_cfg = load_config("tiny", overrides=NON_MODULATED + SEPARATED)
+    touching_cfg = load_config("tiny", overrides=NON_MODULATED + SEPARATED)
+    object.__setattr__(touching_cfg, "wfs", dataclasses.replace(separated_cfg.wfs, pupil_separation=1.0,
+                                                                field_stop_lambda_over_d=0.0))
+    touching = _even_odd(touching_cfg)
+    separated = _even_odd(separated_cfg)
     assert separated < 0.15 and separated < 0.6 * touching
 
 

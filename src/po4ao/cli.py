@@ -2,18 +2,22 @@
 
 Bad input (config values, files, checkpoints) prints one line naming the field or file and exits 2.
 Run folders are written to a temporary sibling and renamed into place at the end, so an interrupted
-or failed command leaves nothing half-written.
+or failed command leaves nothing half-written. A write the machine refuses (a full disk) is one line naming the
+file. An output (``--out``) is claimed by one command at a time: a second one is refused while the first runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
+import warnings
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .io import check_output_dir, remove_stale, save_npz, staged_dir
+from .io import WriteError, atomic_write_text, check_output_dir, claim, printable, remove_stale, save_npz, staged_dir
 from .registry import DEFAULT_COMPARISON, runnable
 from .sweep import ENGINES, Engine, EngineError
 
@@ -22,11 +26,21 @@ class CLIError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
+_CLAIMS = ExitStack()
+"""The outputs this command holds (:func:`_claim`), released when :func:`main` returns."""
+
+
+def _claim(out: Path) -> None:
+    """Claim ``out`` for the rest of the command: another po4ao command writing there is refused in one line (a
+    killed one's claim dies with it)."""
+    _CLAIMS.enter_context(claim(out, CLIError))
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="small", help="built-in preset (see `po4ao presets`); default: small")
     p.add_argument("--config", default=None, metavar="FILE.yaml", help="YAML file of overrides, by section")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override one field (repeatable), e.g. --set wfs.magnitude=9")
+                   help="override one field (repeatable, at most 256 times), e.g. --set wfs.magnitude=9")
     p.add_argument("--cache-dir", default=None, help="calibration cache folder (default: $PO4AO_CACHE or "
                                                      "~/.cache/po4ao)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -42,10 +56,10 @@ class _Parser(argparse.ArgumentParser):
 def _seed(text: str) -> int:
     try:
         value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    except ValueError:  # also an integer of thousands of digits
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r:.40}") from None
     if not 0 <= value < 2**31:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {value}")
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {text:.40}")
     return value
 
 
@@ -60,18 +74,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run one classical controller on the bench")
     _common(p)
     p.add_argument("--controller", choices=runnable(), default="integrator")
-    p.add_argument("--gain", default="auto", help="integrator gain, or 'auto' for the gain search (default)")
-    p.add_argument("--frames", type=int, default=2000)
+    p.add_argument("--gain", default="auto", help="integrator gain in [0.001, 2], or 'auto' for the gain search "
+                                                 "(default)")
+    p.add_argument("--frames", type=int, default=2000, help="frames to run, 1 to 1e8 (default: 2000)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="run folder (default runs/{preset}__{controller}__{seed}__{time})")
 
     p = sub.add_parser("train", help="train PO4AO and compare it with the well-tuned integrator")
     _common(p)
     p.add_argument("--frames", type=int, default=None,
-                   help="training frames including warm-up (default: 10 episodes after warm-up)")
+                   help="training frames including warm-up, at most 1e8 (default: 10 episodes after warm-up)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None)
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
+    p.add_argument("--empty-data-set", action="store_true",
+                   help="with --resume: go on although the checkpoint's data set (buffer.npz) is missing, starting "
+                        "the data set empty (refused otherwise)")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--concurrent", action="store_true",
                    help="train in a learner process beside the loop (po4ao.concurrent): the bench never pauses, the "
@@ -79,32 +97,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-scale", type=float, default=None, metavar="S",
                    help="with --concurrent: the simulated clock runs S times slower (po4ao.time_scale; default 1)")
     p.add_argument("--device", default=None, help="where the networks train: auto, cpu, cuda, cuda:N (po4ao.device)")
+    p.add_argument("--tensorboard", default=None, metavar="DIR",
+                   help="write each episode's scalars for TensorBoard to DIR (the tensorboard extra)")
 
     p = sub.add_parser("experiment", help="run an experiment (a grid of trainings); --list to see them")
     _common(p)
     p.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     p.add_argument("--list", action="store_true", help="list the experiments")
     p.set_defaults(preset=None)  # each experiment has its own default preset (see --list)
-    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1])
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1],
+                   help="1 to 64 distinct seeds in [0, 2^31), one training per condition each (default: 0 1)")
     p.add_argument("--frames", type=int, default=None,
-                   help="training frames per run including warm-up (default: warm-up + 5 episodes; elt-scale: + 2; geometry: + 20)")
-    p.add_argument("--conditions", default=None, help="comma-separated subset of the grid (default: all)")
-    p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each)")
+                   help="training frames per run including warm-up, at most 1e8 (default: warm-up + 5 episodes; "
+                        "elt-scale: + 2; geometry: + 20)")
+    p.add_argument("--conditions", default=None, metavar="A,B,...",
+                   help="comma-separated subset of the grid, each name once, none empty (default: all)")
+    p.add_argument("--workers", type=int, default=1, help="runs in parallel (one process each), 1 to 64")
     p.add_argument("--engine", choices=ENGINES, default="processes",
                    help="where the runs go: worker processes here, or Ray tasks (needs the ray extra)")
     p.add_argument("--address", default=None, help="join this Ray cluster ('auto' or host:port; implies "
-                                                   "--engine ray) instead of starting a local instance")
+                                                   "--engine ray) instead of starting a local instance; refused if "
+                                                   "it does not answer within 10 s")
     p.add_argument("--out", default=None, help="results folder (default runs/{preset}__{experiment}); re-running "
                                                "skips the runs already done there")
 
     p = sub.add_parser("compare", help="every controller on the same turbulence and noise per seed, in one table")
     _common(p)
     p.add_argument("--controllers", default=",".join(DEFAULT_COMPARISON),
-                   help=f"comma-separated, from {', '.join(runnable() + ('po4ao', 'reference'))} "
+                   help=f"comma-separated, each once, from {', '.join(runnable() + ('po4ao', 'reference'))} "
                         f"(default: {','.join(DEFAULT_COMPARISON)})")
-    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1, 2])
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1, 2],
+                   help="1 to 64 distinct seeds in [0, 2^31) (default: 0 1 2)")
     p.add_argument("--frames", type=int, default=None,
-                   help="PO4AO's training frames including warm-up (default: warm-up + 10 episodes, as `train`)")
+                   help="PO4AO's training frames including warm-up, at most 1e8 (default: warm-up + 10 episodes, as "
+                        "`train`)")
     p.add_argument("--out", default=None, help="results folder (default runs/{preset}__compare); re-running skips "
                                                "the seeds already done there")
 
@@ -113,8 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, metavar="FILE.yaml",
                    help="overrides of the checkpoint's config (atmosphere, star, noise, eval, supervisor only)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="one override, e.g. --set atmosphere.wind_speeds_mps=[20,30] (evaluate on other winds)")
-    p.add_argument("--frames", type=int, default=None)
+                   help="one override (repeatable, at most 256 times), e.g. --set atmosphere.wind_speeds_mps=[20,30] "
+                        "(evaluate on other winds)")
+    p.add_argument("--frames", type=int, default=None, help="evaluation frames, 1 to 1e8 (default: eval.frames)")
     p.add_argument("--out", default=None)
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--quiet", action="store_true")
@@ -140,12 +167,29 @@ MAX_FRAMES = 10**8
 
 def _positive(name: str, value: int | None, high: int = MAX_FRAMES) -> None:
     if value is not None and not 1 <= value <= high:
-        raise CLIError(f"--{name}: must be in [1, {high}], got {value}")
+        raise CLIError(f"--{name}: must be in [1, {high}], got {str(value)[:40]}")
+
+
+MAX_SEEDS = 64
+"""The most ``--seeds`` one command takes: each is a whole training (or a comparison of every controller)."""
+MAX_WORKERS = 64
+"""The most ``--workers`` (processes, or tasks of a local Ray instance) an experiment runs at once."""
+
+
+def _seeds(seeds: list[int]) -> list[int]:
+    """``--seeds``, refused when there are more than :data:`MAX_SEEDS` or one is named twice."""
+    if len(seeds) > MAX_SEEDS:
+        raise CLIError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        raise CLIError(f"--seeds: {', '.join(map(str, twice[:5]))} named twice; name each seed once")
+    return list(seeds)
 
 
 def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ignore[no-untyped-def]
-    """What can be checked before any expensive step: memory for this bench and these frames, the cache folder."""
-    from .calibration import default_cache_dir
+    """What can be checked before any expensive step: memory for this bench and these frames, the cache folder and
+    the calibration file (writable if it is to be built)."""
+    from .calibration import check_cache, default_cache_dir
     from .config.schema import check_memory
 
     check_memory(cfg, frames)
@@ -158,15 +202,17 @@ def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ig
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CLIError(f"{flag} {folder}: cannot be created ({exc.strerror or exc})") from None
+    check_cache(cfg, cache_dir)
 
 
 def _writable(out: Path) -> None:
-    """Create ``out`` (a folder written in place, as training's) and prove it writable, before any work."""
+    """Prove ``out`` (a folder written in place, as training's) writable before any work, without creating it: the
+    work creates it, after its own checks, so a command refused on the way leaves no empty folder behind."""
     import tempfile
 
+    folder = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())  # it, or where it will be made
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
+        with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as exc:
         raise CLIError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
@@ -213,7 +259,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _write_summary(path: Path, summary: dict) -> None:
-    path.write_text(json.dumps(summary, indent=2, allow_nan=True))
+    atomic_write_text(path, json.dumps(summary, indent=2, allow_nan=True))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -232,11 +278,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             gain = float(args.gain)
         except ValueError:
-            raise CLIError(f"--gain: expected a number or 'auto', got {args.gain!r}") from None
-        if not 0 < gain <= 2:
-            raise CLIError(f"--gain: must be in (0, 2], got {gain}")
+            raise CLIError(f"--gain: expected a number or 'auto', got {args.gain!r:.40}") from None
+        from .config.schema import MIN_GAIN
+
+        if not MIN_GAIN <= gain <= 2:  # as loop.gain
+            raise CLIError(f"--gain: must be in [{MIN_GAIN:g}, 2], got {gain:g}")
     _preflight(cfg, args.cache_dir)
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
+    check_output_dir(target, error=CLIError)
+    _claim(target)
     with staged_dir(target, error=CLIError) as tmp:
         env = make_env(cfg, args.cache_dir)
         scores, details = None, None
@@ -258,7 +308,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                    "gain": gain, "gain_search": scores, **({"gain_search_details": details} if details else {}),
                    **({"tuning": setup.tuning} if setup.tuning else {}),
                    **summ, **bench_facts(env)}
-        (tmp / "config.yaml").write_text(dump_config(cfg))
+        atomic_write_text(tmp / "config.yaml", dump_config(cfg))
         save_npz(tmp / "telemetry.npz", tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
         run_figures(tmp)
@@ -290,14 +340,36 @@ def _train_overrides(args: argparse.Namespace) -> list[str]:
     return list(args.overrides or []) + extra
 
 
+def _tensorboard_dir(text: str | None) -> Path | None:
+    """``--tensorboard DIR``: the extra installed and DIR a folder that can be made (checked before any work)."""
+    if text is None:
+        return None
+    from .tensorboard import EXTRA
+
+    folder = Path(text)
+    if not text.strip():
+        raise CLIError("--tensorboard: name a folder")
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        raise CLIError(f"--tensorboard {folder}: needs the tensorboard package ({EXTRA})") from None
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise CLIError(f"--tensorboard {folder}: {p} is not a folder")
+    return folder
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .config import load_config
     from .runner import run_dir
     from .threads import apply_threads
     from .training import read_training
     from .training.bench import run_training
+    from .training.checkpoint import check_dataset
 
     _positive("frames", args.frames)
+    if args.empty_data_set and not args.resume:
+        raise CLIError("--empty-data-set: only with --resume (a new training's data set starts empty)")
     args.overrides = _train_overrides(args)
     progress = not args.quiet
     saved = None
@@ -305,6 +377,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         from .config import CHANGEABLE_ON_CHECKPOINT, TRAINING_RATES, changed_config
 
         saved = read_training(args.resume)
+        check_dataset(saved, empty=args.empty_data_set)
         # training goes on under other turbulence, noise or rates if asked (the paper's data mismatch);
         # the geometry and the networks are the checkpoint's
         cfg = changed_config(saved.cfg, args.config, args.overrides, CHANGEABLE_ON_CHECKPOINT + TRAINING_RATES)
@@ -322,11 +395,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise CLIError(f"--out {out}: exists and is not empty; choose another folder or use --resume")
     apply_threads(cfg.threads)
     _check_devices(cfg)
+    board = _tensorboard_dir(args.tensorboard)
     pc = cfg.po4ao
     episodes = _episodes(args.frames, 10 if args.resume else pc.warmup_episodes + 10, pc.episode_frames)
     _preflight(cfg, args.cache_dir, (episodes + (saved.meta["episodes_done"] if saved else 0)) * pc.episode_frames)
+    _claim(out)
     _writable(out)
-    summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval)
+    summary = run_training(cfg, args.seed, episodes, out, args.cache_dir, progress, saved, not args.no_eval,
+                           tensorboard=board)
     _print_summary(summary)
     print(f"report: {out}")
     return 0
@@ -374,16 +450,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     apply_threads(cfg.threads)
     _check_devices(cfg)
     _preflight(cfg, args.cache_dir)
+    src = Path(args.checkpoint)
+    if src.name == "checkpoint":
+        src = src.parent
+    target = Path(args.out) if args.out else src / "evaluation"
+    check_output_dir(target, allow_existing=args.out is None, error=CLIError)
+    _claim(target)
     env = make_env(cfg, args.cache_dir)
     state = resume_state(saved, env.model)
     if conditions_changed(trained, cfg) or state.integrator_level is None:  # the supervisor's reference: the
         # integrator on these conditions (an older checkpoint's level is in another metric)
         state.integrator_level = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
     frames = args.frames or cfg.eval.frames
-    src = Path(args.checkpoint)
-    if src.name == "checkpoint":
-        src = src.parent
-    target = Path(args.out) if args.out else src / "evaluation"
     with staged_dir(target, allow_existing=args.out is None, error=CLIError) as tmp:
         evaluation, arrays = final_evaluation(state, env, cfg, frames, not args.quiet)
         summary = build_summary(state, cfg, env, evaluation, frames)
@@ -433,6 +511,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         saved = read_training(args.checkpoint)
         if model is None:
             _preflight(saved.cfg, args.cache_dir)
+        _claim(out)  # the file and its sidecar are one pair: no second export may interleave its own
         result = export_checkpoint(saved, out, args.format, model, args.cache_dir, args.input)
     except ExportError as exc:
         raise CLIError(str(exc)) from None
@@ -452,7 +531,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise CLIError(f"experiment: unknown {args.name!r}; choose one of {', '.join(EXPERIMENTS)}")
     _positive("frames", args.frames)
-    _positive("workers", args.workers, 64)
+    _positive("workers", args.workers, MAX_WORKERS)
+    seeds = _seeds(args.seeds)
     if args.name not in GRIDS:
         for flag, given in (("--conditions", args.conditions is not None), ("--workers", args.workers != 1),
                             ("--engine", args.engine != "processes"), ("--address", args.address is not None)):
@@ -468,14 +548,21 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.preset is None:
         args.preset = DEFAULT_PRESETS[args.name]
     cfg = _load_cfg(args, PROTOCOL_OVERRIDES.get(args.name, ()))
+    only = None
+    if args.conditions is not None:  # checked here, before any folder is made
+        from .experiments import grid_conditions
+        from .experiments.grid import parse_names, select
+
+        only = parse_names(args.conditions)
+        select(grid_conditions(args.name, args.preset, args.config, tuple(args.overrides)), only)
     episodes = _episodes(args.frames, cfg.po4ao.warmup_episodes + POLICY_EPISODES.get(args.name, 5),
                          cfg.po4ao.episode_frames)
     _preflight(cfg, args.cache_dir, episodes * cfg.po4ao.episode_frames)
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__{args.name}"
     check_output_dir(out, allow_existing=True, error=CLIError)  # a re-run completes the grid already there
+    _claim(out)
     _writable(out)
-    only = [c.strip() for c in args.conditions.split(",") if c.strip()] if args.conditions else None
-    run_experiment(args.name, args.preset, list(args.seeds), episodes, out, workers=args.workers, only=only,
+    run_experiment(args.name, args.preset, seeds, episodes, out, workers=args.workers, only=only,
                    base_overrides=tuple(args.overrides), cache_dir=args.cache_dir, progress=not args.quiet,
                    config_file=args.config, engine=engine, address=args.address)
     print(f"report: {out / 'report.md'}")
@@ -489,8 +576,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         controllers = parse_controllers(args.controllers)
     except ValueError as exc:
         raise CLIError(f"--controllers: {exc}") from None
-    if len(set(args.seeds)) != len(args.seeds):
-        raise CLIError("--seeds: a seed is named twice")
+    _seeds(args.seeds)
     _positive("frames", args.frames)
     cfg = _load_cfg(args)
     pc = cfg.po4ao
@@ -501,6 +587,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _preflight(cfg, args.cache_dir, episodes * pc.episode_frames)
     out = Path(args.out) if args.out is not None else Path("runs") / f"{cfg.preset}__compare"
     check_output_dir(out, allow_existing=True, error=CLIError)
+    _claim(out)
     _writable(out)
     command = (f"po4ao compare --preset {args.preset} --controllers {','.join(controllers)} --seeds "
                + " ".join(map(str, args.seeds)) + (f" --frames {args.frames}" if args.frames else "")
@@ -526,17 +613,24 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     previous = _terminate_cleanly()
-    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError)
+    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError, WriteError)
     try:
         from .control.po4ao.checkpoint import CheckpointError
 
         user_errors = user_errors + (CheckpointError,)
     except ImportError:  # pragma: no cover
         pass
+    show = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
         return COMMANDS[args.command](args)
     except user_errors as exc:
-        print(f"po4ao: error: {exc}", file=sys.stderr)
+        print(f"po4ao: error: {printable(exc)}", file=sys.stderr)  # text from files too: escaped
+        return 2
+    except OSError as exc:
+        if exc.errno not in MACHINE_FAULTS:
+            raise
+        print(f"po4ao: error: {printable(exc.filename or 'a file')}: {exc.strerror}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("po4ao: interrupted", file=sys.stderr)
@@ -545,10 +639,20 @@ def main(argv: list[str] | None = None) -> int:
         print("po4ao: terminated", file=sys.stderr)
         return 143
     finally:
+        _CLAIMS.close()
+        warnings.formatwarning = show
         if previous is not None:
             import signal
 
             signal.signal(signal.SIGTERM, previous)
+
+
+MACHINE_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG)
+"""What the machine refuses (a full disk, a quota, a read-only or forbidden folder): one line, as a user error."""
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:  # type: ignore[no-untyped-def]
+    return f"po4ao: warning: {printable(message)}\n"
 
 
 class Terminated(BaseException):

@@ -39,9 +39,12 @@ DEFAULT_CONTROLLERS = DEFAULT_COMPARISON
 
 def parse_controllers(text: str) -> list[str]:
     """``a,b,c`` -> canonical names, checked; raises ValueError naming the unknown one."""
-    names = [canonical(n.strip()) for n in text.split(",") if n.strip()]
-    if not names:
+    raw = [n.strip() for n in text.split(",")]
+    if not any(raw):
         raise ValueError("expected at least one controller")
+    if not all(raw):
+        raise ValueError(f"an empty name in {text!r:.80} (a stray comma?)")
+    names = [canonical(n) for n in raw]
     for n in names:
         if n not in CONTROLLERS:
             raise ValueError(f"unknown controller {n!r}; choose from {', '.join([*CONTROLLERS, 'reference'])}")

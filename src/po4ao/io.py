@@ -3,10 +3,15 @@ none, never half of one). Files and folders get the permissions the user's umask
 
 Temporary names carry the writer's process id (``.NAME.tmp-PID-XXXX``): whatever a killed process left
 behind (SIGKILL runs no clean-up) is removed by the next writer of the same target once that process is gone.
+A write that fails on the machine's side (no space left, a quota, a read-only or forbidden folder) is a
+:class:`WriteError` naming the file, with its temporary removed. An output is claimed by one command at a time
+(:func:`claim`: an OS lock, which dies with its process). A name read from a file passes :func:`plain_name`
+before it becomes part of a path, and text from a file passes :func:`printable` before it reaches the terminal.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import shutil
@@ -16,6 +21,41 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+"""A name that may become part of a file name: letters, digits, ``_``, ``-`` and ``.`` (never ``..``), 64 at most."""
+
+
+def plain_name(value: object) -> bool:
+    """Whether ``value`` (read from a config, a checkpoint or a cache) may be used in a file name."""
+    return isinstance(value, str) and PLAIN_NAME.fullmatch(value) is not None and ".." not in value
+
+
+def printable(text: object, limit: int = 2000) -> str:
+    """``text`` safe for a terminal, on one line: control and other non-printable characters escaped (an ANSI
+    escape shows as ``\\x1b``, a newline as ``\\n``), cut to ``limit`` characters."""
+    s = str(text)
+    if len(s) > limit:
+        s = s[:limit] + "..."
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in s)
+
+
+class WriteError(OSError):
+    """A file could not be written (no space left, a quota, a read-only or forbidden folder); the message names it
+    and says why, in one line."""
+
+    path: str = ""
+    reason: str = ""
+
+
+def write_error(path: str | Path, exc: BaseException) -> WriteError:
+    """``exc``, raised while writing ``path``, as a :class:`WriteError` naming ``path``."""
+    reason = exc.reason if isinstance(exc, WriteError) else getattr(exc, "strerror", None)
+    if not reason:
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+    err = WriteError(f"{path}: cannot be written ({reason})")
+    err.path, err.reason = str(path), reason
+    return err
 
 
 def _umask() -> int:
@@ -76,14 +116,17 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> None:
     """Call ``write(tmp_path)``, then rename the result onto ``path``."""
     path = Path(path)
     remove_stale(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path))
-    os.close(fd)
+    tmp = ""
     try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path))
+        os.close(fd)
         write(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     finally:
-        if os.path.exists(tmp):
+        if tmp and os.path.exists(tmp):
             os.unlink(tmp)
 
 
@@ -132,12 +175,60 @@ def staged_dir(target: Path, allow_existing: bool = False,
         raise error(f"--out {target}: cannot be written ({exc.strerror or exc})") from None
     try:
         yield tmp
+    except WriteError as exc:  # named where the file was to be, not in the temporary folder
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise write_error(exc.path.replace(str(tmp), str(target), 1), exc) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if target.exists():
-        shutil.rmtree(target)
-    os.replace(tmp, target)
+    try:
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise write_error(target, exc) from None
+
+
+def _take_lock(lock: Path) -> int | None:
+    """A descriptor holding ``flock`` on ``lock`` (created if need be), or None while another process holds it."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if isinstance(exc, BlockingIOError):
+                return None
+            raise
+        try:  # its last holder may have removed the file between our open and our lock: take the new one
+            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+@contextmanager
+def claim(target: Path, error: type[Exception] = FileExistsError) -> Iterator[None]:
+    """Hold ``target`` (an output folder or file) for this process: a second claim, from any process, is refused
+    with ``error`` until this one ends. The lock is ``flock`` on ``.NAME.lock`` beside ``target`` (beside, not
+    inside: a staged folder replaces ``target`` whole); the OS drops it when its process dies, so a killed command's
+    claim never blocks the next one. The lock file is removed on release."""
+    lock = target.parent / f".{target.name}.lock"
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd = _take_lock(lock)
+    except OSError as exc:
+        raise error(f"--out {target}: cannot be claimed ({exc.strerror or exc})") from None
+    if fd is None:
+        raise error(f"--out {target}: in use by another po4ao command (lock {lock}); wait for it to end or choose "
+                    "another folder")
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)  # before the unlock: whoever opened this file sees it gone and retries
+        os.close(fd)
 
 
 def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], compressed: bool = True) -> None:

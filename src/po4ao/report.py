@@ -1,4 +1,5 @@
-"""Figures from saved runs (``telemetry.npz`` and ``summary.json``); nothing here re-simulates."""
+"""Figures from saved runs (``telemetry.npz`` and ``summary.json``); nothing here re-simulates. Each figure is written
+atomically (:func:`save_figure`): a full disk leaves no half-written image, and says so in one line."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .io import atomic_write
 from .registry import CONTROLLERS
 
 COLORS = {name: spec.color for name, spec in CONTROLLERS.items()}
@@ -23,6 +25,15 @@ def _load(run: Path) -> tuple[dict, dict[str, np.ndarray]]:
     with np.load(run / "telemetry.npz", allow_pickle=False) as z:
         tel = {k: z[k] for k in z.files}
     return summary, tel
+
+
+def save_figure(fig, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """Write ``fig`` to ``path`` (its format from the suffix) through a temporary file, and close it."""
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format=Path(path).suffix.lstrip("."), dpi=110))
+    finally:
+        plt.close(fig)
+    return path
 
 
 def _contrast_axes(ax, profiles: dict[str, dict], control_radius: float | None) -> None:
@@ -44,8 +55,7 @@ def contrast_figure(profiles: dict[str, dict], control_radius: float | None, pat
     _contrast_axes(ax, profiles, control_radius)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -75,8 +85,7 @@ def run_figures(run: str | Path) -> list[Path]:
     fig.suptitle(f"{summary['preset']}: {LABELS.get(name, name)}")
     fig.tight_layout()
     out.append(run / "timeseries.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, out[-1])
     if "raw_contrast" in tel:
         fig, ax = plt.subplots(1, 2, figsize=(10, 4))
         _contrast_axes(ax[0], {name: summary["contrast_profile"]}, summary.get("control_radius_lambda_over_d"))
@@ -85,8 +94,7 @@ def run_figures(run: str | Path) -> list[Path]:
         fig.colorbar(im, ax=ax[1])
         fig.tight_layout()
         out.append(run / "contrast.png")
-        fig.savefig(out[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, out[-1])
     return out
 
 
@@ -121,8 +129,7 @@ def training_figures(run: str | Path) -> list[Path]:
     fig.suptitle(f"{summary['preset']}: training (seed {summary['seed']})")
     fig.tight_layout()
     out.append(run / "training.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, out[-1])
 
     names = [n for n in ("integrator", "po4ao", "ideal") if f"eval_{n}_raw_contrast" in tel]
     if names:
@@ -132,8 +139,7 @@ def training_figures(run: str | Path) -> list[Path]:
         ax.set_title(f"raw contrast, {summary['eval_frames']} frames")
         fig.tight_layout()
         out.append(run / "contrast_profile.png")
-        fig.savefig(out[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, out[-1])
         fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6))
         axes = np.atleast_1d(axes)
         ext = summary["field_radius_lambda_over_d"]
@@ -141,8 +147,7 @@ def training_figures(run: str | Path) -> list[Path]:
             im = _image(ax, tel[f"eval_{name}_raw_contrast"], ext, LABELS[name], -7, -2)
         fig.colorbar(im, ax=list(axes), label="log10 raw contrast")
         out.append(run / "contrast_images.png")
-        fig.savefig(out[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, out[-1])
         if summary.get("coronagraph") == "lyot":
             out.append(_speckle_variance_figure(run, summary, names))
     return out
@@ -164,6 +169,5 @@ def _speckle_variance_figure(run: Path, summary: dict, names: list[str]) -> Path
     ax.legend(fontsize=8)
     fig.tight_layout()
     path = run / "speckle_variance.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from .control import BenchDriver, Controller, Integrator
 from .env import LoopEnv
+from .io import plain_name
 from .loop import Diagnostics
 from .metrics import mean_image, temporal_variance
 
@@ -179,6 +180,8 @@ def run_dir(out: str | Path | None, preset: str, controller: str, seed: int) -> 
     """``out`` if given, else ``runs/{preset}__{controller}__{seed}__{time}``."""
     if out is not None:
         return Path(out)  # checked by the caller (po4ao.io.check_output_dir)
+    if not plain_name(preset):
+        raise ValueError(f"preset {str(preset)[:40]!r}: not a plain name; it cannot name a run folder")
     return Path("runs") / f"{preset}__{controller}__{seed}__{time.strftime('%Y%m%d-%H%M%S')}"
 
 

@@ -19,6 +19,7 @@ Ray is the ``ray`` extra (``pip install 'po4ao[ray]'``); nothing else here needs
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -27,6 +28,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 ENGINES = ("processes", "ray")
+MAX_WORKERS = 1024
+"""The most tasks at once on this machine (``--workers``; the command line allows fewer)."""
+CONNECT_TIMEOUT_S = 10.0
+"""How long ``--address`` has to answer a TCP connect before the sweep gives up (Ray itself retries for minutes)."""
 
 
 class EngineError(ValueError):
@@ -50,12 +55,14 @@ class Engine:
             raise EngineError(f"--engine: must be one of {', '.join(ENGINES)}, got {self.kind!r:.40}")
         if self.address is not None and self.kind != "ray":
             raise EngineError("--address: joins a Ray cluster; it needs --engine ray")
-        if not 1 <= self.workers <= 1024:
-            raise EngineError(f"--workers: must be in [1, 1024], got {self.workers}")
+        if not 1 <= self.workers <= MAX_WORKERS:
+            raise EngineError(f"--workers: must be in [1, {MAX_WORKERS}], got {self.workers}")
         if not 1 <= self.cpus_per_task <= 1024:
             raise EngineError(f"cpus per task: must be in [1, 1024], got {self.cpus_per_task}")
         if self.kind == "ray":
-            _ray()  # missing Ray is said before any work
+            _ray()  # missing Ray, or a cluster that does not answer, is said before any work
+            if self.address is not None:
+                probe_address(self.address)
 
     def describe(self) -> str:
         if self.kind == "processes":
@@ -109,6 +116,42 @@ def _call(fn: Callable[..., Any], *args: Any) -> Any:
     return fn(*args)
 
 
+def probe_address(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, in one line naming ``--address``, a Ray address that is malformed, that Ray cannot resolve (``auto``
+    with no cluster running) or whose host:port does not answer a TCP connect within ``timeout`` seconds."""
+    import socket
+
+    def host_port(text: str) -> tuple[str, int]:
+        host, sep, port = text.rpartition(":")
+        host = host.strip("[]")  # [::1]:6379
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise EngineError(f"--address {address!r:.60}: expected 'auto' or host:port")
+        return host, int(port)
+
+    if not isinstance(address, str) or len(address) > 300:
+        raise EngineError(f"--address {address!r:.60}: expected 'auto' or host:port")
+    target = address.removeprefix("ray://")
+    if target != "auto":
+        host_port(target)
+    try:  # the host:port ray.init will join ('auto': RAY_ADDRESS, else the cluster `ray start` recorded here)
+        from ray._private.services import canonicalize_bootstrap_address
+    except ImportError:  # another Ray layout: only host:port is probed
+        if target == "auto":
+            return
+    else:
+        try:
+            target = canonicalize_bootstrap_address(target) or target
+        except (OSError, ValueError) as exc:  # OSError: ConnectionError (no cluster), a host that does not resolve
+            raise EngineError(f"--address {address}: {str(exc).splitlines()[0]:.200}") from None
+    host, port = host_port(target)
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as exc:
+        why = f"no answer within {timeout:g} s" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        tried = "" if address.removeprefix("ray://") == f"{host}:{port}" else f", tried {host}:{port}"
+        raise EngineError(f"--address {address}: no Ray cluster answers there ({why}{tried})") from None
+
+
 def _ray() -> Any:
     try:
         import ray
@@ -125,7 +168,8 @@ def _run_ray(engine: Engine, fn: Callable[..., Any], tasks: Sequence[Task],
         runtime_env = {"env_vars": dict(engine.env)}
         try:
             if engine.address:
-                ray.init(address=engine.address, runtime_env=runtime_env, log_to_driver=False)
+                ray.init(address=engine.address, runtime_env=runtime_env, log_to_driver=False,
+                         logging_level=logging.ERROR)  # a failure is said in one line below
             else:
                 # Ray nices its workers (15) by default; here they are the work, and at that niceness any other
                 # process on the machine starves them (seen: 4 % of a core each beside two busy processes)

@@ -2,7 +2,9 @@
 
 The cache file is keyed by a hash of the configuration values that determine the calibration
 (pupil, DM geometry and calibration registration, sensor optics and signal, KL and reconstructor
-settings, turbulence statistics). A file whose key, shapes or values do not check out is rebuilt.
+settings, turbulence statistics). A file whose key, shapes or values do not check out is rebuilt. Its name holds the
+preset's, which must be a plain name; a cache path that cannot be written (a folder there, a read-only folder) is
+refused before the calibration is measured, not after.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,7 +22,7 @@ from astropy.io import fits
 from astropy.io.fits.verify import VerifyError
 
 from ..config import Config
-from ..io import atomic_write
+from ..io import atomic_write, plain_name, printable
 from ..loop import ProjectionFactors
 from ..optics import Bench
 from .interaction import modal_reconstructor, push_pull, tikhonov_reconstructor
@@ -117,9 +120,36 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "po4ao"
 
 
-def cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Path:
+def _cache_file(kind: str, cfg: Config, key: str, cache_dir: str | Path | None) -> Path:
+    if not plain_name(cfg.preset):  # never a path of its own (``../x``, ``/x``) nor a control character
+        raise CacheError(f"preset {str(cfg.preset)[:40]!r}: not a plain name (letters, digits, '_', '-', '.'); "
+                         "it cannot name a calibration file")
     d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    return d / f"calibration-{cfg.preset}-{calibration_key(cfg)}.fits"
+    return d / f"{kind}-{cfg.preset}-{key}.fits"
+
+
+def cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Path:
+    return _cache_file("calibration", cfg, calibration_key(cfg), cache_dir)
+
+
+def check_cache_writable(path: Path) -> None:
+    """Refuse, before a calibration is measured, a cache file that could not be written afterwards."""
+    if path.is_dir() or (path.exists() and not path.is_file()):
+        raise CacheError(f"{path}: is a folder (or not a file) where the calibration is cached; remove it")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot be written ({exc.strerror or exc}); choose another --cache-dir") from None
+
+
+def check_cache(cfg: Config, cache_dir: str | Path | None = None) -> None:
+    """What :func:`get_calibration` will need of the cache, checked before any work: a plain preset name, and a
+    writable file where none is cached yet."""
+    path = cache_path(cfg, cache_dir)
+    if not path.is_file():
+        check_cache_writable(path)
 
 
 def save_calibration(cal: Calibration, path: Path) -> None:
@@ -157,7 +187,7 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
     except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:  # a corrupt file
         raise CacheError(f"{path}: unreadable FITS ({exc})") from None
     if hdr.get("PO4AOKEY") != expected_key or hdr.get("PO4AOVER") != CACHE_VERSION:
-        raise CacheError(f"{path}: stale (key {hdr.get('PO4AOKEY')} != {expected_key})")
+        raise CacheError(f"{path}: stale (key {str(hdr.get('PO4AOKEY'))[:40]!r} != {expected_key!r})")
     need = ("KLMODES", "KLVAR", "GRAM", "IM", "REC", "ACTIVE", "PISTON")
     missing = [n for n in need if n not in data]
     if missing:
@@ -197,11 +227,13 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     """Load the cached calibration, or build (and cache) it when missing, stale or corrupt."""
     path = cache_path(cfg, cache_dir)
     key = calibration_key(cfg)
-    if use_cache and path.exists():
+    if use_cache and path.is_file():
         try:
             return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals, bench.active, cfg)
         except CacheError as exc:
-            warnings.warn(f"rebuilding calibration: {exc}", stacklevel=2)
+            warnings.warn(f"rebuilding calibration: {printable(exc)}", stacklevel=2)
+    if use_cache:
+        check_cache_writable(path)
     cal = build_calibration(cfg, bench, progress)
     if use_cache:
         save_calibration(cal, path)
@@ -219,8 +251,7 @@ def bootstrap_key(cfg: Config) -> str:
 
 
 def bootstrap_cache_path(cfg: Config, cache_dir: str | Path | None = None) -> Path:
-    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    return d / f"bootstrap-{cfg.preset}-{bootstrap_key(cfg)}.fits"
+    return _cache_file("bootstrap", cfg, bootstrap_key(cfg), cache_dir)
 
 
 def build_bootstrap_reconstructor(cfg: Config, bench: Bench, cal: Calibration, progress: bool = False) -> np.ndarray:
@@ -241,7 +272,7 @@ def load_bootstrap_reconstructor(path: Path, expected_key: str, shape: tuple[int
     except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:
         raise CacheError(f"{path}: unreadable FITS ({exc})") from None
     if key != expected_key:
-        raise CacheError(f"{path}: stale (key {key} != {expected_key})")
+        raise CacheError(f"{path}: stale (key {str(key)[:40]!r} != {expected_key!r})")
     if rec.shape != shape or rec.dtype.kind != "f":
         raise CacheError(f"{path}: REC is {rec.shape} {rec.dtype}, this bench needs {shape} floats")
     if not np.all(np.isfinite(rec)):
@@ -255,11 +286,13 @@ def get_bootstrap_reconstructor(cfg: Config, bench: Bench, cal: Calibration, cac
     path = bootstrap_cache_path(cfg, cache_dir)
     key = bootstrap_key(cfg)
     shape = (bench.n_actuators, bench.bootstrap_wfs.n_signals)
-    if use_cache and path.exists():
+    if use_cache and path.is_file():
         try:
             return load_bootstrap_reconstructor(path, key, shape)
         except CacheError as exc:
-            warnings.warn(f"rebuilding the bootstrap reconstructor: {exc}", stacklevel=2)
+            warnings.warn(f"rebuilding the bootstrap reconstructor: {printable(exc)}", stacklevel=2)
+    if use_cache:
+        check_cache_writable(path)
     rec = build_bootstrap_reconstructor(cfg, bench, cal, progress)
     if use_cache:
         hdr = fits.Header()

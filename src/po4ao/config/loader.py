@@ -20,6 +20,8 @@ MAX_FILE_BYTES = 1 << 20
 """A config file is a few hundred bytes; anything over 1 MiB is refused before it is parsed."""
 MAX_LIST = 64
 """The longest list a field may hold."""
+MAX_OVERRIDES = 256
+"""The most ``--set`` lines one command takes (a config has about 140 fields)."""
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -56,7 +58,10 @@ def _yaml_problem(exc: yaml.YAMLError) -> str:
 
 def _short(value: Any, limit: int = 60) -> str:
     """``repr`` cut to ``limit`` characters, so a huge value never floods an error message."""
-    text = repr(value)
+    try:
+        text = repr(value)
+    except ValueError:  # an integer of more than sys.get_int_max_str_digits() digits
+        return f"an {type(value).__name__} too long to print"
     return text if len(text) <= limit else text[:limit] + "..."
 
 
@@ -101,6 +106,8 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
         data = _load_yaml(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {p}: not valid YAML ({_yaml_problem(exc)})") from None
+    except ValueError:  # YAML's int() of a number with thousands of digits
+        raise ConfigError(f"config file {p}: holds a number too long to read") from None
     except RecursionError:
         raise ConfigError(f"config file {p}: nested too deeply") from None
     if data is None:
@@ -134,7 +141,7 @@ def parse_override(text: str) -> dict[str, Any]:
         raise ConfigError(f"--set {key}: value longer than 10000 characters")
     try:
         value = _load_yaml(raw)
-    except (yaml.YAMLError, RecursionError):
+    except (yaml.YAMLError, RecursionError, ValueError):  # ValueError: an integer of thousands of digits
         raise ConfigError(f"--set {key}: cannot read value {_short(raw)}") from None
     node: dict[str, Any] = {parts[-1]: value}
     for part in reversed(parts[:-1]):
@@ -164,11 +171,12 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
             raise ConfigError(f"{name}: expected true or false, got {_short(value)}")
         return value
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                or float(value) != int(value):
+        # the range first, on the exact integer: a 400-digit one has no float (math.isfinite would overflow)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
             raise ConfigError(f"{name}: expected an integer, got {_short(value)}")
-        if abs(int(value)) > 2**53:
-            raise ConfigError(f"{name}: {_short(value)} is out of range")
+        if abs(value) > 2**53:
+            raise ConfigError(f"{name}: {_short(value, 24)} is out of range")
         return int(value)
     if tp is float:
         if isinstance(value, str):  # YAML 1.1 reads 1e6 (no dot) as a string
@@ -207,6 +215,11 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
         return cls(**kwargs)
     except TypeError as exc:  # a wrong type slipped through to a comparison
         raise ConfigError(f"{prefix or 'config'}: {exc}") from None
+    except ConfigError as exc:  # a section used in two places names itself with a '*': name the one it is
+        section = getattr(cls, "NAME", None)
+        if section is None or not prefix or not str(exc).startswith(f"{section}."):
+            raise
+        raise ConfigError(prefix + str(exc)[len(section):]) from None
 
 
 def _apply(data: dict[str, Any], config_file: str | Path | None, overrides: Sequence[str]) -> dict[str, Any]:
@@ -216,6 +229,8 @@ def _apply(data: dict[str, Any], config_file: str | Path | None, overrides: Sequ
         if "preset" in extra:
             raise ConfigError(f"config file {config_file}: 'preset' is chosen with --preset, not in the file")
         data = _merge(data, extra)
+    if len(overrides) > MAX_OVERRIDES:
+        raise ConfigError(f"--set: at most {MAX_OVERRIDES} overrides, got {len(overrides)}")
     for text in overrides:
         data = _merge(data, parse_override(text))
     return data

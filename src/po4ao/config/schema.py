@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar
 
 
 class ConfigError(ValueError):
@@ -36,13 +36,28 @@ def _finite(section: Any, prefix: str) -> None:
 
 def _within(value: float, low: float, high: float, name: str, unit: str = "") -> None:
     def fmt(v: float) -> str:
-        return f"{v:g}" if isinstance(v, float) else str(v)
+        text = f"{v:g}" if isinstance(v, float) else str(v)
+        return text if len(text) <= 24 else text[:20] + "..."  # a 400-digit integer is not printed whole
 
     _check(low <= value <= high, name, f"must be in [{fmt(low)}, {fmt(high)}]{unit}, got {fmt(value)}")
 
 
 MAX_LAYERS = 32
 """Atmosphere layers (and other per-item lists) a config may hold."""
+
+# Lower bounds. A field whose zero is refused gets a floor where the value stops meaning anything, so that a
+# typo (1e-300 for 1e-3) is refused here instead of ending in a singular matrix or a division by zero later.
+MIN_GAIN = 1e-3
+"""Integrator gains (and their candidates): below 1e-3 the loop needs thousands of frames to close, i.e. it is
+open; the smallest candidate on every preset is 0.05."""
+MIN_RATE = 1e-8
+"""Adam learning rates: a step under 1e-8 changes a float32 weight of order 1 by less than its rounding."""
+NON_MODULATED_SEPARATION = 1.5
+"""The least distance between a non-modulated pyramid's pupil images (diameters) that is known to hold the loop."""
+
+MIN_SHARE = 0.01
+"""Shares of a record or an episode held out, and other fractions whose zero is refused: under 1 % they hold
+a handful of frames or none."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +73,8 @@ class TelescopeConfig:
 
     def __post_init__(self) -> None:
         _finite(self, "telescope")
-        _check(0 < self.diameter_m <= 100, "telescope.diameter_m", f"must be in (0, 100] m, got {self.diameter_m}")
+        # 10 cm: the smallest telescopes fitted with AO are tens of centimetres
+        _within(self.diameter_m, 0.1, 100, "telescope.diameter_m", " m")
         _check(0 <= self.obstruction_ratio < 1, "telescope.obstruction_ratio",
                f"must be in [0, 1), got {self.obstruction_ratio}")
         _within(self.pupil_pixels, 8, 2048, "telescope.pupil_pixels")
@@ -90,9 +106,12 @@ class AtmosphereConfig:
 
     def __post_init__(self) -> None:
         _finite(self, "atmosphere")
-        _check(0 < self.r0_m <= 100, "atmosphere.r0_m", f"must be in (0, 100] m, got {self.r0_m}")
+        # r0 of 1 mm is twenty times the worst seeing on any site: the screen's phase at the pupil sampling would be
+        # hundreds of radians per pixel
+        _within(self.r0_m, 1e-3, 100, "atmosphere.r0_m", " m")
         _check(1e-7 <= self.r0_wavelength_m <= 1e-4, "atmosphere.r0_wavelength_m", "must be in [1e-7, 1e-4] m")
-        _check(0 < self.L0_m <= 1e5, "atmosphere.L0_m", f"must be in (0, 1e5] m, got {self.L0_m}")
+        # an outer scale under 1 cm leaves no turbulence at the scales a bench samples (1/L0^2 dominates the spectrum)
+        _within(self.L0_m, 0.01, 1e5, "atmosphere.L0_m", " m")
         n = len(self.heights_m)
         _check(1 <= n <= MAX_LAYERS, "atmosphere.heights_m", f"needs 1 to {MAX_LAYERS} layers, got {n}")
         _check(all(0 <= h <= 1e5 for h in self.heights_m), "atmosphere.heights_m", "must be in [0, 1e5] m")
@@ -122,12 +141,16 @@ class MisregistrationConfig:
     magnification: float = 1.0
     """Scale of the actuator pattern (1 = nominal)."""
 
+    NAME: ClassVar[str] = "dm.*misregistration"
+    """How its errors name it: the loader puts the real field (``dm.misregistration`` or
+    ``dm.calibration_misregistration``) in place of it."""
+
     def __post_init__(self) -> None:
-        _finite(self, "dm.*misregistration")
+        _finite(self, self.NAME)
         for name in ("shift_x_pitch", "shift_y_pitch"):
-            _within(getattr(self, name), -10, 10, f"dm.*misregistration.{name}", " pitches")
-        _within(self.rotation_deg, -360, 360, "dm.*misregistration.rotation_deg", " degrees")
-        _check(0.5 < self.magnification < 2, "dm.*misregistration.magnification",
+            _within(getattr(self, name), -10, 10, f"{self.NAME}.{name}", " pitches")
+        _within(self.rotation_deg, -360, 360, f"{self.NAME}.rotation_deg", " degrees")
+        _check(0.5 < self.magnification < 2, f"{self.NAME}.magnification",
                f"must be in (0.5, 2), got {self.magnification}")
 
 
@@ -153,10 +176,15 @@ class DMConfig:
     def __post_init__(self) -> None:
         _finite(self, "dm")
         _within(self.actuators_across, 3, 256, "dm.actuators_across")
-        _check(0 < self.pitch_m <= 10, "dm.pitch_m", f"must be in (0, 10] m, got {self.pitch_m}")
-        _check(0 < self.coupling < 1, "dm.coupling", f"must be in (0, 1), got {self.coupling}")
-        _check(0 < self.active_threshold <= 1, "dm.active_threshold", "must be in (0, 1]")
-        _check(0 < self.stroke_m <= 1e-3, "dm.stroke_m", f"must be in (0, 1e-3] m, got {self.stroke_m}")
+        # 1 mm on the primary: a hundred times finer than any mirror built or planned (ELT XAO: about 20 cm)
+        _within(self.pitch_m, 1e-3, 10, "dm.pitch_m", " m")
+        # under 1 % coupling the Gaussian is under a third of a pitch wide: the pupil between actuators is unreached
+        _check(MIN_SHARE <= self.coupling < 1, "dm.coupling", f"must be in [{MIN_SHARE:g}, 1), got {self.coupling}")
+        # an actuator with under 1 % of its influence in the pupil is hardly seen: a near-null interaction column
+        _within(self.active_threshold, MIN_SHARE, 1, "dm.active_threshold")
+        # 100 nm of optical path: less than a closed loop's own residual on these benches, so the mirror would
+        # saturate on the seeing (the smallest MEMS strokes are microns)
+        _within(self.stroke_m, 1e-7, 1e-3, "dm.stroke_m", " m")
 
 
 @dataclass(frozen=True)
@@ -199,11 +227,17 @@ class WFSConfig:
         _finite(self, "wfs")
         _check(self.kind in ("pyramid", "ideal"), "wfs.kind", f"must be 'pyramid' or 'ideal', got {self.kind!r:.40}")
         _within(self.subapertures, 4, 512, "wfs.subapertures")
-        _within(self.modulation_lambda_over_d, 0, 50, "wfs.modulation_lambda_over_d")
+        # 0 or at least half a lambda/D: a smaller circle keeps the PSF's core on the apex (no modulation, in effect)
+        _check(self.modulation_lambda_over_d == 0 or 0.5 <= self.modulation_lambda_over_d <= 50,
+               "wfs.modulation_lambda_over_d", f"must be 0 (non-modulated) or in [0.5, 50], got "
+               f"{self.modulation_lambda_over_d:g}")
         _within(self.modulation_steps, 1, 256, "wfs.modulation_steps")
         _within(self.focal_sampling, 2, 16, "wfs.focal_sampling")
         _within(self.pupil_separation, 1, 4, "wfs.pupil_separation", " pupil diameters")
-        _within(self.field_stop_lambda_over_d, 0, 1000, "wfs.field_stop_lambda_over_d")
+        # 0 or at least 1 lambda/D: a smaller stop cuts into the PSF's core
+        _check(self.field_stop_lambda_over_d == 0 or 1 <= self.field_stop_lambda_over_d <= 1000,
+               "wfs.field_stop_lambda_over_d", f"must be 0 (none) or in [1, 1000], got "
+               f"{self.field_stop_lambda_over_d:g}")
         _within(self.detector_binning, 1, 8, "wfs.detector_binning")
         offset = self.pupil_separation * self.subapertures * self.detector_binning
         _check(abs(offset - round(offset)) < 1e-6, "wfs.pupil_separation",
@@ -215,7 +249,7 @@ class WFSConfig:
                f"must be 'slopes' or 'pixels', got {self.signal!r:.40}")
         _within(self.wavelength_m, 1e-7, 1e-4, "wfs.wavelength_m", " m")
         _within(self.magnitude, -10, 30, "wfs.magnitude")
-        _check(0 < self.photons_per_frame_0mag <= 1e15, "wfs.photons_per_frame_0mag", "must be in (0, 1e15]")
+        _within(self.photons_per_frame_0mag, 1, 1e15, "wfs.photons_per_frame_0mag", " photons")  # (a 0 mag star)
         _within(self.read_noise_e, 0, 1e4, "wfs.read_noise_e", " electrons")
 
     @property
@@ -270,24 +304,28 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         _finite(self, "loop")
-        _check(0 < self.frame_rate_hz <= 1e6, "loop.frame_rate_hz", "must be in (0, 1e6] Hz")
+        # 1 Hz: below it the wind carries the turbulence across a 2 m pupil between two frames (no AO loop)
+        _within(self.frame_rate_hz, 1, 1e6, "loop.frame_rate_hz", " Hz")
         _check(isinstance(self.delay_frames, int) and 1 <= self.delay_frames <= 100, "loop.delay_frames",
                f"must be an integer in [1, 100], got {self.delay_frames}")
-        _check(0 < self.gain <= 2, "loop.gain", f"must be in (0, 2], got {self.gain}")
-        _check(0 < self.leak <= 1, "loop.leak", f"must be in (0, 1], got {self.leak}")
-        _check(0 < self.kl_fraction <= 1, "loop.kl_fraction", f"must be in (0, 1], got {self.kl_fraction}")
+        _within(self.gain, MIN_GAIN, 2, "loop.gain")
+        # under 0.01 the command is forgotten every frame: no integrator left
+        _within(self.leak, MIN_SHARE, 1, "loop.leak")
+        _within(self.kl_fraction, MIN_SHARE, 1, "loop.kl_fraction")
         _check(self.reconstructor in ("modal", "tikhonov"), "loop.reconstructor",
                f"must be 'modal' or 'tikhonov', got {self.reconstructor!r}")
         _within(self.tikhonov_alpha, 0, 1e6, "loop.tikhonov_alpha")
-        _check(0 < self.poke_amplitude_m <= 1e-6, "loop.poke_amplitude_m", "must be in (0, 1e-6] m")
+        # 1 pm: a push-pull's phase at the WFS is then about 1e-5 rad, still 1e8 times float64's rounding of the
+        # field; at 1e-300 m it rounds to nothing and the interaction matrix is zero (an SVD that cannot converge)
+        _within(self.poke_amplitude_m, 1e-12, 1e-6, "loop.poke_amplitude_m", " m")
         _check(self.bootstrap in ("none", "fit", "modulated"), "loop.bootstrap",
                f"must be 'none', 'fit' or 'modulated', got {self.bootstrap!r:.40}")
-        _check(0 < self.bootstrap_modulation_lambda_over_d <= 50, "loop.bootstrap_modulation_lambda_over_d",
-               f"must be in (0, 50] lambda/D, got {self.bootstrap_modulation_lambda_over_d}")
+        # the bootstrap's modulation is there to widen the pyramid's linear range: at least 1 lambda/D
+        _within(self.bootstrap_modulation_lambda_over_d, 1, 50, "loop.bootstrap_modulation_lambda_over_d", " lambda/D")
         _within(self.bootstrap_modulation_steps, 1, 256, "loop.bootstrap_modulation_steps")
         _check(isinstance(self.bootstrap_frames, int) and 1 <= self.bootstrap_frames <= 10**5, "loop.bootstrap_frames",
                f"must be an integer in [1, 100000], got {self.bootstrap_frames}")
-        _check(0 < self.bootstrap_gain <= 2, "loop.bootstrap_gain", f"must be in (0, 2], got {self.bootstrap_gain}")
+        _within(self.bootstrap_gain, MIN_GAIN, 2, "loop.bootstrap_gain")
 
 
 @dataclass(frozen=True)
@@ -314,11 +352,13 @@ class ScienceConfig:
         _within(self.wavelength_m, 1e-7, 1e-4, "science.wavelength_m", " m")
         _check(self.coronagraph in ("perfect", "lyot"), "science.coronagraph",
                f"must be 'perfect' or 'lyot', got {self.coronagraph!r}")
-        _check(0 < self.lyot_mask_radius_lambda_over_d <= 50, "science.lyot_mask_radius_lambda_over_d",
-               "must be in (0, 50]")
-        _check(0 < self.lyot_stop_fraction <= 1, "science.lyot_stop_fraction", "must be in (0, 1]")
+        # a mask under half a lambda/D blocks no starlight; a stop under a tenth of the pupil passes 1 % of the light
+        _within(self.lyot_mask_radius_lambda_over_d, 0.5, 50, "science.lyot_mask_radius_lambda_over_d", " lambda/D")
+        _within(self.lyot_stop_fraction, 0.1, 1, "science.lyot_stop_fraction")
         _within(self.focal_sampling, 2, 16, "science.focal_sampling")
-        _within(self.field_radius_lambda_over_d, 0, 200, "science.field_radius_lambda_over_d")
+        _check(self.field_radius_lambda_over_d == 0 or 1 <= self.field_radius_lambda_over_d <= 200,
+               "science.field_radius_lambda_over_d", f"must be 0 (1.5x the control radius) or in [1, 200], got "
+               f"{self.field_radius_lambda_over_d:g}")
         _within(self.strehl_every, 1, 10**6, "science.strehl_every")
 
 
@@ -424,8 +464,8 @@ class PO4AOConfig:
         _within(self.leaky_slope, 0, 1, "po4ao.leaky_slope")
         _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
                "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")
-        _check(0 < self.dynamics_lr <= 10, "po4ao.dynamics_lr", "must be in (0, 10]")
-        _check(0 < self.policy_lr <= 10, "po4ao.policy_lr", "must be in (0, 10]")
+        _within(self.dynamics_lr, MIN_RATE, 10, "po4ao.dynamics_lr")
+        _within(self.policy_lr, MIN_RATE, 10, "po4ao.policy_lr")
         _within(self.action_penalty, 0, 1e6, "po4ao.action_penalty")
         _within(self.grad_clip, 0, 1e6, "po4ao.grad_clip")
         _within(self.handover_dynamics_iterations, 0, 10**6, "po4ao.handover_dynamics_iterations")
@@ -436,7 +476,8 @@ class PO4AOConfig:
         _within(self.disagreement_penalty, 0, 1e6, "po4ao.disagreement_penalty")
         _check(self.dynamics_input in ("pol", "state"), "po4ao.dynamics_input",
                f"must be 'pol' or 'state', got {self.dynamics_input!r:.40}")
-        _check(0 < self.validation_fraction < 0.5, "po4ao.validation_fraction", "must be in (0, 0.5)")
+        _check(MIN_SHARE <= self.validation_fraction < 0.5, "po4ao.validation_fraction",
+               f"must be in [{MIN_SHARE:g}, 0.5), got {self.validation_fraction:g}")
         _check(0 <= self.handover_margin < 1, "po4ao.handover_margin", "must be in [0, 1)")
         _check(self.objective in ("model", "euclidean"), "po4ao.objective",
                f"must be 'model' or 'euclidean', got {self.objective!r:.40}")
@@ -532,18 +573,20 @@ class SupervisorConfig:
             _check(isinstance(getattr(self, name), int) and 1 <= getattr(self, name) <= 10**7, f"supervisor.{name}",
                    f"must be an integer in [1, 1e7], got {getattr(self, name)}")
         _check(1 < self.trip_ratio <= 1e6, "supervisor.trip_ratio", f"must be in (1, 1e6], got {self.trip_ratio}")
-        _check(self.spike_ratio >= self.trip_ratio, "supervisor.spike_ratio", "must be >= supervisor.trip_ratio")
-        _check(self.action_ratio > 0, "supervisor.action_ratio", "must be > 0")
-        _check(0 < self.stroke_fraction <= 1, "supervisor.stroke_fraction", "must be in (0, 1]")
-        _check(self.command_ratio > 1, "supervisor.command_ratio", "must be > 1")
-        _check(self.probation_ratio > 0, "supervisor.probation_ratio", "must be > 0")
-        _check(self.restore_ratio >= 1, "supervisor.restore_ratio", f"must be >= 1, got {self.restore_ratio}")
+        _check(self.trip_ratio <= self.spike_ratio <= 1e6, "supervisor.spike_ratio",
+               f"must be in [supervisor.trip_ratio, 1e6], got {self.spike_ratio:g}")
+        # ratios whose zero is refused: under 0.01 the supervisor trips on every frame
+        _within(self.action_ratio, MIN_SHARE, 1e6, "supervisor.action_ratio")
+        _within(self.stroke_fraction, MIN_SHARE, 1, "supervisor.stroke_fraction")
+        _check(1 < self.command_ratio <= 1e6, "supervisor.command_ratio",
+               f"must be in (1, 1e6], got {self.command_ratio:g}")
+        _within(self.probation_ratio, MIN_SHARE, 1e6, "supervisor.probation_ratio")
+        _within(self.restore_ratio, 1, 1e6, "supervisor.restore_ratio")
         _check(isinstance(self.restore_frames, int) and 0 <= self.restore_frames <= 10**4, "supervisor.restore_frames",
                f"must be an integer in [0, 1e4], got {self.restore_frames}")
         _check(isinstance(self.recapture_frames, int) and 0 <= self.recapture_frames <= 10**5,
                "supervisor.recapture_frames", f"must be an integer in [0, 1e5], got {self.recapture_frames}")
-        _check(0 < self.recapture_gain <= 2, "supervisor.recapture_gain",
-               f"must be in (0, 2], got {self.recapture_gain}")
+        _within(self.recapture_gain, MIN_GAIN, 2, "supervisor.recapture_gain")
         _check(1 < self.lost_ratio <= 1e6, "supervisor.lost_ratio", f"must be in (1, 1e6], got {self.lost_ratio}")
         _check(isinstance(self.lost_frames, int) and 1 <= self.lost_frames <= 10**5, "supervisor.lost_frames",
                f"must be an integer in [1, 1e5], got {self.lost_frames}")
@@ -570,8 +613,8 @@ class EvalConfig:
         _finite(self, "eval")
         _within(self.frames, 1, 10**7, "eval.frames")
         _within(self.settle_frames, 0, 10**7, "eval.settle_frames")
-        _check(1 <= len(self.gain_candidates) <= 64 and all(0 < g <= 2 for g in self.gain_candidates),
-               "eval.gain_candidates", "must be a list of 1 to 64 gains in (0, 2]")
+        _check(1 <= len(self.gain_candidates) <= 64 and all(MIN_GAIN <= g <= 2 for g in self.gain_candidates),
+               "eval.gain_candidates", f"must be a list of 1 to 64 gains in [{MIN_GAIN:g}, 2]")
         _within(self.gain_search_frames, 10, 10**6, "eval.gain_search_frames")
         _within(self.seed_offset, 0, 2**31 - 1, "eval.seed_offset")
 
@@ -596,8 +639,8 @@ class ModalIntegratorConfig:
                "modal_integrator.orders_per_group", f"must be an integer in [1, 256], got {self.orders_per_group}")
         for name in ("gain_candidates", "scale_candidates"):
             values = getattr(self, name)
-            _check(1 <= len(values) <= 64 and all(0 < g <= 2 for g in values), f"modal_integrator.{name}",
-                   "must be a list of 1 to 64 values in (0, 2]")
+            _check(1 <= len(values) <= 64 and all(MIN_GAIN <= g <= 2 for g in values), f"modal_integrator.{name}",
+                   f"must be a list of 1 to 64 values in [{MIN_GAIN:g}, 2]")
 
 
 @dataclass(frozen=True)
@@ -637,17 +680,17 @@ class EOFConfig:
                                                                for n in self.history_candidates),
                "eof.history_candidates", "must be a list of 1 to 16 integers in [1, 64]")
         _check(1 <= len(self.regularization_candidates) <= 16
-               and all(0 < a <= 1e6 for a in self.regularization_candidates),
-               "eof.regularization_candidates", "must be a list of 1 to 16 values in (0, 1e6]")
-        _check(1 <= len(self.gain_candidates) <= 16 and all(0 < g <= 1 for g in self.gain_candidates),
-               "eof.gain_candidates", "must be a list of 1 to 16 gains in (0, 1]")
+               and all(1e-12 <= a <= 1e6 for a in self.regularization_candidates),  # 1e-12: above float64 rounding
+               "eof.regularization_candidates", "must be a list of 1 to 16 values in [1e-12, 1e6]")
+        _check(1 <= len(self.gain_candidates) <= 16 and all(MIN_GAIN <= g <= 1 for g in self.gain_candidates),
+               "eof.gain_candidates", f"must be a list of 1 to 16 gains in [{MIN_GAIN:g}, 1]")
         _check(isinstance(self.neighbours, int) and 0 <= self.neighbours <= 10**4, "eof.neighbours",
                f"must be an integer in [0, 1e4], got {self.neighbours}")
         _within(self.refit_every_frames, 0, 10**7, "eof.refit_every_frames")
         _within(self.bootstrap_frames, 0, 10**6, "eof.bootstrap_frames")
         _within(self.buffer_frames, 100, 10**6, "eof.buffer_frames")
-        _check(0 < self.validation_fraction < 0.5, "eof.validation_fraction",
-               f"must be in (0, 0.5), got {self.validation_fraction}")
+        _check(MIN_SHARE <= self.validation_fraction < 0.5, "eof.validation_fraction",
+               f"must be in [{MIN_SHARE:g}, 0.5), got {self.validation_fraction:g}")
 
 
 @dataclass(frozen=True)
@@ -689,6 +732,10 @@ class Config:
     threads: ThreadsConfig = field(default_factory=ThreadsConfig)
 
     def __post_init__(self) -> None:
+        # the preset names cache files and run folders: a plain name, whatever file it was read from
+        _check(isinstance(self.preset, str) and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", self.preset) is not None
+               and ".." not in self.preset, "preset",
+               f"must be a plain name (letters, digits, '_', '-', '.'; 64 at most), got {ascii(self.preset)[:70]}")
         # Cross-section checks: the DM grid must cover the pupil.
         dm_extent = (self.dm.actuators_across - 1) * self.dm.pitch_m
         _check(self.po4ao.dynamics_input != "pol" or self.loop.delay_frames <= self.po4ao.history_act,
@@ -718,6 +765,17 @@ class Config:
             _check(self.telescope.pupil_pixels % self.wfs.subapertures == 0, "wfs.subapertures",
                    f"telescope.pupil_pixels ({self.telescope.pupil_pixels}) must be a multiple of it "
                    f"({self.wfs.subapertures})")
+            # A non-modulated pyramid spreads light outside each pupil image; with the images touching it interferes
+            # on the neighbours and the integrator integrates the even signal it adds: the loop runs away (`small`,
+            # searched gain: 1.8-2.8 um, Strehl 0.07-0.14; `tiny`: even/odd 0.22). 1.5 diameters apart it holds
+            # (`small`, 3000 frames from open loop at the searched gain 0.92: 53.6 nm with a 16 lambda/D field stop,
+            # 55.2 nm without; `vlt`: about 61 nm).
+            w = self.wfs
+            _check(w.modulation_lambda_over_d > 0 or w.pupil_separation >= NON_MODULATED_SEPARATION,
+                   "wfs.pupil_separation",
+                   f"a non-modulated pyramid (wfs.modulation_lambda_over_d=0) needs its pupil images apart, got "
+                   f"{w.pupil_separation:g} (1: touching): set wfs.pupil_separation={NON_MODULATED_SEPARATION:g} "
+                   f"(documented with wfs.field_stop_lambda_over_d={w.subapertures} and loop.bootstrap=modulated)")
 
     def to_dict(self) -> dict[str, Any]:
         from dataclasses import asdict

@@ -42,6 +42,29 @@ POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES, "geometry": GEOMETRY_POLICY
 """Episodes after the warm-up when ``--frames`` is not given (5 for the others)."""
 
 
+def grid_conditions(name: str, preset: str, config_file: str | None = None,
+                    base_overrides: tuple[str, ...] = ()) -> list[Any]:
+    """The conditions (:class:`.grid.Condition`) of grid experiment ``name`` on ``preset`` with the user's config
+    file and ``--set`` lines (the robustness and geometry grids follow the preset's winds), before any work: so
+    that ``--conditions`` is checked before a folder is made."""
+    if name not in GRIDS:
+        raise ValueError(f"{name}: not a grid experiment")
+    if name in ("robustness", "geometry"):
+        from ..config import load_config
+
+        cfg = load_config(preset, config_file, base_overrides)
+        if name == "robustness":
+            from .robustness import conditions
+        else:
+            from .geometry import conditions
+        return conditions(cfg)
+    if name == "cnn-table":
+        from .cnn_table import DESIGNS
+
+        return [d.condition for d in DESIGNS]
+    return [p.condition for p in PAPER[name].points]
+
+
 def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out: Path, **kw: Any) -> dict[str, Any]:
     """Run (or complete) experiment ``name``; ``kw`` as :func:`.grid.run_grid`'s optional arguments (``workers`` and
     ``only`` for the :data:`GRIDS` only)."""

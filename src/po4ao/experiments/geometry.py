@@ -24,7 +24,7 @@ import numpy as np
 from ..config import Config, load_config
 from ..sweep import Engine, run_tasks
 from ..threads import apply_threads, cpus_per_task, thread_environment
-from .grid import Condition, command_line, excess_removed, fmt, select, write_results
+from .grid import Condition, command_line, excess_removed, fmt, point_config, select, write_results
 
 DESCRIPTION = ("PO4AO, the tuned EOF and the reference across telescope, pitch, wind and sensor sampling, one "
                "factor at a time around small, plus a coarse 8 m geometry")
@@ -144,7 +144,7 @@ def run_geometry(preset: str, seeds: list[int], episodes: int, out: Path, worker
     cfg = load_config(preset, config_file, base_overrides)
     grid = select(conditions(cfg), only)
     for cond in grid:  # every point's config is valid before any work
-        load_config(preset, config_file, (*base_overrides, *cond.overrides))
+        point_config(preset, config_file, base_overrides, cond)
     runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
     out.mkdir(parents=True, exist_ok=True)
     header = {"experiment": "geometry", "preset": preset, "seeds": seeds, "episodes": episodes,

@@ -173,12 +173,43 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return {"runs": len(rows), "aborted": len(rows) - len(ok), **{k: stat(k) for k in AGGREGATED}}
 
 
+def parse_names(text: str, flag: str = "--conditions") -> list[str]:
+    """``"a,b,c"`` -> ``["a", "b", "c"]``, checked by :func:`check_names`."""
+    return check_names([n.strip() for n in text.split(",")], flag)
+
+
+def check_names(names: Sequence[str], flag: str = "--conditions") -> list[str]:
+    """Refuse, with a :class:`ConfigError` naming ``flag``, no names at all, an empty one (``a,,b``: a stray comma)
+    and one given twice."""
+    if not any(names):
+        raise ConfigError(f"{flag}: name at least one")
+    if not all(names):
+        raise ConfigError(f"{flag}: an empty name in {','.join(names)!r:.80} (a stray comma?)")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"{flag}: {', '.join(twice)[:80]} named twice; name each once")
+    return list(names)
+
+
 def select(conditions: Sequence[Condition], only: list[str] | None) -> list[Condition]:
-    grid = [c for c in conditions if not only or c.name in only]
-    if only and len(grid) != len(set(only)):
-        known = ", ".join(c.name for c in conditions)
-        raise ConfigError(f"--conditions: unknown name in {only}; known: {known}")
-    return grid
+    """The conditions named in ``only`` (None: all of them), in the grid's order; an empty ``only``, an empty name,
+    a name given twice or one the grid does not have is refused."""
+    if only is None:
+        return list(conditions)
+    check_names(only)
+    known = [c.name for c in conditions]
+    unknown = [n for n in only if n not in known]
+    if unknown:
+        raise ConfigError(f"--conditions: unknown {', '.join(unknown)[:80]}; known: {', '.join(known)}")
+    return [c for c in conditions if c.name in only]
+
+
+def point_config(preset: str, config_file: str | None, base_overrides: tuple[str, ...], cond: Condition) -> Config:
+    """The config of one grid point; a refusal names the field, then the condition."""
+    try:
+        return load_config(preset, config_file, (*base_overrides, *cond.overrides))
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (in condition {cond.name})") from None
 
 
 def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: list[int], episodes: int, out: Path,
@@ -197,7 +228,7 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
         cfg = load_config(preset, config_file, base_overrides)
     runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
     # every point's config is valid before any work
-    points = {cond.name: load_config(preset, config_file, (*base_overrides, *cond.overrides)) for cond in grid}
+    points = {cond.name: point_config(preset, config_file, base_overrides, cond) for cond in grid}
     out.mkdir(parents=True, exist_ok=True)
     results: list[dict[str, Any]] = []
     todo = []

@@ -153,6 +153,8 @@ def _figure(out: Path, res: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ..report import save_figure
+
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     for r in res["runs"]:
         z = np.load(Path(r["folder"]) / "modal_gains.npz")
@@ -165,5 +167,4 @@ def _figure(out: Path, res: dict[str, Any]) -> None:
         a.legend()
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "optical_gain.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "optical_gain.png")

@@ -4,13 +4,18 @@ it was trained on.
 ``meta.json`` is checked field by field on load (types, ranges, the record's lengths); the weights and the data set
 are read as plain tensors and arrays (no pickle runs, :mod:`po4ao.control.po4ao.checkpoint`). A checkpoint is bound
 to its loop: the actuator grid, the controlled modes' span, the delay and the leak it was trained on are stored, and
-a loop model that differs is refused in one line naming the field.
+a loop model that differs is refused in one line naming the field. The weights are bound to their ``meta.json``:
+``weights.pt`` carries its own copy of the config, the loop signature and the scale they were trained with
+(``trained_on``), and a ``meta.json`` that says otherwise (edited, or another checkpoint's) is refused naming the
+field. The data set ``buffer.npz`` must hold the episodes ``meta.json`` records (:func:`check_dataset`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +25,7 @@ import torch
 
 from ..config import Config, ConfigError, config_from_dict
 from ..control.po4ao import CheckpointError, PO4AOAgent, PolicySnapshot, load_checkpoint, save_checkpoint
+from ..io import plain_name, printable
 from ..loop import LoopModel
 from .state import PER_EPISODE, TrainingLog, TrainingState, Verified, build_learner
 
@@ -78,7 +84,55 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
             "loop_model": loop_signature(model), "generator_device": state.learner.generator.device.type,
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
                         "episode_ids": list(state.buffer.ids)}}
+    tensors["trained_on"] = trained_on(meta)
     save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
+
+
+BOUND = ("config", "loop_model", "scale_nm", "gain", "seed", "episodes_done")
+"""What the weights depend on (the bench's geometry and optics, the loop, the observations' scale, the policy's base
+gain) and which training they are (its seed, how far it went): stored in ``weights.pt`` as well as in ``meta.json``
+(:func:`check_bound`)."""
+
+
+def trained_on(meta: dict[str, Any]) -> dict[str, Any]:
+    """The weights' own copy of ``meta``'s :data:`BOUND` fields, as ``meta.json`` holds them (JSON types)."""
+    return json.loads(json.dumps({key: meta[key] for key in BOUND}))
+
+
+_MISSING = object()
+
+
+def _flat(value: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out.update(_flat(v, f"{prefix}.{k}"))
+        return out
+    return {prefix: value}
+
+
+def _show(value: Any) -> str:
+    return "nothing" if value is _MISSING else repr(str(value)[:40])
+
+
+def check_bound(bound: Any, meta: dict[str, Any], where: str) -> None:
+    """Refuse a ``meta.json`` that is not the one of these weights: each field of :data:`BOUND` must be what
+    ``weights.pt`` records (its ``trained_on``). A checkpoint saved before the weights carried it is accepted with a
+    warning (nothing binds its ``meta.json``)."""
+    if bound is None:
+        warnings.warn(f"{where}: weights.pt does not record what it was trained on (saved by an older po4ao); "
+                      "meta.json's config is trusted as it is", stacklevel=3)
+        return
+    if not isinstance(bound, dict):
+        raise CheckpointError(f"{where}: weights.pt: trained_on must be a mapping")
+    for key in BOUND:
+        theirs, ours = _flat(bound.get(key, _MISSING), key), _flat(meta.get(key, _MISSING), key)
+        for name in sorted(set(theirs) | set(ours)):
+            a, b = theirs.get(name, _MISSING), ours.get(name, _MISSING)
+            if a is _MISSING or b is _MISSING or json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
+                raise CheckpointError(f"{where}: {printable(name[:80])}: meta.json says {_show(b)}, the weights "
+                                      f"were trained with {_show(a)} (this meta.json is not the one saved with "
+                                      "weights.pt)")
 
 
 @dataclass
@@ -90,6 +144,19 @@ class SavedTraining:
     tensors: dict[str, Any]
     data: dict[str, np.ndarray] | None
     where: str = "meta.json"
+
+
+def check_dataset(saved: SavedTraining, empty: bool = False) -> None:
+    """Refuse to go on training from a checkpoint whose data set is missing while ``meta.json`` records one (the
+    data set would silently restart empty), unless ``empty`` says it may."""
+    dataset = saved.meta.get("dataset")
+    recorded = dataset.get("episodes") if isinstance(dataset, dict) else None
+    if recorded is None:  # older checkpoints: every episode done was kept (up to the capacity)
+        recorded = saved.meta.get("episodes_done", 0)
+    if saved.data is None and recorded and not empty:
+        raise CheckpointError(f"{Path(saved.where).parent / 'buffer.npz'}: missing, and meta.json records a data set "
+                              f"of {recorded} episodes; put it back, or resume with --empty-data-set "
+                              "(PO4AOController.load: empty_data_set=True) to go on with an empty one")
 
 
 def _is_int(v: Any) -> bool:
@@ -118,6 +185,14 @@ def validate_meta(meta: Any, where: str) -> None:
             raise bad(key, "is missing")
     if not isinstance(meta["config"], dict):
         raise bad("config", "must be a mapping")
+    preset = meta["config"].get("preset", "small")
+    if not plain_name(preset):  # it names cache files and run folders, and is printed
+        raise bad("config.preset", f"must be a preset name (letters, digits, '_', '-', '.'; 64 at most), got "
+                                   f"{str(preset)[:40]!r}")
+    dataset = meta.get("dataset")
+    if dataset is not None and not (isinstance(dataset, dict) and _is_int(dataset.get("episodes"))
+                                    and 0 <= dataset["episodes"] <= 10**7):
+        raise bad("dataset.episodes", "must be an integer in [0, 1e7]")
     if not (_is_int(meta["seed"]) and 0 <= meta["seed"] < 2**31):
         raise bad("seed", f"must be an integer in [0, 2^31), got {str(meta['seed'])[:40]!r}")
     if not (_finite_number(meta["gain"]) and 0 < meta["gain"] <= 2):
@@ -161,8 +236,8 @@ def validate_meta(meta: Any, where: str) -> None:
         if not isinstance(values, list):
             raise bad(f"log.{key}", "must be a list")
         if key == "events":
-            if not all(isinstance(e, dict) for e in values):
-                raise bad("log.events", "must be a list of mappings")
+            if not all(isinstance(e, dict) and isinstance(e.get("event"), str) for e in values):
+                raise bad("log.events", "must be a list of mappings with an 'event' text")
         elif key == "validation_loss_members":
             if not all(isinstance(v, list) and all(_is_number(x) for x in v) for v in values):
                 raise bad(f"log.{key}", "must be a list of lists of numbers")
@@ -199,12 +274,14 @@ def _with_old_defaults(config: Any, format_version: Any = 4) -> Any:
 
 def read_training(path: str | Path) -> SavedTraining:
     tensors, meta, data = load_checkpoint(path)
-    where = f"{path}/meta.json" if not str(path).endswith("meta.json") else str(path)
+    folder = Path(path) / "checkpoint" if (Path(path) / "checkpoint").is_dir() else Path(path)
+    where = str(folder / "meta.json") if not str(path).endswith("meta.json") else str(path)
     validate_meta(meta, where)
     try:
         cfg = config_from_dict(_with_old_defaults(meta["config"], meta.get("format_version")))
     except ConfigError as exc:
         raise CheckpointError(f"{where}: config: {exc}") from None
+    check_bound(tensors.get("trained_on"), meta, where)
     groups = ["policy", "dynamics", "policy_optimizer", "dynamics_optimizer"]
     for group in groups + (["verified_policy"] if meta.get("verified") is not None else []):
         if group not in tensors:
@@ -278,6 +355,10 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = No
             raise CheckpointError(f"buffer.npz lacks {exc}") from None
         except ValueError as exc:
             raise CheckpointError(f"buffer.npz: {exc}") from None
+        recorded = meta.get("dataset", {}).get("episode_ids") if isinstance(meta.get("dataset"), dict) else None
+        if recorded is not None and recorded != list(buffer.ids):
+            raise CheckpointError(f"buffer.npz: holds {len(buffer)} episodes ({str(list(buffer.ids))[:40]}), "
+                                  f"{saved.where} records {str(recorded)[:40]}: not this checkpoint's data set")
     done = int(meta["episodes_done"])
     log = TrainingLog.from_dict(meta["log"], done)
     if len(log.integrator_reward) > done:  # a version-2 checkpoint written inside a segment

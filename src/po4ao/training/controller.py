@@ -30,7 +30,7 @@ from ..control.po4ao.trainer import RoundStats
 from ..control.supervisor import Supervisor
 from ..controllers import LoopController
 from ..loop import LoopModel
-from .checkpoint import read_training, resume_state, write_checkpoint
+from .checkpoint import check_dataset, read_training, resume_state, write_checkpoint
 from .state import TrainingLog, TrainingState, Verified, episode_power
 
 EpisodeCallback = Callable[[int, Episode, RoundStats], None]
@@ -228,15 +228,17 @@ class PO4AOController(LoopController):
     @classmethod
     def load(cls, path: str | Path, model: LoopModel, command: np.ndarray | None = None,
              checkpoint: str | Path | None = None, device: str | None = None, clock: SimulatedClock | None = None,
-             **settings: Any) -> PO4AOController:
+             empty_data_set: bool = False, **settings: Any) -> PO4AOController:
         """Resume a training saved by :meth:`save` on ``model`` (refused, naming the field, if the checkpoint was
         trained on another grid, another set of controlled modes or another delay). ``settings`` may replace the
-        checkpoint's ``config`` (:class:`PO4AOConfig`) and ``supervisor`` sections."""
+        checkpoint's ``config`` (:class:`PO4AOConfig`) and ``supervisor`` sections. A checkpoint whose data set
+        (``buffer.npz``) is missing is refused unless ``empty_data_set`` (the data set then starts empty)."""
         unknown = set(settings) - {"config", "supervisor"}
         if unknown:
             raise TypeError(f"load: unknown setting {min(unknown)!r}; only 'config' and 'supervisor' replace "
                             "the checkpoint's")
         saved = read_training(path)
+        check_dataset(saved, empty_data_set)
         for name in ("config", "supervisor"):
             if name in settings and settings[name] is not None:
                 section = "po4ao" if name == "config" else "supervisor"

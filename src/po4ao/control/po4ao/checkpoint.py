@@ -1,6 +1,7 @@
 """Checkpoints: weights and optimiser states (tensors only), metadata as JSON, the data set as plain arrays.
 
-Written to a temporary folder and renamed into place, so a crash leaves the previous checkpoint whole.
+Written to a temporary folder and renamed into place, so a crash leaves the previous checkpoint whole, and so does
+a write that fails (a full disk): it is a :class:`~po4ao.io.WriteError` naming the file.
 Loading uses ``torch.load(weights_only=True)`` and ``np.load(allow_pickle=False)``: a file carrying a
 pickled object is refused, never executed.
 """
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ...io import atomic_write_text, make_temp_dir, save_npz
+from ...io import atomic_write_text, make_temp_dir, save_npz, write_error
 
 FORMAT_VERSION = 4
 """2: the policy carries its integrator base gain; the data set its held-out windows. 3: the integrator
@@ -39,16 +40,24 @@ class CheckpointError(ValueError):
 def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, Any],
                     data: dict[str, np.ndarray] | None = None) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    recover_checkpoint(path)
-    tmp = make_temp_dir(path)
-    old = None
     try:
-        torch.save(tensors, tmp / WEIGHTS)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recover_checkpoint(path)
+        tmp = make_temp_dir(path)
+    except OSError as exc:
+        raise write_error(path, exc) from None
+    old = None
+    name = WEIGHTS  # the file being written, for the message if the machine refuses it
+    try:
+        with open(tmp / WEIGHTS, "wb") as f:  # a file object: a failed write is an OSError (torch's own writer
+            torch.save(tensors, f)  # raises a RuntimeError without the reason)
         if data is not None:
+            name = DATA
             save_npz(tmp / DATA, data, compressed=False)
         # meta.json last: a folder with it is complete (recover_checkpoint relies on that)
+        name = META
         atomic_write_text(tmp / META, json.dumps({"format_version": FORMAT_VERSION, **meta}, indent=2))
+        name = ""
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             if old.exists():
@@ -58,10 +67,12 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
         os.replace(tmp, path)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if old is not None and old.is_dir() and not path.exists():
             os.replace(old, path)  # an exception inside the swap: the previous checkpoint goes back
+        if isinstance(exc, OSError):  # the previous checkpoint stands
+            raise write_error(path / name if name else path, exc) from None
         raise
     return path
 
