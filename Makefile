@@ -3,7 +3,7 @@ VENV   ?= .venv
 PYTHON ?= python3
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test setup bench clean
+.PHONY: demo test docs setup bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	# the CPU build of torch first (on local disk here); an unpinned torch would pull a CUDA build
 	$(VENV)/bin/python -m pip install --quiet torch==2.13.0
 	# the extras' tests run in CI too: install them with the dev tools
-	$(VENV)/bin/python -m pip install --quiet -e '.[dev,ray,onnx]'
+	$(VENV)/bin/python -m pip install --quiet -e '.[dev,ray,onnx,docs,tensorboard]'
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
@@ -22,9 +22,15 @@ demo: $(STAMP)
 
 # one BLAS/OpenMP thread: the simulation's small products only wait on threads (measured 1,267 s -> 68 s)
 test: $(STAMP)
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks tools
 	$(VENV)/bin/mypy src
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV)/bin/python -m pytest
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir .site-check
+	rm -rf .site-check
+
+# the docs site (strict: a broken link or reference fails), into site/
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/frame_cost.py
@@ -33,4 +39,4 @@ bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/paired_threads.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache site .site-check

@@ -88,3 +88,71 @@ def test_the_concurrent_example_starts_and_stops_its_learner():
     exec(compile(block, "docs/your-loop.md", "exec"), namespace)  # noqa: S102 - the project's own documentation
     ctl = namespace["ctl"]
     assert ctl.concurrent and len(ctl.frame_versions) == 5 and ctl.training.learning.process is None  # stopped
+
+
+ROOT = DOCS.parent
+
+
+def test_the_quickstart_tutorial_runs_and_learns(capsys):
+    """docs/tutorials/quickstart.md's Python block, as written, on `tiny`: PO4AO takes the loop and leaves less
+    observed power than the integrator on the same turbulence and noise."""
+    torch.set_num_threads(1)
+    namespace: dict = {}
+    block = _python_blocks("tutorials/quickstart.md")[0]
+    exec(compile(block, "docs/tutorials/quickstart.md", "exec"), namespace)  # noqa: S102 - the project's own docs
+    assert namespace["ctl"].handed_over
+    printed = capsys.readouterr().out
+    ratio = float(re.search(r"PO4AO / integrator power: ([0-9.]+)", printed).group(1))
+    assert ratio < 1.0, printed
+
+
+def test_the_references_cover_every_config_field_and_every_flag():
+    """The generated configuration and CLI references name every field of every section and every flag of every
+    command: nothing to keep in step by hand."""
+    import argparse
+    import dataclasses
+    import importlib.util
+    import typing
+
+    from po4ao.cli import build_parser
+    from po4ao.config.schema import Config
+
+    spec = importlib.util.spec_from_file_location("docs_reference", ROOT / "tools" / "docs_reference.py")
+    ref = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ref)
+    config = ref.config_reference()
+
+    def walk(cls, prefix):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                assert f"## `{prefix}{f.name}`" in config, f.name
+                yield from walk(hints[f.name], f"{prefix}{f.name}.")
+            elif prefix:
+                yield f.name
+
+    names = list(walk(Config, ""))
+    assert len(names) > 100
+    for name in names:
+        assert f"| `{name}` |" in config, name
+    assert "| `r0_m` | `float` | `0.16` | Fried parameter" in config  # the field's own default and docstring
+    cli = ref.cli_reference()
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sub in subs.choices.items():
+        assert f"## `po4ao {name}`" in cli
+        for action in sub._actions:
+            for flag in action.option_strings:
+                assert flag in cli, (name, flag)
+
+
+def test_readme_and_docs_links_resolve():
+    """Every relative link of the README points at a file of the repository (the site's own links are checked by
+    `mkdocs build --strict` in `make test`), and the README stays a front page."""
+    text = (ROOT / "README.md").read_text()
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
+    assert len(links) > 10
+    for target in links:
+        if not target.startswith(("http://", "https://")):
+            assert (ROOT / target).exists(), target
+    assert len(text.splitlines()) <= 150

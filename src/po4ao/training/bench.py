@@ -67,7 +67,7 @@ def _mean(values: list[float], start: int, frames: int) -> float:
 
 
 def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int, progress: bool = False,
-                  checkpoint_dir: Path | None = None) -> np.ndarray:
+                  checkpoint_dir: Path | None = None, tensorboard: Path | None = None) -> np.ndarray:
     """``episodes`` more episodes of Algorithm 1 on this segment's turbulence, after the integrator baseline for
     the same frames on the same turbulence and noise (replayed: a simulator diagnostic). Returns the policy version
     that drove each frame (-1: the integrator). A concurrent training's learner is stopped at the end, after its
@@ -98,6 +98,12 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
                         fallback=int(log.fallback_frames[-1]), train=f"{stats.seconds:.1f}s")
 
     ctl.on_episode(truth)
+    board = None
+    if tensorboard is not None:  # after `truth`: each episode's point has the replayed baseline in it
+        from ..tensorboard import TensorBoardLog
+
+        board = TensorBoardLog(tensorboard)
+        board.attach(ctl)
     ctl.checkpoint = checkpoint_dir
     first = len(ctl.frame_versions)
     try:
@@ -107,6 +113,8 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
     finally:
         ctl.training.learning.close()  # interrupted: stop a learner process at once (the last checkpoint stands)
         bar.close()
+        if board is not None:
+            board.close()
     return ctl.frame_versions[first:]
 
 
@@ -147,10 +155,11 @@ def final_evaluation(state: TrainingState, env: LoopEnv, cfg: Config, frames: in
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
                  progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,
-                 env: LoopEnv | None = None) -> dict:
+                 env: LoopEnv | None = None, tensorboard: Path | None = None) -> dict:
     """One ``po4ao train``: build (or resume) the training, run ``episodes`` of Algorithm 1 with checkpoints in
     ``out/checkpoint``, evaluate, and write the run folder. Returns the summary. ``env``: ``cfg``'s calibrated
-    bench when the caller already has it (made here otherwise)."""
+    bench when the caller already has it (made here otherwise). ``tensorboard``: a folder for each episode's scalars
+    (:mod:`po4ao.tensorboard`)."""
     t0 = time.perf_counter()
     env = env if env is not None else make_env(cfg, cache_dir)
     search = None
@@ -159,7 +168,8 @@ def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: st
     else:
         ctl, search = new_controller(cfg, env, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
-    versions = train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint")
+    versions = train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint",
+                             tensorboard=tensorboard)
     evaluation, arrays = final_evaluation(ctl.state, env, cfg, cfg.eval.frames, progress) if evaluate else (None, {})
     arrays["train_policy_version"] = versions
     summary = build_summary(ctl.state, cfg, env, evaluation, cfg.eval.frames, search)
