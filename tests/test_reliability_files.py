@@ -4,6 +4,7 @@ what they were trained on; nothing is lost silently (a missing data set, two com
 disk leaves one line, no temporaries and the previous checkpoint whole."""
 
 import contextlib
+import copy
 import errno
 import io
 import json
@@ -112,8 +113,13 @@ def test_text_from_a_file_is_escaped_on_the_terminal(checkpoint, tmp_path):
 def test_a_bad_preset_never_names_a_cache_file_or_run_folder(tiny_cfg, tmp_path):
     import dataclasses
 
+    from po4ao.config import ConfigError
+
     for bad in ("../x", "/abs", "a/b", "..", "x\x1b", ""):
-        cfg = dataclasses.replace(tiny_cfg, preset=bad)
+        with pytest.raises(ConfigError, match="preset: must be a plain name"):  # refused where a config is made
+            dataclasses.replace(tiny_cfg, preset=bad)
+        cfg = copy.copy(tiny_cfg)
+        object.__setattr__(cfg, "preset", bad)  # past that check: the cache's own refuses it too
         with pytest.raises(CacheError, match="not a plain name"):
             cache_path(cfg, tmp_path)
         with pytest.raises(ValueError, match="not a plain name"):
