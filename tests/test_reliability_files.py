@@ -6,7 +6,6 @@ disk leaves one line, no temporaries and the previous checkpoint whole."""
 import contextlib
 import copy
 import errno
-import io
 import json
 import os
 import shutil
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_hostile_input import _run_cli as _cli  # (exit code, stderr lines) of one CLI call
 
 from po4ao.calibration import CacheError, cache_path
 from po4ao.cli import main
@@ -35,16 +35,6 @@ FAST = ["--preset", "tiny", "--set", "po4ao.episode_frames=40", "--set", "po4ao.
         "--set", "threads.training=1", "--quiet", "--no-eval"]
 RESUME = ["--frames", "40", "--quiet", "--no-eval"]
 RUN = ["run", "--preset", "tiny", "--frames", "50", "--gain", "0.5", "--quiet"]
-
-
-def _cli(argv):
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        try:
-            code = main(argv)
-        except SystemExit as exc:  # argparse
-            code = exc.code
-    return code, err.getvalue().strip().splitlines()
 
 
 def _tree(root):
