@@ -257,17 +257,6 @@ class NumpyStep:
             raise StepFileError(f"{path}: not a readable step file ({str(exc).splitlines()[0][:120]})") from None
         return cls(arrays, str(path))
 
-    def flops(self) -> dict[str, int]:
-        """Multiply-adds x 2 per frame of :meth:`prepare` and :meth:`finish` (products only)."""
-        cells = self.grid_shape[0] * self.grid_shape[1]
-        f1 = self._w_new.shape[0]
-        first_old = 2 * 9 * (self.k + self.m - 1) * f1 * cells
-        conv = first_old + 2 * 9 * f1 * cells + sum(2 * w.shape[0] * (w.shape[1] - 1) * cells for w in self._mid)
-        conv += 2 * 9 * self._w_last.shape[1] * cells
-        rec = 0 if self.reconstructor is None else 2 * self.reconstructor.size
-        proj = 2 * (self._left.size + self._right.size)
-        return {"prepare": first_old, "finish": conv - first_old + rec + proj, "total": conv + rec + proj}
-
 
 def _layers(a: dict[str, np.ndarray]) -> int:
     n = 0
