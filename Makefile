@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	# the CPU build of torch first (on local disk here); an unpinned torch would pull a CUDA build
 	$(VENV)/bin/python -m pip install --quiet torch==2.13.0
 	# the extras' tests run in CI too: install them with the dev tools
-	$(VENV)/bin/python -m pip install --quiet -e '.[dev,ray,onnx,docs,tensorboard]'
+	$(VENV)/bin/python -m pip install --quiet -e '.[dev,ray,onnx,docs,tensorboard,rtc,aot,pyrtc]'
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 

@@ -49,6 +49,8 @@ nav:
       - Honest peers (compare): tutorials/peers.md
       - The paper's experiments: tutorials/paper.md
       - Real time: tutorials/realtime.md
+      - Behind real-time software (hil): tutorials/rtc.md
+      - PO4AO on pyRTC: tutorials/pyrtc.md
   - Concepts:
       - Benches, units and conventions: concepts/benches.md
       - Bad input and crashes: concepts/reliability.md

@@ -373,7 +373,7 @@ def test_compare_refuses_bad_lists_before_any_folder(extra, flag, tmp_path, caps
 
 
 def test_the_bounds_are_in_the_help(capsys):
-    from po4ao.cli import MAX_SEEDS, MAX_WORKERS
+    from po4ao.cli_base import MAX_SEEDS, MAX_WORKERS
 
     with pytest.raises(SystemExit):
         main(["experiment", "--help"])

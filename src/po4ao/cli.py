@@ -1,4 +1,5 @@
-"""Command line: ``po4ao presets | calibrate | run | train | evaluate | export | experiment | compare``.
+"""Command line: ``po4ao presets | calibrate | run | train | evaluate | export | experiment | compare``, and the
+real-time path ``serve-bench | control | hil`` (:mod:`po4ao.cli_rtc`).
 
 Bad input (config values, files, checkpoints) prints one line naming the field or file and exits 2.
 Run folders are written to a temporary sibling and renamed into place at the end, so an interrupted
@@ -10,57 +11,32 @@ from __future__ import annotations
 
 import argparse
 import errno
-import json
 import sys
 import warnings
-from contextlib import ExitStack
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
-from .io import WriteError, atomic_write_text, check_output_dir, claim, printable, remove_stale, save_npz, staged_dir
+from .cli_base import (
+    _CLAIMS,
+    MAX_WORKERS,
+    CLIError,
+    _claim,
+    _common,
+    _episodes,
+    _load_cfg,
+    _Parser,
+    _positive,
+    _preflight,
+    _seed,
+    _seeds,
+    _writable,
+    _write_summary,
+)
+from .cli_rtc import COMMANDS as RTC_COMMANDS
+from .cli_rtc import add_parsers as add_rtc_parsers
+from .io import WriteError, atomic_write_text, check_output_dir, printable, remove_stale, save_npz, staged_dir
 from .registry import DEFAULT_COMPARISON, runnable
 from .sweep import ENGINES, Engine, EngineError
-
-
-class CLIError(Exception):
-    """A user error: printed as one line, exit code 2."""
-
-
-_CLAIMS = ExitStack()
-"""The outputs this command holds (:func:`_claim`), released when :func:`main` returns."""
-
-
-def _claim(out: Path) -> None:
-    """Claim ``out`` for the rest of the command: another po4ao command writing there is refused in one line (a
-    killed one's claim dies with it)."""
-    _CLAIMS.enter_context(claim(out, CLIError))
-
-
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="small", help="built-in preset (see `po4ao presets`); default: small")
-    p.add_argument("--config", default=None, metavar="FILE.yaml", help="YAML file of overrides, by section")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override one field (repeatable, at most 256 times), e.g. --set wfs.magnitude=9")
-    p.add_argument("--cache-dir", default=None, help="calibration cache folder (default: $PO4AO_CACHE or "
-                                                     "~/.cache/po4ao)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (``po4ao: error: ...``) and exit 2, like every other user error."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"po4ao: error: {message}\n")
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:  # also an integer of thousands of digits
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r:.40}") from None
-    if not 0 <= value < 2**31:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {text:.40}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=2000, help="frames to run, 1 to 1e8 (default: 2000)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="run folder (default runs/{preset}__{controller}__{seed}__{time})")
+    p.add_argument("--telemetry", default=None, metavar="FILE.fits",
+                   help="also write the run's telemetry (signals, commands, the loop's matrices, the atmosphere) to "
+                        "FILE as an AOT file (the aot extra)")
 
     p = sub.add_parser("train", help="train PO4AO and compare it with the well-tuned integrator")
     _common(p)
@@ -158,72 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input", choices=("signals", "observation"), default="signals",
                    help="what the step takes: sensor signals (it reconstructs) or the observation o_t = R s_t")
     p.add_argument("--cache-dir", default=None)
+
+    add_rtc_parsers(sub)
     return ap
-
-
-MAX_FRAMES = 10**8
-"""The most frames one command runs (28 hours of a 1 kHz loop; days of simulation on a CPU)."""
-
-
-def _positive(name: str, value: int | None, high: int = MAX_FRAMES) -> None:
-    if value is not None and not 1 <= value <= high:
-        raise CLIError(f"--{name}: must be in [1, {high}], got {str(value)[:40]}")
-
-
-MAX_SEEDS = 64
-"""The most ``--seeds`` one command takes: each is a whole training (or a comparison of every controller)."""
-MAX_WORKERS = 64
-"""The most ``--workers`` (processes, or tasks of a local Ray instance) an experiment runs at once."""
-
-
-def _seeds(seeds: list[int]) -> list[int]:
-    """``--seeds``, refused when there are more than :data:`MAX_SEEDS` or one is named twice."""
-    if len(seeds) > MAX_SEEDS:
-        raise CLIError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
-    twice = sorted({s for s in seeds if seeds.count(s) > 1})
-    if twice:
-        raise CLIError(f"--seeds: {', '.join(map(str, twice[:5]))} named twice; name each seed once")
-    return list(seeds)
-
-
-def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ignore[no-untyped-def]
-    """What can be checked before any expensive step: memory for this bench and these frames, the cache folder and
-    the calibration file (writable if it is to be built)."""
-    from .calibration import check_cache, default_cache_dir
-    from .config.schema import check_memory
-
-    check_memory(cfg, frames)
-    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    flag = "--cache-dir" if cache_dir is not None else "calibration cache ($PO4AO_CACHE)"
-    for p in (folder, *folder.parents):
-        if p.exists() and not p.is_dir():
-            raise CLIError(f"{flag} {folder}: {p} is not a folder")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise CLIError(f"{flag} {folder}: cannot be created ({exc.strerror or exc})") from None
-    check_cache(cfg, cache_dir)
-
-
-def _writable(out: Path) -> None:
-    """Prove ``out`` (a folder written in place, as training's) writable before any work, without creating it: the
-    work creates it, after its own checks, so a command refused on the way leaves no empty folder behind."""
-    import tempfile
-
-    folder = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())  # it, or where it will be made
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as exc:
-        raise CLIError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
-
-
-def _episodes(frames: int | None, default_episodes: int, episode_frames: int) -> int:
-    """Whole episodes in ``--frames`` (``default_episodes`` when not given); at least one."""
-    frames = frames if frames is not None else default_episodes * episode_frames
-    if frames < episode_frames:
-        raise CLIError(f"--frames: {frames} is less than one episode ({episode_frames} frames)")
-    return frames // episode_frames
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
@@ -232,16 +148,6 @@ def cmd_presets(args: argparse.Namespace) -> int:
     for name, desc in list_presets().items():
         print(f"{name:8s} {desc}")
     return 0
-
-
-def _load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
-    """The config of ``args``; ``protocol``: an experiment's own overrides, before the user's (which win)."""
-    from .config import load_config
-    from .threads import apply_threads
-
-    cfg = load_config(args.preset, args.config, (*protocol, *args.overrides))
-    apply_threads(cfg.threads)
-    return cfg
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -256,10 +162,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
           f"{cal.n_controlled} controlled, {cal.reconstructor.shape[1]} sensor signals")
     print(f"calibration: {cache_path(cfg, args.cache_dir)}")
     return 0
-
-
-def _write_summary(path: Path, summary: dict) -> None:
-    atomic_write_text(path, json.dumps(summary, indent=2, allow_nan=True))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -284,6 +186,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not MIN_GAIN <= gain <= 2:  # as loop.gain
             raise CLIError(f"--gain: must be in [{MIN_GAIN:g}, 2], got {gain:g}")
     _preflight(cfg, args.cache_dir)
+    aot = _telemetry_target(args.telemetry, args.controller)
     target = run_dir(args.out, cfg.preset, args.controller, args.seed)
     check_output_dir(target, error=CLIError)
     _claim(target)
@@ -300,8 +203,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         setup = Setup(gain if gain is not None else cfg.loop.gain, env, cfg, args.seed, not args.quiet)
         controller = build(args.controller, setup)  # the tuned ones record and fit on this seed first
         try:
-            tel, summ = run_controller(env, controller, args.frames, args.seed, cfg.eval.frames,
-                                       progress=not args.quiet)
+            with _recording(env, aot) as rec:
+                tel, summ = run_controller(env, controller, args.frames, args.seed, cfg.eval.frames,
+                                           progress=not args.quiet)
         except NonFiniteAction as exc:
             raise CLIError(f"{args.controller} diverged: {exc}; nothing was written") from None
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
@@ -312,11 +216,46 @@ def cmd_run(args: argparse.Namespace) -> int:
         save_npz(tmp / "telemetry.npz", tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
         run_figures(tmp)
+        if aot is not None:
+            from .telemetry import write_aot
+
+            write_aot(rec.telemetry(args.controller, gain if args.controller == "integrator" else None), aot)
     print(f"{args.controller} on {cfg.preset}: residual {summary['residual_rms_nm']:.1f} nm RMS, "
           f"Strehl {summary['strehl']:.3f} at {cfg.science.wavelength_m * 1e6:.2f} um"
           + (f", gain {gain:.2f}" if gain is not None else ""))
-    print(f"report: {target}")
+    print(f"report: {target}" + (f"; telemetry: {aot}" if aot is not None else ""))
     return 0
+
+
+def _telemetry_target(text: str | None, controller: str) -> Path | None:
+    """``run --telemetry FILE``: the aot extra installed, a controller that sends commands, FILE in a folder that can
+    be written (checked before any work)."""
+    if text is None:
+        return None
+    from .telemetry import EXTRA
+
+    if controller == "ideal":
+        raise CLIError("--telemetry: the reference moves the bench by itself (no command is sent); record another "
+                       "controller")
+    try:
+        import aotpy  # noqa: F401
+    except ImportError:
+        raise CLIError(f"--telemetry {text}: needs the aotpy package ({EXTRA})") from None
+    out = Path(text)
+    if not text.strip() or out.is_dir():
+        raise CLIError(f"--telemetry {text!r}: name the file to write")
+    if not out.parent.is_dir():
+        raise CLIError(f"--telemetry {out}: the folder {out.parent} does not exist")
+    return out
+
+
+def _recording(env: Any, aot: Path | None) -> Any:
+    """A recording of ``env``'s frames when telemetry is asked for (:func:`po4ao.recording.recording`)."""
+    from contextlib import nullcontext
+
+    from .recording import recording
+
+    return recording(env) if aot is not None else nullcontext()
 
 
 def _check_devices(cfg: Any) -> None:
@@ -604,7 +543,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, "train": cmd_train,
             "evaluate": cmd_evaluate, "export": cmd_export, "compare": cmd_compare,
-            "experiment": cmd_experiment}
+            "experiment": cmd_experiment, **RTC_COMMANDS}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -613,7 +552,12 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     previous = _terminate_cleanly()
-    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError, WriteError)
+    from .loop import LoopModelError
+    from .rtc.session import SessionError
+    from .rtc.streams import StreamError
+
+    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError, WriteError,
+                                                    LoopModelError, SessionError, StreamError)
     try:
         from .control.po4ao.checkpoint import CheckpointError
 

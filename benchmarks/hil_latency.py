@@ -1,0 +1,77 @@
+"""Hardware in the loop on this machine: `po4ao hil` runs (the bench and the controller in two processes, talking
+through shared memory), and what each costs in loop latency, jitter and missed frames.
+
+    python benchmarks/hil_latency.py [--cases tiny:integrator:0 small:po4ao:50 ...] [--frames N] [--out NAME]
+
+A case is PRESET:CONTROLLER:RATE_HZ[:FRAMES] (0: lock-step; FRAMES: default --frames). The integrator gain (PO4AO's
+base and fallback) is the tuned one where it is known (--gain PRESET=G; `small`: 0.897, its gain search's choice),
+else the configuration's loop.gain. Writes benchmarks/results/hil_latency.json with each case's
+`hil.json` headline (and the load average when it ran: this 2-core machine is shared, say so beside a number).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, write_json
+
+DEFAULT = ["tiny:integrator:0", "tiny:integrator:100", "tiny:po4ao:100", "small:integrator:0", "small:integrator:40",
+           "small:po4ao:40:9000"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", nargs="+", default=DEFAULT)
+    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="passed to every run")
+    ap.add_argument("--gain", nargs="*", default=["small=0.897"], metavar="PRESET=G")
+    ap.add_argument("--out", default="hil_latency.json")
+    args = ap.parse_args()
+    gains = dict(g.split("=") for g in args.gain)
+    results = []
+    for case in args.cases:
+        preset, controller, rate, *rest = case.split(":")
+        frames = int(rest[0]) if rest else args.frames
+        with tempfile.TemporaryDirectory() as d:
+            out = Path(d) / "hil"
+            load0 = os.getloadavg()
+            t0 = time.perf_counter()
+            cmd = [sys.executable, "-m", "po4ao", "hil", "--preset", preset, "--controller", controller, "--frames",
+                   str(frames), "--rate-hz", rate, "--out", str(out), "--quiet",
+                   *(["--gain", gains[preset]] if preset in gains else []),
+                   *[x for o in args.overrides for x in ("--set", o)]]
+            r = subprocess.run(cmd, check=False, capture_output=True, text=True)
+            if r.returncode != 0:
+                print(f"{case}: failed ({r.returncode}): {r.stderr.strip()[-400:]}")
+                continue
+            h = json.loads((out / "hil.json").read_text())
+        keep = {k: h[k] for k in ("clock", "latency_ms", "jitter", "missed_frames", "missed_fraction", "overruns",
+                                  "achieved_rate_hz", "controller_compute_ms", "frames_skipped_by_controller",
+                                  "residual_rms_nm", "residual_rms_nm_last_quarter", "events")}
+        po = h["control"].get("po4ao")
+        if po:
+            keep["po4ao"] = {k: po[k] for k in ("frames_by_policy", "frames_by_integrator", "handed_over",
+                                                "policy_version", "episodes_done")}
+        results.append({"case": case, "preset": preset, "controller": controller, "rate_hz": float(rate),
+                        "gain": float(gains[preset]) if preset in gains else None,
+                        "frames": frames, "seconds": time.perf_counter() - t0,
+                        "load_average_before": load0, "load_average_after": os.getloadavg(), **keep})
+        lat, per = keep["latency_ms"], keep["jitter"]["period_ms"]
+        print(f"{case}: latency median {lat['median']:.3f} p99 {lat['p99']:.3f} worst {lat['worst']:.3f} ms; period "
+              f"std {keep['jitter']['period_std_ms']:.3f} worst {per['worst']:.2f} ms; missed {keep['missed_frames']} "
+              f"({100 * keep['missed_fraction']:.2f} %), overruns {keep['overruns']}; residual "
+              f"{keep['residual_rms_nm']:.1f} nm (last quarter {keep['residual_rms_nm_last_quarter']:.1f})" + (f"; policy drove {po['frames_by_policy']}" if po else ""),
+              flush=True)
+        write_json(args.out, {"machine": machine(), "results": results})  # after every case: a long run keeps its cases
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""The three processes of a hardware-in-the-loop run, as functions: :func:`serve_bench` (the simulated bench behind
+its streams), :func:`run_control` (a controller closing the loop through them) and :func:`run_hil` (both, started
+as separate processes, and their timing in one report).
+
+Files of a served bench's folder: ``loop_model.fits`` (its calibration: what the controller is given),
+``bench.json`` (the streams, written once they are up), and at the end ``bench_report.json`` (timing, missed
+frames, events; the true residual for reports) and ``bench_telemetry.npz`` (per frame: signals, the applied
+command, times). A controller's folder: ``control_report.json`` and, for PO4AO, its ``checkpoint``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..io import atomic_write_text, save_npz
+from .server import ServeSettings, serve, summarise
+from .streams import StreamNames, check_prefix
+
+CONTROLLERS = ("integrator", "po4ao")
+BENCH_LOST = 3
+"""``po4ao control``'s exit status when the bench was lost (its report is still written)."""
+
+
+class SessionError(RuntimeError):
+    """A hardware-in-the-loop run could not be carried out; the message says which side and why."""
+
+
+def _json(path: Path, data: dict[str, Any]) -> None:
+    atomic_write_text(path, json.dumps(data, indent=1, default=float) + "\n")
+
+
+def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSettings, out: Path,
+                log: Callable[[str], None] = print, progress: bool = False, telemetry: Path | None = None,
+                ) -> dict[str, Any]:
+    """Serve ``cfg``'s simulated bench behind the streams ``prefix`` until its frames are run; write its folder
+    ``out`` (see the module) and return its report. ``telemetry``: also write the run as an AOT file there (the
+    ``aot`` extra): each frame's signals and the command the mirror got, the loop's matrices, the atmosphere."""
+    from ..sim import make_loop
+
+    names = StreamNames(check_prefix(prefix))
+    loop: Any = make_loop(cfg, cache_dir, progress=progress)
+    if telemetry is not None:
+        from ..recording import TelemetryRecorder
+
+        loop = TelemetryRecorder(loop)
+    out.mkdir(parents=True, exist_ok=True)
+    loop.model.save(out / "loop_model.fits")
+    _json(out / "bench.json", {"streams": prefix, "pid": os.getpid(), "preset": cfg.preset,
+                               "model": "loop_model.fits", "n_signals": loop.model.n_signals,
+                               "n_actuators": loop.model.n_actuators, "frames": settings.frames,
+                               "rate_hz": settings.rate_hz, "seed": settings.seed,
+                               "stream_names": list(names.all())})
+    log(f"bench {cfg.preset} serving on streams {prefix}.* (pid {os.getpid()}); waiting for a controller")
+    rec = serve(loop, names, settings, log)
+    report = {"preset": cfg.preset, **summarise(rec, settings), "facts": loop.facts(),
+              "frame_rate_hz_model": loop.model.frame_rate_hz}
+    save_npz(out / "bench_telemetry.npz", rec.arrays())
+    if telemetry is not None:
+        from ..telemetry import write_aot
+
+        write_aot(loop.telemetry(controller="served"), telemetry)  # the controller is the other process's
+        report["telemetry"] = str(telemetry)
+    _json(out / "bench_report.json", report)
+    return report
+
+
+def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, command: np.ndarray,
+                     checkpoint: Path | None) -> Any:
+    """The controller ``name`` on ``model``: the integrator at ``gain``; PO4AO training beside the loop (a learner
+    process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor."""
+    import po4ao
+
+    if name == "integrator":
+        return po4ao.IntegratorController(model, gain, command=command)
+    if checkpoint is not None:
+        trained = po4ao.PO4AOController.load(checkpoint, model, command=command)
+        return po4ao.LoopController(model, trained.deployed_supervisor(), command)
+    return po4ao.PO4AOController(model, gain, config=replace(cfg.po4ao, concurrent=True), supervisor=cfg.supervisor,
+                                 seed=seed, command=command)
+
+
+def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float, seed: int, out: Path,
+                checkpoint: Path | None = None, timeout_s: float = 5.0, connect_timeout_s: float = 60.0,
+                max_frames: int | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
+    ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended)."""
+    from ..loop import LoopModel
+    from ..training import PO4AOController
+    from .client import SharedMemoryLoop, control
+
+    model = LoopModel.load(model_path)
+    loop = SharedMemoryLoop(model, prefix, timeout_s=timeout_s, connect_timeout_s=connect_timeout_s)
+    try:
+        ctl = build_controller(name, model, cfg, gain, seed, loop.command, checkpoint)
+        log(f"{name} attached to streams {prefix}.* (pid {os.getpid()})")
+        try:
+            rec = control(loop, ctl, max_frames=max_frames)
+        finally:
+            close = getattr(ctl, "close", None)
+            if callable(close):
+                close()  # a learner process: take the rounds in flight and stop it
+        report: dict[str, Any] = {"controller": name, "gain": gain, "seed": seed, "streams": prefix,
+                                  **rec.summary(loop)}
+        if isinstance(ctl, PO4AOController):
+            versions = ctl.frame_versions
+            report["po4ao"] = {**ctl.describe(), "frames_by_policy": int(np.sum(versions >= 0)),
+                               "frames_by_integrator": int(np.sum(versions < 0)),
+                               "learner_events": list(ctl.training.learning.events)}
+            ctl.save(out / "checkpoint")
+        elif hasattr(ctl.law, "summary"):
+            report["supervisor"] = ctl.law.summary()
+    finally:
+        loop.close()
+    out.mkdir(parents=True, exist_ok=True)
+    _json(out / "control_report.json", report)
+    log(("bench lost: " if rec.lost else "") + rec.ended)
+    return report
+
+
+def _tail(path: Path, lines: int = 6) -> str:
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(text[-lines:])
+
+
+def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float, seed: int, gain: float, out: Path,
+            checkpoint: Path | None = None, timeout_s: float = 600.0, log: Callable[[str], None] = print,
+            telemetry: bool = False) -> dict[str, Any]:
+    """Start ``po4ao serve-bench`` and ``po4ao control`` as two processes (one BLAS and one torch thread each) on
+    the streams of a fresh prefix, wait for both, and write ``out/hil.json`` from their reports. ``common``: the
+    configuration arguments both get (``--preset``, ``--set``, ...)."""
+    prefix = f"po4ao-hil-{os.getpid()}-{int(time.time() * 1e3) % 10**6}"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "po4ao"]
+    bench_dir, control_dir = out / "bench", out / "control"
+    out.mkdir(parents=True, exist_ok=True)
+    bench_log, control_log = out / "bench.log", out / "control.log"
+    with open(bench_log, "w") as blog, open(control_log, "w") as clog:
+        bench = subprocess.Popen([*cmd, "serve-bench", *common, "--streams", prefix, "--frames", str(frames),
+                                  "--rate-hz", f"{rate_hz:g}", "--seed", str(seed), "--out", str(bench_dir),
+                                  *(["--telemetry", str(bench_dir / "telemetry_aot.fits")] if telemetry else [])],
+                                 stdout=blog, stderr=subprocess.STDOUT, env=env)
+        ctl: subprocess.Popen[bytes] | None = None
+        try:
+            deadline = time.monotonic() + timeout_s
+            while not (bench_dir / "bench.json").exists():
+                if bench.poll() is not None:
+                    raise SessionError(f"the bench exited ({bench.returncode}) before serving: {_tail(bench_log)}")
+                if time.monotonic() > deadline:
+                    raise SessionError(f"the bench did not come up in {timeout_s:g} s: {_tail(bench_log)}")
+                time.sleep(0.1)
+            log(f"bench up on streams {prefix}.*; starting the {controller} controller")
+            ctl = subprocess.Popen([*cmd, "control", *common, "--streams", prefix, "--model",
+                                    str(bench_dir / "loop_model.fits"), "--controller", controller, "--gain",
+                                    f"{gain:g}", "--seed", str(seed), "--out", str(control_dir),
+                                    *(["--checkpoint", str(checkpoint)] if checkpoint else [])],
+                                   stdout=clog, stderr=subprocess.STDOUT, env=env)
+            ctl_rc = ctl.wait(timeout=max(deadline - time.monotonic(), 1.0))
+            bench_rc = bench.wait(timeout=max(deadline - time.monotonic(), 1.0))
+        except subprocess.TimeoutExpired:
+            raise SessionError(f"the run took longer than {timeout_s:g} s: bench {_tail(bench_log)}; controller "
+                               f"{_tail(control_log)}") from None
+        finally:
+            for p in (ctl, bench):
+                if p is not None and p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+    if bench_rc != 0:
+        raise SessionError(f"the bench failed ({bench_rc}): {_tail(bench_log)}")
+    if ctl_rc not in (0, BENCH_LOST):
+        raise SessionError(f"the controller failed ({ctl_rc}): {_tail(control_log)}")
+    b = json.loads((bench_dir / "bench_report.json").read_text())
+    c = json.loads((control_dir / "control_report.json").read_text())
+    report = {"preset": b["preset"], "controller": controller, "frames": frames, "clock": b["clock"],
+              "latency_ms": b["latency_ms"], "jitter": b["jitter"], "missed_frames": b["missed_frames"],
+              "missed_fraction": b["missed_fraction"], "overruns": b["overruns"],
+              "achieved_rate_hz": b["achieved_rate_hz"], "controller_compute_ms": c["compute_ms"],
+              "frames_skipped_by_controller": c["frames_skipped"], "residual_rms_nm": b["residual_rms_nm"],
+              "residual_rms_nm_last_quarter": b["residual_rms_nm_last_quarter"],
+              "events": b["events"], "bench": b, "control": c,
+              "processes": "bench and controller in separate processes, 1 BLAS thread and 1 torch thread each"}
+    _json(out / "hil.json", report)
+    return report
