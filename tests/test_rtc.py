@@ -240,3 +240,30 @@ def test_a_waiting_controller_sleeps_in_the_kernel(tiny_env):
         for s in own:
             s.close()
         st.unlink(names.all())
+
+
+def test_a_new_controller_is_taken_on_after_a_lost_one(tmp_path):
+    """The bench holds after its controller is killed, then takes on the next one that attaches, at a frame
+    boundary, and the loop closes again."""
+    frames, prefix = 400, _prefix()
+    proc, out = _serve(tmp_path, prefix, frames, rate_hz=50)
+    first = _control_until(tmp_path, prefix, out, 20)
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    deadline = time.monotonic() + 60
+    while _state_frame(prefix) < 40:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    second = subprocess.Popen([sys.executable, "-m", "po4ao", "control", "--preset", "tiny", "--quiet", "--streams",
+                               prefix, "--model", str(out / "loop_model.fits"), "--out", str(tmp_path / "ctl2")],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True)
+    code, text = _finish(proc, timeout=180)
+    second.communicate(timeout=60)
+    assert code == 0 and second.returncode == 0, text
+    report = json.loads((out / "bench_report.json").read_text())
+    events = [e["event"] for e in report["events"]]
+    assert events[0].startswith("controller lost") and events[1].startswith("controller re-attached"), events
+    back = report["events"][1]["frame"]
+    b = np.load(out / "bench_telemetry.npz")
+    assert np.all(b["missed"][report["controller_lost_at"]:back]) and b["missed"][back + 5:frames].mean() < 0.05
+    assert b["answered"][-1] == frames - 1  # the new controller answered to the end
