@@ -159,6 +159,7 @@ def test_a_killed_controller_leaves_the_bench_holding_the_last_command(tmp_path)
     held = b["commands"][lost + 1:]
     assert np.all(held == held[0]) and np.all(b["missed"][lost:frames])  # every later frame held the same command
     assert not (tmp_path / "ctl").exists()  # the killed controller left no report folder
+    st.unlink((f"{prefix}.dm",))  # its command stream (a later bench would skip it: its writer is gone)
 
 
 def test_a_killed_bench_is_reported_by_the_controller_in_one_line(tmp_path):
@@ -267,3 +268,25 @@ def test_a_new_controller_is_taken_on_after_a_lost_one(tmp_path):
     b = np.load(out / "bench_telemetry.npz")
     assert np.all(b["missed"][report["controller_lost_at"]:back]) and b["missed"][back + 5:frames].mean() < 0.05
     assert b["answered"][-1] == frames - 1  # the new controller answered to the end
+    st.unlink((f"{prefix}.dm",))
+
+
+def test_a_killed_writers_leftover_stream_is_not_taken_for_a_live_one():
+    """A stream left in /dev/shm by a killed process (a bench's `wfs`, a controller's `dm`) is not attached to as if
+    its writer were there: the reader waits for a live one, then says what it found."""
+    name = f"{_prefix()}.dm"
+    code = (f"import numpy as np, time; from po4ao.rtc import streams as st; s = st.create({name!r}, 3); "
+            "s.write(np.ones(3), frame_id=500); print('up', flush=True); time.sleep(60)")
+    writer = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, env=ENV, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "up"
+        live = st.attach(name, 3)
+        live.close()
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+        with pytest.raises(StreamError, match="left by a process that exited"):
+            st.attach(name, 3, timeout=0.3)
+        st.create(name, 3).close()  # and a new writer replaces it
+    finally:
+        writer.kill()
+        st.unlink((name,))

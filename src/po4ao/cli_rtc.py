@@ -139,8 +139,11 @@ def cmd_serve_bench(args: argparse.Namespace) -> int:
 
     cfg = _load_cfg(args)
     _check(args, cfg)
-    settings = ServeSettings(frames=args.frames, rate_hz=args.rate_hz, seed=args.seed,
-                             connect_timeout_s=args.connect_timeout)
+    try:
+        settings = ServeSettings(frames=args.frames, rate_hz=args.rate_hz, seed=args.seed,
+                                 connect_timeout_s=args.connect_timeout)
+    except ValueError as exc:
+        raise CLIError(f"--{str(exc).replace('_s:', ':').replace('_', '-')}") from None
     _preflight(cfg, args.cache_dir)
     target = _target(args, cfg, "bench")
     aot = _aot_target(args.telemetry, target) if args.telemetry else None

@@ -72,6 +72,12 @@ class SharedMemoryLoop:
         """The bench's state stream (status, frame, missed frames, ...)."""
         return st.state_dict(self._state.read())
 
+    def _status(self) -> str:
+        try:
+            return str(self.state()["status"])
+        except RuntimeError as exc:  # a bench that died writing it
+            return f"unreadable ({exc})"
+
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Attach (create the command stream: the bench starts its clock once it sees it) and return the newest
         frame's signals. ``seed`` is ignored: the bench chose its own."""
@@ -93,6 +99,7 @@ class SharedMemoryLoop:
         while True:
             try:
                 self._wfs.wait_for_count(after=after, timeout=min(0.25, max(deadline - time.monotonic(), 0.0)))
+                pub = self._wfs.read_publication()
                 break
             except TimeoutError:
                 if not self._wfs.producer_alive():
@@ -100,8 +107,9 @@ class SharedMemoryLoop:
                                     "exited") from None
                 if time.monotonic() >= deadline:
                     raise BenchLost(f"bench lost after frame {self.frame}: no frame for {self.timeout_s:g} s "
-                                    f"(bench status: {self.state()['status']})") from None
-        pub = self._wfs.read_publication()
+                                    f"(bench status: {self._status()})") from None
+            except RuntimeError as exc:  # pyshmem: the bench died in the middle of a write
+                raise BenchLost(f"bench lost after frame {self.frame}: {exc}") from None
         self._count = pub.count
         frame = int(pub.frame_id)
         if frame == END_OF_RUN:

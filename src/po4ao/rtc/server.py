@@ -100,8 +100,8 @@ class BenchRecord:
 
 
 class _Commands:
-    """The bench's side of ``P.dm``: waits for commands, keeps the newest, notes arrivals; re-attaches a new
-    controller after a lost one."""
+    """The bench's side of ``P.dm``: waits for commands, keeps the newest, notes arrivals; notices a lost controller
+    (its process gone, its stream removed or broken by a write it died in) and re-attaches a new one."""
 
     def __init__(self, names: st.StreamNames, n_act: int, rec: BenchRecord, log: Callable[[str], None]) -> None:
         self.names, self.n_act, self.rec, self.log = names, n_act, rec, log
@@ -109,62 +109,98 @@ class _Commands:
         self.count = 0
         self.newest: np.ndarray | None = None
         self.newest_frame = -1
+        self.published = -1
+        """The last frame published: a command answering a later one is not this run's."""
         self.lost = False
+        self._broken: str | None = None
         self._retry = 0.0
+        self._refused = False
 
     def attach(self, timeout: float) -> None:
-        self.dm = st.attach(self.names.dm, self.n_act, timeout)
+        self.dm = st.attach(self.names.dm, self.n_act, timeout)  # a dead controller's leftover does not count
         self.count = 0
 
     def wait(self, until: float, want: int | None = None) -> None:
         """Take the commands that arrive before ``until`` (monotonic s); return early once one answers ``want``."""
-        while self.dm is not None:
+        while self.dm is not None and not self.lost:
             remaining = until - time.monotonic()
             if remaining <= 0:
                 return
             try:
                 self.dm.wait_for_count(after=self.count, timeout=remaining)
+                pub = self.dm.read_publication()
             except TimeoutError:
                 return
-            except RuntimeError as exc:  # pyshmem: a writer died mid-write; unusable until rewritten
-                self.log(f"frame stream {self.names.dm}: {exc}")
-                return
-            pub = self.dm.read_publication()
+            except RuntimeError as exc:  # pyshmem: the writer died mid-write; unusable until rewritten
+                self._broken = str(exc)
+                self.lost_now(self.published)
+                break
             now = time.monotonic()
             self.count = pub.count
             f = int(pub.frame_id)
-            if 0 <= f < len(self.rec.arrived) and math.isnan(self.rec.arrived[f]):
+            if not 0 <= f <= self.published:
+                continue  # not an answer to this run's frames
+            if not np.all(np.isfinite(pub.payload)):
+                if not self._refused:
+                    self._refused = True
+                    self.log(f"frame {f}: a command with NaN or infinite values was refused (the mirror holds)")
+                    self.rec.events.append({"frame": f, "event": "non-finite command refused"})
+                continue
+            if math.isnan(self.rec.arrived[f]):
                 self.rec.arrived[f] = now
-            if f > self.newest_frame and np.all(np.isfinite(pub.payload)):
+            if f > self.newest_frame:
                 self.newest, self.newest_frame = pub.payload.astype(np.float64), f
             if want is not None and self.newest_frame >= want:
                 return
+        if self.lost:  # nothing to wait for: keep the clock (lock-step: hold at up to 50 frames/s)
+            left = until - time.monotonic()
+            time.sleep(max(0.0, left if want is None else min(left, 0.02)))
+
+    def _gone(self) -> str | None:
+        """Why the controller counts as lost, or None."""
+        if self._broken is not None:
+            return f"its command stream is broken ({self._broken})"
+        if not self.dm.producer_alive():
+            return f"pid {self.dm.creator_pid} exited"
+        try:
+            now = st.attach(self.names.dm, live=False)
+        except st.StreamError:
+            return "its command stream was removed"
+        same = now.instance_id == self.dm.instance_id
+        now.close()
+        return None if same else "its command stream was replaced"
+
+    def lost_now(self, frame: int) -> None:
+        why = self._gone() if not self.lost else None
+        if why is None:
+            return
+        self.lost = True
+        if self.rec.lost_at < 0:
+            self.rec.lost_at = frame
+        self.log(f"controller lost at frame {frame} ({why}): the mirror holds the last command")
+        self.rec.events.append({"frame": frame, "event": f"controller lost ({why}); holding the last command"})
 
     def check_alive(self, frame: int) -> None:
         """At a missed frame: is the controller gone? Then say so once (the mirror holds); later, look for a new
-        one."""
+        one, and take the answer it may already have sent."""
         if self.dm is None:
             return
-        if not self.lost and not self.dm.producer_alive():
-            self.lost = True
-            if self.rec.lost_at < 0:
-                self.rec.lost_at = frame
-            self.log(f"controller lost at frame {frame} (pid {self.dm.creator_pid} exited): the mirror holds the "
-                     "last command")
-            self.rec.events.append({"frame": frame, "event": "controller lost; holding the last command"})
-        if self.lost and time.monotonic() >= self._retry:
-            self._retry = time.monotonic() + 0.5
-            try:
-                dm = st.attach(self.names.dm, self.n_act)
-            except st.StreamError:
-                return
-            if dm.producer_alive() and dm.creator_pid != self.dm.creator_pid:
-                self.dm.close()
-                self.dm, self.count, self.lost, self.newest_frame = dm, 0, False, -1
-                self.log(f"controller re-attached at frame {frame} (pid {dm.creator_pid})")
-                self.rec.events.append({"frame": frame, "event": f"controller re-attached (pid {dm.creator_pid})"})
-            else:
-                dm.close()
+        self.lost_now(frame)
+        if not self.lost or time.monotonic() < self._retry:
+            return
+        self._retry = time.monotonic() + 0.25
+        try:
+            dm = st.attach(self.names.dm, self.n_act)
+        except st.StreamError:
+            return
+        if dm.instance_id == self.dm.instance_id:
+            dm.close()
+            return
+        self.dm.close()
+        self.dm, self.count, self.lost, self.newest_frame, self._broken = dm, 0, False, -1, None
+        self.log(f"controller re-attached at frame {frame} (pid {dm.creator_pid})")
+        self.rec.events.append({"frame": frame, "event": f"controller re-attached (pid {dm.creator_pid})"})
+        self.wait(time.monotonic() + 1e-4)
 
     def close(self) -> None:
         if self.dm is not None:
@@ -218,14 +254,12 @@ def serve(loop: AOLoop, names: st.StreamNames, settings: ServeSettings,
                 if period:
                     rec.scheduled[t] = t_start + t * period
                     commands.wait(rec.scheduled[t])
-                    now = time.monotonic()
                 else:
                     commands.wait(time.monotonic() + settings.command_timeout_s, want=t - 1)
-                    now = time.monotonic()
-                rec.tick[t] = now
                 if commands.newest_frame < t - 1:
-                    rec.missed[t - 1] = True
-                    commands.check_alive(t - 1)
+                    commands.check_alive(t - 1)  # a new controller's answer is taken with it
+                    rec.missed[t - 1] = commands.newest_frame < t - 1
+                rec.tick[t] = time.monotonic()
                 if commands.newest is not None and commands.newest_frame > answered_now:
                     current, answered_now = commands.newest, commands.newest_frame
                 rec.answered[t] = answered_now
@@ -238,6 +272,7 @@ def serve(loop: AOLoop, names: st.StreamNames, settings: ServeSettings,
             # stamped before the write: the reader it wakes may run at once on this core and delay this process
             rec.published[t] = time.monotonic()
             wfs.write(signals, frame_id=t)
+            commands.published = t
             if t == 0:
                 t_start = rec.published[0]
             elif period and rec.published[t] > t_start + (t + 1) * period:
@@ -248,7 +283,7 @@ def serve(loop: AOLoop, names: st.StreamNames, settings: ServeSettings,
         publish_state(st.DONE, n)
         wfs.write(signals, frame_id=END_OF_RUN)
     except BaseException:
-        publish_state(st.FAILED, int(np.sum(np.isfinite(rec.published))))
+        publish_state(st.FAILED, commands.published)
         raise
     finally:
         commands.close()

@@ -3,7 +3,7 @@ its streams), :func:`run_control` (a controller closing the loop through them) a
 as separate processes, and their timing in one report).
 
 Files of a served bench's folder: ``loop_model.fits`` (its calibration: what the controller is given),
-``bench.json`` (the streams, written once they are up), and at the end ``bench_report.json`` (timing, missed
+``bench.json`` (the streams' prefix and sizes; the streams come up right after it), and at the end ``bench_report.json`` (timing, missed
 frames, events; the true residual for reports) and ``bench_telemetry.npz`` (per frame: signals, the applied
 command, times). A controller's folder: ``control_report.json`` and, for PO4AO, its ``checkpoint``.
 """
@@ -123,7 +123,7 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
         loop.close()
     out.mkdir(parents=True, exist_ok=True)
     _json(out / "control_report.json", report)
-    log(("bench lost: " if rec.lost else "") + rec.ended)
+    log(rec.ended)
     return report
 
 
@@ -168,11 +168,17 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
                                     f"{gain:g}", "--seed", str(seed), "--out", str(control_dir),
                                     *(["--checkpoint", str(checkpoint)] if checkpoint else [])],
                                    stdout=clog, stderr=subprocess.STDOUT, env=env)
-            ctl_rc = ctl.wait(timeout=max(deadline - time.monotonic(), 1.0))
-            bench_rc = bench.wait(timeout=max(deadline - time.monotonic(), 1.0))
-        except subprocess.TimeoutExpired:
-            raise SessionError(f"the run took longer than {timeout_s:g} s: bench {_tail(bench_log)}; controller "
-                               f"{_tail(control_log)}") from None
+            # both polled (so a dead one is reaped at once, and the other sees it gone); a failed controller stops
+            # the bench
+            ctl_rc = bench_rc = None
+            while ctl_rc is None or bench_rc is None:
+                ctl_rc, bench_rc = ctl.poll(), bench.poll()
+                if ctl_rc is not None and ctl_rc not in (0, BENCH_LOST) and bench_rc is None:
+                    bench.terminate()
+                if time.monotonic() > deadline:
+                    raise SessionError(f"the run took longer than {timeout_s:g} s: bench {_tail(bench_log)}; "
+                                       f"controller {_tail(control_log)}")
+                time.sleep(0.05)
         finally:
             for p in (ctl, bench):
                 if p is not None and p.poll() is None:
@@ -181,10 +187,10 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
                         p.wait(timeout=10)
                     except subprocess.TimeoutExpired:
                         p.kill()
-    if bench_rc != 0:
-        raise SessionError(f"the bench failed ({bench_rc}): {_tail(bench_log)}")
     if ctl_rc not in (0, BENCH_LOST):
         raise SessionError(f"the controller failed ({ctl_rc}): {_tail(control_log)}")
+    if bench_rc != 0:
+        raise SessionError(f"the bench failed ({bench_rc}): {_tail(bench_log)}")
     b = json.loads((bench_dir / "bench_report.json").read_text())
     c = json.loads((control_dir / "control_report.json").read_text())
     report = {"preset": b["preset"], "controller": controller, "frames": frames, "clock": b["clock"],

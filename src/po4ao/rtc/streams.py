@@ -92,22 +92,35 @@ def create(name: str, size: int, dtype: Any = np.float32) -> Any:
             raise StreamError(f"stream {name}: already written by a running process (pid {pid}); stop it or choose "
                               "another --streams prefix")
         shm.unlink_quiet(name)
-    return shm.create(name, shape=(int(size),), dtype=dtype, notify=True)
+    try:
+        return shm.create(name, shape=(int(size),), dtype=dtype, notify=True)
+    except FileExistsError:  # another process created it in between
+        raise StreamError(f"stream {name}: created by another process at the same time; choose another --streams "
+                          "prefix") from None
 
 
-def attach(name: str, size: int | None = None, timeout: float = 0.0) -> Any:
-    """Open stream ``name`` (waiting up to ``timeout`` s for it to appear), checking its length."""
+def attach(name: str, size: int | None = None, timeout: float = 0.0, live: bool = True) -> Any:
+    """Open stream ``name``, waiting up to ``timeout`` s for it to appear, checking its length. With ``live`` a
+    stream whose writer is gone (a killed process's leftover) counts as not there yet."""
     shm = _pyshmem()
     deadline = time.monotonic() + timeout
+    dead = False
     while True:
         try:
             s = shm.open(name)
-            break
+            if not live or s.producer_alive():
+                break
+            s.close()
+            dead = True
         except FileNotFoundError:
-            if time.monotonic() >= deadline:
-                raise StreamError(f"stream {name}: not found (is the bench, or the controller, running with this "
-                                  "--streams prefix?)") from None
-            time.sleep(0.02)
+            pass
+        except ValueError:  # its writer is still creating it (no metadata block yet)
+            pass
+        if time.monotonic() >= deadline:
+            why = "left by a process that exited" if dead else "not found"
+            raise StreamError(f"stream {name}: {why} (is the bench, or the controller, running with this --streams "
+                              "prefix?)") from None
+        time.sleep(0.02)
     if size is not None and tuple(s.shape) != (int(size),):
         s.close()
         raise StreamError(f"stream {name}: holds shape {tuple(s.shape)}, the loop model needs ({int(size)},)")
