@@ -45,16 +45,22 @@ def _finish(proc, timeout=120):
     return proc.returncode, text
 
 
-def _control_until(tmp_path, prefix, out, frame):
-    """`po4ao control` on the served bench, once the bench has run ``frame`` frames with it."""
+def _control_until(tmp_path, prefix, out, frame, name="ctl"):
+    """`po4ao control` on the served bench (report folder ``name``), once the bench has run ``frame`` frames."""
     ctl = subprocess.Popen([sys.executable, "-m", "po4ao", "control", "--preset", "tiny", "--quiet", "--streams",
-                            prefix, "--model", str(out / "loop_model.fits"), "--out", str(tmp_path / "ctl")],
+                            prefix, "--model", str(out / "loop_model.fits"), "--out", str(tmp_path / name)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True)
-    deadline = time.monotonic() + 120
-    while _state_frame(prefix) < frame:
-        assert time.monotonic() < deadline and ctl.poll() is None, ctl.communicate()
-        time.sleep(0.02)
+    _until_frame(prefix, frame, ctl)
     return ctl
+
+
+def _until_frame(prefix, frame, alive=None, timeout=120):
+    """Wait until the bench has run ``frame`` frames (while ``alive``, a process, keeps running)."""
+    deadline = time.monotonic() + timeout
+    while _state_frame(prefix) < frame:
+        assert time.monotonic() < deadline and (alive is None or alive.poll() is None), \
+            alive.communicate() if alive is not None else "the bench did not get there"
+        time.sleep(0.02)
 
 
 def _state_frame(prefix):
@@ -251,13 +257,8 @@ def test_a_new_controller_is_taken_on_after_a_lost_one(tmp_path):
     first = _control_until(tmp_path, prefix, out, 20)
     first.send_signal(signal.SIGKILL)
     first.wait()
-    deadline = time.monotonic() + 60
-    while _state_frame(prefix) < 40:
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    second = subprocess.Popen([sys.executable, "-m", "po4ao", "control", "--preset", "tiny", "--quiet", "--streams",
-                               prefix, "--model", str(out / "loop_model.fits"), "--out", str(tmp_path / "ctl2")],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True)
+    _until_frame(prefix, 40, timeout=60)
+    second = _control_until(tmp_path, prefix, out, 0, name="ctl2")
     code, text = _finish(proc, timeout=180)
     second.communicate(timeout=60)
     assert code == 0 and second.returncode == 0, text

@@ -20,6 +20,7 @@ from .cli_base import (
     _CLAIMS,
     MAX_WORKERS,
     CLIError,
+    _aot_file,
     _claim,
     _common,
     _episodes,
@@ -228,25 +229,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _telemetry_target(text: str | None, controller: str) -> Path | None:
-    """``run --telemetry FILE``: the aot extra installed, a controller that sends commands, FILE in a folder that can
-    be written (checked before any work)."""
+    """``run --telemetry FILE``: a controller that sends commands, and the file (:func:`_aot_file`)."""
     if text is None:
         return None
-    from .telemetry import EXTRA
-
     if controller == "ideal":
         raise CLIError("--telemetry: the reference moves the bench by itself (no command is sent); record another "
                        "controller")
-    try:
-        import aotpy  # noqa: F401
-    except ImportError:
-        raise CLIError(f"--telemetry {text}: needs the aotpy package ({EXTRA})") from None
-    out = Path(text)
-    if not text.strip() or out.is_dir():
-        raise CLIError(f"--telemetry {text!r}: name the file to write")
-    if not out.parent.is_dir():
-        raise CLIError(f"--telemetry {out}: the folder {out.parent} does not exist")
-    return out
+    return _aot_file(text)
 
 
 def _recording(env: Any, aot: Path | None) -> Any:

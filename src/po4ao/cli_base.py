@@ -130,3 +130,25 @@ def _load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
 
 def _write_summary(path: Path, summary: dict) -> None:
     atomic_write_text(path, json.dumps(summary, indent=2, allow_nan=True))
+
+
+def _need_aotpy() -> None:
+    """``--telemetry``: the aot extra is installed (checked before any work)."""
+    from .telemetry import EXTRA
+
+    try:
+        import aotpy  # noqa: F401
+    except ImportError:
+        raise CLIError(f"--telemetry: AOT files need the aotpy package ({EXTRA})") from None
+
+
+def _aot_file(text: str, made: Path | None = None) -> Path:
+    """``--telemetry FILE``: the aot extra installed, FILE a file (not a folder) in a folder that exists or is
+    ``made`` by the command itself (checked before any work)."""
+    _need_aotpy()
+    path = Path(text)
+    if not text.strip() or (path.exists() and not path.is_file()):
+        raise CLIError(f"--telemetry {text!r}: name the file to write")
+    if not path.parent.is_dir() and (made is None or path.parent.resolve() != made.resolve()):
+        raise CLIError(f"--telemetry {path}: the folder {path.parent} does not exist")
+    return path

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .cli_base import CLIError, _claim, _common, _load_cfg, _positive, _preflight, _seed
+from .cli_base import CLIError, _aot_file, _claim, _common, _load_cfg, _need_aotpy, _positive, _preflight, _seed
 from .io import check_output_dir, printable, staged_dir
 
 MAX_SERVED_FRAMES = 10**7
@@ -146,7 +146,7 @@ def cmd_serve_bench(args: argparse.Namespace) -> int:
         raise CLIError(f"--{str(exc).replace('_s:', ':').replace('_', '-')}") from None
     _preflight(cfg, args.cache_dir)
     target = _target(args, cfg, "bench")
-    aot = _aot_target(args.telemetry, target) if args.telemetry else None
+    aot = _aot_file(args.telemetry, made=target) if args.telemetry else None
     made = not target.exists()
     try:
         report = serve_bench(cfg, args.cache_dir, args.streams, settings, target, log=_say(False),
@@ -158,25 +158,6 @@ def cmd_serve_bench(args: argparse.Namespace) -> int:
     _print_timing(report)
     print(f"report: {target}")
     return 0
-
-
-def _need_aotpy() -> None:
-    from .telemetry import EXTRA
-
-    try:
-        import aotpy  # noqa: F401
-    except ImportError:
-        raise CLIError(f"--telemetry: AOT files need the aotpy package ({EXTRA})") from None
-
-
-def _aot_target(text: str, out: Path) -> Path:
-    _need_aotpy()
-    path = Path(text)
-    if path.exists() and not path.is_file():
-        raise CLIError(f"--telemetry {path}: exists and is not a file")
-    if not path.parent.is_dir() and path.parent.resolve() != out.resolve():  # --out is made by the command
-        raise CLIError(f"--telemetry {path}: no folder {path.parent}")
-    return path
 
 
 def cmd_control(args: argparse.Namespace) -> int:
