@@ -55,6 +55,7 @@ nav:
       - Benches, units and conventions: concepts/benches.md
       - Bad input and crashes: concepts/reliability.md
       - Layout of the code: concepts/layout.md
+      - The locked install: concepts/lock.md
   - Reference:
       - Configuration: reference/config.md
       - Command line: reference/cli.md

@@ -20,6 +20,7 @@ def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
         assert abs(np.dot(w, opd)) < 1e-5  # no piston (a unit mode is 1 m RMS)
 
 
+@pytest.mark.e2e
 def test_kl_modes_diagonalise_the_turbulence(tiny_env):
     """KL modes are the turbulence's own modes: the coefficients of independent von Karman screens (fitted on
     the mirror) have variances ordered as ``kl_variances`` and are uncorrelated, within sampling noise."""
@@ -74,6 +75,7 @@ def test_key_changes_with_what_determines_calibration(tiny_cfg):
     assert calibration_key(load_config("tiny", overrides=["dm.calibration_misregistration.shift_x_pitch=0.2"])) != base
 
 
+@pytest.mark.e2e
 def test_tikhonov_reconstructor_closes_the_loop():
     env = make_env(load_config("tiny", overrides=["loop.reconstructor=tikhonov", "loop.tikhonov_alpha=0.01"]))
     obs, info = env.reset(seed=1)
@@ -81,6 +83,7 @@ def test_tikhonov_reconstructor_closes_the_loop():
     assert np.mean(tel.residual_rms_nm[-80:]) < 0.3 * info["residual_rms_nm"]
 
 
+@pytest.mark.e2e
 def test_misregistration_degrades_but_loop_still_closes():
     good = make_env(load_config("tiny"))
     bad = make_env(load_config("tiny", overrides=["dm.misregistration.shift_x_pitch=0.3",
@@ -97,6 +100,7 @@ def test_misregistration_degrades_but_loop_still_closes():
     assert out[1] < 0.5 * opened[1] and late[1][1] < 1.2 * late[1][0]
 
 
+@pytest.mark.e2e
 def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
     """The modulated bootstrap's reconstructor: cached under its own key (another modulation, another file),
     read back as written, and a corrupt, NaN or wrong-shaped file is rebuilt with a warning."""

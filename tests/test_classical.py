@@ -92,6 +92,7 @@ def _evaluate(env, ctrl, gain):
     return evaluate(env, ctrl, 1000, cfg.eval.frames, cfg.eval.settle_frames, gain)
 
 
+@pytest.mark.e2e
 def test_modal_integrator_with_equal_gains_is_the_integrator(tiny_env, tiny_tuning, tiny_cfg):
     """Frame by frame to float precision without photon noise. With it, a Poisson draw is discontinuous in
     the intensity, so a rounding difference of 1e-8 can flip one photon and the runs part; their means agree."""
@@ -119,6 +120,7 @@ def test_modal_integrator_applies_each_modes_gain(tiny_env):
     np.testing.assert_allclose(basis.coefficients(action), gains * c, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.e2e
 def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
     """Same realisation (evaluation seed), same noise draws: the tuned EOF leaves less residual."""
     gain, pol = tiny_tuning
@@ -150,6 +152,7 @@ def test_eof_predictive_gain_moves_the_command_part_way(tiny_env):
         EOFLaw(basis, None, 0.5, 2, 1.0, predictive_gain=1.5)
 
 
+@pytest.mark.e2e
 def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):
     gain, pol = tiny_tuning
     from po4ao.control.eof import fit_predictor
@@ -163,6 +166,7 @@ def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):
     assert np.all(np.isfinite(tel.residual_rms_nm))
 
 
+@pytest.mark.e2e
 def test_run_cli_tunes_and_records(tmp_path, capsys):
     out = tmp_path / "eof"
     assert main(["run", "--preset", "tiny", "--controller", "eof", "--frames", "300", "--out", str(out),
@@ -172,6 +176,7 @@ def test_run_cli_tunes_and_records(tmp_path, capsys):
     assert "eof on tiny" in capsys.readouterr().out
 
 
+@pytest.mark.e2e
 def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuning):
     out = tmp_path / "cmp"
     args = ["compare", "--preset", "tiny", "--controllers", "integrator,modal-integrator,eof,reference",

@@ -18,6 +18,7 @@ def test_presets(capsys):
         assert name in out
 
 
+@pytest.mark.e2e
 def test_run_integrator_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", "--preset", "tiny", "--frames", "120", "--seed", "0", "--out", str(out), "--quiet"]) == 0
@@ -32,6 +33,7 @@ def test_run_integrator_end_to_end(tmp_path, capsys):
     assert "report:" in capsys.readouterr().out
 
 
+@pytest.mark.e2e
 def test_run_reference(tmp_path):
     out = tmp_path / "ideal"
     assert main(["run", "--preset", "tiny", "--controller", "ideal", "--frames", "60", "--out", str(out),
@@ -60,6 +62,7 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, args, needle):
     assert not out.exists()
 
 
+@pytest.mark.e2e
 def test_bad_input_no_traceback_in_a_real_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "po4ao", "run", "--set", "atmosphere.r0_m=-1",
                            "--out", str(tmp_path / "x")], capture_output=True, text=True, check=False)
@@ -75,6 +78,7 @@ def trained(tmp_path_factory):
     return out
 
 
+@pytest.mark.e2e
 def test_po4ao_beats_integrator_on_same_realisation(trained):
     """Learning against the baseline: same turbulence and noise seeds, final evaluation on a shared seed."""
     s = json.loads((trained / "summary.json").read_text())
@@ -99,6 +103,7 @@ def test_po4ao_beats_integrator_on_same_realisation(trained):
     assert "trips" in s["evaluation"]["po4ao"]["supervisor"]
 
 
+@pytest.mark.e2e
 def test_evaluate_and_resume(trained, tmp_path):
     ev = tmp_path / "ev"
     assert main(["evaluate", "--checkpoint", str(trained), "--frames", "60", "--out", str(ev), "--quiet"]) == 0
@@ -121,6 +126,7 @@ def test_evaluate_and_resume(trained, tmp_path):
     assert meta["episodes_done"] == 13 and meta["segments"] == 2
 
 
+@pytest.mark.e2e
 def test_the_deployed_policy_is_the_one_that_drove_the_best_episode(trained):
     """Training keeps the version that drove its best whole episode (its observed power over the integrator level
     the supervisor measured: no replayed baseline, which a bench would not have); a last round that regressed,
@@ -157,6 +163,7 @@ class _Payload:
         return (print, ("payload ran",))
 
 
+@pytest.mark.e2e  # reads the module's training
 def test_crafted_checkpoint_refused_by_cli(trained, tmp_path, capsys):
     import shutil
 

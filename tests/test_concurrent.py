@@ -71,6 +71,7 @@ def _drive(loop, ctl, frames, signals, at=None):
     return signals
 
 
+@pytest.mark.e2e
 def test_versions_arrive_beside_the_loop_and_a_killed_learner_is_replaced(loop_and_model, controllers):
     loop, model = loop_and_model
     T = PO4AO.episode_frames
@@ -110,6 +111,7 @@ def test_versions_arrive_beside_the_loop_and_a_killed_learner_is_replaced(loop_a
     assert len(ctl.log.po4ao_reward) == ctl.episode  # the record has every episode, kill or not
 
 
+@pytest.mark.e2e
 def test_no_restart_left_keeps_the_loop_running(loop_and_model, controllers):
     loop, model = loop_and_model
     T = PO4AO.episode_frames
@@ -136,6 +138,7 @@ def test_clock_charges_frames_for_learner_time():
     assert clock.seconds(500) == pytest.approx(1.0)
 
 
+@pytest.mark.e2e
 def test_a_round_arrives_no_earlier_than_its_charge(loop_and_model, controllers):
     """A round's version is taken ceil(seconds * rate / time_scale) frames after it began, not when it arrives."""
     loop, model = loop_and_model
@@ -162,6 +165,7 @@ def test_a_round_arrives_no_earlier_than_its_charge(loop_and_model, controllers)
         assert r1 >= r0 + clock.frames(s1)
 
 
+@pytest.mark.e2e
 def test_a_real_loop_never_blocks_on_large_episodes(loop_and_model, controllers, alarm):
     """No clock (a bench): results are taken when they arrive. Episodes of about 1 MB each, ending while rounds
     train, go to the learner together when it is free (both ends never write large messages at once)."""
@@ -198,6 +202,7 @@ def test_device_settings():
             resolve_device("cuda")
 
 
+@pytest.mark.e2e
 def test_cli_time_scale_needs_concurrent(tmp_path):
     r = subprocess.run([sys.executable, "-m", "po4ao.cli", "train", "--preset", "tiny", "--time-scale", "2",
                         "--out", str(tmp_path / "x")], check=False, capture_output=True, text=True, timeout=120)
@@ -205,6 +210,7 @@ def test_cli_time_scale_needs_concurrent(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.e2e
 def test_cli_refuses_a_missing_cuda_device_before_any_work(tmp_path):
     if torch.cuda.is_available():
         pytest.skip("this machine has a CUDA device")
@@ -214,6 +220,7 @@ def test_cli_refuses_a_missing_cuda_device_before_any_work(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.e2e
 def test_gpu_check_measures_nothing_without_cuda():
     if torch.cuda.is_available():
         pytest.skip("this machine has a CUDA device")

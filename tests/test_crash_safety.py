@@ -45,6 +45,7 @@ def _debris(run):
     return sorted(p.name for p in run.rglob(".*"))
 
 
+@pytest.mark.e2e
 def test_crash_inside_the_checkpoint_swap_recovers_the_newest_and_resumes_aligned(tmp_path):
     """Killed (as by a power cut) between the two renames of the third checkpoint: only hidden folders
     hold checkpoints. Resume finds the newest; nothing of the three finished episodes is lost."""
@@ -72,6 +73,7 @@ def test_crash_inside_the_checkpoint_swap_recovers_the_newest_and_resumes_aligne
 
 
 @pytest.mark.parametrize("trial", [0, 1])
+@pytest.mark.e2e
 def test_sigkill_at_a_random_moment_resumes_aligned(tmp_path, trial):
     """SIGKILL (no clean-up runs) at a random moment of a training; resume (or restart, if no checkpoint
     was finished) must work, the record must line up, and no temporary folder may be left."""
@@ -155,6 +157,7 @@ def test_debris_of_a_killed_process_is_removed_and_outputs_follow_the_umask(tmp_
     assert remove_stale(target) == []
 
 
+@pytest.mark.e2e
 def test_sigterm_leaves_nothing_behind(tmp_path):
     target = tmp_path / "run"
     proc = _po4ao("run", "--preset", "tiny", "--frames", "200000", "--out", str(target), "--quiet")

@@ -4,6 +4,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from foreign_loop import ForeignLoop
 
@@ -31,6 +32,7 @@ class _Bench:
         return self.loop.command
 
 
+@pytest.mark.e2e
 def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     torch.set_num_threads(1)
     loop = ForeignLoop(r0_px=3.0, noise=0.005, wind=(0.8, 0.32))
@@ -64,6 +66,7 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     assert np.isfinite(namespace["command"]).all() and np.abs(namespace["command"]).max() > 0
 
 
+@pytest.mark.e2e
 def test_the_concurrent_example_starts_and_stops_its_learner():
     """The second block (training beside the loop): the learner process starts with the controller and stops when the
     block is left; a few frames are stepped in between."""
@@ -93,6 +96,7 @@ def test_the_concurrent_example_starts_and_stops_its_learner():
 ROOT = DOCS.parent
 
 
+@pytest.mark.e2e
 def test_the_quickstart_tutorial_runs_and_learns(capsys):
     """docs/tutorials/quickstart.md's Python block, as written, on `tiny`: PO4AO takes the loop and leaves less
     observed power than the integrator on the same turbulence and noise."""

@@ -10,6 +10,7 @@ from conftest import QUICK, SHORT_EVAL, SHORT_HANDOVER
 from po4ao.cli import main
 
 
+@pytest.mark.e2e
 def test_robustness_grid_point_and_resume(tmp_path, capsys):
     import torch
 
@@ -67,6 +68,7 @@ def test_protocol_experiments_refuse_grid_flags(tmp_path, capsys, name, flag):
     assert flag[0] in err and len(err.splitlines()) == 1 and not (tmp_path / "x").exists()
 
 
+@pytest.mark.e2e
 def test_paper_experiment_ideal_wfs_on_tiny(tmp_path):
     """A paper experiment end to end: the ideal sensor (piston-free, every mode controlled) trains and the
     report sets the paper's value beside ours."""
@@ -102,6 +104,7 @@ def test_experiment_default_presets(capsys):
     assert "lab-winds" in out and "default preset: lab" in out and "noise" in out
 
 
+@pytest.mark.e2e
 def test_data_mismatch_on_tiny(tmp_path):
     out = tmp_path / "dm"
     argv = ["experiment", "data-mismatch", "--preset", "tiny", "--seeds", "0", *QUICK, "--out", str(out), "--quiet"]
@@ -122,6 +125,7 @@ def test_data_mismatch_on_tiny(tmp_path):
     assert "frames to recover" in (out / "report.md").read_text()
 
 
+@pytest.mark.e2e
 def test_optical_gain_on_tiny(tmp_path):
     """The measured modal optical gains follow the physics: below 1 on a closed-loop residual, and lower at
     600 nm than at 850 nm (the same optical path is a larger phase); PO4AO's shadow gains are recorded."""
@@ -137,6 +141,7 @@ def test_optical_gain_on_tiny(tmp_path):
     assert (out / "optical_gain.png").is_file() and "measured optical gain" in (out / "report.md").read_text()
 
 
+@pytest.mark.e2e
 def test_cnn_table_on_tiny(tmp_path):
     """Table 3 end to end on one design: the design's networks are the ones trained, its inference time is
     measured at VLT and ELT size, and the report sets the paper's numbers beside ours."""
@@ -163,6 +168,7 @@ def test_cnn_table_inference_grows_with_filters():
     assert inference_ms(128, 10, 41, repeats=5) > inference_ms(32, 10, 41, repeats=5)
 
 
+@pytest.mark.e2e
 def test_elt_scale_on_tiny(tmp_path, capsys):
     """The ELT-scale protocol end to end at tiny size: the calibration is built when missing (with its cost
     estimated first) and loaded when cached, the control steps are timed, the short loop runs with the
@@ -206,6 +212,7 @@ def test_cost_estimate_counts_the_protocol(tiny_cfg):
     assert (duration(42), duration(1020), duration(3.5 * 3600)) == ("42 s", "17 min", "3.5 h")
 
 
+@pytest.mark.e2e
 def test_geometry_point_on_tiny(tmp_path):
     """One point of the geometry grid: the integrator, the tuned EOF, PO4AO and the reference on the same turbulence,
     the excess each removes computed from their residuals, the wind's shift per frame in pitches, and a re-run that

@@ -92,6 +92,7 @@ def sequence(trained, policy):
             "commands": commands}
 
 
+@pytest.mark.e2e
 def test_the_policy_correction_is_not_trivial(trained, policy, sequence):
     """What the agreement test compares is the network's own output, not just the integrator's ``g P o_t``."""
     _, model = trained
@@ -255,6 +256,7 @@ def test_cli_bad_input_one_line_nothing_written(run, trained, tmp_path, capsys):
     assert list(out.iterdir()) == []
 
 
+@pytest.mark.e2e
 def test_cli_bad_checkpoint_no_traceback_in_a_real_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "po4ao", "export", "--checkpoint", str(tmp_path / "nope"),
                            "--format", "torchscript", "--out", str(tmp_path / "p.pt")],

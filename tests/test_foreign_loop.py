@@ -12,6 +12,8 @@ from foreign_loop import ForeignLoop
 import po4ao
 from po4ao.config import PO4AOConfig, SupervisorConfig
 
+pytestmark = pytest.mark.e2e  # every test reads one PO4AO training on the foreign loop
+
 LOOP = {"r0_px": 3.0, "noise": 0.005, "wind": (0.8, 0.32)}
 """Frozen flow at 0.27 of an actuator pitch a frame (like `small`): the integrator's error is mostly temporal."""
 PO4AO = PO4AOConfig(history_obs=4, history_act=4, ensemble_size=3, filters=16, episode_frames=200, warmup_episodes=5,

@@ -69,6 +69,7 @@ def _one_line_naming_a_field(msg):
     return "\n" not in msg and len(msg) < 400 and any(s in msg for s in SECTIONS)
 
 
+@pytest.mark.e2e
 @settings(max_examples=600, deadline=None, derandomize=True)
 @given(field=st.sampled_from(FIELDS), value=VALUES)
 def test_any_value_in_any_field_is_accepted_finite_or_refused_in_one_line(field, value):
@@ -90,6 +91,7 @@ def _run_cli(argv):
     return code, err.getvalue().strip().splitlines()
 
 
+@pytest.mark.e2e
 @settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(field=st.sampled_from(FIELDS), value=VALUES)
 def test_cli_config_values_exit_0_or_2_in_one_line(field, value):
@@ -232,6 +234,7 @@ META_CASES = {
 
 
 @pytest.mark.parametrize("case", sorted(META_CASES))
+@pytest.mark.e2e
 def test_bad_checkpoint_meta_is_refused_in_one_line(checkpoint, tmp_path, case):
     ck = tmp_path / "checkpoint"
     shutil.copytree(checkpoint, ck)
@@ -262,8 +265,15 @@ def _wrong_shape(t):
     t["dynamics"][name] = torch.zeros(3, 3)
 
 
+def _complex_policy(t):
+    name = next(k for k, v in t["policy"].items() if v.is_floating_point() and v.ndim > 1)
+    t["policy"][name] = t["policy"][name].to(torch.complex64)
+
+
 WEIGHT_CASES = {"NaN weight": (_nan_policy, "NaN"), "wrong shape": (_wrong_shape, "do not fit"),
-                "missing group": (lambda t: t.pop("policy_optimizer"), "policy_optimizer")}
+                "missing group": (lambda t: t.pop("policy_optimizer"), "policy_optimizer"),
+                "a list, not a mapping": (lambda t: [t["policy"]], "mapping"),
+                "complex weight": (_complex_policy, "complex")}
 
 
 @pytest.mark.parametrize("case", sorted(WEIGHT_CASES))
@@ -272,8 +282,8 @@ def test_bad_weights_are_refused_at_load(checkpoint, tmp_path, case):
     shutil.copytree(checkpoint, ck)
     tensors = torch.load(ck / "weights.pt", weights_only=True)
     edit, needle = WEIGHT_CASES[case]
-    edit(tensors)
-    torch.save(tensors, ck / "weights.pt")
+    changed = edit(tensors)
+    torch.save(changed if isinstance(changed, list) else tensors, ck / "weights.pt")
     code, err = _run_cli(["evaluate", "--checkpoint", str(ck), "--frames", "10", "--out", str(tmp_path / "e"),
                           "--quiet"])
     assert code == 2 and len(err) == 1 and needle in err[0], err
@@ -360,6 +370,7 @@ def test_out_path_that_cannot_be_written_fails_first(tmp_path, command):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.e2e
 def test_a_checkpoint_evaluates_and_trains_on_other_winds_but_keeps_its_geometry(checkpoint, tmp_path):
     """The paper's data mismatch needs evaluation and training under another atmosphere; a change that breaks
     what was trained (the grid, the networks) is refused in one line."""

@@ -68,12 +68,14 @@ def _close(env, frames=300, gain=0.4):
 
 
 @pytest.mark.parametrize("preset", ["tiny", "small", "lab"])
+@pytest.mark.e2e
 def test_integrator_closes_the_loop(preset, tiny_env):
     env = tiny_env if preset == "tiny" else make_env(load_config(preset))
     open_loop, closed = _close(env)
     assert closed < 0.3 * open_loop, (open_loop, closed)
 
 
+@pytest.mark.e2e
 def test_reference_beats_integrator(tiny_env):
     _, closed = _close(tiny_env)
     obs, _ = tiny_env.reset(seed=7)
@@ -81,6 +83,7 @@ def test_reference_beats_integrator(tiny_env):
     assert np.mean(tel.residual_rms_nm[-100:]) < 0.8 * closed
 
 
+@pytest.mark.e2e
 def test_gain_search_finds_interior_optimum(tiny_env):
     cands = (0.05, 0.3, 0.6, 0.9, 1.4)
     search = gain_search(tiny_env, 3, cands, 150)
@@ -89,6 +92,7 @@ def test_gain_search_finds_interior_optimum(tiny_env):
     assert scores[best] < scores[cands[0]] and scores[best] < min(v for g, v in scores.items() if g > best)
 
 
+@pytest.mark.e2e
 def test_gain_search_goes_past_the_list_to_the_stability_edge_and_keeps_a_margin(tiny_env):
     """With the score still falling at the top of the list, the search goes on up (x1.15 a step) until the loop
     turns unstable, then keeps the best gain at most 1/1.25 of the unstable one. On `tiny` (2-frame delay) the
@@ -103,6 +107,7 @@ def test_gain_search_goes_past_the_list_to_the_stability_edge_and_keeps_a_margin
     assert search.gain > 0.4  # the list alone would have stopped at 0.4: an under-tuned integrator
 
 
+@pytest.mark.e2e
 def test_gain_search_scores_observations_only(tiny_env):
     """The search reads no truth: on a loop stripped of its diagnostics it picks the same gain."""
     from po4ao.env import LoopEnv

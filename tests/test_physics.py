@@ -189,6 +189,7 @@ def test_ideal_sensor_reference_reaches_the_fitting_error(ideal_small):
     assert np.mean(ref[20:]) == pytest.approx(theory, rel=0.2)
 
 
+@pytest.mark.e2e
 def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small):
     """Integrator on the ideal sensor: residual^2 - fitting^2 against the frozen-flow error of a pure
     ``delay_frames`` delay on the corrected band, within 1.5x (measured 1.06x at g 0.5, 0.80x at g 0.8)."""
@@ -226,6 +227,7 @@ def test_dm_injection_is_the_screens_fit_onto_the_mirror(tiny_cfg):
                                                                                  rel=0.02)
 
 
+@pytest.mark.e2e
 def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
     """Injected through the mirror there is no fitting error: the ideal-sensor reference corrects the frame to
     (numerically) nothing, and the integrator's whole residual is the frozen-flow error of the delay on the
@@ -308,6 +310,7 @@ def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid()
     assert separated < 0.15 and separated < 0.6 * touching
 
 
+@pytest.mark.e2e
 def test_non_modulated_loop_holds_from_open_loop():
     from po4ao.control.integrator import Integrator
     from po4ao.runner import rollout
@@ -341,6 +344,7 @@ def test_noiseless_observation_is_the_observation_without_photon_noise(tiny_cfg,
             assert max(diffs) < 1e-6 * float(np.sum(obs.astype(np.float64) ** 2))
 
 
+@pytest.mark.e2e
 def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg, _calibration_cache):
     """Noise off: the two rewards agree. Noise on (8 mag): the observed power exceeds the noiseless power by
     the noise power, measured independently frame by frame as |o - o_noiseless|^2 (noise is independent of
@@ -367,6 +371,7 @@ def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg
         assert observed - clean == pytest.approx(np.mean(powers[50:]), rel=0.2)
 
 
+@pytest.mark.e2e
 def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bump():
     """``loop.bootstrap=modulated`` on the non-modulated tiny pyramid, with the bootstrap modulated as the tiny
     preset's own pyramid (2 lambda/D, 8 steps; images apart and field stop as the run's) and no photon noise: its

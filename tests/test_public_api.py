@@ -72,7 +72,7 @@ def test_the_model_round_trips_through_a_file(tmp_path, suffix):
 def test_a_bad_model_file_is_one_line_naming_the_file(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
-    for path, needle in ((bad, "unreadable"), (tmp_path / "none.fits", "no such file")):
+    for path, needle in ((bad, "not a readable loop model"), (tmp_path / "none.fits", "no such file")):
         with pytest.raises(po4ao.LoopModelError) as exc:
             po4ao.LoopModel.load(path)
         assert str(exc.value).startswith(str(path)) and needle in str(exc.value)
@@ -119,6 +119,7 @@ def test_the_projection_from_any_basis_is_the_orthogonal_one(metric):
     np.testing.assert_allclose(residual @ gram @ basis[:, :nc], 0, atol=1e-3 * np.abs(x @ gram @ basis[:, :nc]).max())
 
 
+@pytest.mark.e2e
 def test_the_bench_through_the_public_api_gives_the_cli_numbers(tmp_path):
     """`po4ao train` on `tiny` and a user's loop around our simulated bench, written with the public API only (gain
     search, controller, frames, save), give the same training: the same gain, per-episode observed power, policy

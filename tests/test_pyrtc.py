@@ -28,6 +28,8 @@ import po4ao
 from po4ao.config import ConfigError
 from po4ao.pyrtc_loop import PO4AOLoop, PyRTCSettings, loop_model_from_pyrtc
 
+pytestmark = pytest.mark.e2e  # every test reads one soft-RTC pyRTC run with PO4AO
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "pyrtc" / "po4ao_hcipy.yaml"
 WINDOW = 80
 """Frames of one measurement (a second at the sensor's 80 Hz)."""

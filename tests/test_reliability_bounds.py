@@ -268,6 +268,7 @@ def _experiment_configs():
     return out
 
 
+@pytest.mark.e2e
 def test_every_preset_and_every_experiment_config_validates():
     for preset in list_presets():
         load_config(preset)

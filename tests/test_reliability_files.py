@@ -74,6 +74,7 @@ PRESETS = {"traversal": "../../../x", "absolute": "/tmp/po4ao-absolute", "nul": 
 
 
 @pytest.mark.parametrize("case", sorted(PRESETS))
+@pytest.mark.e2e
 def test_crafted_preset_in_meta_is_refused_in_one_line_and_writes_nothing(checkpoint, tmp_path, case):
     run = _copy(checkpoint, tmp_path / "deep" / "er")
     _edit_meta(run, lambda m: m["config"].update(preset=PRESETS[case]))
@@ -146,6 +147,7 @@ def test_meta_json_that_lies_about_the_training_is_refused_naming_the_field(chec
         read_training(run)
 
 
+@pytest.mark.e2e
 def test_meta_json_of_another_training_is_refused(checkpoint, tmp_path):
     """Both halves valid on their own (another seed's meta.json, same config): the weights' scale differs."""
     run = _copy(checkpoint, tmp_path)
@@ -156,6 +158,7 @@ def test_meta_json_of_another_training_is_refused(checkpoint, tmp_path):
     assert code == 2 and len(err) == 1 and "not the one saved with weights.pt" in err[0], err
 
 
+@pytest.mark.e2e
 def test_old_checkpoint_without_the_binding_is_accepted_with_a_warning(checkpoint, tmp_path):
     run = _copy(checkpoint, tmp_path)
     path = run / "checkpoint" / "weights.pt"
@@ -250,6 +253,7 @@ def test_an_output_folder_is_claimed_by_one_command_and_a_killed_claim_does_not_
     assert (out / "summary.json").is_file() and _temporaries(tmp_path) == []
 
 
+@pytest.mark.e2e
 def test_two_real_trainings_into_one_folder(tmp_path):
     """Two `po4ao train` processes on one --out: one finishes, the other is refused in one line."""
     out = tmp_path / "run"
@@ -289,6 +293,7 @@ def test_full_disk_during_a_checkpoint_keeps_the_previous_one(checkpoint, tmp_pa
     assert read_training(run).meta["episodes_done"] == 2
 
 
+@pytest.mark.e2e
 def test_full_disk_during_figures_is_one_line_and_leaves_nothing(checkpoint, tmp_path, monkeypatch):
     monkeypatch.setattr("matplotlib.figure.Figure.savefig", _enospc)
     out = tmp_path / "r"
@@ -347,6 +352,7 @@ def _tmpfs(path, size):
         subprocess.run(["umount", str(path)], check=False)
 
 
+@pytest.mark.e2e
 def test_a_really_full_disk_during_run(tmp_path):
     """A 64 KiB tmpfs: `run`'s telemetry fits, its figures do not."""
     with _tmpfs(tmp_path / "small", "64k") as disk:

@@ -74,6 +74,7 @@ def _state_frame(prefix):
         s.close()
 
 
+@pytest.mark.e2e
 def test_lock_step_served_loop_is_the_in_process_loop(tmp_path):
     """Lock-step, nothing missed: the served bench's truth, frame by frame, is the same loop run in one process
     (with the streams' float32 signals and commands)."""
@@ -114,6 +115,7 @@ def test_lock_step_served_loop_is_the_in_process_loop(tmp_path):
     np.testing.assert_allclose(tel.commands, bench["commands"][1:], rtol=0, atol=1e-6 * np.abs(tel.commands).max())
 
 
+@pytest.mark.e2e
 def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
     """At 40 Hz a controller that stalls 60 ms at frames 8 and 16 misses them: the bench keeps the previous
     command on the mirror, applies the late one at a later boundary, and counts every missed frame."""
@@ -149,6 +151,7 @@ def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
     assert rec.frames and loop.skipped >= 1  # the controller saw the newest frame after its stall, not the missed
 
 
+@pytest.mark.e2e
 def test_a_killed_controller_leaves_the_bench_holding_the_last_command(tmp_path):
     frames, prefix = 120, _prefix()
     proc, out = _serve(tmp_path, prefix, frames, rate_hz=50)
@@ -168,6 +171,7 @@ def test_a_killed_controller_leaves_the_bench_holding_the_last_command(tmp_path)
     st.unlink((f"{prefix}.dm",))  # its command stream (a later bench would skip it: its writer is gone)
 
 
+@pytest.mark.e2e
 def test_a_killed_bench_is_reported_by_the_controller_in_one_line(tmp_path):
     frames, prefix = 100000, _prefix()
     proc, out = _serve(tmp_path, prefix, frames, rate_hz=50)
@@ -188,6 +192,7 @@ def test_a_killed_bench_is_reported_by_the_controller_in_one_line(tmp_path):
     st.unlink(st.StreamNames(prefix).all())
 
 
+@pytest.mark.e2e
 def test_hil_runs_po4ao_beside_the_loop_with_its_supervisor(tmp_path):
     """`po4ao hil`: two processes, PO4AO training in its learner process (the loop never waits for a round): the
     policy earns the hand-over and drives, the integrator fallback drove the warm-up, and the timing is reported."""
@@ -249,6 +254,7 @@ def test_a_waiting_controller_sleeps_in_the_kernel(tiny_env):
         st.unlink(names.all())
 
 
+@pytest.mark.e2e
 def test_a_new_controller_is_taken_on_after_a_lost_one(tmp_path):
     """The bench holds after its controller is killed, then takes on the next one that attaches, at a frame
     boundary, and the loop closes again."""

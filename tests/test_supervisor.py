@@ -85,6 +85,7 @@ def integrator_rms(tiny_env, tiny_gain):
 
 @pytest.mark.parametrize("mode, reasons", [("nan", {"non-finite action"}), ("explode", {"action size"}),
                                            ("drift", {"residual power", "residual spike"})])
+@pytest.mark.e2e
 def test_bad_policy_never_opens_the_loop(tiny_env, tiny_gain, integrator_rms, mode, reasons):
     sup, rms, actions = _run(tiny_env, tiny_gain, mode)
     assert np.all(np.isfinite(actions)), "the environment was handed a non-finite command"
@@ -99,6 +100,7 @@ def test_bad_policy_never_opens_the_loop(tiny_env, tiny_gain, integrator_rms, mo
     assert summary["trips"][0]["reason"] in reasons and summary["fallback_frames"] > 0
 
 
+@pytest.mark.e2e
 def test_holdoff_gives_the_policy_back_and_doubles(tiny_env, tiny_gain):
     sup, _, _ = _run(tiny_env, tiny_gain, "nan", frames=900, start=300)
     frames = [t.frame for t in sup.trips]
@@ -121,6 +123,7 @@ def test_no_handover_before_an_offer_or_a_reference(tiny_env, tiny_gain):
     assert sup.reference is None and all(sup.fallback_frames[150:])
 
 
+@pytest.mark.e2e
 def test_failed_probation_waits_for_a_new_version(tiny_env, tiny_gain):
     sup, _, _ = _run(tiny_env, tiny_gain, "weak", frames=700, start=0)
     assert len(sup.trips) == 1 and not sup.accepted_once and sup.trips[0].mode == "probation"
@@ -174,6 +177,7 @@ def test_rollback_on_a_non_finite_loss(tiny_env):
     assert not again.events and again.version == 2 and np.isfinite(again.policy_loss)
 
 
+@pytest.mark.e2e
 def test_a_condition_that_opened_the_loop_now_stays_near_the_integrator(tmp_path):
     """`tiny`, seed 3, winds 40/60 m/s: before the supervisor, the integrator-based policy and the ensemble
     penalty, the policy opened the loop at the hand-over (117 -> 2470 -> 6247 nm while the integrator held
@@ -262,6 +266,7 @@ def _ramp_on_tiny(env, gain, restore_frames):
     return sup, np.asarray(tel.residual_rms_nm)
 
 
+@pytest.mark.e2e
 def test_on_the_real_loop_the_restore_takes_the_walk_off_out_at_once(tiny_env, tiny_gain):
     plain, r_plain = _ramp_on_tiny(tiny_env, tiny_gain, restore_frames=0)
     fixed, r_fixed = _ramp_on_tiny(tiny_env, tiny_gain, restore_frames=10)
@@ -303,6 +308,7 @@ def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250, recover_lost=
     return sup, np.asarray(tel.residual_rms_nm)
 
 
+@pytest.mark.e2e
 def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_tiny):
     """A kick the non-modulated pyramid cannot recapture (measured: 1042 nm over the last 50 of 250 frames,
     from a level of 51.8 nm): its measurement stays at the usual level while the command's KL modes leave their
@@ -392,6 +398,7 @@ def _supervised(env, policy, frames, walk_off_nm=0.0, **cfg):
     return np.asarray(tel.residual_rms_nm), sup, level
 
 
+@pytest.mark.e2e
 def test_a_lost_loop_under_the_fallback_is_flattened_and_closed_again(saturable_tiny):
     """The issue's mechanism on a `tiny`-sized bench: the mirror walked out of the modulated pyramid's capture range,
     and the integrator drives a loop it cannot bring back. Judged on what it observes (its running residual above
@@ -414,6 +421,7 @@ def test_a_lost_loop_under_the_fallback_is_flattened_and_closed_again(saturable_
     assert calm.recoveries == 0 and small[-100:].mean() < 1.2 * level
 
 
+@pytest.mark.e2e
 def test_a_stroke_trip_leaves_the_mirror_where_the_integrator_holds_it(saturable_tiny):
     """A policy drives the command to the stroke (only the stroke check is armed). The trip puts the mirror back on
     the last good command while that is fresh, or flattens it and closes the loop again (never on an old command the
@@ -430,6 +438,7 @@ def test_a_stroke_trip_leaves_the_mirror_where_the_integrator_holds_it(saturable
         assert r[-100:].mean() < 1.2 * level, (restore_frames, r[-100:].mean(), level)
 
 
+@pytest.mark.e2e
 def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episodes(saturable_tiny):
     """In training, once the policy has earned the loop, it pushes the mirror along the mix (100 nm a frame, only
     the stroke check armed) until the stroke trips it: the supervisor hands back a loop the integrator holds, and
@@ -468,6 +477,7 @@ def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episo
     assert s["frames_lost_after_handover"] < 100
 
 
+@pytest.mark.e2e
 def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(tiny_env, tiny_gain):
     """``integrator_window(n)``: the plain integrator drives the next n frames (no trip is recorded), the level is
     measured on them, and the policy comes back through probation."""
@@ -489,6 +499,7 @@ def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(ti
     assert any(e.startswith("integrator window") for _, e in sup.events)
 
 
+@pytest.mark.e2e
 def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
     """The level carried from training (``primed_level``) can be stale: here a third of the loop's real one, as if
     the seeing had worsened. The healthy loop looks lost against it once; when the recovered loop looks lost again,

@@ -17,6 +17,7 @@ def _lost(task, exc):
 
 
 @pytest.mark.parametrize("kind", ["processes", "ray"])
+@pytest.mark.e2e
 def test_run_tasks_runs_each_task_once(kind):
     pytest.importorskip("ray") if kind == "ray" else None
     tasks = [(-n,) for n in range(5)]
@@ -25,6 +26,7 @@ def test_run_tasks_runs_each_task_once(kind):
 
 
 @pytest.mark.parametrize("kind", ["processes", "ray"])
+@pytest.mark.e2e
 def test_a_lost_worker_is_a_result_not_a_crash(kind):
     pytest.importorskip("ray") if kind == "ray" else None
     # os._exit kills the worker process itself
@@ -58,6 +60,7 @@ def test_engine_refuses_bad_settings():
         Engine("processes", workers=0)
 
 
+@pytest.mark.e2e
 def test_ray_sweep_two_seeds_two_workers_on_tiny(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "sweep"

@@ -53,6 +53,7 @@ def recorded(tiny_env):
     return train, held
 
 
+@pytest.mark.e2e
 def test_aot_round_trip_is_exact_and_uses_the_standard_fields(recorded, tiny_env, tmp_path):
     aotpy = pytest.importorskip("aotpy")
     tel = recorded[0]
@@ -161,6 +162,7 @@ def test_writes_are_whole_or_nothing_and_a_missing_extra_is_named(recorded, tmp_
         read_aot(path)
 
 
+@pytest.mark.e2e
 def test_a_live_training_and_its_telemetry_make_the_same_episodes(tiny_cfg, tiny_env):
     """The conventions of the data set (which action pairs with which observation, the increments, the units): the
     warm-up episode a PO4AO training stores is the episode its own recorded telemetry becomes."""
@@ -179,6 +181,7 @@ def test_a_live_training_and_its_telemetry_make_the_same_episodes(tiny_cfg, tiny
     assert np.abs(act - GAIN * obs[:-1]).max() > 1.0  # the warm-up's exploration noise is in the actions
 
 
+@pytest.mark.e2e
 def test_pretraining_fits_the_dynamics_on_held_out_telemetry(recorded, tiny_cfg, tiny_env):
     train, held = recorded
     model = tiny_env.model
@@ -209,6 +212,7 @@ def test_telemetry_of_another_loop_is_refused_naming_the_field(recorded, tiny_cf
     assert len(state.buffer) == 0 and state.learner.scale == 0.0  # nothing was taken
 
 
+@pytest.mark.e2e
 def test_pretrain_command_writes_a_checkpoint_that_training_resumes(recorded, tiny_cfg, tiny_env, tmp_path):
     pytest.importorskip("aotpy")
     from po4ao.training.bench import run_training
@@ -226,6 +230,7 @@ def test_pretrain_command_writes_a_checkpoint_that_training_resumes(recorded, ti
     assert resume_state(read_training(tmp_path / "run"), tiny_env.model).buffer.ids == [0, 1, 2, 3, 4]
 
 
+@pytest.mark.e2e
 def test_run_writes_its_telemetry(tmp_path):
     pytest.importorskip("aotpy")
     argv = ["run", "--preset", "tiny", "--gain", str(GAIN), "--frames", "60", "--seed", "2", "--quiet"]
@@ -240,6 +245,7 @@ def test_run_writes_its_telemetry(tmp_path):
     assert code == 2 and "--telemetry" in err.getvalue() and not (tmp_path / "ref").exists()
 
 
+@pytest.mark.e2e
 def test_pretrain_command_line(recorded, tmp_path):
     """`po4ao pretrain`: the checkpoint and its summary, the resume hint; another loop's telemetry is one line."""
     pytest.importorskip("aotpy")

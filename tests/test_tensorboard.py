@@ -61,6 +61,7 @@ def test_missing_extra_is_named(tmp_path, monkeypatch):
     assert not (tmp_path / "tb").exists()
 
 
+@pytest.mark.e2e
 def test_train_tensorboard_cli(tmp_path, capsys):
     """`po4ao train --tensorboard DIR` on tiny: a point per episode; truth tags on the simulated bench, equal to the
     checkpoint's record; a file where the folder should be is one line, before any work."""

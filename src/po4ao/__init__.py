@@ -19,7 +19,7 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.2.0"
+from .version import __version__ as __version__
 
 _EXPORTS = {
     "ActuatorGrid": "po4ao.loop", "LoopModel": "po4ao.loop", "AOLoop": "po4ao.loop", "Modulation": "po4ao.loop",

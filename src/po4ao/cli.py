@@ -35,7 +35,15 @@ from .cli_base import (
 )
 from .cli_rtc import COMMANDS as RTC_COMMANDS
 from .cli_rtc import add_parsers as add_rtc_parsers
-from .io import WriteError, atomic_write_text, check_output_dir, printable, remove_stale, save_npz, staged_dir
+from .io import (
+    atomic_write_text,
+    check_output_dir,
+    printable,
+    probe_writable,
+    remove_stale,
+    save_npz,
+    staged_dir,
+)
 from .registry import DEFAULT_COMPARISON, runnable
 from .sweep import ENGINES, Engine, EngineError
 
@@ -284,6 +292,7 @@ def _tensorboard_dir(text: str | None) -> Path | None:
     for p in (folder, *folder.parents):
         if p.exists() and not p.is_dir():
             raise CLIError(f"--tensorboard {folder}: {p} is not a folder")
+    probe_writable(folder, "--tensorboard", CLIError)  # refused now, not after the first episode
     return folder
 
 
@@ -536,28 +545,15 @@ COMMANDS = {"presets": cmd_presets, "calibrate": cmd_calibrate, "run": cmd_run, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .calibration import CacheError
-    from .config import ConfigError
+    from .errors import UserError
 
     args = build_parser().parse_args(argv)
     previous = _terminate_cleanly()
-    from .loop import LoopModelError
-    from .rtc.session import SessionError
-    from .rtc.streams import StreamError
-
-    user_errors: tuple[type[BaseException], ...] = (CLIError, ConfigError, CacheError, EngineError, WriteError,
-                                                    LoopModelError, SessionError, StreamError)
-    try:
-        from .control.po4ao.checkpoint import CheckpointError
-
-        user_errors = user_errors + (CheckpointError,)
-    except ImportError:  # pragma: no cover
-        pass
     show = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
     try:
         return COMMANDS[args.command](args)
-    except user_errors as exc:
+    except UserError as exc:  # every error a user can cause: one line, status 2
         print(f"po4ao: error: {printable(exc)}", file=sys.stderr)  # text from files too: escaped
         return 2
     except OSError as exc:

@@ -9,10 +9,11 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import NoReturn
 
-from .io import atomic_write_text, claim
+from .errors import UserError
+from .io import atomic_write_text, claim, probe_writable
 
 
-class CLIError(Exception):
+class CLIError(UserError):
     """A user error: printed as one line, exit code 2."""
 
 
@@ -151,4 +152,5 @@ def _aot_file(text: str, made: Path | None = None) -> Path:
         raise CLIError(f"--telemetry {text!r}: name the file to write")
     if not path.parent.is_dir() and (made is None or path.parent.resolve() != made.resolve()):
         raise CLIError(f"--telemetry {path}: the folder {path.parent} does not exist")
+    probe_writable(path, "--telemetry", CLIError, folder=False)  # refused now, not after the whole run
     return path

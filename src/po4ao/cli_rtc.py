@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .cli_base import CLIError, _aot_file, _claim, _common, _load_cfg, _need_aotpy, _positive, _preflight, _seed
-from .io import check_output_dir, printable, staged_dir
+from .io import check_output_dir, printable, remove_stale, staged_dir
 
 MAX_SERVED_FRAMES = 10**7
 
@@ -135,7 +135,9 @@ def _say(quiet: bool) -> Callable[[str], None]:
 
 def cmd_serve_bench(args: argparse.Namespace) -> int:
     from .rtc import ServeSettings
-    from .rtc.session import serve_bench
+    from .rtc.session import die_with_parent, serve_bench
+
+    die_with_parent()  # started by `po4ao hil`: not one frame longer than it
 
     cfg = _load_cfg(args)
     _check(args, cfg)
@@ -157,11 +159,16 @@ def cmd_serve_bench(args: argparse.Namespace) -> int:
         raise
     _print_timing(report)
     print(f"report: {target}")
-    return 0
+    for path, why in report["not_written"].items():  # the run's results stay; only what failed is named
+        print(f"po4ao: error: {printable(path)}: not written ({printable(why)}); the rest of {target} is whole",
+              file=sys.stderr)
+    return 2 if report["not_written"] else 0
 
 
 def cmd_control(args: argparse.Namespace) -> int:
-    from .rtc.session import BENCH_LOST, run_control
+    from .rtc.session import BENCH_LOST, die_with_parent, run_control
+
+    die_with_parent()
 
     cfg = _load_cfg(args)
     _torch_threads(cfg)
@@ -196,6 +203,10 @@ def cmd_hil(args: argparse.Namespace) -> int:
               *[x for o in args.overrides for x in ("--set", o)],
               *(["--cache-dir", args.cache_dir] if args.cache_dir else []), "--quiet"]
     target = _target(args, cfg, f"hil-{args.controller}")
+    check_output_dir(target, error=CLIError)
+    for left in remove_stale(target):  # a killed hil's staging folder (its bench and controller died with it)
+        print(f"po4ao: removed {printable(left)}, left by an earlier run that was killed before it finished",
+              file=sys.stderr)
     with staged_dir(target, error=CLIError) as tmp:
         report = run_hil(common, args.controller, args.frames, args.rate_hz, args.seed, gain, tmp,
                          Path(args.checkpoint).resolve() if args.checkpoint else None, args.timeout,

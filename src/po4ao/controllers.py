@@ -20,10 +20,11 @@ from .control.eof import EOFLaw, LinearPredictor
 from .control.integrator import Integrator
 from .control.modal import ModalBasis
 from .control.modal_integrator import ModalIntegrator
+from .errors import UserError
 from .loop import CommandStage, LoopModel
 
 
-class SignalError(ValueError):
+class SignalError(UserError, ValueError):
     """Signals or an observation the controller cannot use (wrong length, NaN): nothing is sent."""
 
 

@@ -24,10 +24,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .errors import UserError
 from .loop import AOLoop, CommandStage, Diagnostics, LoopModel, Modulation
 
 
-class NonFiniteAction(ValueError):
+class NonFiniteAction(UserError, ValueError):
     """A controller proposed NaN or inf: the environment refuses it (nothing reaches the mirror)."""
 
 

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from .control.po4ao import PO4AOAgent, Policy, PolicySnapshot
+from .errors import UserError
 from .io import remove_stale, temp_prefix
 from .loop import LoopModel
 from .training import SavedTraining, read_training, resume_state
@@ -47,7 +48,7 @@ EXTRA = "pip install 'po4ao[onnx]'"
 OUTPUT_NAMES = ("increment", "new_obs_history", "new_act_history")
 
 
-class ExportError(ValueError):
+class ExportError(UserError, ValueError):
     """An export that cannot be made (a bad argument, a policy that does not fit the loop, a missing package); the
     message names the field or file. Nothing is written."""
 
@@ -296,7 +297,7 @@ def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: s
     ``source``: an agent (its network, scale and version) or a snapshot, whose weights are loaded into a copy of
     ``policy`` (the network they belong to, e.g. ``TrainingState.learner.policy``). ``gain``: the integrator gain
     the policy is built on (default: the policy's own base gain). Both files appear whole or not at all."""
-    from . import __version__
+    from .version import __version__
 
     check_format(format)
     net, scale, version = _source(source, policy)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import UserError
+
 PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 """A name that may become part of a file name: letters, digits, ``_``, ``-`` and ``.`` (never ``..``), 64 at most."""
 
@@ -40,7 +42,7 @@ def printable(text: object, limit: int = 2000) -> str:
     return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in s)
 
 
-class WriteError(OSError):
+class WriteError(UserError, OSError):
     """A file could not be written (no space left, a quota, a read-only or forbidden folder); the message names it
     and says why, in one line."""
 
@@ -135,6 +137,22 @@ def atomic_write_text(path: str | Path, text: str) -> None:
         Path(tmp).write_text(text)
 
     atomic_write(path, write)
+
+
+def probe_writable(path: Path, what: str, error: type[Exception], folder: bool = True) -> None:
+    """Refuse, before any work, an output the machine will not let us write: a file is made and removed in the
+    nearest existing folder on the way to ``path`` (``path`` itself for a folder that exists, else its parent; a
+    read-only file system, a quota or a forbidden folder answers there). ``what`` names the option."""
+    start = path if folder else path.parent
+    anchor = next((p for p in (start, *start.parents) if p.exists()), Path.cwd())
+    if not anchor.is_dir():
+        raise error(f"{what} {path}: {anchor} is not a folder")
+    try:
+        fd, name = tempfile.mkstemp(prefix=".po4ao-probe-", dir=anchor)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise error(f"{what} {path}: cannot be written ({exc.strerror or exc})") from None
 
 
 def check_output_dir(target: Path, allow_existing: bool = False, error: type[Exception] = FileExistsError) -> None:

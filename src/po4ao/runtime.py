@@ -29,11 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from .errors import UserError
+from .filecheck import REAL_KINDS, read_npz
+from .loop.grid import MAX_GRID
+
 FORMAT = "po4ao-numpy-step/1"
+MAX_STEP_BYTES = 8 << 30
+"""The most a step file's arrays may hold once read (a 40 m telescope's reconstructor is well under 1 GiB)."""
 _SCALARS = ("k", "m", "scale", "base_gain", "leaky_slope", "complement")
 
 
-class StepFileError(ValueError):
+class StepFileError(UserError, ValueError):
     """A step file or array set that cannot be run; the message names the file and the field."""
 
 
@@ -248,13 +254,7 @@ class NumpyStep:
     @classmethod
     def load(cls, path: str | Path) -> NumpyStep:
         """Read a step file written by :meth:`save` (or ``po4ao export --format npz``)."""
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {name: z[name] for name in z.files}
-        except FileNotFoundError:
-            raise StepFileError(f"{path}: no such file") from None
-        except (OSError, ValueError, EOFError) as exc:
-            raise StepFileError(f"{path}: not a readable step file ({str(exc).splitlines()[0][:120]})") from None
+        arrays = read_npz(path, StepFileError, max_bytes=MAX_STEP_BYTES, kinds={"format": "U"}, what="step file")
         return cls(arrays, str(path))
 
 
@@ -277,6 +277,8 @@ def _checked(arrays: dict[str, Any], source: str) -> dict[str, np.ndarray]:
             a[name] = np.asarray(value)
         except (TypeError, ValueError):
             raise fail(name, "is not an array") from None
+        if name != "format" and (a[name].dtype.kind not in REAL_KINDS or a[name].dtype.fields is not None):
+            raise fail(name, f"must be a real array, got dtype {a[name].dtype}")
     fmt = a.get("format")
     if fmt is None or fmt.shape != () or str(fmt) != FORMAT:
         raise fail("format", f"must be {FORMAT!r}, got {str(fmt)[:40] if fmt is not None else 'none'}")
@@ -295,8 +297,8 @@ def _checked(arrays: dict[str, Any], source: str) -> dict[str, np.ndarray]:
     if not float(a["scale"]) > 0:
         raise fail("scale", f"must be > 0, got {float(a['scale'])}")
     shape = a["grid_shape"]
-    if shape.shape != (2,) or shape.dtype.kind not in "iu" or shape.min() < 1:
-        raise fail("grid_shape", f"must be two whole numbers >= 1, got {shape.tolist()}")
+    if shape.shape != (2,) or shape.dtype.kind not in "iu" or shape.min() < 1 or shape.max() > MAX_GRID:
+        raise fail("grid_shape", f"must be two whole numbers from 1 to {MAX_GRID}, got {shape.tolist()[:4]}")
     cells = int(shape[0]) * int(shape[1])
     index = a["index"]
     if index.ndim != 1 or index.dtype.kind not in "iu" or index.size < 1 or index.min() < 0 or index.max() >= cells \

@@ -20,6 +20,7 @@ import numpy as np
 from .calibration import Calibration, get_bootstrap_reconstructor, get_calibration
 from .config import Config
 from .env import LoopEnv
+from .errors import UserError
 from .loop import ActuatorGrid, LoopModel
 from .optics import Bench, ScienceCamera
 
@@ -243,7 +244,7 @@ class SimulatedLoop:
         return self._measure(None)
 
 
-class NonFiniteCommand(ValueError):
+class NonFiniteCommand(UserError, ValueError):
     """A controller sent NaN or inf: the bench refuses it (nothing reaches the mirror)."""
 
 

@@ -27,6 +27,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any
 
+from .errors import UserError
+
 ENGINES = ("processes", "ray")
 MAX_WORKERS = 1024
 """The most tasks at once on this machine (``--workers``; the command line allows fewer)."""
@@ -34,7 +36,7 @@ CONNECT_TIMEOUT_S = 10.0
 """How long ``--address`` has to answer a TCP connect before the sweep gives up (Ray itself retries for minutes)."""
 
 
-class EngineError(ValueError):
+class EngineError(UserError, ValueError):
     """A sweep engine cannot start (unknown kind, Ray missing, no cluster at the address)."""
 
 

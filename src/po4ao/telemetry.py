@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from .errors import UserError
+from .filecheck import check_fits
 from .io import atomic_write
 from .loop import ActuatorGrid, GridError, LoopModel, LoopModelError
 
@@ -51,9 +53,11 @@ FORMAT = 1
 """Version of the po4ao layout inside the AOT file (primary header ``PO4AOTEL``)."""
 _LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "nm": 1e-9}
 _SENSORS = ("pyramid", "ideal", "shack-hartmann", "unknown")
+MAX_AOT_BYTES = 16 << 30
+"""The most an AOT file's data may hold once read (a minute at 1 kHz of a 40x40 pyramid's signals is ~1 GiB)."""
 
 
-class TelemetryError(ValueError):
+class TelemetryError(UserError, ValueError):
     """A telemetry record or file is bad or unreadable; the message names the file and the field."""
 
 
@@ -271,6 +275,7 @@ def read_aot(path: str | Path) -> LoopTelemetry:
 
     if not path.is_file():
         raise TelemetryError(f"{path}: no such file")
+    check_fits(path, TelemetryError, max_bytes=MAX_AOT_BYTES, what="AOT file")  # declared sizes and every card, before any data
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # aotpy's verification notes (our extra table among them)
@@ -335,11 +340,11 @@ def _telemetry(aotpy: Any, system: Any, extra: dict[str, np.ndarray]) -> LoopTel
     if dm.n_valid_actuators != n_act:
         raise TelemetryError(f"DeformableMirror '{dm.uid}' n_valid_actuators: {dm.n_valid_actuators}, the commands "
                              f"hold {n_act}")
-    pitch = float(meta.get("PO4PITCH") or 0.0)
+    pitch = _scalar(meta.get("PO4PITCH"), "PO4PITCH") or 0.0
     grid = _grid(dm, extra, n_act, pitch)
     if loop.modes_to_commands is not None:
         m2c = _data(loop.modes_to_commands, f"Loop '{loop.uid}' modes_to_commands", (2,))
-        n_ctrl = loop.modes_to_commands.metadata_to_dict().get("NCTRL", m2c.shape[1])
+        n_ctrl = _scalar(loop.modes_to_commands.metadata_to_dict().get("NCTRL", m2c.shape[1]), "NCTRL", whole=True)
     else:
         m2c, n_ctrl = np.eye(n_act), n_act  # a zonal loop: every actuator its own mode
     for field_, value in (("framerate", loop.framerate), ("delay", loop.delay)):
@@ -349,14 +354,14 @@ def _telemetry(aotpy: Any, system: Any, extra: dict[str, np.ndarray]) -> LoopTel
         raise TelemetryError(f"Loop '{loop.uid}' delay: must be a whole number of frames, got {loop.delay:g}")
     unit = str(meta.get("PO4UNIT") or loop.commands.unit or "command")
     num, den = loop.time_filter_num, loop.time_filter_den
-    leak = meta.get("PO4LEAK")
+    leak = _scalar(meta.get("PO4LEAK"), "PO4LEAK")
     if leak is None:
         d = None if den is None else np.asarray(den.data, dtype=float).ravel()
         leak = -d[1] / d[0] if d is not None and d.size == 2 and d[0] else 1.0
-    gain = meta.get("PO4GAIN")
+    gain = _scalar(meta.get("PO4GAIN"), "PO4GAIN")
     if gain is None and num is not None and np.asarray(num.data).size == 1:
         gain = float(np.asarray(num.data).ravel()[0])
-    stroke = meta.get("PO4STRK")
+    stroke = _scalar(meta.get("PO4STRK"), "PO4STRK")
     if stroke is None and dm.stroke is not None and unit in _LENGTH_UNITS:
         stroke = dm.stroke / _LENGTH_UNITS[unit]
     model = LoopModel(grid=grid, reconstructor=rec, modal_basis=m2c, n_controlled=n_ctrl,
@@ -375,9 +380,19 @@ def _telemetry(aotpy: Any, system: Any, extra: dict[str, np.ndarray]) -> LoopTel
                          atmosphere=_read_atmosphere(system.atmosphere_params), controller=str(meta.get("PO4CTRL",
                          "unknown")), gain=None if gain is None else float(gain), sensor=sensor,
                          truth_residual_rms_nm=extra.get("TRUERMS"),
-                         seed=None if meta.get("PO4SEED") is None else int(meta["PO4SEED"]),
+                         seed=_scalar(meta.get("PO4SEED"), "PO4SEED", whole=True),
                          name=str(system.name or "unknown")[:64], config=config if isinstance(config, dict) else None,
                          actuator_pitch_m=pitch or None)
+
+
+def _scalar(value: Any, key: str, whole: bool = False) -> Any:
+    """A header value read as a finite real number (a whole one for ``whole``), or None where absent."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(value)) or (whole and (float(value) != int(value) or abs(int(value)) >= 2**63)):
+        raise TelemetryError(f"{key}: must be a finite {'whole ' if whole else ''}number, got {str(value)[:40]!r}")
+    return int(value) if whole else float(value)
 
 
 def _grid(dm: Any, extra: dict[str, np.ndarray], n_act: int, pitch: float) -> ActuatorGrid:

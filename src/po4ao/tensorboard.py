@@ -16,6 +16,8 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .errors import UserError
+
 if TYPE_CHECKING:
     from .training import PO4AOController
 
@@ -33,7 +35,7 @@ TAGS = {
 """TensorBoard tag -> field of the training record (:class:`~po4ao.training.state.TrainingLog`)."""
 
 
-class TensorBoardError(ValueError):
+class TensorBoardError(UserError, ValueError):
     """TensorBoard logging cannot start (the extra is missing, the folder cannot be written); names the folder."""
 
 

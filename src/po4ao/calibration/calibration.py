@@ -22,6 +22,7 @@ from astropy.io import fits
 from astropy.io.fits.verify import VerifyError
 
 from ..config import Config
+from ..errors import UserError
 from ..io import atomic_write, plain_name, printable
 from ..loop import ProjectionFactors
 from ..optics import Bench
@@ -172,7 +173,7 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     atomic_write(path, lambda tmp: hdus.writeto(tmp, overwrite=True))
 
 
-class CacheError(ValueError):
+class CacheError(UserError, ValueError):
     """A calibration file is unreadable, stale or inconsistent."""
 
 

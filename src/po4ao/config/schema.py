@@ -14,8 +14,10 @@ import re
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
+from ..errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A configuration value is missing, unknown or out of range."""
 
 

@@ -11,15 +11,17 @@ be absent) and the scalars ``n_controlled``, ``delay_frames``, ``leak``, ``strok
 from __future__ import annotations
 
 import math
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..filecheck import check_fits, read_npz
 from ..io import atomic_write, save_npz
-from .grid import ActuatorGrid, GridError
-from .model import FORMAT, LoopModel, LoopModelError
+from .errors import LoopModelError
+
+FORMAT = 1
+"""Version of the loop model's file layout (``PO4AOLM`` in FITS, ``format`` in npz)."""
 
 _ARRAYS = {"reconstructor": "REC", "modal_basis": "M2C", "inner_product": "INNER", "piston": "PISTON",
            "recapture_reconstructor": "RECAPREC"}
@@ -32,7 +34,8 @@ def _is_fits(path: Path) -> bool:
     return path.suffix.lower() in (".fits", ".fit", ".fts")
 
 
-def save_model(model: LoopModel, path: Path) -> Path:
+def write_model(model: Any, path: Path) -> Path:
+    """Write ``model`` (a :class:`~po4ao.loop.model.LoopModel`) to ``path``: FITS by its suffix, else npz."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if _is_fits(path):
         from astropy.io import fits
@@ -63,46 +66,38 @@ def save_model(model: LoopModel, path: Path) -> Path:
     return path
 
 
-def load_model(path: Path) -> LoopModel:
-    """Read and check a loop model; every problem is a :class:`LoopModelError` naming the file and the field."""
+def read_model(path: Path) -> dict[str, Any]:
+    """The fields of the loop model file ``path`` (``mask`` and ``index`` as arrays, the rest as the model's
+    arguments); every problem of the file is a :class:`LoopModelError` naming it and the field."""
     try:
         if not path.is_file():
             raise LoopModelError(f"{path}: no such file")
         if path.stat().st_size > MAX_BYTES:
             raise LoopModelError(f"{path}: larger than {MAX_BYTES >> 30} GiB; not a loop model")
-        fields = _read_fits(path) if _is_fits(path) else _read_npz(path)
+        return _read_fits(path) if _is_fits(path) else _read_npz(path)
     except OSError as exc:
         raise LoopModelError(f"{path}: unreadable ({exc.strerror or exc})") from None
     except LoopModelError as exc:
         if str(exc).startswith(str(path)):
             raise
         raise LoopModelError(f"{path}: {exc}") from None
-    try:
-        mask = fields.pop("mask")
-        index = fields.pop("index", None)
-        try:
-            grid = ActuatorGrid(np.asarray(mask), None if index is None else np.asarray(index))
-        except GridError as exc:
-            raise LoopModelError(str(exc)) from None
-        return LoopModel(grid=grid, **fields)
-    except LoopModelError as exc:
-        raise LoopModelError(f"{path}: {exc}") from None
-    except TypeError as exc:  # a missing required field
-        raise LoopModelError(f"{path}: {str(exc).split('__init__() ')[-1]}") from None
 
 
 def _read_fits(path: Path) -> dict[str, Any]:
     from astropy.io import fits
     from astropy.io.fits.verify import VerifyError
 
+    check_fits(path, LoopModelError, max_bytes=MAX_BYTES, what="loop model")  # declared sizes and every card, before any data
     try:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header
             data = {h.name: np.array(h.data) for h in hdul[1:] if h.data is not None}
+            fmt = hdr.get("PO4AOLM")
+            keys = {key: hdr[key] for key in _SCALARS.values() if key in hdr}
     except (ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:
         raise LoopModelError(f"unreadable FITS ({str(exc)[:120]})") from None
-    if hdr.get("PO4AOLM") != FORMAT:
-        raise LoopModelError(f"PO4AOLM: not a po4ao loop model of format {FORMAT} (got {hdr.get('PO4AOLM')!r})")
+    if fmt != FORMAT:
+        raise LoopModelError(f"PO4AOLM: not a po4ao loop model of format {FORMAT} (got {str(fmt)[:40]!r})")
     if "MASK" not in data:
         raise LoopModelError("MASK: missing extension")
     out: dict[str, Any] = {"mask": data["MASK"], "index": data.get("INDEX")}
@@ -112,8 +107,8 @@ def _read_fits(path: Path) -> dict[str, Any]:
         elif name in ("reconstructor", "modal_basis"):
             raise LoopModelError(f"{ext}: missing extension")
     for name, key in _SCALARS.items():
-        if key in hdr:
-            out[name] = hdr[key]
+        if key in keys:
+            out[name] = keys[key]
         elif name == "n_controlled":
             raise LoopModelError(f"{key}: missing header keyword")
     if out.get("stroke") == 0:
@@ -122,11 +117,7 @@ def _read_fits(path: Path) -> dict[str, Any]:
 
 
 def _read_npz(path: Path) -> dict[str, Any]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        raise LoopModelError(f"unreadable npz ({str(exc)[:120]})") from None
+    data = read_npz(path, LoopModelError, max_bytes=MAX_BYTES, kinds={"unit": "U"}, what="loop model")
     for name in ("mask", "reconstructor", "modal_basis", "n_controlled"):
         if name not in data:
             raise LoopModelError(f"{name}: missing array")

@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import GridError
+
 MAX_GRID = 1024
 """The largest grid side (cells) a mapping may have: an ELT mirror is 121 across."""
-
-
-class GridError(ValueError):
-    """A mask or a set of actuator positions does not make a grid (the message names the argument)."""
 
 
 class ActuatorGrid:
@@ -121,7 +119,7 @@ class ActuatorGrid:
         if v.shape[-1:] != (self.n_active,):
             raise ValueError(f"vector: last axis must hold the {self.n_active} actuators, got shape {v.shape}")
         lead = v.shape[:-1]
-        img = np.zeros((*lead, self._mask.size), dtype=dtype)
+        img: np.ndarray = np.zeros((*lead, self._mask.size), dtype=dtype)
         img[..., self._index] = v
         return img.reshape(*lead, *self.shape)
 

@@ -31,16 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from .grid import ActuatorGrid, GridError
+from .errors import GridError, LoopModelError
+from .files import read_model, write_model
+from .grid import ActuatorGrid
 from .projection import ProjectionFactors
 
 MAX_DELAY = 100
-FORMAT = 1
 """Version of the on-disk layout written by :meth:`LoopModel.save`."""
-
-
-class LoopModelError(ValueError):
-    """A loop model's field (or file) is missing, of the wrong shape or not finite; the message names it."""
 
 
 def _matrix(value: Any, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
@@ -257,13 +254,22 @@ class LoopModel:
     # -- files --------------------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         """Write the model as FITS (``.fits``) or npz (anything else), atomically."""
-        from .files import save_model
-
-        return save_model(self, Path(path))
+        return write_model(self, Path(path))
 
     @classmethod
     def load(cls, path: str | Path) -> LoopModel:
         """Read a model written by :meth:`save` (or by hand in the same layout: see :mod:`po4ao.loop.files`)."""
-        from .files import load_model
-
-        return load_model(Path(path))
+        path = Path(path)
+        fields = read_model(path)  # every problem of the file itself is a LoopModelError naming it
+        try:
+            mask = fields.pop("mask")
+            index = fields.pop("index", None)
+            try:
+                grid = ActuatorGrid(np.asarray(mask), None if index is None else np.asarray(index))
+            except GridError as exc:
+                raise LoopModelError(str(exc)) from None
+            return cls(grid=grid, **fields)
+        except LoopModelError as exc:
+            raise LoopModelError(f"{path}: {exc}") from None
+        except TypeError as exc:  # a missing required field
+            raise LoopModelError(f"{path}: {str(exc).split('__init__() ')[-1]}") from None

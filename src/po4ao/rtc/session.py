@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from ..io import atomic_write_text, save_npz
 from .server import ServeSettings, serve, summarise
 from .streams import StreamNames, check_prefix
@@ -31,7 +32,7 @@ BENCH_LOST = 3
 """``po4ao control``'s exit status when the bench was lost (its report is still written)."""
 
 
-class SessionError(RuntimeError):
+class SessionError(UserError, RuntimeError):
     """A hardware-in-the-loop run could not be carried out; the message says which side and why."""
 
 
@@ -64,13 +65,28 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
     rec = serve(loop, names, settings, log)
     report = {"preset": cfg.preset, **summarise(rec, settings), "facts": loop.facts(),
               "frame_rate_hz_model": loop.model.frame_rate_hz}
-    save_npz(out / "bench_telemetry.npz", rec.arrays())
+    # the run is over: each output from here on is written on its own, and one the machine refuses costs only
+    # itself (the report names it under "not_written"; what was written stays)
+    missing: dict[str, str] = {}
+
+    def attempt(path: Path, write: Callable[[], object]) -> None:
+        try:
+            write()
+        except (OSError, ValueError) as exc:
+            missing[str(path)] = getattr(exc, "reason", "") or getattr(exc, "strerror", "") or str(exc)[:160]
+
+    attempt(out / "bench_telemetry.npz", lambda: save_npz(out / "bench_telemetry.npz", rec.arrays()))
     if telemetry is not None:
         from ..telemetry import write_aot
 
-        write_aot(loop.telemetry(controller="served"), telemetry)  # the controller is the other process's
-        report["telemetry"] = str(telemetry)
-    _json(out / "bench_report.json", report)
+        # the controller is the other process's
+        attempt(telemetry, lambda: write_aot(loop.telemetry(controller="served"), telemetry))
+        if str(telemetry) not in missing:
+            report["telemetry"] = str(telemetry)
+    if missing:
+        report["not_written"] = dict(missing)
+    attempt(out / "bench_report.json", lambda: _json(out / "bench_report.json", report))
+    report["not_written"] = missing
     return report
 
 
@@ -78,14 +94,15 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
                      checkpoint: Path | None) -> Any:
     """The controller ``name`` on ``model``: the integrator at ``gain``; PO4AO training beside the loop (a learner
     process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor."""
-    import po4ao
+    from ..controllers import IntegratorController, LoopController
+    from ..training import PO4AOController
 
     if name == "integrator":
-        return po4ao.IntegratorController(model, gain, command=command)
+        return IntegratorController(model, gain, command=command)
     if checkpoint is not None:
-        trained = po4ao.PO4AOController.load(checkpoint, model, command=command)
-        return po4ao.LoopController(model, trained.deployed_supervisor(), command)
-    return po4ao.PO4AOController(model, gain, config=replace(cfg.po4ao, concurrent=True), supervisor=cfg.supervisor,
+        trained = PO4AOController.load(checkpoint, model, command=command)
+        return LoopController(model, trained.deployed_supervisor(), command)
+    return PO4AOController(model, gain, config=replace(cfg.po4ao, concurrent=True), supervisor=cfg.supervisor,
                                  seed=seed, command=command)
 
 
@@ -135,6 +152,28 @@ def _tail(path: Path, lines: int = 6) -> str:
     return " | ".join(text[-lines:])
 
 
+PARENT_ENV = "PO4AO_DIE_WITH"
+"""Set by :func:`run_hil` to its own pid in its children's environment: a child that finds it calls
+:func:`die_with_parent` first thing."""
+
+
+def die_with_parent() -> None:
+    """Make this process end with the parent named in ``$PO4AO_DIE_WITH``: on Linux the kernel sends it SIGTERM
+    when that parent dies, even by SIGKILL (``PR_SET_PDEATHSIG``); if the parent is already gone, exit now. Nothing
+    where the variable is unset; elsewhere than Linux only the check (the parent's own clean-up stops its children,
+    a SIGKILL of it cannot)."""
+    wanted = os.environ.get(PARENT_ENV)
+    if not wanted or not wanted.isdigit():
+        return
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != int(wanted):  # the parent died before the prctl took effect
+        raise SessionError(f"the parent process {wanted} is gone; not starting")
+
+
 def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float, seed: int, gain: float, out: Path,
             checkpoint: Path | None = None, timeout_s: float = 600.0, log: Callable[[str], None] = print,
             telemetry: bool = False) -> dict[str, Any]:
@@ -143,7 +182,7 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
     configuration arguments both get (``--preset``, ``--set``, ...)."""
     prefix = f"po4ao-hil-{os.getpid()}-{int(time.time() * 1e3) % 10**6}"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           "PYTHONUNBUFFERED": "1"}
+           "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}  # the children die with this process
     cmd = [sys.executable, "-m", "po4ao"]
     bench_dir, control_dir = out / "bench", out / "control"
     out.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from ..io import plain_name
 
 STATE_FIELDS = ("status", "frame", "frames", "rate_hz", "missed", "lost_at", "pid", "overruns")
@@ -33,7 +34,7 @@ STATUS = {0: "starting", 1: "running", 2: "holding", 3: "done", 4: "failed"}
 STARTING, RUNNING, HOLDING, DONE, FAILED = range(5)
 
 
-class StreamError(RuntimeError):
+class StreamError(UserError, RuntimeError):
     """A stream is missing, of the wrong shape, or its writer is gone; the message names the stream."""
 
 

@@ -25,6 +25,7 @@ import torch
 
 from ..config import Config, ConfigError, config_from_dict
 from ..control.po4ao import CheckpointError, PO4AOAgent, PolicySnapshot, load_checkpoint, save_checkpoint
+from ..control.po4ao.checkpoint import find_tensor
 from ..io import plain_name, printable
 from ..loop import LoopModel
 from .state import PER_EPISODE, TrainingLog, TrainingState, Verified, build_learner
@@ -292,21 +293,10 @@ def read_training(path: str | Path) -> SavedTraining:
     return SavedTraining(cfg, meta, tensors, data, where)
 
 
-def _non_finite(obj: Any, name: str = "") -> str | None:
+def _non_finite(obj: Any) -> str | None:
     """The name of the first tensor in a nested state dict with a NaN or inf, else None."""
-    if isinstance(obj, torch.Tensor):
-        return name if obj.is_floating_point() and not bool(torch.isfinite(obj).all()) else None
-    if isinstance(obj, dict):
-        items: list[tuple[Any, Any]] = list(obj.items())
-    elif isinstance(obj, (list, tuple)):
-        items = list(enumerate(obj))
-    else:
-        return None
-    for k, v in items:
-        found = _non_finite(v, f"{name}.{k}" if name else str(k))
-        if found:
-            return found
-    return None
+    return find_tensor(obj, lambda name, t: name if t.is_floating_point() and not bool(torch.isfinite(t).all())
+                       else None)
 
 
 def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = None) -> TrainingState:

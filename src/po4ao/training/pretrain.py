@@ -32,6 +32,7 @@ import numpy as np
 
 from ..control.po4ao import EpisodeBuffer, PO4AOLearner
 from ..control.po4ao.buffer import Split
+from ..errors import UserError
 from ..io import atomic_write_text, check_output_dir
 from ..loop import LoopModel
 from ..telemetry import LoopTelemetry, read_aot
@@ -40,7 +41,7 @@ from .controller import PO4AOController
 from .state import TrainingState
 
 
-class TelemetryMismatch(ValueError):
+class TelemetryMismatch(UserError, ValueError):
     """The telemetry was recorded on another loop than the training's; the message names the field."""
 
 
@@ -117,7 +118,7 @@ def dynamics_error(learner: PO4AOLearner, telemetry: LoopTelemetry, model: LoopM
         times = np.arange(held.t_min, act.shape[0])  # every window held out, none for fitting
         held.add_split(obs, act, Split(i, times, [np.zeros(0, dtype=np.int64)] * cfg.ensemble_size))
     if not held.validation_pairs().size:
-        raise ValueError(f"telemetry: {telemetry.frames} frames hold no window of the state's history")
+        raise TelemetryMismatch(f"telemetry: {telemetry.frames} frames hold no window of the state's history")
     return learner.validation_loss(held, max_windows)
 
 
@@ -142,7 +143,7 @@ def pretrain(target: PO4AOController | TrainingState, telemetry: LoopTelemetry, 
     episodes = telemetry_episodes(telemetry, model, episode_frames or state.po4ao.episode_frames,
                                   buffer.t_min + 10)
     if not episodes:
-        raise ValueError(f"telemetry: {telemetry.frames} frames make no episode of more than {buffer.t_min + 9} "
+        raise TelemetryMismatch(f"telemetry: {telemetry.frames} frames make no episode of more than {buffer.t_min + 9} "
                          "actions (the state's history and a few windows)")
     if learner.scale == 0.0:
         learner.set_scale(episodes[0][0])

@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...errors import UserError
+from ...filecheck import read_npz
 from ...io import atomic_write_text, make_temp_dir, save_npz, write_error
 
 FORMAT_VERSION = 4
@@ -30,10 +32,14 @@ has the level and the lost frames per episode, and the learner's generator is sa
 SUPPORTED_VERSIONS = (2, 3, 4)
 """Version 2 loads too: an interrupted one's record is trimmed to line up on resume."""
 MAX_META_BYTES = 64 << 20
+MAX_DATA_BYTES = 16 << 30
+"""The most a data set file may hold once read (the machine's memory is the real bound; a claim above it is a lie)."""
 WEIGHTS, META, DATA = "weights.pt", "meta.json", "buffer.npz"
+_REAL_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8, torch.int16,
+                torch.int32, torch.int64, torch.bool)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint is missing, corrupt or carries something other than tensors."""
 
 
@@ -146,11 +152,43 @@ def load_checkpoint(path: str | Path, with_data: bool = True) -> tuple[dict[str,
             KeyError, zipfile.BadZipFile) as exc:  # what torch.load raises for a refused or corrupt file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path / WEIGHTS}: refused, not a plain tensor file ({first[:160]})") from None
+    if not isinstance(tensors, dict) or not all(isinstance(k, str) for k in tensors):
+        raise CheckpointError(f"{path / WEIGHTS}: must hold a mapping of named state dicts, got "
+                              f"{type(tensors).__name__}")
+    odd = _odd_tensor(tensors)
+    if odd:
+        raise CheckpointError(f"{path / WEIGHTS}: {odd}")
     data = None
     if with_data and (path / DATA).is_file():
-        try:
-            with np.load(path / DATA, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-            raise CheckpointError(f"{path / DATA}: refused or corrupt ({str(exc)[:160]})") from None
+        data = read_npz(path / DATA, CheckpointError, max_bytes=MAX_DATA_BYTES, what="data set")
     return tensors, meta, data
+
+
+def _odd_tensor(obj: Any) -> str | None:
+    """What is wrong with the first tensor of a nested state dict that is not real (complex, quantised), or None."""
+
+    def odd(name: str, t: torch.Tensor) -> str | None:
+        if t.is_complex() or t.is_quantized or t.dtype not in _REAL_DTYPES:
+            return f"{name or 'a tensor'}: dtype {t.dtype} is not a real tensor"
+        return None
+
+    return find_tensor(obj, odd)
+
+
+def find_tensor(obj: Any, problem: Callable[[str, torch.Tensor], str | None], name: str = "") -> str | None:
+    """``problem(name, tensor)`` for the first tensor of a nested state dict (dicts, lists, tuples) that has one,
+    else None; ``name`` is its dotted path (``policy.net.0.weight``)."""
+    if isinstance(obj, torch.Tensor):
+        return problem(name, obj)
+    items: list[tuple[Any, Any]]
+    if isinstance(obj, dict):
+        items = list(obj.items())
+    elif isinstance(obj, (list, tuple)):
+        items = list(enumerate(obj))
+    else:
+        return None
+    for k, v in items:
+        found = find_tensor(v, problem, f"{name}.{k}" if name else str(k))
+        if found:
+            return found
+    return None

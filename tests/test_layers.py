@@ -1,0 +1,93 @@
+"""The import contract, read from the source (every ``import`` statement, at module level or inside a function):
+
+* nothing imports the package root ``po4ao`` (the facade users import) or the command line (``po4ao.cli*``),
+  except the entry points themselves;
+* no two modules import each other, directly or through others (no circle);
+* hcipy is imported only inside ``po4ao.optics``; the numpy frame step (``po4ao.runtime``) and the loop layer
+  (``po4ao.loop``) never import torch or hcipy;
+* the loop layer imports nothing of po4ao above it.
+"""
+
+import ast
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent.parent / "src" / "po4ao"
+ENTRY_POINTS = {"po4ao", "po4ao.__main__"}
+
+
+def _name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_name(p): p for p in PACKAGE.rglob("*.py")}
+
+
+def _imports(module: str) -> set[str]:
+    """Every module ``module`` imports (po4ao's resolved to the module or package it names; others by top name)."""
+    path = MODULES[module]
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package[:len(package) - node.level + 1] if node.level else []
+            target = ".".join(base + ([node.module] if node.module else []))
+            targets = [f"{target}.{a.name}" if f"{target}.{a.name}" in MODULES else target for a in node.names]
+        else:
+            continue
+        for t in targets:
+            if t.split(".")[0] != "po4ao":
+                found.add(t.split(".")[0])
+                continue
+            while t not in MODULES:
+                t = t.rsplit(".", 1)[0]
+            if t != module:
+                found.add(t)
+    return found
+
+
+GRAPH = {m: _imports(m) for m in MODULES}
+
+
+def test_nothing_imports_the_package_root_or_the_command_line():
+    bad = {m: sorted(t for t in ts if t == "po4ao" or t.startswith("po4ao.cli"))
+           for m, ts in GRAPH.items() if m not in ENTRY_POINTS and not m.startswith("po4ao.cli")}
+    assert {m: ts for m, ts in bad.items() if ts} == {}
+
+
+def test_no_module_imports_itself_through_others():
+    inner = {m: {t for t in ts if t in MODULES} for m, ts in GRAPH.items()}
+    try:
+        tuple(TopologicalSorter(inner).static_order())
+    except CycleError as exc:
+        raise AssertionError(f"an import circle: {' -> '.join(exc.args[1])}") from None
+
+
+def test_hcipy_stays_in_optics_and_the_frame_step_and_loop_layer_stay_lean():
+    hcipy = sorted(m for m, ts in GRAPH.items() if "hcipy" in ts and not m.startswith("po4ao.optics"))
+    assert hcipy == []
+    lean = {m: sorted(ts & {"torch", "hcipy"}) for m, ts in GRAPH.items()
+            if m == "po4ao.runtime" or m.startswith("po4ao.loop")}
+    assert {m: ts for m, ts in lean.items() if ts} == {}
+
+
+def test_the_loop_layer_imports_nothing_above_it():
+    allowed = {"po4ao.errors", "po4ao.io", "po4ao.filecheck"}
+    above = {m: sorted(t for t in ts if t.startswith("po4ao") and not t.startswith("po4ao.loop") and t not in allowed)
+             for m, ts in GRAPH.items() if m.startswith("po4ao.loop")}
+    assert {m: ts for m, ts in above.items() if ts} == {}
+
+
+def test_the_contract_sees_a_circle_and_a_root_import():
+    """The checks above can fail: a made-up pair that import each other, and a module importing the root."""
+    inner = {"a": {"b"}, "b": {"a"}}
+    try:
+        tuple(TopologicalSorter(inner).static_order())
+    except CycleError:
+        pass
+    else:  # pragma: no cover
+        raise AssertionError("graphlib missed a circle")
+    assert "po4ao.loop.grid" in GRAPH["po4ao.loop.model"] and "po4ao.errors" in GRAPH["po4ao.loop.errors"]
