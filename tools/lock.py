@@ -102,6 +102,10 @@ def write(venv: Path, lock: Path = LOCK) -> None:
     text = HEADER.format(py=py, plat=f"{platform.system()} {platform.machine()}") + "\n".join(lines) + "\n"
     tmp = lock.with_suffix(".tmp")
     tmp.write_text(text)
+    found = problems(tmp)
+    if found:  # the committed lock stays as it was
+        tmp.unlink()
+        raise SystemExit("lock: the new lock does not cover pyproject.toml: " + "; ".join(found))
     os.replace(tmp, lock)
     print(f"lock: {len(lines)} packages written to {lock.name}")
 

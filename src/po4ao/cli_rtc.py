@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .cli_base import CLIError, _aot_file, _claim, _common, _load_cfg, _need_aotpy, _positive, _preflight, _seed
-from .io import check_output_dir, printable, remove_stale, staged_dir
+from .io import check_output_dir, printable, staged_dir
 
 MAX_SERVED_FRAMES = 10**7
 
@@ -203,11 +203,12 @@ def cmd_hil(args: argparse.Namespace) -> int:
               *[x for o in args.overrides for x in ("--set", o)],
               *(["--cache-dir", args.cache_dir] if args.cache_dir else []), "--quiet"]
     target = _target(args, cfg, f"hil-{args.controller}")
-    check_output_dir(target, error=CLIError)
-    for left in remove_stale(target):  # a killed hil's staging folder (its bench and controller died with it)
+
+    def said(left: Path) -> None:  # a killed hil's staging folder (its bench and controller died with it)
         print(f"po4ao: removed {printable(left)}, left by an earlier run that was killed before it finished",
               file=sys.stderr)
-    with staged_dir(target, error=CLIError) as tmp:
+
+    with staged_dir(target, error=CLIError, on_stale=said) as tmp:
         report = run_hil(common, args.controller, args.frames, args.rate_hz, args.seed, gain, tmp,
                          Path(args.checkpoint).resolve() if args.checkpoint else None, args.timeout,
                          log=_say(args.quiet), telemetry=args.telemetry)

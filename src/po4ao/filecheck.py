@@ -69,13 +69,13 @@ def read_npz(path: str | Path, error: type[Exception], *, max_bytes: int, kinds:
     try:
         size = path.stat().st_size
         with zipfile.ZipFile(path) as z:
-            infos = z.infolist()
+            members: list[tuple[str, zipfile.ZipInfo]] = []
             total = 0
-            for info in infos:
+            for info in z.infolist():
                 name = info.filename.removesuffix(".npy")
                 if not info.filename.endswith(".npy") or "/" in info.filename:
                     raise _fail(error, path, f"{info.filename}: not an array of an npz file")
-                if name in out:
+                if any(name == seen for seen, _ in members):
                     raise _fail(error, path, f"{name}: stored twice")
                 stored, declared = info.compress_size, info.file_size
                 if stored > size:
@@ -97,8 +97,8 @@ def read_npz(path: str | Path, error: type[Exception], *, max_bytes: int, kinds:
                 if total > max_bytes:
                     raise _fail(error, path, f"{name}: the arrays exceed {max_bytes} bytes, the most this file may "
                                              "hold")
-            for info in infos:
-                name = info.filename[:-4]
+                members.append((name, info))
+            for name, info in members:
                 with z.open(info) as f:
                     out[name] = np.lib.format.read_array(f, allow_pickle=False)
     except error:

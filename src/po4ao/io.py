@@ -106,9 +106,12 @@ def remove_stale(target: Path) -> list[Path]:
     return removed
 
 
-def make_temp_dir(target: Path) -> Path:
-    """A new folder beside ``target`` (same file system, so a rename moves it), with umask permissions."""
-    remove_stale(target)
+def make_temp_dir(target: Path, on_stale: Callable[[Path], None] | None = None) -> Path:
+    """A new folder beside ``target`` (same file system, so a rename moves it), with umask permissions. What a
+    killed writer left beside it is removed first, each passed to ``on_stale`` if given."""
+    for left in remove_stale(target):
+        if on_stale is not None:
+            on_stale(left)
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(target), dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())
     return tmp
@@ -179,8 +182,8 @@ def _check_output_dir(target: Path, allow_existing: bool, error: type[Exception]
 
 
 @contextmanager
-def staged_dir(target: Path, allow_existing: bool = False,
-               error: type[Exception] = FileExistsError) -> Iterator[Path]:
+def staged_dir(target: Path, allow_existing: bool = False, error: type[Exception] = FileExistsError,
+               on_stale: Callable[[Path], None] | None = None) -> Iterator[Path]:
     """Yield a temporary folder beside ``target``; on success it replaces ``target``, on error it is removed.
 
     Refused before any work (with ``error``): an empty path or the current folder (replacing it would delete
@@ -188,7 +191,7 @@ def staged_dir(target: Path, allow_existing: bool = False,
     check_output_dir(target, allow_existing, error)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = make_temp_dir(target)
+        tmp = make_temp_dir(target, on_stale)
     except OSError as exc:
         raise error(f"--out {target}: cannot be written ({exc.strerror or exc})") from None
     try:

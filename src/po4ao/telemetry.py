@@ -275,7 +275,8 @@ def read_aot(path: str | Path) -> LoopTelemetry:
 
     if not path.is_file():
         raise TelemetryError(f"{path}: no such file")
-    check_fits(path, TelemetryError, max_bytes=MAX_AOT_BYTES, what="AOT file")  # declared sizes and every card, before any data
+    # declared sizes and every card, before aotpy reads any data
+    check_fits(path, TelemetryError, max_bytes=MAX_AOT_BYTES, what="AOT file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # aotpy's verification notes (our extra table among them)

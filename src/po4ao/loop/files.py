@@ -87,7 +87,8 @@ def _read_fits(path: Path) -> dict[str, Any]:
     from astropy.io import fits
     from astropy.io.fits.verify import VerifyError
 
-    check_fits(path, LoopModelError, max_bytes=MAX_BYTES, what="loop model")  # declared sizes and every card, before any data
+    # declared sizes and every card, before any data
+    check_fits(path, LoopModelError, max_bytes=MAX_BYTES, what="loop model")
     try:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header

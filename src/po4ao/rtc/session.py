@@ -83,10 +83,8 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
         attempt(telemetry, lambda: write_aot(loop.telemetry(controller="served"), telemetry))
         if str(telemetry) not in missing:
             report["telemetry"] = str(telemetry)
-    if missing:
-        report["not_written"] = dict(missing)
+    report["not_written"] = missing  # the report last: a failure to write it is named in what is returned
     attempt(out / "bench_report.json", lambda: _json(out / "bench_report.json", report))
-    report["not_written"] = missing
     return report
 
 

@@ -143,8 +143,8 @@ def pretrain(target: PO4AOController | TrainingState, telemetry: LoopTelemetry, 
     episodes = telemetry_episodes(telemetry, model, episode_frames or state.po4ao.episode_frames,
                                   buffer.t_min + 10)
     if not episodes:
-        raise TelemetryMismatch(f"telemetry: {telemetry.frames} frames make no episode of more than {buffer.t_min + 9} "
-                         "actions (the state's history and a few windows)")
+        raise TelemetryMismatch(f"telemetry: {telemetry.frames} frames make no episode of more than "
+                                f"{buffer.t_min + 9} actions (the state's history and a few windows)")
     if learner.scale == 0.0:
         learner.set_scale(episodes[0][0])
     splits = [buffer.add_episode(obs, act) for obs, act in episodes]

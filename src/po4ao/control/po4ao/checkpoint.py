@@ -168,7 +168,7 @@ def _odd_tensor(obj: Any) -> str | None:
     """What is wrong with the first tensor of a nested state dict that is not real (complex, quantised), or None."""
 
     def odd(name: str, t: torch.Tensor) -> str | None:
-        if t.is_complex() or t.is_quantized or t.dtype not in _REAL_DTYPES:
+        if t.dtype not in _REAL_DTYPES:  # complex and quantised dtypes among the others
             return f"{name or 'a tensor'}: dtype {t.dtype} is not a real tensor"
         return None
 
