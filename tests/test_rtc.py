@@ -199,7 +199,7 @@ def test_hil_runs_po4ao_beside_the_loop_with_its_supervisor(tmp_path):
     from po4ao.cli import main
 
     out = tmp_path / "hil"
-    code = main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--frames", "1300", "--out", str(out),
+    code = main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--frames", "1700", "--out", str(out),
                  "--set", "po4ao.warmup_episodes=3", "--set", "po4ao.handover_dynamics_iterations=20",
                  "--set", "po4ao.handover_policy_iterations=10", "--timeout", "600"])
     assert code == 0
