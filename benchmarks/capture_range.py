@@ -29,10 +29,10 @@ from po4ao.threads import apply_threads
 
 
 def after_kick(env, gain: float, shape: np.ndarray, seed: int, frames: int) -> np.ndarray:
-    obs, _ = env.reset(seed=seed)
-    _, obs = rollout(env, Integrator(gain), 200, obs)
+    obs = env.loop.reset(seed=seed)
+    _, obs = rollout(env.loop, Integrator(gain), 200, obs)
     env.kick(shape)
-    tel, _ = rollout(env, Integrator(gain), frames, obs)
+    tel, _ = rollout(env.loop, Integrator(gain), frames, obs)
     return np.asarray(tel.residual_rms_nm)
 
 

@@ -33,7 +33,7 @@ def measure(preset: str, magnitude: float, gain: float, seed: int, frames: int, 
     cfg = load_config(preset, None, (f"wfs.magnitude={magnitude}",))
     apply_threads(cfg.threads)
     env = make_env(cfg)
-    obs, _ = env.reset(seed=seed)
+    obs = env.loop.reset(seed=seed)
     ctl = Integrator(gain)
     observed, noise = [], []
     for t in range(settle + frames):

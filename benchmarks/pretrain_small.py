@@ -74,10 +74,10 @@ def final_evaluation(out: Path, env: Any, cfg: Any, integrator: bool = False) ->
     seed = state.seed + cfg.eval.seed_offset
     env.reset(seed=seed)
     sup = deployed_supervisor(state, env.model)
-    sup.initial_command = env.command_image
+    sup.initial_command = env.to_grid(env.loop.command)
     out_: dict[str, Any] = {}
     for name, ctrl in (("po4ao", sup), ("integrator", Integrator(state.gain)))[: 2 if integrator else 1]:
-        s = summarise(evaluate(env, ctrl, seed, cfg.eval.frames, cfg.eval.settle_frames, state.gain), env)
+        s = summarise(evaluate(env.loop, ctrl, seed, cfg.eval.frames, cfg.eval.settle_frames, state.gain), env.loop)
         out_[name] = {"residual_rms_nm": s["residual_rms_nm"], "strehl": s["strehl"]}
     out_["po4ao"]["supervisor"] = sup.summary()
     return out_
@@ -113,7 +113,7 @@ def main() -> None:
                      "telemetry_transitions": W * T, "warmup_noise_nm": pc.warmup_noise_nm,
                      "eval_frames": cfg.eval.frames, "eval_seed": f"seed + {cfg.eval.seed_offset}"},
         "telemetry": {}, "runs": {}}
-    search = gain_search(env, args.telemetry_seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames)
+    search = gain_search(env.loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=args.telemetry_seed)
     files = {}
     for name, noise in (("plain", 0.0), ("noisy", pc.warmup_noise_nm)):
         t1 = time.perf_counter()

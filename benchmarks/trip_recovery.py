@@ -65,18 +65,18 @@ class Rogue:
 
 def run(env, cfg, gain: float, direction: np.ndarray | None, step_nm: float, restore_frames: int,
         action_ratio: float, seed: int, settle: int, frames: int, recapture_frames: int = 0) -> dict:
-    obs, _ = env.reset(seed=seed)
+    obs = env.loop.reset(seed=seed)
     sup_cfg = dataclasses.replace(cfg.supervisor, restore_frames=restore_frames, action_ratio=action_ratio,
                                   recapture_frames=recapture_frames)
     rogue = Rogue(gain, np.zeros_like(obs) if direction is None else direction, step_nm)
     sup = Supervisor(rogue, Integrator(gain), sup_cfg, cfg.dm.stroke_m / NM, cfg.loop.leak, cfg.loop.delay_frames,
                      cfg.supervisor.recapture_gain, command_coefficients(env.model))
-    sup.reset(command=env.command_image)
-    tel, obs = rollout(env, sup, settle, obs)  # nothing offered yet: the integrator drives
+    sup.reset(command=env.to_grid(env.loop.command))
+    tel, obs = rollout(env.loop, sup, settle, obs)  # nothing offered yet: the integrator drives
     sup.primed_level = float(np.mean(np.asarray(tel.reward[settle // 3:]) * -1.0))
     if direction is not None:
         sup.offer(1)
-    tel, _ = rollout(env, sup, frames, obs)
+    tel, _ = rollout(env.loop, sup, frames, obs)
     r = np.asarray(tel.residual_rms_nm)
     trip = sup.trips[0] if sup.trips else None
     return {"residual_nm": r, "trip_frame": None if trip is None else trip.frame,

@@ -78,8 +78,9 @@ def test_key_changes_with_what_determines_calibration(tiny_cfg):
 @pytest.mark.e2e
 def test_tikhonov_reconstructor_closes_the_loop():
     env = make_env(load_config("tiny", overrides=["loop.reconstructor=tikhonov", "loop.tikhonov_alpha=0.01"]))
-    obs, info = env.reset(seed=1)
-    tel, _ = rollout(env, Integrator(0.4), 200, obs)
+    obs = env.loop.reset(seed=1)
+    info = env.loop.diagnostics()
+    tel, _ = rollout(env.loop, Integrator(0.4), 200, obs)
     assert np.mean(tel.residual_rms_nm[-80:]) < 0.3 * info["residual_rms_nm"]
 
 
@@ -90,8 +91,9 @@ def test_misregistration_degrades_but_loop_still_closes():
                                                "dm.misregistration.rotation_deg=3"]))
     out, opened, late = [], [], []
     for env in (good, bad):
-        obs, info = env.reset(seed=1)
-        tel, _ = rollout(env, Integrator(0.4), 200, obs)
+        obs = env.loop.reset(seed=1)
+        info = env.loop.diagnostics()
+        tel, _ = rollout(env.loop, Integrator(0.4), 200, obs)
         out.append(np.mean(tel.residual_rms_nm[-80:]))
         opened.append(info["residual_rms_nm"])
         late.append((np.mean(tel.residual_rms_nm[-80:-40]), np.mean(tel.residual_rms_nm[-40:])))

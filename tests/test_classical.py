@@ -83,13 +83,13 @@ def test_radial_orders_are_zernike_like():
 
 @pytest.fixture(scope="module")
 def tiny_tuning(tiny_env):
-    gain = gain_search(tiny_env, 0, tiny_env.cfg.eval.gain_candidates, tiny_env.cfg.eval.gain_search_frames).gain
+    gain = gain_search(tiny_env.loop, tiny_env.cfg.eval.gain_candidates, tiny_env.cfg.eval.gain_search_frames, seed=0).gain
     return gain, record_pol(tiny_env, 0, gain, warmup_frames(tiny_env.cfg))
 
 
 def _evaluate(env, ctrl, gain):
     cfg = env.cfg
-    return evaluate(env, ctrl, 1000, cfg.eval.frames, cfg.eval.settle_frames, gain)
+    return evaluate(env.loop, ctrl, 1000, cfg.eval.frames, cfg.eval.settle_frames, gain)
 
 
 @pytest.mark.e2e
@@ -124,11 +124,11 @@ def test_modal_integrator_applies_each_modes_gain(tiny_env):
 def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
     """Same realisation (evaluation seed), same noise draws: the tuned EOF leaves less residual."""
     gain, pol = tiny_tuning
-    integ = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)
+    integ = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env.loop)
     setup = Setup(gain, tiny_env, tiny_env.cfg, 0, record=pol)
     eof = build("eof", setup)
     assert isinstance(eof, EOFLaw)
-    result = summarise(_evaluate(tiny_env, eof, gain), tiny_env)
+    result = summarise(_evaluate(tiny_env, eof, gain), tiny_env.loop)
     assert result["residual_rms_nm"] < 0.9 * integ["residual_rms_nm"]  # measured 40 nm against 54 nm
     assert setup.tuning["held_out_prediction_power"] < setup.tuning["held_out_integrator_power"]
     assert setup.tuning["history_frames"] in tiny_env.cfg.eof.history_candidates
@@ -189,7 +189,7 @@ def test_compare_one_table_same_turbulence(tmp_path, capsys, tiny_env, tiny_tuni
     assert (out / "contrast_profiles.png").is_file() and "EOF predictor" in report and "- seed 0: integrator gain" in report
     # the integrator in the table is the integrator of the evaluation seed, as a direct evaluation gives it
     gain, _ = tiny_tuning
-    direct = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env)
+    direct = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env.loop)
     assert table["integrator"]["residual_rms_nm"]["mean"] == pytest.approx(direct["residual_rms_nm"], rel=1e-9)
     assert table["ideal"]["residual_rms_nm"]["mean"] < table["eof"]["residual_rms_nm"]["mean"]
     assert table["eof"]["power_vs_integrator"]["mean"] < 0.9

@@ -55,7 +55,7 @@ def foreign():
     loop = ForeignLoop(**LOOP)
     model = _model(loop)
     loop.model = model
-    search = po4ao.gain_search(po4ao.LoopEnv(loop), None, (0.2, 0.4, 0.6, 0.8), 150)  # on the live loop
+    search = po4ao.gain_search(loop, (0.2, 0.4, 0.6, 0.8), 150)  # on the live loop
     ctl = po4ao.PO4AOController(model, search.gain, PO4AO, SupervisorConfig(), seed=0)
     signals = loop.reset(7)
     ctl.reset(loop.command)
@@ -159,7 +159,7 @@ def test_the_classical_controllers_take_the_same_shape(foreign):
     integrator = true_power(loop, po4ao.IntegratorController(model, search.gain), EVAL_SEED).mean()
     modal = po4ao.ModalIntegratorController(model, np.full(model.n_controlled, search.gain))
     assert true_power(loop, modal, EVAL_SEED).mean() == pytest.approx(integrator, rel=1e-3)
-    pol = record_pol(po4ao.LoopEnv(loop), None, search.gain, 2000)
+    pol = record_pol(loop, None, search.gain, 2000)
     predictor, _ = search_predictor(steady(pol), model.delay_frames, (1, 2, 3), (1e-4, 1e-3, 1e-2), 0.2)
     eof = po4ao.EOFController(model, predictor, search.gain, refit_every_frames=0)
     assert true_power(loop, eof, EVAL_SEED).mean() < 0.9 * integrator

@@ -20,8 +20,8 @@ def test_check_env(tiny_cfg):
 def test_same_seed_same_numbers(tiny_env):
     runs = []
     for seed in (4, 4, 5):
-        obs, _ = tiny_env.reset(seed=seed)
-        tel, _ = rollout(tiny_env, Integrator(0.5), 30, obs)
+        obs = tiny_env.loop.reset(seed=seed)
+        tel, _ = rollout(tiny_env.loop, Integrator(0.5), 30, obs)
         runs.append(np.asarray(tel.reward))
     np.testing.assert_array_equal(runs[0], runs[1])
     assert not np.allclose(runs[0], runs[2])
@@ -61,9 +61,10 @@ def test_bad_actions_are_refused(tiny_env):
 
 
 def _close(env, frames=300, gain=0.4):
-    obs, info = env.reset(seed=7)
+    obs = env.loop.reset(seed=7)
+    info = env.loop.diagnostics()
     open_loop = info["residual_rms_nm"]
-    tel, _ = rollout(env, Integrator(gain), frames, obs)
+    tel, _ = rollout(env.loop, Integrator(gain), frames, obs)
     return open_loop, float(np.mean(tel.residual_rms_nm[-100:]))
 
 
@@ -78,15 +79,15 @@ def test_integrator_closes_the_loop(preset, tiny_env):
 @pytest.mark.e2e
 def test_reference_beats_integrator(tiny_env):
     _, closed = _close(tiny_env)
-    obs, _ = tiny_env.reset(seed=7)
-    tel, _ = rollout(tiny_env, InstantaneousReference(), 150, obs)
+    obs = tiny_env.loop.reset(seed=7)
+    tel, _ = rollout(tiny_env.loop, InstantaneousReference(), 150, obs)
     assert np.mean(tel.residual_rms_nm[-100:]) < 0.8 * closed
 
 
 @pytest.mark.e2e
 def test_gain_search_finds_interior_optimum(tiny_env):
     cands = (0.05, 0.3, 0.6, 0.9, 1.4)
-    search = gain_search(tiny_env, 3, cands, 150)
+    search = gain_search(tiny_env.loop, cands, 150, seed=3)
     best, scores = search.gain, search.scores
     assert best not in (cands[0], cands[-1])
     assert scores[best] < scores[cands[0]] and scores[best] < min(v for g, v in scores.items() if g > best)
@@ -97,7 +98,7 @@ def test_gain_search_goes_past_the_list_to_the_stability_edge_and_keeps_a_margin
     """With the score still falling at the top of the list, the search goes on up (x1.15 a step) until the loop
     turns unstable, then keeps the best gain at most 1/1.25 of the unstable one. On `tiny` (2-frame delay) the
     integrator diverges a little above 1 (the delay's limit is 1 for a unit optical gain; the pyramid's is below)."""
-    search = gain_search(tiny_env, 3, (0.2, 0.4), 150)
+    search = gain_search(tiny_env.loop, (0.2, 0.4), 150, seed=3)
     tried = sorted(search.scores)
     assert tried[:2] == [0.2, 0.4] and len(tried) > 2 and max(tried) > 0.4
     assert search.unstable_from is not None or search.bracketed
@@ -110,7 +111,6 @@ def test_gain_search_goes_past_the_list_to_the_stability_edge_and_keeps_a_margin
 @pytest.mark.e2e
 def test_gain_search_scores_observations_only(tiny_env):
     """The search reads no truth: on a loop stripped of its diagnostics it picks the same gain."""
-    from po4ao.env import LoopEnv
 
     class Blind:  # the same simulated loop, without the Diagnostics capability
         replayable = True
@@ -129,8 +129,8 @@ def test_gain_search_scores_observations_only(tiny_env):
             return self.sim.command
 
     cands = (0.3, 0.6, 0.9)
-    seeing = gain_search(tiny_env, 3, cands, 150)
-    blind = gain_search(LoopEnv(Blind(tiny_env.loop)), 3, cands, 150)
+    seeing = gain_search(tiny_env.loop, cands, 150, seed=3)
+    blind = gain_search(Blind(tiny_env.loop), cands, 150, seed=3)
     assert blind.gain == seeing.gain and blind.scores == seeing.scores
 
 
@@ -157,10 +157,10 @@ def test_evaluation_exposes_every_frame_after_training_cadence(tiny_env):
     exposed every 5th frame. The cadence is now an argument of each rollout and never sticks."""
     from po4ao.runner import evaluate
 
-    obs, _ = tiny_env.reset(seed=0)
-    tel, _ = rollout(tiny_env, Integrator(0.5), 20, obs, science_every=5)
+    obs = tiny_env.loop.reset(seed=0)
+    tel, _ = rollout(tiny_env.loop, Integrator(0.5), 20, obs, science_every=5)
     assert tel.n_science == 4 and tiny_env.science_every == 0
-    tel = evaluate(tiny_env, Integrator(0.5), 0, 20, 5, 0.5)
+    tel = evaluate(tiny_env.loop, Integrator(0.5), 0, 20, 5, 0.5)
     assert tel.n_science == 20 and np.isfinite(tel.strehl).all()
 
 
@@ -193,11 +193,11 @@ def test_a_kick_adds_its_shape_and_the_integrator_recovers(tiny_env):
     range, takes it out again."""
     env = tiny_env
     k = env.calibration.controlled_modes
-    obs, _ = env.reset(seed=7)
-    tel, obs = rollout(env, Integrator(0.5), 150, obs)
+    obs = env.loop.reset(seed=7)
+    tel, obs = rollout(env.loop, Integrator(0.5), 150, obs)
     before = float(np.mean(tel.residual_rms_nm[-50:]))
     env.kick(k[:, 3] * 40.0)
-    after, obs = rollout(env, Integrator(0.5), 150, obs)
+    after, obs = rollout(env.loop, Integrator(0.5), 150, obs)
     peak = max(after.residual_rms_nm[:5])  # the kick reaches the mirror through the delay line
     assert peak == pytest.approx(np.hypot(before, 40.0), rel=0.25), (before, peak)
     assert np.mean(after.residual_rms_nm[-50:]) < 1.2 * before

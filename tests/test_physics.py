@@ -201,8 +201,8 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
     fit2 = np.mean(np.square([env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(120)][20:]))
     theory = frozen_flow_delay_error_nm(cfg)
     for gain in (0.5, 0.8):
-        obs, _ = env.reset(seed=3)
-        rms = rollout(env, Integrator(gain), 350, obs)[0].residual_rms_nm
+        obs = env.loop.reset(seed=3)
+        rms = rollout(env.loop, Integrator(gain), 350, obs)[0].residual_rms_nm
         temporal = np.sqrt(np.mean(np.square(rms[100:])) - fit2)
         assert theory / 1.5 < temporal < 1.5 * theory, (gain, temporal, theory)
 
@@ -242,8 +242,8 @@ def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
     ref = [env.step_instantaneous()[4]["residual_rms_nm"] for _ in range(30)]
     assert max(ref[5:]) < 0.5, ref
     theory = frozen_flow_delay_error_nm(cfg)
-    obs, _ = env.reset(seed=3)
-    rms = rollout(env, Integrator(0.5), 350, obs)[0].residual_rms_nm
+    obs = env.loop.reset(seed=3)
+    rms = rollout(env.loop, Integrator(0.5), 350, obs)[0].residual_rms_nm
     temporal = np.sqrt(np.mean(np.square(rms[100:])))
     assert theory / 1.5 < temporal < 1.5 * theory, (temporal, theory)
 
@@ -317,8 +317,8 @@ def test_non_modulated_loop_holds_from_open_loop():
     from po4ao.sim import make_env
 
     env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
-    obs, _ = env.reset(seed=2)
-    rms = rollout(env, Integrator(0.9), 900, obs)[0].residual_rms_nm
+    obs = env.loop.reset(seed=2)
+    rms = rollout(env.loop, Integrator(0.9), 900, obs)[0].residual_rms_nm
     late, mid = np.mean(rms[-300:]), np.mean(rms[150:450])
     # closed (measured 53-55 nm per 300 frames over 1500; the modulated tiny at g 0.6: 58-62) and not drifting
     assert late < 75 and late < 1.2 * mid
@@ -333,7 +333,7 @@ def test_noiseless_observation_is_the_observation_without_photon_noise(tiny_cfg,
     for noise in (False, True):
         cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
         env = make_env(cfg)
-        obs, _ = env.reset(seed=3)
+        obs = env.loop.reset(seed=3)
         diffs = []
         for _ in range(5):
             obs, *_ = env.step(np.zeros(env.grid_shape, dtype=np.float32))
@@ -358,15 +358,15 @@ def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg
     for noise in (False, True):
         cfg = dataclasses.replace(tiny_cfg, wfs=dataclasses.replace(tiny_cfg.wfs, photon_noise=noise, magnitude=8))
         env = make_env(cfg)
-        s = summarise(evaluate(env, Integrator(0.4), 5, 200, 50, 0.4), env)
+        s = summarise(evaluate(env.loop, Integrator(0.4), 5, 200, 50, 0.4), env.loop)
         if not noise:
             assert s["reward_mean_noiseless"] == pytest.approx(s["reward_mean"], rel=1e-9)
             continue
         observed, clean = -s["reward_mean"], -s["reward_mean_noiseless"]
-        obs, _ = env.reset(seed=5)
+        obs = env.loop.reset(seed=5)
         powers: list[float] = []
-        rollout(env, Integrator(0.4), 250, obs, hook=lambda o, a, r, nxt, env=env, powers=powers: powers.append(
-            float(np.sum((nxt.astype(np.float64) - env.noiseless_observation()) ** 2))))
+        rollout(env.loop, Integrator(0.4), 250, obs, hook=lambda f, loop=env.loop, powers=powers: powers.append(
+            float(np.sum((f.next_observation.astype(np.float64) - loop.noiseless_observation()) ** 2))))
         assert observed > clean
         assert observed - clean == pytest.approx(np.mean(powers[50:]), rel=0.2)
 
@@ -384,17 +384,18 @@ def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bum
     quiet = ["wfs.photon_noise=false"]
     modulated = make_env(load_config("tiny", overrides=quiet + SEPARATED))
     frames, gain = 60, 0.5
-    obs, _ = modulated.reset(seed=4)
-    expected = rollout(modulated, Integrator(gain), frames, obs)[0].residual_rms_nm[-1]
+    obs = modulated.loop.reset(seed=4)
+    expected = rollout(modulated.loop, Integrator(gain), frames, obs)[0].residual_rms_nm[-1]
     boot = make_env(load_config("tiny", overrides=quiet + NON_MODULATED + SEPARATED + [
         "loop.bootstrap=modulated", "loop.bootstrap_modulation_lambda_over_d=2", "loop.bootstrap_modulation_steps=8",
         f"loop.bootstrap_frames={frames}", f"loop.bootstrap_gain={gain}"]))
-    obs, info = boot.reset(seed=4)
+    obs = boot.loop.reset(seed=4)
+    info = boot.loop.diagnostics()
     assert boot.bootstrap_residual_rms_nm == pytest.approx(expected, rel=1e-4)
     assert info["residual_rms_nm"] == boot.bootstrap_residual_rms_nm  # frame 0 is the bootstrap's last frame
     # open loop on this turbulence is far above it
     assert info["residual_rms_nm"] < 0.5 * boot.bench.rms_nm(boot.bench.turbulence_opd())
-    rms = np.asarray(rollout(boot, Integrator(0.9), 300, obs)[0].residual_rms_nm)
+    rms = np.asarray(rollout(boot.loop, Integrator(0.9), 300, obs)[0].residual_rms_nm)
     # no bump at the switch (measured: 58.1 nm at the switch, at most 56.8 nm in the next 20 frames; open loop 252
     # nm) and held (57.1 nm over the last 100 frames)
     assert np.max(rms[:20]) < 1.5 * expected

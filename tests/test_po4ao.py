@@ -265,14 +265,15 @@ def test_bootstrap_fit_starts_a_closed_loop():
     from po4ao.config import load_config
     from po4ao.control import Integrator
     from po4ao.runner import rollout
-    from po4ao.sim import make_env
+    from po4ao.sim import make_loop
 
-    open_env = make_env(load_config("tiny"))
-    fit_env = make_env(load_config("tiny", overrides=["loop.bootstrap=fit"]))
-    _, open_info = open_env.reset(seed=4)
-    obs, fit_info = fit_env.reset(seed=4)
+    open_loop = make_loop(load_config("tiny"))
+    fit_loop = make_loop(load_config("tiny", overrides=["loop.bootstrap=fit"]))
+    open_loop.reset(seed=4)
+    signals = fit_loop.reset(seed=4)
+    open_info, fit_info = open_loop.diagnostics(), fit_loop.diagnostics()
     assert fit_info["residual_rms_nm"] < 0.3 * open_info["residual_rms_nm"]
-    tel, _ = rollout(fit_env, Integrator(0.5), 60, obs)
+    tel, _ = rollout(fit_loop, Integrator(0.5), 60, signals)
     assert max(tel.residual_rms_nm) < 3 * fit_info["residual_rms_nm"]
 
 

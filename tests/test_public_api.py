@@ -138,7 +138,7 @@ def test_the_bench_through_the_public_api_gives_the_cli_numbers(tmp_path):
 
     cfg = load_config("tiny", overrides=short)
     loop = make_loop(cfg)
-    search = po4ao.gain_search(po4ao.LoopEnv(loop), 4, cfg.eval.gain_candidates, cfg.eval.gain_search_frames)
+    search = po4ao.gain_search(loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=4)
     ctl = po4ao.PO4AOController(loop.model, search.gain, cfg.po4ao, cfg.supervisor, seed=4)
     signals = loop.reset(seed=4)
     ctl.reset(loop.command)

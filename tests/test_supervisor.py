@@ -59,7 +59,7 @@ def tiny_gain(tiny_env):
     """The integrator gain these tests run at: fixed, since they test the supervisor and not the gain search (the
     walk-off and drift thresholds are sized against the integrator's own motion at this gain), and checked to be a
     stable gain whose observed power is within 15 % of the searched optimum's."""
-    search = gain_search(tiny_env, 0, (0.4, 0.8), 150)
+    search = gain_search(tiny_env.loop, (0.4, 0.8), 150, seed=0)
     assert math.isfinite(search.scores[0.8]) and search.scores[0.8] <= 1.15 * search.scores[search.gain]
     return 0.8
 
@@ -68,18 +68,18 @@ def _run(env, gain, mode, frames=900, start=450, **cfg):
     sup_cfg = SupervisorConfig(reference_frames=100, probation_frames=50, holdoff_frames=100, **cfg)
     policy = _BadPolicy(gain, mode, start)
     sup = Supervisor(policy, Integrator(gain), sup_cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak)
-    obs, _ = env.reset(seed=5)
-    sup.reset(command=env.command_image)
+    obs = env.loop.reset(seed=5)
+    sup.reset(command=env.to_grid(env.loop.command))
     sup.offer(1)
     actions = []
-    tel, _ = rollout(env, sup, frames, obs, hook=lambda o, a, r, n: actions.append(a))
+    tel, _ = rollout(env.loop, sup, frames, obs, hook=lambda f: actions.append(f.action))
     return sup, np.asarray(tel.residual_rms_nm), np.asarray(actions)
 
 
 @pytest.fixture(scope="module")
 def integrator_rms(tiny_env, tiny_gain):
-    obs, _ = tiny_env.reset(seed=5)
-    tel, _ = rollout(tiny_env, Integrator(tiny_gain), 900, obs)
+    obs = tiny_env.loop.reset(seed=5)
+    tel, _ = rollout(tiny_env.loop, Integrator(tiny_gain), 900, obs)
     return np.asarray(tel.residual_rms_nm)
 
 
@@ -112,14 +112,14 @@ def test_no_handover_before_an_offer_or_a_reference(tiny_env, tiny_gain):
     cfg = SupervisorConfig(reference_frames=100, probation_frames=50)
     policy = _BadPolicy(tiny_gain, "nan")
     sup = Supervisor(policy, Integrator(tiny_gain), cfg, 4000.0)
-    obs, _ = tiny_env.reset(seed=5)
+    obs = tiny_env.loop.reset(seed=5)
     sup.reset()
-    rollout(tiny_env, sup, 150, obs)  # no offer: the integrator drives, the policy's history is kept
+    rollout(tiny_env.loop, sup, 150, obs)  # no offer: the integrator drives, the policy's history is kept
     assert all(sup.fallback_frames) and policy.recorded == 150 and not sup.trips
     sup.offer(1)
-    obs, _ = tiny_env.reset(seed=5)
+    obs = tiny_env.loop.reset(seed=5)
     sup.reset()
-    rollout(tiny_env, sup, 150, obs)  # offered, but the integrator level is not measured yet
+    rollout(tiny_env.loop, sup, 150, obs)  # offered, but the integrator level is not measured yet
     assert sup.reference is None and all(sup.fallback_frames[150:])
 
 
@@ -258,11 +258,11 @@ def _ramp_on_tiny(env, gain, restore_frames):
     cfg = SupervisorConfig(reference_frames=100, restore_frames=restore_frames)
     sup = Supervisor(_Ramp(gain, push), Integrator(gain), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
                      env.cfg.loop.delay_frames)
-    obs, _ = env.reset(seed=5)
-    sup.reset(command=env.command_image)
-    tel, obs = rollout(env, sup, 300, obs)
+    obs = env.loop.reset(seed=5)
+    sup.reset(command=env.to_grid(env.loop.command))
+    tel, obs = rollout(env.loop, sup, 300, obs)
     sup.offer(1)
-    tel, _ = rollout(env, sup, 60, obs)
+    tel, _ = rollout(env.loop, sup, 60, obs)
     return sup, np.asarray(tel.residual_rms_nm)
 
 
@@ -298,13 +298,13 @@ def _kicked(env, recapture_frames, mode, amplitude_nm, frames=250, recover_lost=
     cfg = SupervisorConfig(reference_frames=100, recapture_frames=recapture_frames, recover_lost=recover_lost)
     sup = Supervisor(_BadPolicy(0.9, "nan"), Integrator(0.9), cfg, env.cfg.dm.stroke_m / NM, env.cfg.loop.leak,
                      env.cfg.loop.delay_frames, env.cfg.supervisor.recapture_gain, command_coefficients(env.model))
-    obs, _ = env.reset(seed=2)
-    sup.reset(command=env.command_image)
-    obs = rollout(env, sup, 200, obs)[1]
+    obs = env.loop.reset(seed=2)
+    sup.reset(command=env.to_grid(env.loop.command))
+    obs = rollout(env.loop, sup, 200, obs)[1]
     if amplitude_nm:
         env.kick(env.calibration.controlled_modes[:, mode] * amplitude_nm)
-        sup.sync_command(env.command_image)
-    tel, _ = rollout(env, sup, frames, obs)
+        sup.sync_command(env.to_grid(env.loop.command))
+    tel, _ = rollout(env.loop, sup, frames, obs)
     return sup, np.asarray(tel.residual_rms_nm)
 
 
@@ -322,7 +322,7 @@ def test_a_lost_non_modulated_loop_is_recaptured_with_modulation(non_modulated_t
     assert r_lost[-50:].mean() > 4 * level and lost.recoveries == 0
     back, r_back = _kicked(env, 60, 40, 400.0)
     assert back.recaptures == 1 and any(e.startswith("loop lost") for _, e in back.events)
-    assert not back.modulation_request and not env.modulated  # the modulation is off again
+    assert not back.modulation_request and not env.loop.modulated  # the modulation is off again
     assert r_back[-50:].mean() < 1.2 * level
     for mode, amplitude in ((0, 0.0), (20, 200.0)):
         sup, r = _kicked(env, 60, mode, amplitude)
@@ -385,16 +385,16 @@ def _supervised(env, policy, frames, walk_off_nm=0.0, **cfg):
     sup_cfg = SupervisorConfig(reference_frames=100, **cfg)
     sup = Supervisor(policy, Integrator(0.8), sup_cfg, env.model.stroke, env.model.leak, env.model.delay_frames,
                      power=lambda img: float(env.model.power(env.from_grid(img))))
-    obs, _ = env.reset(seed=5)
-    sup.reset(command=env.command_image)
-    tel, obs = rollout(env, sup, 300, obs)
+    obs = env.loop.reset(seed=5)
+    sup.reset(command=env.to_grid(env.loop.command))
+    tel, obs = rollout(env.loop, sup, 300, obs)
     level = float(np.mean(tel.residual_rms_nm[100:]))
     if walk_off_nm:
         env.kick(_mix(env) * walk_off_nm)
-        sup.sync_command(env.command_image)
+        sup.sync_command(env.to_grid(env.loop.command))
     else:
         sup.offer(1)
-    tel, _ = rollout(env, sup, frames, obs)
+    tel, _ = rollout(env.loop, sup, frames, obs)
     return np.asarray(tel.residual_rms_nm), sup, level
 
 
@@ -484,17 +484,17 @@ def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(ti
     sup_cfg = SupervisorConfig(reference_frames=100, probation_frames=50)
     sup = Supervisor(_BadPolicy(tiny_gain, "drift", start=10**9), Integrator(tiny_gain), sup_cfg,
                      tiny_env.model.stroke, tiny_env.model.leak)
-    obs, _ = tiny_env.reset(seed=5)
-    sup.reset(command=tiny_env.command_image)
+    obs = tiny_env.loop.reset(seed=5)
+    sup.reset(command=tiny_env.to_grid(tiny_env.loop.command))
     sup.offer(1)
-    _, obs = rollout(tiny_env, sup, 400, obs)
+    _, obs = rollout(tiny_env.loop, sup, 400, obs)
     assert sup.driving == "accepted"
     before = list(sup._refs)
     sup.integrator_window(100)
-    _, obs = rollout(tiny_env, sup, 100, obs)
+    _, obs = rollout(tiny_env.loop, sup, 100, obs)
     assert all(sup.fallback_frames[-100:]) and not sup.trips
     assert list(sup._refs) != before and len(sup._refs) == 100  # the level is the window's
-    _, obs = rollout(tiny_env, sup, 60, obs)
+    _, obs = rollout(tiny_env.loop, sup, 60, obs)
     assert not any(sup.fallback_frames[-55:]) and sup.driving == "accepted"
     assert any(e.startswith("integrator window") for _, e in sup.events)
 
@@ -507,14 +507,14 @@ def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
     sup_cfg = SupervisorConfig(reference_frames=100)
     sup = Supervisor(_BadPolicy(tiny_gain, "nan"), Integrator(tiny_gain), sup_cfg, tiny_env.model.stroke,
                      tiny_env.model.leak, power=lambda img: float(tiny_env.model.power(tiny_env.from_grid(img))))
-    obs, _ = tiny_env.reset(seed=5)
-    sup.reset(command=tiny_env.command_image)
-    tel, obs = rollout(tiny_env, sup, 300, obs)
+    obs = tiny_env.loop.reset(seed=5)
+    sup.reset(command=tiny_env.to_grid(tiny_env.loop.command))
+    tel, obs = rollout(tiny_env.loop, sup, 300, obs)
     level = sup.reference
     assert level is not None and sup.recoveries == 0
     sup.primed_level = level / 3
     sup._refs.clear()  # as at the start of an evaluation: only the primed level is known
-    tel, _ = rollout(tiny_env, sup, 1200, obs)
+    tel, _ = rollout(tiny_env.loop, sup, 1200, obs)
     assert sup.recoveries <= 1
     assert any("measured anew" in e for _, e in sup.events)
     assert sup.primed_level is None and sup.reference > level / 2  # the stale level is gone, the loop's measured

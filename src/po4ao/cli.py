@@ -175,11 +175,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import dump_config
-    from .env import NonFiniteAction
+    from .controllers import DivergedLaw
     from .registry import CONTROLLERS, Setup, build
     from .report import run_figures
     from .runner import bench_facts, run_controller, run_dir
-    from .sim import make_env
+    from .sim import make_loop
     from .tuning import gain_search
 
     _positive("frames", args.frames)
@@ -200,27 +200,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_output_dir(target, error=CLIError)
     _claim(target)
     with staged_dir(target, error=CLIError) as tmp:
-        env = make_env(cfg, args.cache_dir)
+        loop = make_loop(cfg, args.cache_dir)
         scores, details = None, None
         if CONTROLLERS[args.controller].needs_gain:
             if gain is None:
-                search = gain_search(env, args.seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames,
+                search = gain_search(loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=args.seed,
                                      progress=not args.quiet)
                 gain, scores, details = search.gain, {str(k): v for k, v in search.scores.items()}, search.describe()
         else:
             gain = None
-        setup = Setup(gain if gain is not None else cfg.loop.gain, env, cfg, args.seed, not args.quiet)
+        setup = Setup(gain if gain is not None else cfg.loop.gain, loop, cfg, args.seed, not args.quiet)
         controller = build(args.controller, setup)  # the tuned ones record and fit on this seed first
         try:
-            with _recording(env, aot) as rec:
-                tel, summ = run_controller(env, controller, args.frames, args.seed, cfg.eval.frames,
+            with _recording(loop, aot) as rec:
+                tel, summ = run_controller(rec if rec is not None else loop, controller, args.frames, args.seed, cfg.eval.frames,
                                            progress=not args.quiet)
-        except NonFiniteAction as exc:
+        except DivergedLaw as exc:
             raise CLIError(f"{args.controller} diverged: {exc}; nothing was written") from None
         summary = {"controller": args.controller, "preset": cfg.preset, "frames": args.frames, "seed": args.seed,
                    "gain": gain, "gain_search": scores, **({"gain_search_details": details} if details else {}),
                    **({"tuning": setup.tuning} if setup.tuning else {}),
-                   **summ, **bench_facts(env)}
+                   **summ, **bench_facts(loop)}
         atomic_write_text(tmp / "config.yaml", dump_config(cfg))
         save_npz(tmp / "telemetry.npz", tel.arrays(""))
         _write_summary(tmp / "summary.json", summary)
@@ -246,13 +246,13 @@ def _telemetry_target(text: str | None, controller: str) -> Path | None:
     return _aot_file(text)
 
 
-def _recording(env: Any, aot: Path | None) -> Any:
-    """A recording of ``env``'s frames when telemetry is asked for (:func:`po4ao.recording.recording`)."""
+def _recording(loop: Any, aot: Path | None) -> Any:
+    """A recorder around ``loop`` to drive instead of it when telemetry is asked for (None otherwise)."""
     from contextlib import nullcontext
 
     from .recording import recording
 
-    return recording(env) if aot is not None else nullcontext()
+    return recording(loop) if aot is not None else nullcontext()
 
 
 def _check_devices(cfg: Any) -> None:
@@ -374,7 +374,7 @@ def _print_summary(s: dict) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .config import changed_config
-    from .sim import make_env
+    from .sim import make_loop
     from .threads import apply_threads
     from .training import read_training, resume_state
     from .training.bench import conditions_changed, final_evaluation, integrator_level
@@ -393,15 +393,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     target = Path(args.out) if args.out else src / "evaluation"
     check_output_dir(target, allow_existing=args.out is None, error=CLIError)
     _claim(target)
-    env = make_env(cfg, args.cache_dir)
-    state = resume_state(saved, env.model)
+    loop = make_loop(cfg, args.cache_dir)
+    state = resume_state(saved, loop.model)
     if conditions_changed(trained, cfg) or state.integrator_level is None:  # the supervisor's reference: the
         # integrator on these conditions (an older checkpoint's level is in another metric)
-        state.integrator_level = integrator_level(env, state.gain, state.seed, cfg.supervisor.reference_frames)
+        state.integrator_level = integrator_level(loop, state.gain, state.seed, cfg.supervisor.reference_frames)
     frames = args.frames or cfg.eval.frames
     with staged_dir(target, allow_existing=args.out is None, error=CLIError) as tmp:
-        evaluation, arrays = final_evaluation(state, env, cfg, frames, not args.quiet)
-        summary = build_summary(state, cfg, env, evaluation, frames)
+        evaluation, arrays = final_evaluation(state, loop, cfg, frames, not args.quiet)
+        summary = build_summary(state, cfg, loop, evaluation, frames)
         write_outputs(tmp, state, cfg, summary, arrays)
     _print_summary(summary)
     print(f"report: {target}")

@@ -24,13 +24,13 @@ from typing import Any
 import numpy as np
 
 from .config import Config, dump_config
-from .env import NonFiniteAction
+from .controllers import DivergedLaw
 from .experiments.grid import excess_removed, fmt, write_results
 from .io import atomic_write_text
 from .metrics import contrast_gains, corrected_band, median_in_range
 from .registry import CONTROLLERS, DEFAULT_COMPARISON, Setup, build, canonical, label
 from .runner import evaluate, summarise
-from .sim import make_env
+from .sim import make_loop
 from .training.bench import run_training
 from .tuning import gain_search, record_pol, warmup_frames
 
@@ -78,8 +78,8 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
                  cache_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """One seed of the comparison; writes and returns ``folder/results.json``'s content."""
     folder.mkdir(parents=True, exist_ok=True)
-    env = make_env(cfg, cache_dir)
-    search = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+    loop = make_loop(cfg, cache_dir)
+    search = gain_search(loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=seed, progress=progress)
     gain, scores = search.gain, search.scores
     results: dict[str, Any] = {}
     if "po4ao" in controllers:
@@ -95,29 +95,26 @@ def compare_seed(cfg: Config, seed: int, controllers: Sequence[str], episodes: i
             "frames_lost_after_handover": sv.get("frames_lost_after_handover"), "recoveries": sv.get("recoveries"),
             "trips": sv["trips"], "handed_over": sv["handed_over"], "reward_ratio": summary.get("reward_ratio")}}
     tuned = [n for n in controllers if n in ("modal-integrator", "eof")]
-    record = record_pol(env, seed, gain, warmup_frames(cfg), progress) if tuned else None
+    record = record_pol(loop, seed, gain, warmup_frames(cfg), progress) if tuned else None
     eval_seed = seed + cfg.eval.seed_offset
     for name in controllers:
         if name == "po4ao":
             continue
-        setup = Setup(gain, env, cfg, seed, progress, record=record)
+        setup = Setup(gain, loop, cfg, seed, progress, record=record)
         ctrl = build(name, setup)
-        env.reset(seed=eval_seed)
-        if hasattr(ctrl, "initial_command"):  # the bench's starting command is known to the controller
-            ctrl.initial_command = env.command_image
         try:
-            tel = evaluate(env, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
-        except NonFiniteAction as exc:  # recorded as what it is; the other controllers still run
+            tel = evaluate(loop, ctrl, eval_seed, cfg.eval.frames, cfg.eval.settle_frames, gain, progress)
+        except DivergedLaw as exc:  # recorded as what it is; the other controllers still run
             results[name] = {"diverged": str(exc), **({"tuning": setup.tuning} if setup.tuning else {})}
             continue
-        results[name] = summarise(tel, env)
+        results[name] = summarise(tel, loop)
         if setup.tuning:
             results[name]["tuning"] = setup.tuning
         if hasattr(ctrl, "describe"):
             results[name]["after_evaluation"] = ctrl.describe()
     out = {"seed": seed, "eval_seed": eval_seed, "gain": gain, "gain_search": {str(k): v for k, v in scores.items()},
            "gain_search_details": search.describe(), "warmup_frames": warmup_frames(cfg), "controllers": list(controllers), "results": results,
-           "control_radius_lambda_over_d": env.loop.control_radius_lambda_over_d}
+           "control_radius_lambda_over_d": loop.control_radius_lambda_over_d}
     atomic_write_text(folder / "results.json", json.dumps(out, indent=2))
     return out
 

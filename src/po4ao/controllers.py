@@ -28,6 +28,10 @@ class SignalError(UserError, ValueError):
     """Signals or an observation the controller cannot use (wrong length, NaN): nothing is sent."""
 
 
+class DivergedLaw(SignalError):
+    """The law computed a non-finite increment: nothing is sent (the command on the mirror stays)."""
+
+
 class LoopController:
     """A controller law at frame rate on a loop described by ``model``.
 
@@ -48,6 +52,8 @@ class LoopController:
         self.stage = CommandStage(model, command)
         self.observation: np.ndarray | None = None
         """The last observation (n_act,) the controller acted on (command units)."""
+        self.action: np.ndarray = np.zeros(model.grid.shape, dtype=np.float32)
+        """The law's last increment ``a_t`` (grid image, command units), before the command stage."""
         self._recapture = False
 
     @property
@@ -79,6 +85,11 @@ class LoopController:
         if sync is not None:
             sync(self.model.grid.to_image(self.stage.command))
 
+    def continue_from(self, command: np.ndarray) -> None:
+        """Go on from ``command``, the mirror's now, after frames this controller did not command (another drove,
+        this one observed them). The law keeps its history; unlike :meth:`sync`, it is not told of a change."""
+        self.stage.reset(command)
+
     def observe_signals(self, signals: np.ndarray) -> np.ndarray:
         """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
         reconstructor while the controller has asked for the recapture mode."""
@@ -107,8 +118,12 @@ class LoopController:
                               "nothing sent")
         self.observation = o
         grid = self.model.grid
-        action = self.law.act(grid.to_image(o))
-        command = self.stage.apply(grid.to_vector(np.asarray(action, dtype=np.float64)))
+        self.action = action = self.law.act(grid.to_image(o))
+        increment = grid.to_vector(np.asarray(action, dtype=np.float64))
+        if not np.all(np.isfinite(increment)):
+            raise DivergedLaw(f"{self.name}: its increment holds NaN or infinite values (a diverged law?); nothing "
+                              "sent, the command stays")
+        command = self.stage.apply(increment)
         self._recapture = self.modulation_request
         return command
 

@@ -6,8 +6,8 @@ attributes (a simulator's capabilities and handles) are the wrapped loop's, so a
 the recorder instead:
 
     tel = record_telemetry(loop, IntegratorController(loop.model, 0.5), frames=5000, seed=7)   # any AOLoop
-    with recording(env) as rec:                                    # a LoopEnv run (``po4ao run --telemetry``)
-        run_controller(env, controller, frames, seed, eval_frames)
+    with recording(loop) as rec:                                   # ``po4ao run --telemetry``
+        run_controller(rec, controller, frames, seed, eval_frames)
     write_aot(rec.telemetry(controller="integrator", gain=0.5), "run.fits")
 
 On our simulated bench the record also carries the atmosphere, the configuration, the sensor kind, the actuator pitch
@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 
 from .controllers import LoopController
-from .env import LoopEnv
 from .loop import AOLoop, Diagnostics, LoopModel
 from .telemetry import Atmosphere, LoopTelemetry, TelemetryError
 
@@ -76,9 +75,9 @@ class TelemetryRecorder:
         self._take(signals)
         return signals
 
-    def step_instantaneous(self, iterations: int | None = None) -> np.ndarray:
+    def instantaneous(self) -> Any:
         raise TelemetryError("telemetry: the reference moves the bench by itself (no command is sent): its frames are "
-                             "no loop's telemetry; record another controller")
+                             "not a closed loop's record")
 
     def _take(self, signals: np.ndarray) -> None:
         if getattr(self.loop, "modulated", False):
@@ -120,42 +119,33 @@ def _describe(controller: Any) -> tuple[str, float | None]:
 
 
 @contextmanager
-def recording(env: LoopEnv) -> Iterator[TelemetryRecorder]:
-    """Record every frame ``env`` runs inside the block (its loop is wrapped, then put back)."""
-    inner = env.loop
-    rec = TelemetryRecorder(inner)
-    env.loop = rec
-    try:
-        yield rec
-    finally:
-        env.loop = inner
+def recording(loop: AOLoop) -> Iterator[TelemetryRecorder]:
+    """A recorder around ``loop``: drive it instead of ``loop`` inside the block, and every frame is recorded."""
+    yield TelemetryRecorder(loop)
 
 
-def record_telemetry(target: AOLoop | LoopEnv, controller: Any, frames: int, seed: int | None = None,
+def record_telemetry(loop: AOLoop, controller: Any, frames: int, seed: int | None = None,
                      progress: bool = False) -> LoopTelemetry:
     """Run ``controller`` for ``frames`` frames from a reset (``seed``'s realisation on a replayable loop) and return
     the record.
 
-    ``target``: any :class:`~po4ao.loop.AOLoop` driven by a :class:`~po4ao.controllers.LoopController` (signals in,
-    commands out: :func:`po4ao.run_loop`), or a :class:`~po4ao.env.LoopEnv` driven by an image law
-    (:class:`~po4ao.control.Controller`: the runner's rollout). The controller's ``name`` and ``gain`` are recorded.
+    ``controller``: a :class:`~po4ao.controllers.LoopController` (signals in, commands out), or a bare law on the
+    actuator grid's image (:class:`~po4ao.control.Controller`), which is wrapped in one. Either runs through the one
+    frame path (:func:`po4ao.run_loop`). The controller's ``name`` and ``gain`` are recorded.
     """
     if not 1 <= int(frames) <= 10**8:
         raise ValueError(f"frames: must be in [1, 1e8], got {frames}")
     name, gain = _describe(controller)
-    if isinstance(target, LoopEnv):
-        from .runner import rollout
-
-        with recording(target) as rec:
-            obs, _ = target.reset(seed=seed)
-            controller.reset()
-            rollout(target, controller, int(frames), obs, progress=progress)
-        return rec.telemetry(name, gain)
-    if not isinstance(controller, LoopController):
-        raise TypeError(f"controller: a loop is driven by a LoopController (signals in, commands out), got "
-                        f"{type(controller).__name__}")
     from .drive import run_loop
 
-    rec = TelemetryRecorder(target)
+    inner = getattr(loop, "loop", None)
+    if inner is not None and hasattr(loop, "observation_space"):  # a Gymnasium adapter: record the loop inside it
+        loop = inner
+    if not isinstance(controller, LoopController):
+        if not hasattr(controller, "act"):
+            raise TypeError(f"controller: a loop is driven by a LoopController (signals in, commands out) or a law "
+                            f"with act(), got {type(controller).__name__}")
+        controller = LoopController(loop.model, controller)
+    rec = TelemetryRecorder(loop)
     run_loop(rec, controller, int(frames), seed=seed, progress=progress)
     return rec.telemetry(name, gain)

@@ -12,13 +12,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from .control.base import BenchDriver, Controller
+from .control.base import Controller
 from .control.ideal import InstantaneousReference
 from .control.integrator import Integrator
 
 if TYPE_CHECKING:
     from .config import Config
-    from .env import LoopEnv
+    from .loop import AOLoop
 
 
 @dataclass
@@ -26,7 +26,7 @@ class Setup:
     """What a controller factory may use."""
 
     gain: float
-    env: LoopEnv | None = None
+    loop: AOLoop | None = None
     cfg: Config | None = None
     seed: int = 0
     progress: bool = False
@@ -40,10 +40,10 @@ def _tuned(kind: str) -> Callable[[Setup], Controller]:
     def make(setup: Setup) -> Controller:
         from . import tuning
 
-        if setup.env is None or setup.cfg is None:
-            raise ValueError(f"controller {kind!r} is tuned on a loop: give the environment and the config")
+        if setup.loop is None or setup.cfg is None:
+            raise ValueError(f"controller {kind!r} is tuned on a loop: give the loop and the config")
         tune = tuning.tune_eof if kind == "eof" else tuning.tune_modal_integrator
-        ctrl, info = tune(setup.env, setup.cfg, setup.seed, setup.gain, setup.record, setup.progress)
+        ctrl, info = tune(setup.loop, setup.cfg, setup.seed, setup.gain, setup.record, setup.progress)
         setup.tuning.update(info)
         return ctrl
 
@@ -56,7 +56,7 @@ class ControllerSpec:
     """How figures and tables name it."""
     color: str
     style: str = "-"
-    make: Callable[[Setup], Controller | BenchDriver] | None = None
+    make: Callable[[Setup], Controller] | None = None
     """Factory; None for trained controllers."""
     needs_gain: bool = False
     """Built on the searched integrator gain."""
@@ -87,12 +87,12 @@ def runnable() -> tuple[str, ...]:
     return tuple(n for n, s in CONTROLLERS.items() if s.make is not None)
 
 
-def make_controller(name: str, gain: float, env: LoopEnv | None = None, cfg: Config | None = None, seed: int = 0,
-                    progress: bool = False) -> Controller | BenchDriver:
-    return build(name, Setup(gain, env, cfg, seed, progress))
+def make_controller(name: str, gain: float, loop: AOLoop | None = None, cfg: Config | None = None, seed: int = 0,
+                    progress: bool = False) -> Controller:
+    return build(name, Setup(gain, loop, cfg, seed, progress))
 
 
-def build(name: str, setup: Setup) -> Controller | BenchDriver:
+def build(name: str, setup: Setup) -> Controller:
     spec = CONTROLLERS[canonical(name)]
     if spec.make is None:
         raise ValueError(f"controller {name!r} is trained, not built from a gain")

@@ -1,8 +1,9 @@
 """Rollouts, evaluations and their telemetry, on any loop.
 
-Everything here talks to the loop through :class:`~po4ao.env.LoopEnv` (any :class:`~po4ao.loop.AOLoop`) and to
-controllers through :class:`~po4ao.control.Controller`, so the integrator, the reference and PO4AO are run alike.
-The truth a simulator reports (``info``) is recorded as telemetry and never handed to a controller.
+Everything here steps a :class:`~po4ao.controllers.LoopController` over an :class:`~po4ao.loop.AOLoop` through the
+one frame path (:func:`po4ao.drive.run_frames`); a bare law (:class:`~po4ao.control.Controller`) is wrapped in one,
+so the integrator, the reference and PO4AO are run alike. The truth a simulator reports (its
+:class:`~po4ao.loop.Diagnostics`) is recorded as telemetry in the frame hook and never handed to a controller.
 """
 
 from __future__ import annotations
@@ -11,18 +12,34 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from .control import BenchDriver, Controller, Integrator
-from .env import LoopEnv
+from .control import Controller, InstantaneousReference, Integrator
+from .controllers import LoopController
+from .drive import Frame, Truth, run_frames
 from .io import plain_name
-from .loop import Diagnostics
+from .loop import AOLoop, Diagnostics
 from .metrics import mean_image, temporal_variance
 
-StepHook = Callable[[np.ndarray, np.ndarray, float, np.ndarray], None]
-"""Called after each frame with (obs, action, reward, next_obs)."""
+StepHook = Callable[[Frame], None]
+"""Called after each frame with the :class:`~po4ao.drive.Frame`."""
+
+Driven = LoopController | Controller | InstantaneousReference
+"""What a rollout runs: a loop controller, or a bare law on the actuator grid's image (wrapped in one)."""
+
+
+def as_controller(loop: AOLoop, controller: Driven) -> tuple[AOLoop, LoopController]:
+    """The loop to step and the :class:`LoopController` to step it with, going on from the mirror's command. The
+    paper's instantaneous reference is not a controller but a loop the simulator corrects by itself (it needs the
+    truth): its frames are stepped on that loop."""
+    if isinstance(controller, LoopController):
+        controller.continue_from(loop.command)
+        return loop, controller
+    if isinstance(controller, InstantaneousReference):
+        loop = controller.loop_of(loop)
+    return loop, LoopController(loop.model, controller, loop.command)
 
 
 @dataclass
@@ -78,61 +95,53 @@ class Telemetry:
         return out
 
 
-def rollout(env: LoopEnv, controller: Controller | BenchDriver, frames: int, obs: np.ndarray, *, science_every: int = 0,
+def rollout(loop: AOLoop, controller: Driven, frames: int, signals: np.ndarray, *, science_every: int = 0,
             telemetry: Telemetry | None = None, hook: StepHook | None = None, progress: bool = False,
             desc: str = "") -> tuple[Telemetry, np.ndarray]:
-    """Run ``frames`` loop frames from observation ``obs``; returns the telemetry and the last observation.
-
-    ``science_every``: expose the science camera every this many frames (1 = every frame, 0 = never); the
-    environment's own cadence is restored afterwards.
-    """
+    """Run ``frames`` loop frames from ``signals`` (the last the loop returned); returns the telemetry and the last
+    signals. ``science_every``: a science exposure every this many frames (1 = every frame, 0 = never)."""
     tel = telemetry if telemetry is not None else Telemetry()
-    saved = env.science_every
-    env.science_every = science_every
-    try:
-        for _ in tqdm(range(frames), desc=desc, disable=not progress, leave=False, mininterval=0.5):
-            if isinstance(controller, BenchDriver):
-                nxt, reward, info = controller.drive(env)
-                action = np.zeros_like(obs)
-            else:
-                action = controller.act(obs)
-                # a controller may ask for the sensor's recapture mode (the supervisor's recapture of a lost loop)
-                want = getattr(controller, "modulation_request", None)
-                if want is not None and want != env.modulated:
-                    env.set_modulated(want)
-                nxt, reward, _, _, info = env.step(action)
-            if hook is not None:
-                hook(obs, action, reward, nxt)
-            # simulator diagnostics (truth): a hardware backend leaves them out, and they are never fed back
-            tel.residual_rms_nm.append(info.get("residual_rms_nm", np.nan))
-            tel.residual_controlled_rms_nm.append(info.get("residual_controlled_rms_nm", np.nan))
-            tel.reward.append(reward)
-            tel.power.append(info.get("observed_power", -reward))
-            tel.strehl.append(info.get("strehl", np.nan))
-            tel.reward_noiseless.append(info.get("reward_noiseless", np.nan))
-            if "science" in info:
-                tel.add_science(info["science"])
-            obs = nxt
-    finally:
-        env.science_every = saved
-    return tel, obs
+    loop, ctl = as_controller(loop, controller)
+
+    def record(f: Frame) -> None:
+        if hook is not None:
+            hook(f)
+        o = f.next_observation
+        info = f.truth or {}  # a simulator's diagnostics (truth): a bench has none, and they are never fed back
+        tel.residual_rms_nm.append(info.get("residual_rms_nm", np.nan))
+        tel.residual_controlled_rms_nm.append(info.get("residual_controlled_rms_nm", np.nan))
+        tel.reward.append(-float(np.dot(o, o)))
+        tel.power.append(f.power)
+        tel.strehl.append(info.get("strehl", np.nan))
+        tel.reward_noiseless.append(info.get("reward_noiseless", np.nan))
+        if "science" in info:
+            tel.add_science(info["science"])
+
+    last = run_frames(loop, ctl, frames, signals, hook=record, truth=Truth(science_every=science_every),
+                      progress=progress, desc=desc or ctl.name)
+    return tel, last
 
 
-def evaluate(env: LoopEnv, controller: Controller | BenchDriver, seed: int, frames: int, settle_frames: int, settle_gain: float,
+def evaluate(loop: AOLoop, controller: Driven, seed: int, frames: int, settle_frames: int, settle_gain: float,
              progress: bool = False) -> Telemetry:
-    """Reset to ``seed``, close the loop with the integrator for ``settle_frames``, then run ``controller``
-    for ``frames`` with the science path on every frame. Every controller gets the same start."""
-    obs, _ = env.reset(seed=seed)
-    controller.reset()
+    """Reset to ``seed``, close the loop with the integrator for ``settle_frames`` (``controller`` observes them),
+    then run ``controller`` for ``frames`` with the science path on every frame. Every controller gets the same
+    start."""
+    signals = loop.reset(seed=seed)
+    drive, ctl = as_controller(loop, controller)
+    ctl.reset(loop.command)
     if settle_frames:
-        settler = Integrator(settle_gain)
-        _, obs = rollout(env, settler, settle_frames, obs, hook=lambda o, a, r, n: controller.observe(o, a))
-    tel, _ = rollout(env, controller, frames, obs, science_every=1, progress=progress,
-                     desc=f"evaluate {controller.name}")
+        grid = loop.model.grid
+
+        def follow(f: Frame) -> None:
+            ctl.law.observe(grid.to_image(f.observation), f.action)
+
+        _, signals = rollout(loop, Integrator(settle_gain), settle_frames, signals, hook=follow)
+    tel, _ = rollout(drive, ctl, frames, signals, science_every=1, progress=progress, desc=f"evaluate {ctl.name}")
     return tel
 
 
-def summarise(tel: Telemetry, env: LoopEnv, window: slice | None = None) -> dict:
+def summarise(tel: Telemetry, loop: AOLoop, window: slice | None = None) -> dict:
     """Scalar summary and the contrast profile of a telemetry record."""
     from .metrics import radial_profile
 
@@ -152,7 +161,7 @@ def summarise(tel: Telemetry, env: LoopEnv, window: slice | None = None) -> dict
         "reward_mean_noiseless": float(np.nanmean(clean)) if np.isfinite(clean).any() else None,
     }
     contrast, variance = tel.raw_contrast, tel.speckle_variance
-    sci = science_camera(env)
+    sci = science_camera(loop)
     if contrast is not None and variance is not None and sci is not None:
         sep, prof = radial_profile(contrast, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
         _, var = radial_profile(variance, sci.separation_lambda_over_d, sci.field_radius_lambda_over_d)
@@ -161,18 +170,18 @@ def summarise(tel: Telemetry, env: LoopEnv, window: slice | None = None) -> dict
     return out
 
 
-def science_camera(env: LoopEnv):  # type: ignore[no-untyped-def]
+def science_camera(loop: AOLoop) -> Any:
     """The loop's science camera (its geometry), if it has one (a simulator's, for reports)."""
-    return getattr(env.loop, "science", None) if isinstance(env.loop, Diagnostics) else None
+    return getattr(loop, "science", None) if isinstance(loop, Diagnostics) else None
 
 
-def bench_facts(env: LoopEnv) -> dict:
+def bench_facts(loop: AOLoop) -> dict:
     """The loop's geometry and timing facts that every ``summary.json`` carries (and a simulator's own)."""
-    m = env.model
+    m = loop.model
     facts = {"n_actuators": m.n_actuators, "n_controlled_modes": m.n_controlled, "frame_rate_hz": m.frame_rate_hz,
              "delay_frames": m.delay_frames, "command_unit": m.unit}
-    if isinstance(env.loop, Diagnostics):
-        facts.update(env.loop.facts())
+    if isinstance(loop, Diagnostics):
+        facts.update(loop.facts())
     return facts
 
 
@@ -190,13 +199,14 @@ def science_window(frames: int, eval_frames: int) -> slice:
     return slice(frames - min(eval_frames, max(frames // 2, 1)), frames)
 
 
-def run_controller(env: LoopEnv, controller: Controller | BenchDriver, frames: int, seed: int, eval_frames: int,
+def run_controller(loop: AOLoop, controller: Driven, frames: int, seed: int, eval_frames: int,
                    progress: bool = False) -> tuple[Telemetry, dict]:
     """One closed-loop run from the loop's start; the science path runs in the summarised window only (the last
     ``eval_frames``, at most the second half)."""
-    obs, _ = env.reset(seed=seed)
+    signals = loop.reset(seed=seed)
+    drive, ctl = as_controller(loop, controller)
     win = science_window(frames, eval_frames)
-    tel, obs = rollout(env, controller, win.start, obs, progress=progress, desc=f"{controller.name} (closing)")
-    tel, _ = rollout(env, controller, frames - win.start, obs, science_every=1, telemetry=tel, progress=progress,
-                     desc=f"{controller.name} (science)")
-    return tel, summarise(tel, env, win)
+    tel, signals = rollout(drive, ctl, win.start, signals, progress=progress, desc=f"{ctl.name} (closing)")
+    tel, _ = rollout(drive, ctl, frames - win.start, signals, science_every=1, telemetry=tel, progress=progress,
+                     desc=f"{ctl.name} (science)")
+    return tel, summarise(tel, loop, win)

@@ -64,6 +64,10 @@ class SimulatedLoop:
         self._t0 = 0
         """Frames that passed before frame 0 (the ``modulated`` bootstrap's): the turbulence's clock starts there."""
         self._v = np.zeros(bench.n_actuators)
+        """The mirror's command (m)."""
+        self._sent: np.ndarray | None = None
+        """The command last sent through :meth:`step`, as sent (nm, clipped to the stroke); None once anything else
+        moved the mirror (a reset, a kick, the reference)."""
         self._delay: deque[np.ndarray] = deque()
         self._t = 0
         self._seed = 0
@@ -85,8 +89,9 @@ class SimulatedLoop:
 
     @property
     def command(self) -> np.ndarray:
-        """The command last sent (nm, over the active actuators)."""
-        return self._v / NM
+        """The command last sent (nm, over the active actuators): exactly the one :meth:`step` took, clipped to the
+        stroke."""
+        return self._sent.copy() if self._sent is not None else self._v / NM
 
     @property
     def residual_opd(self) -> np.ndarray:
@@ -100,6 +105,7 @@ class SimulatedLoop:
         self._t = 0
         self._t0 = 0
         self._modulated = False
+        self._sent = None
         if self.cfg.loop.bootstrap == "modulated":
             self._modulated_bootstrap()
         else:
@@ -115,14 +121,16 @@ class SimulatedLoop:
         if not np.all(np.isfinite(v)):
             raise NonFiniteCommand(f"command: contains NaN or infinite values at frame {self._t + 1} "
                                    "(a diverged controller?)")
+        stroke = self.model.stroke
+        v = np.clip(v, -stroke, stroke)  # the mirror cannot go further
         self._advance(v * NM)
+        self._sent = v
         return self._measure(self._noise_rng())
 
     def _advance(self, command_m: np.ndarray) -> None:
-        """One frame: the command (clipped to the stroke: the mirror cannot go further) enters the delay line, the
-        turbulence moves on, and the residual is that of the command the delay brings to the mirror."""
-        stroke = self.cfg.dm.stroke_m
-        self._v = np.clip(command_m, -stroke, stroke)
+        """One frame: the command (within the stroke) enters the delay line, the turbulence moves on, and the
+        residual is that of the command the delay brings to the mirror."""
+        self._v = command_m
         self._delay.append(self._v.copy())
         applied = self._delay.popleft()
         self._t += 1
@@ -164,7 +172,8 @@ class SimulatedLoop:
         self._modulated = True
         for _ in range(loop.bootstrap_frames):
             rng = np.random.default_rng([self._seed, self._t + 1, 1])  # not the run's draws of the same frame
-            self._advance(loop.leak * self._v + loop.bootstrap_gain * self._reconstruct_m(rng))
+            stroke = self.cfg.dm.stroke_m
+            self._advance(np.clip(loop.leak * self._v + loop.bootstrap_gain * self._reconstruct_m(rng), -stroke, stroke))
         self._modulated = False
         self._t0, self._t = self._t, 0
         self.bootstrap_residual_rms_nm = self.bench.rms_nm(self._residual)
@@ -226,6 +235,11 @@ class SimulatedLoop:
         if c.shape != self._v.shape or not np.all(np.isfinite(c)):
             raise ValueError(f"kick: needs {self._v.shape[0]} finite actuator values, got shape {c.shape}")
         self._v = self._v + c * NM
+        self._sent = None
+
+    def instantaneous(self) -> InstantaneousLoop:
+        """This bench as the paper's instantaneous reference (:class:`InstantaneousLoop`), sharing its state."""
+        return InstantaneousLoop(self)
 
     def step_instantaneous(self, iterations: int | None = None) -> np.ndarray:
         """The 'no noise, no temporal error' reference frame: advance the turbulence, then correct *this* frame
@@ -241,7 +255,40 @@ class SimulatedLoop:
             res = turb - self.bench.dm.opd(self._v)
             self._v = self._v + self._rec @ self.bench.measure(res, None)
         self._residual = turb - self.bench.dm.opd(self._v)
+        self._sent = None
         return self._measure(None)
+
+
+class InstantaneousLoop:
+    """The paper's 'no noise, no temporal error' reference as a loop: each :meth:`step` ignores the command it is
+    sent and corrects the frame with the noiseless sensor (:meth:`SimulatedLoop.step_instantaneous`). Only a
+    simulator can: it reads the truth. Its frames are the simulator's (the same turbulence, the same diagnostics)."""
+
+    replayable = True
+
+    def __init__(self, sim: SimulatedLoop) -> None:
+        self.sim = sim
+        self.model = sim.model
+
+    @property
+    def command(self) -> np.ndarray:
+        return self.sim.command
+
+    @property
+    def science(self) -> ScienceCamera | None:
+        return self.sim.science
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        return self.sim.reset(seed=seed)
+
+    def step(self, command: np.ndarray) -> np.ndarray:
+        return self.sim.step_instantaneous()
+
+    def diagnostics(self, science: bool = False) -> dict[str, Any]:
+        return self.sim.diagnostics(science)
+
+    def facts(self) -> dict[str, Any]:
+        return self.sim.facts()
 
 
 class NonFiniteCommand(UserError, ValueError):

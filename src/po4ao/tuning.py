@@ -28,7 +28,12 @@ from .control.eof import EOFLaw, search_predictor
 from .control.integrator import Integrator
 from .control.modal import CommandTrack, ModalBasis
 from .control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
-from .env import LoopEnv
+from .controllers import DivergedLaw, LoopController
+from .drive import Frame, run_frames
+from .loop import AOLoop
+
+GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+"""The integrator gains :func:`gain_search` tries first (then upwards, until the optimum is bracketed)."""
 
 GROWTH = 2.0
 """A trial is unstable when the mean observed power of its last third is more than this times that of the first
@@ -56,46 +61,52 @@ class Trial:
 
 
 class Trials:
-    """Runs candidate controllers for a score: each from ``seed``'s realisation on a replayable loop, one after the
-    other on the loop as it runs otherwise (the first starts the loop)."""
+    """Runs candidate controllers for a score on ``loop``: each from ``seed``'s realisation on a replayable loop,
+    one after the other on the loop as it runs otherwise (the first starts the loop). Each trial steps a
+    :class:`~po4ao.controllers.LoopController` through the one frame path (:func:`po4ao.drive.run_frames`)."""
 
-    def __init__(self, env: LoopEnv, seed: int | None) -> None:
-        self.env, self.seed = env, seed
-        self.replay = bool(getattr(env.loop, "replayable", False))
-        self.obs: np.ndarray | None = None
+    def __init__(self, loop: AOLoop, seed: int | None) -> None:
+        self.loop, self.seed = _loop_of(loop), seed
+        self.replay = bool(getattr(self.loop, "replayable", False))
+        self.signals: np.ndarray | None = None
 
     def run(self, controller: Controller, frames: int, skip: int | None = None,
             abort_above: float | None = None) -> Trial:
-        env = self.env
-        if self.replay or self.obs is None:
-            obs, _ = env.reset(seed=self.seed)
-        else:
-            obs = self.obs
-        if hasattr(controller, "initial_command"):  # a controller that follows the mirror starts from its command
-            controller.initial_command = env.command_image
-        controller.reset()
+        loop = self.loop
+        signals = loop.reset(seed=self.seed) if self.replay or self.signals is None else self.signals
+        ctl = LoopController(loop.model, controller)
+        ctl.reset(loop.command)  # a controller that follows the mirror starts from its command
         skip = frames // 3 if skip is None else skip
         powers: list[float] = []
-        stable = True
-        for t in range(frames):
-            action = controller.act(obs)
-            if not np.all(np.isfinite(action)):
-                stable = False
-                break
-            obs, _, *_ = env.step(action)
-            powers.append(float(env.model.power(env.from_grid(obs))))
+        unstable = [False]
+
+        def score(f: Frame) -> None:
+            powers.append(f.power)
+            self.signals = f.signals  # a loop that cannot be rewound goes on from here
+
+        def stop(f: Frame) -> bool:
+            t = len(powers) - 1
             if abort_above is not None and t >= skip + ABORT_FRAMES \
                     and np.mean(powers[-ABORT_FRAMES:]) > ABORT_RATIO * abort_above:
-                stable = False
-                break
-        self.obs = obs
+                unstable[0] = True
+            return unstable[0]
+
+        try:
+            self.signals = run_frames(loop, ctl, frames, signals, hook=score, stop=stop)
+        except DivergedLaw:  # nothing was sent
+            unstable[0] = True
         scored = np.asarray(powers[skip:])
-        if stable and (scored.size < 3 or not np.all(np.isfinite(scored))):
-            stable = scored.size >= 3 and bool(np.all(np.isfinite(scored)))
+        stable = not unstable[0] and scored.size >= 3 and bool(np.all(np.isfinite(scored)))
         if stable:
             third = max(scored.size // 3, 1)
             stable = float(np.mean(scored[-third:])) <= GROWTH * float(np.mean(scored[:third]))
         return Trial(float(np.mean(scored)) if stable else math.inf, stable, len(powers))
+
+
+def _loop_of(loop: Any) -> AOLoop:
+    """The loop itself, given either a loop or a Gymnasium adapter around one (``LoopEnv(loop)``)."""
+    inner = getattr(loop, "loop", None)
+    return inner if inner is not None and hasattr(loop, "observation_space") else loop
 
 
 @dataclass
@@ -118,9 +129,11 @@ class GainSearch:
                          "thirds of each trial"}
 
 
-def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], frames: int, progress: bool = False,
-                step: float = GAIN_STEP, max_gain: float = MAX_GAIN, margin: float = GAIN_MARGIN) -> GainSearch:
-    """The integrator gain of least observed residual power, searched upwards.
+def gain_search(loop: AOLoop, candidates: Sequence[float] = GAINS, frames: int = 300, *, seed: int | None = None,
+                progress: bool = False, step: float = GAIN_STEP, max_gain: float = MAX_GAIN,
+                margin: float = GAIN_MARGIN) -> GainSearch:
+    """The integrator gain of least observed residual power on ``loop``, searched upwards: ``frames`` frames per
+    trial, from ``seed``'s realisation on a replayable loop (a simulator), one after the other on a live loop.
 
     The candidates are tried in increasing order; then, while the score's minimum is not bracketed (two rises in
     a row after it), the gain goes on up in steps of ``step`` to at most ``max_gain``. A gain whose trial is
@@ -131,7 +144,9 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
     gains = sorted({float(g) for g in candidates})
     if not gains or gains[0] <= 0:
         raise ValueError(f"candidates: need positive gains, got {list(candidates)}")
-    trials = Trials(env, seed)
+    if not 10 <= int(frames) <= 10**6:
+        raise ValueError(f"frames: must be in [10, 1e6], got {frames}")
+    trials = Trials(loop, seed)
     result = GainSearch(gain=gains[0], margin=margin)
     best, rises = math.inf, 0
     bar = tqdm(desc="gain search", disable=not progress, leave=False)
@@ -187,28 +202,32 @@ def gain_search(env: LoopEnv, seed: int | None, candidates: Sequence[float], fra
     return result
 
 
-def observed_score(env: LoopEnv, controller: Controller, seed: int | None, frames: int,
+def observed_score(loop: AOLoop, controller: Controller, seed: int | None, frames: int,
                    skip: int | None = None) -> float:
     """Mean observed residual power over ``frames`` after the first ``skip`` (default: a third), from ``seed``'s
     realisation on a replayable loop (else on the loop as it runs); inf if the trial was unstable."""
-    return Trials(env, seed).run(controller, frames, skip).score
+    return Trials(loop, seed).run(controller, frames, skip).score
 
 
-def record_pol(env: LoopEnv, seed: int | None, gain: float, frames: int, progress: bool = False) -> np.ndarray:
+def record_pol(loop: AOLoop, seed: int | None, gain: float, frames: int, progress: bool = False) -> np.ndarray:
     """(frames, n_modes) pseudo-open-loop coefficients (command units) of an integrator loop of gain ``gain``, from
     ``seed``'s realisation (a bench: from now)."""
-    basis = ModalBasis.of(env.model)
-    obs, _ = env.reset(seed=seed)
-    track = CommandTrack(env.model.delay_frames, env.model.leak, basis.n_modes)
-    track.initial = basis.coefficients(env.command_image)  # flat, or the bootstrap fit
+    loop = _loop_of(loop)
+    model = loop.model
+    basis = ModalBasis.of(model)
+    signals = loop.reset(seed=seed)
+    track = CommandTrack(model.delay_frames, model.leak, basis.n_modes)
+    track.initial = basis.coefficients(model.grid.to_image(loop.command))  # flat, or the bootstrap fit
     track.reset()
-    integrator = Integrator(gain)
     pol = np.empty((frames, basis.n_modes))
-    for t in tqdm(range(frames), desc="recording the integrator", disable=not progress, leave=False):
-        c = basis.coefficients(obs)
-        pol[t] = track.pol(c)
+
+    def record(f: Frame) -> None:
+        c = basis.coefficients(model.grid.to_image(f.observation))
+        pol[f.index - 1] = track.pol(c)
         track.push(gain * c)  # the integrator's action, g * o, in modes
-        obs, *_ = env.step(integrator.act(obs))
+
+    ctl = LoopController(model, Integrator(gain), loop.command)
+    run_frames(loop, ctl, frames, signals, hook=record, progress=progress, desc="recording the integrator")
     return pol
 
 
@@ -223,22 +242,22 @@ def warmup_frames(cfg: Config) -> int:
     return cfg.po4ao.warmup_episodes * cfg.po4ao.episode_frames
 
 
-def tune_modal_integrator(env: LoopEnv, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
+def tune_modal_integrator(loop: AOLoop, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
                           progress: bool = False) -> tuple[ModalIntegrator, dict[str, Any]]:
     """Per-group gains by replay on the record, then the gain vector's scale by trials on the loop (the uniform
     integrator at ``gain`` is one of the candidates, so the result is never worse there)."""
     mc: ModalIntegratorConfig = cfg.modal_integrator
-    basis = ModalBasis.of(env.model)
-    delay, leak = env.model.delay_frames, env.model.leak
+    basis = ModalBasis.of(loop.model)
+    delay, leak = loop.model.delay_frames, loop.model.leak
     if pol is None:
-        pol = record_pol(env, seed, gain, warmup_frames(cfg), progress)
+        pol = record_pol(loop, seed, gain, warmup_frames(cfg), progress)
     pol = steady(pol)
     groups = mode_groups(basis.n_modes, mc.orders_per_group)
     replayed = optimal_group_gains(pol, groups, mc.gain_candidates, delay, leak)
     frames = cfg.eval.gain_search_frames
     candidates = {f"x{s:g}": np.minimum(replayed * s, 2.0) for s in mc.scale_candidates}
     candidates["uniform"] = np.full(basis.n_modes, float(gain))
-    trials = Trials(env, seed)
+    trials = Trials(loop, seed)
     scores = {k: trials.run(ModalIntegrator(basis, g), frames).score
               for k, g in tqdm(candidates.items(), desc="modal gains on the loop", disable=not progress, leave=False)}
     best = min(scores, key=lambda k: scores[k])
@@ -248,20 +267,20 @@ def tune_modal_integrator(env: LoopEnv, cfg: Config, seed: int | None, gain: flo
     return ctrl, info
 
 
-def tune_eof(env: LoopEnv, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
+def tune_eof(loop: AOLoop, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
              progress: bool = False) -> tuple[Controller, dict[str, Any]]:
     """History and regulariser by the held-out prediction error on the record; the filter is then fitted on
     all of it, and the rolling buffer starts with its last ``eof.buffer_frames`` frames. The predictive gain is
     chosen by trials on the loop among ``eof.gain_candidates`` and the plain integrator (if the integrator wins, it
     is what this returns, and the summary says so)."""
     ec = cfg.eof
-    delay, leak = env.model.delay_frames, env.model.leak
+    delay, leak = loop.model.delay_frames, loop.model.leak
     if pol is None:
-        pol = record_pol(env, seed, gain, warmup_frames(cfg), progress)
+        pol = record_pol(loop, seed, gain, warmup_frames(cfg), progress)
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
                                          ec.validation_fraction, ec.neighbours)
-    basis = ModalBasis.of(env.model)
+    basis = ModalBasis.of(loop.model)
 
     def make(g: float) -> EOFLaw:
         ctrl = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames, ec.buffer_frames, ec.neighbours,
@@ -272,7 +291,7 @@ def tune_eof(env: LoopEnv, cfg: Config, seed: int | None, gain: float, pol: np.n
     # each candidate from the loop's start: its bootstrap, then the search's frames, scored after their first third
     frames = ec.bootstrap_frames + cfg.eval.gain_search_frames
     skip = ec.bootstrap_frames + cfg.eval.gain_search_frames // 3
-    trials = Trials(env, seed)
+    trials = Trials(loop, seed)
     observed: dict[str, float] = {"integrator": trials.run(Integrator(gain), frames, skip).score}
     for g in tqdm(ec.gain_candidates, desc="EOF gain on the loop", disable=not progress, leave=False):
         # scored with refits off: each candidate starts from the same filter and the same buffer

@@ -1,13 +1,11 @@
-"""The controller interfaces shared by the integrator, the reference, PO4AO and the supervisor."""
+"""The controller interfaces shared by the integrator, the reference, PO4AO and the supervisor: an increment law on the actuator grid's image,
+stepped by :class:`po4ao.controllers.LoopController`."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
-
-if TYPE_CHECKING:  # the environment is only named in a signature
-    from ..env import LoopEnv
 
 
 @runtime_checkable
@@ -28,19 +26,3 @@ class Controller(Protocol):
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         """A frame another controller drove (``o_t`` and the ``a_t`` applied): controllers with a history
         keep it up to date, so they can take over at any frame; the others ignore it."""
-
-
-@runtime_checkable
-class BenchDriver(Protocol):
-    """A reference that needs the simulator's truth and drives the bench itself (no real system could run
-    it): the runner calls :meth:`drive` instead of ``act`` + ``env.step``."""
-
-    name: str
-
-    def reset(self) -> None: ...
-
-    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
-        """As :meth:`Controller.observe` (a reference without history ignores it)."""
-
-    def drive(self, env: LoopEnv) -> tuple[np.ndarray, float, dict[str, Any]]:
-        """Advance the bench one frame; return (observation, reward, info) as ``env.step`` does."""

@@ -28,9 +28,8 @@ import torch
 
 from ..calibration import cache_path, get_bootstrap_reconstructor, get_calibration
 from ..config import Config, load_config
-from ..control import Integrator
 from ..control.po4ao import PO4AOAgent
-from ..env import LoopEnv
+from ..controllers import IntegratorController
 from ..optics import Bench
 from ..sim import SimulatedLoop, needs_modulated_reconstructor
 from ..threads import apply_threads
@@ -58,7 +57,7 @@ def _quantiles(seconds: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "repeats": int(ms.size)}
 
 
-def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[LoopEnv, dict[str, Any]]:
+def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[SimulatedLoop, dict[str, Any]]:
     """The calibrated bench, with what the calibration cost (or that it came from the cache)."""
     t0 = time.perf_counter()
     bench = Bench(cfg)
@@ -85,25 +84,27 @@ def calibrate(cfg: Config, cache_dir: str | None, progress: bool) -> tuple[LoopE
     boot = None
     if needs_modulated_reconstructor(cfg):
         boot = get_bootstrap_reconstructor(cfg, bench, cal, cache_dir, progress=progress)
-    return LoopEnv(SimulatedLoop(cfg, bench, cal, bootstrap_reconstructor=boot)), info
+    return SimulatedLoop(cfg, bench, cal, bootstrap_reconstructor=boot), info
 
 
-def timing(env: LoopEnv, cfg: Config, seed: int, frames: int = 20, repeats: int = 50) -> dict[str, Any]:
+def timing(loop: SimulatedLoop, cfg: Config, seed: int, frames: int = 20, repeats: int = 50) -> dict[str, Any]:
     """Loop frame, integrator step and PO4AO step (untrained weights: the cost does not depend on them)."""
-    obs, _ = env.reset(seed=seed)
-    integrator = Integrator(cfg.loop.gain)
+    signals = loop.reset(seed=seed)
+    ctl = IntegratorController(loop.model, cfg.loop.gain, loop.command)
+    grid = loop.model.grid
     step, act, seen = [], [], []
-    for _ in range(frames):
+    for _ in range(frames):  # timed by hand: the frame path's two halves apart
         t0 = time.perf_counter()
-        a = integrator.act(obs)
+        command = ctl.step(signals)
         t1 = time.perf_counter()
-        obs, *_ = env.step(a)
+        signals = loop.step(command)
         act.append(t1 - t0)
         step.append(time.perf_counter() - t1)
-        seen.append(obs)
-    learner, _ = build_learner(env.model, cfg.po4ao, seed, cfg.loop.gain, segments=0)
+        seen.append(grid.to_image(ctl.observe_signals(signals)))
+    obs = seen[-1]
+    learner, _ = build_learner(loop.model, cfg.po4ao, seed, cfg.loop.gain, segments=0)
     learner.set_scale(np.stack(seen))  # as training fixes it from the first episode
-    agent = PO4AOAgent(learner.policy, learner.scale, env.grid_shape, learner.device, learner.version)
+    agent = PO4AOAgent(learner.policy, learner.scale, grid.shape, learner.device, learner.version)
     agent.act(obs)  # warm the allocator
     po = []
     for _ in range(repeats):
@@ -111,7 +112,7 @@ def timing(env: LoopEnv, cfg: Config, seed: int, frames: int = 20, repeats: int 
         agent.act(obs)
         po.append(time.perf_counter() - t0)
     return {"frame": _quantiles(step), "integrator_step": _quantiles(act), "po4ao_step": _quantiles(po),
-            "grid": list(env.grid_shape), "torch_threads": torch.get_num_threads(), "device": str(learner.device)}
+            "grid": list(grid.shape), "torch_threads": torch.get_num_threads(), "device": str(learner.device)}
 
 
 def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_overrides: tuple[str, ...] = (),
@@ -122,10 +123,10 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
     cfg = load_config(preset, config_file, (*SHORT, *base_overrides))
     apply_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
-    env, cal = calibrate(cfg, cache_dir, progress)
-    times = timing(env, cfg, seeds[0])
+    loop, cal = calibrate(cfg, cache_dir, progress)
+    times = timing(loop, cfg, seeds[0])
     if progress:
-        per_seed = run_seconds(measure_costs(cfg, bench=env.loop.bench), cfg, episodes)  # type: ignore[attr-defined]
+        per_seed = run_seconds(measure_costs(cfg, bench=loop.bench), cfg, episodes)  # type: ignore[attr-defined]
         print(f"elt-scale: one loop frame {times['frame']['median_ms']:.0f} ms, PO4AO's control step "
               f"{times['po4ao_step']['median_ms']:.1f} ms here; the short loop ({episodes} episodes of "
               f"{cfg.po4ao.episode_frames} frames, training and evaluation) takes about {duration(per_seed)} "
@@ -135,7 +136,7 @@ def run_elt_scale(preset: str, seeds: list[int], episodes: int, out: Path, base_
         folder = out / f"seed{seed}"
         done = is_done(folder, cfg, episodes)
         summary = (json.loads((folder / "summary.json").read_text()) if done
-                   else run_training(cfg, seed, episodes, folder, cache_dir, progress, env=env))
+                   else run_training(cfg, seed, episodes, folder, cache_dir, progress, loop=loop))
         rows.append({"seed": seed, "folder": str(folder), **metrics(summary),
                      "episodes": summary["episodes"], "warmup_episodes": summary["warmup_episodes"]})
         if progress:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..config import load_config
 from ..metrics import contrast_gains
-from ..sim import make_env
+from ..sim import make_loop
 from ..threads import apply_threads
 from ..training import read_training, resume_state
 from ..training.bench import controller_for, final_evaluation, integrator_level, run_training, train_segment
@@ -58,27 +58,27 @@ def run_one(preset: str, seed: int, episodes: int, recover_episodes: int, capaci
     eval_cfg = dataclasses.replace(saved.cfg, atmosphere=original.atmosphere)
     eval_cfg = dataclasses.replace(eval_cfg, po4ao=dataclasses.replace(eval_cfg.po4ao, capacity_episodes=capacity))
     saved.cfg = eval_cfg
-    env = make_env(eval_cfg, cache_dir)
-    state = resume_state(saved, env.model)
-    state.gain = gain_search(env, seed, eval_cfg.eval.gain_candidates, eval_cfg.eval.gain_search_frames, progress).gain
+    loop = make_loop(eval_cfg, cache_dir)
+    state = resume_state(saved, loop.model)
+    state.gain = gain_search(loop, eval_cfg.eval.gain_candidates, eval_cfg.eval.gain_search_frames, seed=seed, progress=progress).gain
     # the supervisor compares with the integrator on the true winds, not with the level of the training winds
-    state.integrator_level = integrator_level(env, state.gain, seed, eval_cfg.supervisor.reference_frames)
-    evaluation, arrays = final_evaluation(state, env, eval_cfg, eval_cfg.eval.frames, progress)
-    summary = build_summary(state, eval_cfg, env, evaluation, eval_cfg.eval.frames)
+    state.integrator_level = integrator_level(loop, state.gain, seed, eval_cfg.supervisor.reference_frames)
+    evaluation, arrays = final_evaluation(state, loop, eval_cfg, eval_cfg.eval.frames, progress)
+    summary = build_summary(state, eval_cfg, loop, evaluation, eval_cfg.eval.frames)
     evaluated.mkdir(parents=True, exist_ok=True)
     write_outputs(evaluated, state, eval_cfg, summary, arrays)
 
     start = state.episodes_done
-    ctl = controller_for(eval_cfg, env, state)
-    train_segment(ctl, env, eval_cfg, recover_episodes, progress, checkpoint_dir=recovered / "checkpoint")
-    rec = build_summary(state, eval_cfg, env, None, eval_cfg.eval.frames)
+    ctl = controller_for(eval_cfg, loop, state)
+    train_segment(ctl, loop, eval_cfg, recover_episodes, progress, checkpoint_dir=recovered / "checkpoint")
+    rec = build_summary(state, eval_cfg, loop, None, eval_cfg.eval.frames)
     recovered.mkdir(parents=True, exist_ok=True)
     write_outputs(recovered, state, eval_cfg, rec, {})
     log = state.log.to_dict()
     ratios = [_ratio(log, e) for e in range(start, state.episodes_done)]
     back = next((i for i, r in enumerate(ratios) if own_ratio is not None and r >= 0.9 * own_ratio), None)
     gains = contrast_gains(evaluation["integrator"]["contrast_profile"], evaluation["po4ao"]["contrast_profile"],
-                           env.loop.control_radius_lambda_over_d)
+                           loop.control_radius_lambda_over_d)
     return {"seed": seed, "integrator_gain_on_true_winds": state.gain,
             "contrast_gain_2_6": gains.median_2_6, "contrast_gain_outer": gains.median_outer,
             "residual_rms_nm_integrator": evaluation["integrator"]["residual_rms_nm"],

@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 
 from ..config import load_config
-from ..control.integrator import Integrator
 from ..control.po4ao import PO4AOAgent
-from ..env import LoopEnv
+from ..controllers import IntegratorController
+from ..drive import Frame, run_frames
 from ..io import save_npz
-from ..sim import NM, make_env
+from ..sim import NM, SimulatedLoop, make_loop
 from ..threads import apply_threads
 from ..training import read_training, resume_state
 from ..training.bench import run_training
@@ -40,40 +40,40 @@ BANDS = (("low order", 0.0, 0.25), ("mid order", 0.25, 0.6), ("high order", 0.6,
 """Bands of the controlled KL modes, as shares of their count."""
 
 
-def shadow_gains(env: LoopEnv, agent: PO4AOAgent, gain: float, seed: int, frames: int, settle: int,
+def shadow_gains(loop: SimulatedLoop, agent: PO4AOAgent, gain: float, seed: int, frames: int, settle: int,
                  probes: int, probe_nm: float) -> dict[str, np.ndarray]:
     """The integrator drives; the policy proposes in shadow. Returns per controlled mode the effective gains
     and the measured optical gains (mean over ``probes`` residual snapshots)."""
-    cal = env.loop.calibration  # type: ignore[attr-defined]  # probes the simulated bench
+    cal = loop.calibration  # type: ignore[attr-defined]  # probes the simulated bench
     k = cal.controlled_modes
     gk = cal.gram @ k  # coefficient of a command vector on mode i: (G K)_i . v (K^T G K = I)
-    integrator = Integrator(gain)
-    obs, _ = env.reset(seed=seed)
-    integrator.reset()
+    grid = loop.model.grid
+    signals = loop.reset(seed=seed)
     agent.reset()
     o_coef, a_coef = [], []
     probe_at = set(np.linspace(settle, settle + frames - 1, probes).astype(int).tolist())
-    og = []
-    for t in range(settle + frames):
-        a_po = agent.propose(obs)
-        a_int = integrator.act(obs)
-        agent.commit(a_int)
+    og = [_optical_gains(loop, k, gk, probe_nm)] if 0 in probe_at else []
+
+    def shadow(f: Frame) -> None:  # frame t = f.index - 1, seen after its step
+        t = f.index - 1
+        a_po = agent.propose(grid.to_image(f.observation))
+        agent.commit(f.action)
         if t >= settle:
-            o_coef.append(env.from_grid(obs) @ gk)
-            a_coef.append(env.from_grid(a_po) @ gk)
-        if t in probe_at:
-            og.append(_optical_gains(env, k, gk, probe_nm))
-        obs, _, _, _, _ = env.step(a_int)
-        integrator.observe(obs, a_int)
+            o_coef.append(f.observation @ gk)
+            a_coef.append(grid.to_vector(a_po) @ gk)
+        if t + 1 in probe_at:  # the residual before frame t + 1's step
+            og.append(_optical_gains(loop, k, gk, probe_nm))
+
+    run_frames(loop, IntegratorController(loop.model, gain, loop.command), settle + frames, signals, hook=shadow)
     o, a = np.asarray(o_coef), np.asarray(a_coef)
     so = o.std(axis=0)
     return {"std_obs": so, "std_po4ao": a.std(axis=0), "effective_gain": a.std(axis=0) / np.maximum(so, 1e-12),
             "optical_gain": np.mean(og, axis=0)}
 
 
-def _optical_gains(env: LoopEnv, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
+def _optical_gains(loop: SimulatedLoop, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
     """Push-pull of every controlled mode on top of the current closed-loop residual (noiseless)."""
-    sim = env.loop
+    sim = loop
     bench, rec = sim.bench, sim.calibration.reconstructor  # type: ignore[attr-defined]
     res = sim.residual_opd  # type: ignore[attr-defined]
     amp = probe_nm * NM
@@ -110,11 +110,11 @@ def run_optical_gain(preset: str, seeds: list[int], episodes: int, out: Path, wa
             if not is_done(folder / "trained", cfg, episodes):
                 run_training(cfg, seed, episodes, folder / "trained", cache_dir, progress, evaluate=False)
             saved = read_training(folder / "trained")
-            env = make_env(cfg, cache_dir)
-            state = resume_state(saved, env.model)
-            agent = state.agent(env.model)
+            loop = make_loop(cfg, cache_dir)
+            state = resume_state(saved, loop.model)
+            agent = state.agent(loop.model)
             agent.load(state.deployed())  # the version the loop would run: the verified one
-            g = shadow_gains(env, agent, state.gain, seed + cfg.eval.seed_offset, cfg.eval.frames,
+            g = shadow_gains(loop, agent, state.gain, seed + cfg.eval.seed_offset, cfg.eval.frames,
                              cfg.eval.settle_frames, probes, probe_nm)
             save_npz(folder / "modal_gains.npz", g)
             rows.append({"seed": seed, "wavelength_nm": wl, "integrator_gain": state.gain,

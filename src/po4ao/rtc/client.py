@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..controllers import LoopController
+from ..drive import Frame, run_frames
 from ..loop import LoopModel
 from . import streams as st
 from .server import END_OF_RUN
@@ -148,20 +149,24 @@ class ControlRecord:
 
 def control(loop: SharedMemoryLoop, controller: LoopController, max_frames: int | None = None,
             on_frame: Callable[[int], None] | None = None) -> ControlRecord:
-    """Close the loop until the bench finishes (or is lost, or ``max_frames`` frames): an RTC's main loop. A lost
-    bench ends the run with :attr:`ControlRecord.lost` set, not an exception."""
+    """Close the loop until the bench finishes (or is lost, or ``max_frames`` frames): an RTC's main loop, the one
+    frame path (:func:`po4ao.drive.run_frames`). A lost bench ends the run with :attr:`ControlRecord.lost` set, not
+    an exception. ``on_frame(frame)``: after each frame, with the bench frame it answered."""
     rec = ControlRecord()
+    answered = [loop.frame]
+
+    def note(f: Frame) -> None:
+        rec.compute_s.append(f.compute_s)
+        rec.frames.append(answered[0])
+        if on_frame is not None:
+            on_frame(answered[0])
+        answered[0] = loop.frame
+
     try:
         signals = loop.reset()
         controller.reset(loop.command)
-        while max_frames is None or len(rec.frames) < max_frames:
-            t0 = time.perf_counter()
-            command = controller.step(signals)
-            rec.compute_s.append(time.perf_counter() - t0)
-            rec.frames.append(loop.frame)
-            if on_frame is not None:
-                on_frame(loop.frame)
-            signals = loop.step(command)
+        answered[0] = loop.frame
+        run_frames(loop, controller, max_frames if max_frames is not None else 2**62, signals, hook=note)
         rec.ended = f"stopped after {len(rec.frames)} frames"
     except BenchFinished as end:
         rec.ended = str(end)

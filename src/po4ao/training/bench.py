@@ -1,7 +1,8 @@
 """PO4AO on our simulated bench: ``po4ao train`` and ``po4ao evaluate``.
 
 The training itself is :class:`~po4ao.training.controller.PO4AOController`, the same object a user drives on their
-own loop; here it is driven through :class:`~po4ao.env.LoopEnv` by the runner's rollouts. What the bench adds is
+own loop; here it is driven by the runner's rollouts through the one frame path, ``command = ctl.step(signals)``
+(:func:`po4ao.drive.run_frames`), over the simulated loop. What the bench adds is
 truth, for the report only: each ``train`` call is one *segment* on its own turbulence seed, and the integrator is
 first run on that very realisation (the simulator can replay it), so that the training curve compares the two
 controllers like for like; the true residual and the Strehl ratio of every episode are recorded beside the
@@ -23,9 +24,8 @@ from ..control.ideal import InstantaneousReference
 from ..control.po4ao.algorithm import Episode
 from ..control.po4ao.learning import SimulatedClock
 from ..control.po4ao.trainer import RoundStats
-from ..env import LoopEnv
 from ..runner import Telemetry, evaluate, rollout, summarise
-from ..sim import make_env
+from ..sim import SimulatedLoop, make_loop
 from ..tuning import gain_search
 from .checkpoint import SavedTraining, resume_state
 from .controller import PO4AOController, deployed_supervisor
@@ -35,23 +35,23 @@ from .summary import build_summary, write_outputs
 SEGMENT_STRIDE = 100_003
 
 
-def new_controller(cfg: Config, env: LoopEnv, seed: int, progress: bool) -> tuple[PO4AOController, dict[str, Any]]:
-    """A new training on ``env``, the integrator gain searched on observations first; returns it and the search."""
-    search = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
-    state = TrainingState.new(env.model, cfg.po4ao, cfg.supervisor, search.gain, seed)
+def new_controller(cfg: Config, loop: SimulatedLoop, seed: int, progress: bool) -> tuple[PO4AOController, dict[str, Any]]:
+    """A new training on ``loop``, the integrator gain searched on observations first; returns it and the search."""
+    search = gain_search(loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=seed, progress=progress)
+    state = TrainingState.new(loop.model, cfg.po4ao, cfg.supervisor, search.gain, seed)
     state.gain_scores = dict(search.scores)
-    return controller_for(cfg, env, state), search.describe()
+    return controller_for(cfg, loop, state), search.describe()
 
 
-def resumed_controller(cfg: Config, env: LoopEnv, saved: SavedTraining) -> PO4AOController:
-    return controller_for(cfg, env, resume_state(saved, env.model))
+def resumed_controller(cfg: Config, loop: SimulatedLoop, saved: SavedTraining) -> PO4AOController:
+    return controller_for(cfg, loop, resume_state(saved, loop.model))
 
 
-def controller_for(cfg: Config, env: LoopEnv, state: TrainingState) -> PO4AOController:
-    """The controller that goes on with ``state`` on ``env`` (a new segment), checkpoints storing ``cfg``: the same
+def controller_for(cfg: Config, loop: SimulatedLoop, state: TrainingState) -> PO4AOController:
+    """The controller that goes on with ``state`` on ``loop`` (a new segment), checkpoints storing ``cfg``: the same
     object, with the same seeds, as a user's ``PO4AOController(model, gain, cfg.po4ao, cfg.supervisor, seed)``."""
-    clock = SimulatedClock(env.model.frame_rate_hz, cfg.po4ao.time_scale) if cfg.po4ao.concurrent else None
-    ctl = PO4AOController(env.model, state.gain, state=state, clock=clock)
+    clock = SimulatedClock(loop.model.frame_rate_hz, cfg.po4ao.time_scale) if cfg.po4ao.concurrent else None
+    ctl = PO4AOController(loop.model, state.gain, state=state, clock=clock)
     ctl.saved_config = cfg.to_dict()
     return ctl
 
@@ -66,7 +66,7 @@ def _mean(values: list[float], start: int, frames: int) -> float:
     return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
 
 
-def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int, progress: bool = False,
+def train_segment(ctl: PO4AOController, loop: SimulatedLoop, cfg: Config, episodes: int, progress: bool = False,
                   checkpoint_dir: Path | None = None, tensorboard: Path | None = None) -> np.ndarray:
     """``episodes`` more episodes of Algorithm 1 on this segment's turbulence, after the integrator baseline for
     the same frames on the same turbulence and noise (replayed: a simulator diagnostic). Returns the policy version
@@ -78,11 +78,11 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
     start = ctl.state.episodes_done
     # Baseline first: the tuned integrator on this segment's realisation. Each episode's baseline entry is logged
     # with the PO4AO episode on the same frames, so the record lines up at every checkpoint.
-    obs, _ = env.reset(seed=seed)
-    base, _ = rollout(env, Integrator(ctl.state.gain), episodes * T, obs, science_every=science_every,
+    signals = loop.reset(seed=seed)
+    base, _ = rollout(loop, Integrator(ctl.state.gain), episodes * T, signals, science_every=science_every,
                       progress=progress, desc="integrator baseline")
-    obs, _ = env.reset(seed=seed)
-    ctl.reset(env.command)
+    signals = loop.reset(seed=seed)
+    ctl.reset(loop.command)
     tel = Telemetry()
     bar = tqdm(total=episodes, desc="PO4AO episodes", disable=not progress)
 
@@ -107,8 +107,9 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
     ctl.checkpoint = checkpoint_dir
     first = len(ctl.frame_versions)
     try:
-        _, last = rollout(env, ctl.training, episodes * T, obs, science_every=science_every, telemetry=tel)
-        ctl.training.finish(last)  # the last episode's round (and checkpoint)
+        # the controller an RTC runs, frame by frame: ``command = ctl.step(signals)``
+        _, last = rollout(loop, ctl, episodes * T, signals, science_every=science_every, telemetry=tel)
+        ctl.finish(last)  # the last episode's round (and checkpoint)
         ctl.close()  # concurrent: the rounds still training are taken and the checkpoint written with them
     finally:
         ctl.training.learning.close()  # interrupted: stop a learner process at once (the last checkpoint stands)
@@ -118,14 +119,14 @@ def train_segment(ctl: PO4AOController, env: LoopEnv, cfg: Config, episodes: int
     return ctl.frame_versions[first:]
 
 
-def integrator_level(env: LoopEnv, gain: float, seed: int, frames: int) -> float:
+def integrator_level(loop: SimulatedLoop, gain: float, seed: int, frames: int) -> float:
     """The plain integrator's mean observed power (the loop model's metric, as the supervisor measures it) on
-    ``env``'s conditions: ``frames`` frames after as many to close the loop, on ``seed``'s turbulence. It is the
+    ``loop``'s conditions: ``frames`` frames after as many to close the loop, on ``seed``'s turbulence. It is the
     supervisor's reference when the conditions changed since training (other winds, another star): the level
     training measured belongs to the old ones, and a policy no worse than the integrator on stronger turbulence would
     trip against it."""
-    obs, _ = env.reset(seed=seed)
-    tel, _ = rollout(env, Integrator(gain), 2 * frames, obs)
+    signals = loop.reset(seed=seed)
+    tel, _ = rollout(loop, Integrator(gain), 2 * frames, signals)
     return float(np.mean(tel.power[frames:]))
 
 
@@ -134,19 +135,17 @@ def conditions_changed(before: Config, after: Config) -> bool:
     return before.atmosphere != after.atmosphere or before.wfs != after.wfs
 
 
-def final_evaluation(state: TrainingState, env: LoopEnv, cfg: Config, frames: int,
+def final_evaluation(state: TrainingState, loop: SimulatedLoop, cfg: Config, frames: int,
                      progress: bool) -> tuple[dict, dict]:
     """Integrator, PO4AO (the deployed policy under a fresh supervisor, as it would be deployed) and the reference
     on the evaluation seed; same settling for all. The supervisor starts from the integrator level measured in
     training; its trips and fallback frames are reported with PO4AO's result."""
     seed = state.seed + cfg.eval.seed_offset
-    env.reset(seed=seed)  # the starting command (flat, or the bootstrap fit) is known to the controller
-    sup = deployed_supervisor(state, env.model)
-    sup.initial_command = env.command_image
+    sup = deployed_supervisor(state, loop.model)  # evaluate starts it from the mirror's command (flat, or the fit)
     results, arrays = {}, {}
     for ctrl in (Integrator(state.gain), sup, InstantaneousReference()):
-        tel = evaluate(env, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
-        results[ctrl.name] = summarise(tel, env)
+        tel = evaluate(loop, ctrl, seed, frames, cfg.eval.settle_frames, state.gain, progress)
+        results[ctrl.name] = summarise(tel, loop)
         arrays.update(tel.arrays(f"eval_{ctrl.name}_"))
     results["po4ao"]["supervisor"] = sup.summary()  # it drove the evaluated frames only (settling is observed)
     results["po4ao"]["supervisor"]["primed_level_nm2"] = state.integrator_level  # what it compared with
@@ -155,24 +154,24 @@ def final_evaluation(state: TrainingState, env: LoopEnv, cfg: Config, frames: in
 
 def run_training(cfg: Config, seed: int, episodes: int, out: Path, cache_dir: str | Path | None = None,
                  progress: bool = False, saved: SavedTraining | None = None, evaluate: bool = True,
-                 env: LoopEnv | None = None, tensorboard: Path | None = None) -> dict:
+                 loop: SimulatedLoop | None = None, tensorboard: Path | None = None) -> dict:
     """One ``po4ao train``: build (or resume) the training, run ``episodes`` of Algorithm 1 with checkpoints in
-    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary. ``env``: ``cfg``'s calibrated
+    ``out/checkpoint``, evaluate, and write the run folder. Returns the summary. ``loop``: ``cfg``'s calibrated
     bench when the caller already has it (made here otherwise). ``tensorboard``: a folder for each episode's scalars
     (:mod:`po4ao.tensorboard`)."""
     t0 = time.perf_counter()
-    env = env if env is not None else make_env(cfg, cache_dir)
+    loop = loop if loop is not None else make_loop(cfg, cache_dir)
     search = None
     if saved is not None:
-        ctl = resumed_controller(cfg, env, saved)
+        ctl = resumed_controller(cfg, loop, saved)
     else:
-        ctl, search = new_controller(cfg, env, seed, progress)
+        ctl, search = new_controller(cfg, loop, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
-    versions = train_segment(ctl, env, cfg, episodes, progress, checkpoint_dir=out / "checkpoint",
+    versions = train_segment(ctl, loop, cfg, episodes, progress, checkpoint_dir=out / "checkpoint",
                              tensorboard=tensorboard)
-    evaluation, arrays = final_evaluation(ctl.state, env, cfg, cfg.eval.frames, progress) if evaluate else (None, {})
+    evaluation, arrays = final_evaluation(ctl.state, loop, cfg, cfg.eval.frames, progress) if evaluate else (None, {})
     arrays["train_policy_version"] = versions
-    summary = build_summary(ctl.state, cfg, env, evaluation, cfg.eval.frames, search)
+    summary = build_summary(ctl.state, cfg, loop, evaluation, cfg.eval.frames, search)
     summary["wall_seconds"] = time.perf_counter() - t0
     write_outputs(out, ctl.state, cfg, summary, arrays)
     return summary

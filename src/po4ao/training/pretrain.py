@@ -170,16 +170,16 @@ def pretrain(target: PO4AOController | TrainingState, telemetry: LoopTelemetry, 
 
 def pretrain_command(cfg: Any, telemetry_path: str | Path, out: str | Path, *, seed: int = 0,
                      warmup_episodes: int | None = None, gain: float | None = None, cache_dir: str | Path | None = None,
-                     env: Any = None, progress: bool = False) -> dict[str, Any]:
+                     loop: Any = None, progress: bool = False) -> dict[str, Any]:
     """``po4ao pretrain``: a new training of ``cfg``'s bench pretrained on the telemetry at ``telemetry_path``,
     written as ``out/checkpoint`` (and ``out/pretrain.json``); ``po4ao train --resume out`` continues it.
 
     ``warmup_episodes``: the warm-up left to run (stored in the checkpoint's config; default: the config's).
     ``gain``: the integrator gain (default: the telemetry's integrator gain, else a gain search on ``seed``).
-    ``env``: ``cfg``'s bench when the caller has it (made here otherwise). Returns the summary written. Refused before
+    ``loop``: ``cfg``'s bench when the caller has it (made here otherwise). Returns the summary written. Refused before
     any work: an ``out`` that exists and is not empty (``FileExistsError``), a bad file (``TelemetryError``), another
     loop's telemetry (:class:`TelemetryMismatch`)."""
-    from ..sim import make_env
+    from ..sim import make_loop
     from ..tuning import gain_search
 
     out = Path(out)
@@ -187,19 +187,19 @@ def pretrain_command(cfg: Any, telemetry_path: str | Path, out: str | Path, *, s
     telemetry = read_aot(telemetry_path)
     if warmup_episodes is not None:
         cfg = replace(cfg, po4ao=replace(cfg.po4ao, warmup_episodes=int(warmup_episodes)))
-    env = env if env is not None else make_env(cfg, cache_dir)
-    check_model(telemetry.model, env.model)  # before any work
+    loop = loop if loop is not None else make_loop(cfg, cache_dir)
+    check_model(telemetry.model, loop.model)  # before any work
     scores: dict[float, float] = {}
     if gain is None and telemetry.gain is not None and telemetry.controller == "integrator":
         gain = telemetry.gain
     if gain is None:
-        search = gain_search(env, seed, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, progress)
+        search = gain_search(loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=seed, progress=progress)
         gain, scores = search.gain, dict(search.scores)
-    state = TrainingState.new(env.model, cfg.po4ao, cfg.supervisor, float(gain), seed)
+    state = TrainingState.new(loop.model, cfg.po4ao, cfg.supervisor, float(gain), seed)
     state.gain_scores = scores
-    result = pretrain(state, telemetry, env.model, source=Path(telemetry_path).name)
+    result = pretrain(state, telemetry, loop.model, source=Path(telemetry_path).name)
     out.mkdir(parents=True, exist_ok=True)
-    write_checkpoint(state, out / "checkpoint", env.model, cfg.to_dict())
+    write_checkpoint(state, out / "checkpoint", loop.model, cfg.to_dict())
     summary = {"telemetry": str(telemetry_path), "telemetry_frames": telemetry.frames,
                "telemetry_controller": telemetry.controller, "telemetry_gain": telemetry.gain,
                "telemetry_seed": telemetry.seed, "seed": seed, "gain": float(gain),

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from ..config import Config, dump_config
-from ..env import LoopEnv
 from ..io import atomic_write_text, save_npz
+from ..loop import AOLoop
 from ..metrics import contrast_gains, flat_metrics
 from ..runner import bench_facts
 from .state import TrainingLog, TrainingState
@@ -44,7 +44,7 @@ def worst_after_handover(log: TrainingLog, first: int | None) -> dict[str, Any]:
             "residual_rms_ratio": max(truth)[0] if truth else None}
 
 
-def build_summary(state: TrainingState, cfg: Config, env: LoopEnv, evaluation: dict | None, eval_frames: int,
+def build_summary(state: TrainingState, cfg: Config, loop: AOLoop, evaluation: dict | None, eval_frames: int,
                   gain_search: dict[str, Any] | None = None) -> dict:
     log = state.log
     W, T = cfg.po4ao.warmup_episodes, cfg.po4ao.episode_frames
@@ -62,7 +62,7 @@ def build_summary(state: TrainingState, cfg: Config, env: LoopEnv, evaluation: d
         "training_mode": "concurrent" if cfg.po4ao.concurrent else "paused",
         **({"time_scale": cfg.po4ao.time_scale} if cfg.po4ao.concurrent else {}),
         "train_device": str(state.learner.device),
-        **bench_facts(env), "eval_frames": eval_frames,
+        **bench_facts(loop), "eval_frames": eval_frames,
         "coronagraph": cfg.science.coronagraph,
         "lyot_mask_radius_lambda_over_d": cfg.science.lyot_mask_radius_lambda_over_d,
         "last_episode": {"po4ao_residual_rms_nm": _finite(log.po4ao_rms_nm[-1]) if log.po4ao_rms_nm else None,
@@ -89,7 +89,7 @@ def build_summary(state: TrainingState, cfg: Config, env: LoopEnv, evaluation: d
     }
     if evaluation is not None:
         po, it, ideal = evaluation["po4ao"], evaluation["integrator"], evaluation["ideal"]
-        cr = env.loop.control_radius_lambda_over_d  # type: ignore[attr-defined]  # a simulator's evaluation
+        cr = loop.control_radius_lambda_over_d  # type: ignore[attr-defined]  # a simulator's evaluation
         gains = contrast_gains(it["contrast_profile"], po["contrast_profile"], cr)
         summary.update({
             "residual_rms_nm": po["residual_rms_nm"], "strehl": po["strehl"], "reward_mean": po["reward_mean"],
