@@ -110,12 +110,12 @@ def main() -> None:
         "machine": machine(), "preset": args.preset, "command": " ".join(["python", *sys.argv]),
         "protocol": {"warmup_episodes_scratch": W, "warmup_episodes_pretrained": args.warmup_left,
                      "policy_episodes": N, "episode_frames": T, "telemetry_seed": args.telemetry_seed,
-                     "telemetry_transitions": W * T, "warmup_noise_nm": pc.warmup_noise_nm,
+                     "telemetry_transitions": W * T, "warmup_noise": pc.warmup_noise,
                      "eval_frames": cfg.eval.frames, "eval_seed": f"seed + {cfg.eval.seed_offset}"},
         "telemetry": {}, "runs": {}}
     search = gain_search(env.loop, cfg.eval.gain_candidates, cfg.eval.gain_search_frames, seed=args.telemetry_seed)
     files = {}
-    for name, noise in (("plain", 0.0), ("noisy", pc.warmup_noise_nm)):
+    for name, noise in (("plain", 0.0), ("noisy", pc.warmup_noise)):
         t1 = time.perf_counter()
         tel = record(env, search.gain, args.telemetry_seed, W, T, noise)
         files[name] = write_aot(tel, SCRATCH / f"telemetry_{args.preset}_{name}.fits")

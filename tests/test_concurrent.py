@@ -20,11 +20,18 @@ from po4ao.control.po4ao.learning import ConcurrentLearning, SimulatedClock
 from po4ao.devices import resolve_device
 
 PO4AO = PO4AOConfig(history_obs=4, history_act=4, ensemble_size=2, filters=8, episode_frames=120, warmup_episodes=3,
-                    warmup_noise_nm=0.02, dynamics_iterations=10, policy_iterations=5, handover_dynamics_iterations=40,
+                    warmup_noise=0.02, dynamics_iterations=10, policy_iterations=5, handover_dynamics_iterations=40,
                     handover_policy_iterations=20, concurrent=True, learner_threads=1, learner_restarts=1)
 FAST = SimulatedClock(1000.0, time_scale=1e6)
 """Every round costs one frame of this clock: the loop waits for the learner at the next frame (to keep its clock
 behind the wall clock), so the versions arrive at once, whatever the machine's load."""
+
+
+def _clocked(model, cfg, clock):
+    """PO4AO on a simulated loop's clock (the package's own entry: the learner's time charged in frames)."""
+    from po4ao.training import PO4AOController, TrainingState
+
+    return PO4AOController._from_state(model, TrainingState.new(model, cfg, SupervisorConfig(), 0.5, 0), clock=clock)
 
 
 @pytest.fixture
@@ -75,7 +82,7 @@ def _drive(loop, ctl, frames, signals, at=None):
 def test_versions_arrive_beside_the_loop_and_a_killed_learner_is_replaced(loop_and_model, controllers):
     loop, model = loop_and_model
     T = PO4AO.episode_frames
-    ctl = po4ao.PO4AOController(model, 0.5, PO4AO, SupervisorConfig(), seed=0, clock=FAST)
+    ctl = _clocked(model, PO4AO, FAST)
     controllers.append(ctl)
     learning = ctl.training.learning
     assert isinstance(learning, ConcurrentLearning) and ctl.concurrent and learning.alive
@@ -116,7 +123,7 @@ def test_no_restart_left_keeps_the_loop_running(loop_and_model, controllers):
     loop, model = loop_and_model
     T = PO4AO.episode_frames
     cfg = replace(PO4AO, learner_restarts=0)
-    ctl = po4ao.PO4AOController(model, 0.5, cfg, SupervisorConfig(), seed=0, clock=FAST)
+    ctl = _clocked(model, cfg, FAST)
     controllers.append(ctl)
     signals = loop.reset(4)
     ctl.reset(loop.command)
@@ -145,7 +152,7 @@ def test_a_round_arrives_no_earlier_than_its_charge(loop_and_model, controllers)
     T = PO4AO.episode_frames
     clock = SimulatedClock(1000.0, 10.0)
     cfg = replace(PO4AO, warmup_episodes=1, handover_dynamics_iterations=0, handover_policy_iterations=0)
-    ctl = po4ao.PO4AOController(model, 0.5, cfg, SupervisorConfig(), seed=0, clock=clock)
+    ctl = _clocked(model, cfg, clock)
     controllers.append(ctl)
     taken: list[tuple[int, int, float]] = []
     original = ctl.training._take

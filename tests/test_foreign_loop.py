@@ -17,7 +17,7 @@ pytestmark = pytest.mark.e2e  # every test reads one PO4AO training on the forei
 LOOP = {"r0_px": 3.0, "noise": 0.005, "wind": (0.8, 0.32)}
 """Frozen flow at 0.27 of an actuator pitch a frame (like `small`): the integrator's error is mostly temporal."""
 PO4AO = PO4AOConfig(history_obs=4, history_act=4, ensemble_size=3, filters=16, episode_frames=200, warmup_episodes=5,
-                    warmup_noise_nm=0.02, dynamics_iterations=20, policy_iterations=10)
+                    warmup_noise=0.02, dynamics_iterations=20, policy_iterations=10)
 """`tiny`'s settings; the warm-up noise in the loop's unit (0.02 um)."""
 EPISODES = 15
 EVAL_SEED = 123
@@ -94,7 +94,7 @@ def test_po4ao_beats_the_tuned_integrator_on_a_foreign_loop(foreign):
     loop, model, search, ctl = foreign
     assert ctl.handed_over and ctl.state.episodes_done == EPISODES
     integrator = true_power(loop, po4ao.IntegratorController(model, search.gain), EVAL_SEED).mean()
-    deployed = po4ao.LoopController(model, ctl.deployed_supervisor())
+    deployed = ctl.deployed(np.zeros(model.n_actuators))
     learned = true_power(loop, deployed, EVAL_SEED).mean()
     assert learned <= 0.7 * integrator, (learned, integrator)
     assert not deployed.law.trips
@@ -128,7 +128,7 @@ def test_the_supervisor_holds_the_foreign_loop_under_a_policy_fault(foreign):
         weights = {k: (v * -40.0 if v.is_floating_point() and v.ndim > 1 else v) for k, v in bad.weights.items()}
         controller.law.offer(type(bad)(weights, bad.scale, bad.version + 100))
 
-    deployed = po4ao.LoopController(model, ctl.deployed_supervisor())
+    deployed = ctl.deployed(np.zeros(model.n_actuators))
     faulty = true_power(loop, deployed, EVAL_SEED, fault=sabotage)
     trips = deployed.law.trips
     assert trips and trips[0].frame <= 100 + 10, trips
@@ -140,7 +140,7 @@ def test_a_saved_training_resumes_on_its_loop_only(foreign, tmp_path):
     path = ctl.save(tmp_path / "ck")
     again = po4ao.PO4AOController.load(path, model)
     assert again.state.episodes_done == ctl.state.episodes_done and again.handed_over
-    a, b = ctl.deployed_supervisor(), again.deployed_supervisor()
+    a, b = ctl.deployed().law, again.deployed().law
     obs = model.grid.to_image(np.random.default_rng(0).normal(size=model.n_actuators) * 0.01)
     np.testing.assert_array_equal(a.primary.propose(obs), b.primary.propose(obs))
     with pytest.raises(po4ao.CheckpointError, match="loop_model.delay_frames"):

@@ -137,7 +137,7 @@ def test_cli_random_arguments_never_trace_back(command, tokens):
     ("preset: small\n", "--preset"),
     ("[" * 5000, "nested too deeply"),
     ("wfs: {magnitude: .nan}\n", "wfs.magnitude"),
-    ("po4ao: {warmup_noise_nm: 1e30}\n", "po4ao.warmup_noise_nm"),
+    ("po4ao: {warmup_noise: 1e30}\n", "po4ao.warmup_noise"),
 ])
 def test_hostile_config_files(tmp_path, text, needle):
     p = tmp_path / "c.yaml"

@@ -379,7 +379,7 @@ def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
     recovered = [True, False, True, False]  # a recovery inside episodes 0 and 2
     seen: list[tuple[int, bool, int]] = []
     buffer = EpisodeBuffer(k=2, m=2, members=1)
-    learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise_nm=0.0, episode_frames=20),
+    learner = SimpleNamespace(cfg=SimpleNamespace(warmup_episodes=1, warmup_noise=0.0, episode_frames=20),
                               scale=1.0, train_round=lambda buf, handover: RoundStats(0.0, 0.0, 0.0),
                               snapshot=lambda: None, version=0)
 

@@ -174,7 +174,7 @@ def test_a_zonal_model_projects_as_the_identity_and_a_controller_checks_its_argu
                                  warmup_episodes=1)
     with pytest.raises(ValueError, match="seed"):
         po4ao.PO4AOController(zonal, 0.5, settings, seed=2**31)
-    with pytest.raises(ValueError, match="warmup_noise_nm"):
+    with pytest.raises(ValueError, match="warmup_noise"):
         po4ao.PO4AOController(zonal.with_changes(unit="um"), 0.5, settings)
     ctl = po4ao.PO4AOController(zonal, 0.5, settings)
     with pytest.raises(po4ao.SignalError, match="signals"):
@@ -184,3 +184,35 @@ def test_a_zonal_model_projects_as_the_identity_and_a_controller_checks_its_argu
     assert again.state.episodes_done == 0
     with pytest.raises(TypeError, match="supervsior"):
         po4ao.PO4AOController.load(tmp_path / "early", zonal, supervsior=None)
+
+
+def test_the_public_surface_is_what_an_rtc_user_needs(tmp_path):
+    """``gain_search`` takes the loop itself; ``ctl.deployed()`` is a runnable LoopController under a fresh supervisor
+    that never trains; ``ctl.export`` writes the deployed step; the constructor takes no internals; the warm-up
+    noise has a neutral name, and its earlier name still reads (a checkpoint's config, an older file)."""
+    import inspect
+
+    from po4ao.config import config_from_dict, load_config
+    from po4ao.runtime import NumpyStep
+    from po4ao.sim import make_loop
+
+    assert {"state", "clock", "noise_seed"}.isdisjoint(inspect.signature(po4ao.PO4AOController).parameters)
+    cfg = load_config("tiny", overrides=["po4ao.warmup_episodes=1", "po4ao.episode_frames=60",
+                                         "po4ao.handover_dynamics_iterations=5", "po4ao.handover_policy_iterations=5"])
+    saved = cfg.to_dict()  # as a checkpoint's config.yaml of the previous format names it
+    saved["po4ao"] = {**{k: v for k, v in saved["po4ao"].items() if k != "warmup_noise"}, "warmup_noise_nm": 7.0}
+    assert config_from_dict(saved).po4ao.warmup_noise == 7.0
+    assert load_config("tiny", overrides=["po4ao.warmup_noise_nm=3"]).po4ao.warmup_noise == 3.0
+    loop = make_loop(cfg)
+    search = po4ao.gain_search(loop, (0.4, 0.8), 60, seed=2)  # the loop itself: no Gym adapter, the seed by name
+    ctl = po4ao.PO4AOController(loop.model, search.gain, cfg.po4ao, cfg.supervisor, seed=0)
+    _, signals = po4ao.run_loop(loop, ctl, 3 * cfg.po4ao.episode_frames, seed=2)
+    ctl.finish(signals)
+    done = ctl.state.episodes_done
+    deployed = ctl.deployed()
+    assert isinstance(deployed, po4ao.LoopController) and deployed.law is not ctl.supervisor
+    rec, _ = po4ao.run_loop(loop, deployed, 100, seed=3)
+    assert np.all(np.isfinite(rec.observed_power)) and ctl.state.episodes_done == done  # no training in it
+    result = ctl.export(tmp_path / "step.npz", "npz")
+    step = NumpyStep.load(result.path)
+    assert step.n_actuators == loop.model.n_actuators and result.version == ctl.state.deployed().version

@@ -35,7 +35,7 @@ WINDOW = 80
 """Frames of one measurement (a second at the sensor's 80 Hz)."""
 TRAINING = {"episode_frames": 100, "warmup_episodes": 2, "history_obs": 2, "history_act": 2, "ensemble_size": 2,
             "filters": 8, "layers": 2, "dynamics_iterations": 10, "policy_iterations": 5, "batch_size": 16,
-            "handover_dynamics_iterations": 20, "handover_policy_iterations": 10, "warmup_noise_nm": 5.0,
+            "handover_dynamics_iterations": 20, "handover_policy_iterations": 10, "warmup_noise": 5.0,
             "concurrent": True, "learner_threads": 1, "device": "cpu"}
 SUPERVISOR = {"reference_frames": 80, "probation_frames": 40, "holdoff_frames": 400}
 STREAMS = {"wfs": {"output_streams": ("wfs_raw", "wfs")},

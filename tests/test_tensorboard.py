@@ -28,7 +28,7 @@ def test_one_point_per_episode_equal_to_the_record(tmp_path):
     loop = ForeignLoop(r0_px=3.0, noise=0.005, wind=(0.8, 0.32))
     model = loop_model(loop)
     cfg = po4ao.PO4AOConfig(history_obs=2, history_act=2, ensemble_size=2, filters=8, episode_frames=40,
-                            warmup_episodes=2, warmup_noise_nm=0.02, dynamics_iterations=5, policy_iterations=5,
+                            warmup_episodes=2, warmup_noise=0.02, dynamics_iterations=5, policy_iterations=5,
                             handover_dynamics_iterations=5, handover_policy_iterations=5)
     ctl = po4ao.PO4AOController(model, 0.5, cfg, seed=0)
     log = TensorBoardLog(tmp_path / "tb")

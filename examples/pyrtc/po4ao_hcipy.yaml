@@ -68,7 +68,7 @@ po4ao:                      # the PO4AO loop: a pyRTC Loop, calibrated as one (c
     hcipy_metric: true      # the mirror's pupil inner product (HCIPy influence functions)
     delay_frames: 2
     config:
-      warmup_noise_nm: 5.0  # in `unit`: a few % of the open-loop residual
+      warmup_noise: 5.0  # in `unit`: a few % of the open-loop residual
       episode_frames: 300
       warmup_episodes: 3
       history_obs: 4

@@ -60,7 +60,7 @@ def loop_model_from_pyrtc(loop: Loop, m2c: np.ndarray, layout: np.ndarray | Actu
     command_scale
         po4ao's command unit per pyRTC actuator unit (1e9: metres of HCIPy surface to nm).
     unit
-        po4ao's command unit (a label; the warm-up noise ``PO4AOConfig.warmup_noise_nm`` is in it).
+        po4ao's command unit (a label; the warm-up noise ``PO4AOConfig.warmup_noise`` is in it).
     delay_frames
         Frames from a measurement to the first frame its command acts on; None: pyRTC's own
         (``loop: predictor: delay_frames``, 2 by default). ``loop.last_round_trip_frames`` is what pyRTC measured.

@@ -117,6 +117,22 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def _current_names(data: dict[str, Any], cls: Any) -> dict[str, Any]:
+    """``data`` with every earlier field name (a section's ``RENAMED``) replaced by the field it became, so that a
+    later source overrides an earlier one whichever name each used."""
+    if not isinstance(data, dict) or not dataclasses.is_dataclass(cls):
+        return data
+    hints = typing.get_type_hints(cls)
+    renamed: dict[str, str] = getattr(cls, "RENAMED", {})
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = renamed.get(key, key)
+        if name != key and name in data:
+            raise ConfigError(f"{key}: the earlier name of {name}; give one of them")
+        out[name] = _current_names(value, hints[name]) if name in hints else value
+    return out
+
+
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in over.items():
@@ -206,7 +222,12 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
+    renamed: dict[str, str] = getattr(cls, "RENAMED", {})
     for key, value in data.items():
+        if key in renamed:  # an earlier name (a checkpoint's config, an old file): read as the field it became
+            if renamed[key] in data:
+                raise ConfigError(f"{prefix}.{key}: the earlier name of {prefix}.{renamed[key]}; give one of them")
+            key = renamed[key]
         full = f"{prefix}.{key}" if prefix else str(key)
         if key not in names:
             raise ConfigError(f"{full[:80]}: unknown field; known: {', '.join(sorted(names))}")
@@ -228,11 +249,11 @@ def _apply(data: dict[str, Any], config_file: str | Path | None, overrides: Sequ
         extra = read_yaml_file(config_file)
         if "preset" in extra:
             raise ConfigError(f"config file {config_file}: 'preset' is chosen with --preset, not in the file")
-        data = _merge(data, extra)
+        data = _merge(data, _current_names(extra, Config))
     if len(overrides) > MAX_OVERRIDES:
         raise ConfigError(f"--set: at most {MAX_OVERRIDES} overrides, got {len(overrides)}")
     for text in overrides:
-        data = _merge(data, parse_override(text))
+        data = _merge(data, _current_names(parse_override(text), Config))
     return data
 
 

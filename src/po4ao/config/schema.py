@@ -368,6 +368,9 @@ class ScienceConfig:
 class PO4AOConfig:
     """PO4AO hyper-parameters (paper Tables 1 and 2, section 6.2)."""
 
+    RENAMED: ClassVar[dict[str, str]] = {"warmup_noise_nm": "warmup_noise"}
+    """Earlier field names, still read (a checkpoint's config, an older file or ``--set`` line)."""
+
     history_obs: int = 15
     """k: past observations in the state."""
     history_act: int = 15
@@ -386,9 +389,10 @@ class PO4AOConfig:
     """T: frames per episode."""
     warmup_episodes: int = 10
     """Episodes of integrator plus binary noise before the policy takes over."""
-    warmup_noise_nm: float = 40.0
-    """Binary exploration noise in the first warm-up episode (optical path nm per actuator, before projection);
-    it falls linearly to zero in the last warm-up episode."""
+    warmup_noise: float = 40.0
+    """Binary exploration noise in the first warm-up episode, per actuator before projection, in the loop's command
+    unit (nm of optical path on our benches: the default is for them; a loop in another unit sets its own); it falls
+    linearly to zero in the last warm-up episode."""
     dynamics_iterations: int = 15
     """Adam steps on the dynamics per episode."""
     policy_iterations: int = 10
@@ -462,7 +466,7 @@ class PO4AOConfig:
             _within(getattr(self, name), 1, high, f"po4ao.{name}")
         _check(self.layers >= 2, "po4ao.layers", "must be >= 2")
         _within(self.warmup_episodes, 0, 10**4, "po4ao.warmup_episodes")
-        _within(self.warmup_noise_nm, 0, 1e4, "po4ao.warmup_noise_nm", " nm")
+        _within(self.warmup_noise, 0, 1e4, "po4ao.warmup_noise", " (the loop's unit)")
         _within(self.leaky_slope, 0, 1, "po4ao.leaky_slope")
         _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
                "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")

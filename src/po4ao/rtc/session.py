@@ -92,14 +92,13 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
                      checkpoint: Path | None) -> Any:
     """The controller ``name`` on ``model``: the integrator at ``gain``; PO4AO training beside the loop (a learner
     process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor."""
-    from ..controllers import IntegratorController, LoopController
+    from ..controllers import IntegratorController
     from ..training import PO4AOController
 
     if name == "integrator":
         return IntegratorController(model, gain, command=command)
     if checkpoint is not None:
-        trained = PO4AOController.load(checkpoint, model, command=command)
-        return LoopController(model, trained.deployed_supervisor(), command)
+        return PO4AOController.load(checkpoint, model, command=command).deployed(command)
     return PO4AOController(model, gain, config=replace(cfg.po4ao, concurrent=True), supervisor=cfg.supervisor,
                                  seed=seed, command=command)
 

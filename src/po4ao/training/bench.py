@@ -51,7 +51,7 @@ def controller_for(cfg: Config, loop: SimulatedLoop, state: TrainingState) -> PO
     """The controller that goes on with ``state`` on ``loop`` (a new segment), checkpoints storing ``cfg``: the same
     object, with the same seeds, as a user's ``PO4AOController(model, gain, cfg.po4ao, cfg.supervisor, seed)``."""
     clock = SimulatedClock(loop.model.frame_rate_hz, cfg.po4ao.time_scale) if cfg.po4ao.concurrent else None
-    ctl = PO4AOController(loop.model, state.gain, state=state, clock=clock)
+    ctl = PO4AOController._from_state(loop.model, state, clock=clock)
     ctl.saved_config = cfg.to_dict()
     return ctl
 

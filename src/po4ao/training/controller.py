@@ -45,8 +45,7 @@ class PO4AOController(LoopController):
         The loop's calibration and timing (:class:`~po4ao.loop.LoopModel`).
     gain
         The tuned integrator's gain: the warm-up's behaviour, the policy's base and the supervisor's fallback
-        (:func:`po4ao.tuning.gain_search` tunes it on any loop, ``gain_search(LoopEnv(loop), ...)``, without any
-        truth).
+        (:func:`po4ao.gain_search` tunes it on any loop, ``gain_search(loop)``, without any truth).
     config, supervisor
         PO4AO's and the supervisor's settings (the defaults are the paper's Table 1 and the package's).
     seed
@@ -58,10 +57,6 @@ class PO4AOController(LoopController):
     device
         Where the networks train (``auto``, ``cpu``, ``cuda``, ``cuda:1``; None: ``config.device``). The policy runs
         on ``config.inference_device``.
-    clock
-        A simulated loop's clock, with ``config.concurrent``: the learner's time is charged to the loop in frames
-        (:class:`~po4ao.control.po4ao.learning.SimulatedClock`). None on a real loop: a new version is taken at the
-        first frame after it arrives.
 
     With ``config.concurrent`` the rounds train in a learner process beside the loop (:meth:`step` never waits for
     one); call :meth:`close` at the end (or use the controller as a context manager) to take the last round and stop
@@ -70,28 +65,37 @@ class PO4AOController(LoopController):
 
     def __init__(self, model: LoopModel, gain: float, config: PO4AOConfig | None = None,
                  supervisor: SupervisorConfig | None = None, seed: int = 0, command: np.ndarray | None = None,
-                 checkpoint: str | Path | None = None, device: str | None = None, *,
-                 clock: SimulatedClock | None = None, state: TrainingState | None = None,
-                 noise_seed: Any = None) -> None:
+                 checkpoint: str | Path | None = None, device: str | None = None) -> None:
         if not 0 < float(gain) <= 2:
             raise ValueError(f"gain: must be in (0, 2], got {gain}")
         if not (isinstance(seed, int) and 0 <= seed < 2**31):
             raise ValueError(f"seed: must be an integer in [0, 2^31), got {seed!r:.40}")
-        if state is None and model.unit != "nm" and (config is None or config.warmup_noise_nm
-                                                       == PO4AOConfig.warmup_noise_nm):
-            raise ValueError(f"config.warmup_noise_nm: the warm-up's exploration noise is in the loop's command unit "
-                             f"({model.unit!r}); the default {PO4AOConfig.warmup_noise_nm:g} is nm for our benches: "
+        if model.unit != "nm" and (config is None or config.warmup_noise == PO4AOConfig.warmup_noise):
+            raise ValueError(f"config.warmup_noise: the warm-up's exploration noise is in the loop's command unit "
+                             f"({model.unit!r}); the default {PO4AOConfig.warmup_noise:g} is nm for our benches: "
                              "set it for your loop (a few % of the open-loop residual)")
-        if state is None:
-            state = TrainingState.new(model, config or PO4AOConfig(), supervisor or SupervisorConfig(), float(gain),
-                                      int(seed), device)
+        state = TrainingState.new(model, config or PO4AOConfig(), supervisor or SupervisorConfig(), float(gain),
+                                  int(seed), device)
+        self._start(model, state, command, checkpoint)
+
+    @classmethod
+    def _from_state(cls, model: LoopModel, state: TrainingState, command: np.ndarray | None = None,
+                    checkpoint: str | Path | None = None, clock: SimulatedClock | None = None) -> PO4AOController:
+        """The package's own entry: go on with ``state`` (a resumed checkpoint, a new segment on our bench), with a
+        simulated loop's ``clock`` for a concurrent learner (its time charged to the loop in frames)."""
+        ctl = cls.__new__(cls)
+        ctl._start(model, state, command, checkpoint, clock)
+        return ctl
+
+    def _start(self, model: LoopModel, state: TrainingState, command: np.ndarray | None,
+               checkpoint: str | Path | None, clock: SimulatedClock | None = None) -> None:
         self.state = state
         self.segment = state.segments + 1
         """This run's training segment (a new one per controller made, or loaded)."""
         state.segments = self.segment
         agent = state.agent(model)
         sup = state.supervisor(agent, model)
-        rng = np.random.default_rng(noise_seed if noise_seed is not None else [state.seed, self.segment, 7])
+        rng = np.random.default_rng([state.seed, self.segment, 7])
         pc = state.po4ao
         learning = ConcurrentLearning(state.learner, state.buffer, clock, pc.learner_threads, pc.learner_restarts) \
             if pc.concurrent else None
@@ -213,11 +217,25 @@ class PO4AOController(LoopController):
             state.verified = Verified(agent.snapshot(), ep, score, self.segment)
 
     # -- deployment, files ------------------------------------------------------------------------------
-    def deployed_supervisor(self, level: float | None = None) -> Supervisor:
-        """A fresh supervised agent running the policy to deploy (the verified one, else the newest), with no
-        more training: what an evaluation (or an RTC after the training) runs. ``level``: the integrator level
-        it starts from (default: the one measured in training)."""
-        return deployed_supervisor(self.state, self.model, level)
+    def deployed(self, command: np.ndarray | None = None, level: float | None = None) -> LoopController:
+        """The policy to deploy (the verified one, else the newest) under a fresh supervisor, with no more training,
+        as a runnable controller: ``command = deployed.step(signals)``. What an evaluation, or an RTC after the
+        training, runs. ``command``: the one on the mirror (default: this controller's); ``level``: the integrator
+        level the supervisor starts from (default: the one measured in training)."""
+        start = self.command if command is None else command
+        return LoopController(self.model, deployed_supervisor(self.state, self.model, level), start)
+
+    def export(self, path: str | Path, format: str = "npz", input: str = "signals") -> Any:
+        """Write the deployed policy's real-time step to ``path`` (``npz``: numpy only; ``onnx``; ``torchscript``)
+        with its sidecar ``<path>.json`` (:func:`po4ao.export.export_policy`). Returns what was written
+        (:class:`~po4ao.export.ExportResult`). The step is the policy alone: the RTC that runs it guards it
+        (docs: concepts/export)."""
+        from ..export import ExportError, export_policy
+
+        if not self.state.learner.scale > 0:
+            raise ExportError("export: no episode was trained yet, there is no policy to export")
+        return export_policy(self.state.deployed(), self.model, path, format, gain=self.state.gain, input=input,
+                             policy=self.state.learner.policy)
 
     def save(self, path: str | Path) -> Path:
         """Write the training (weights, optimisers, data set, record, the loop it was trained on) to ``path``."""
@@ -227,7 +245,7 @@ class PO4AOController(LoopController):
 
     @classmethod
     def load(cls, path: str | Path, model: LoopModel, command: np.ndarray | None = None,
-             checkpoint: str | Path | None = None, device: str | None = None, clock: SimulatedClock | None = None,
+             checkpoint: str | Path | None = None, device: str | None = None,
              empty_data_set: bool = False, **settings: Any) -> PO4AOController:
         """Resume a training saved by :meth:`save` on ``model`` (refused, naming the field, if the checkpoint was
         trained on another grid, another set of controlled modes or another delay). ``settings`` may replace the
@@ -245,7 +263,7 @@ class PO4AOController(LoopController):
                 saved.cfg = type(saved.cfg)(**{**{f: getattr(saved.cfg, f) for f in saved.cfg.__dataclass_fields__},
                                                section: settings[name]})
         state = resume_state(saved, model, device)
-        ctl = cls(model, state.gain, command=command, checkpoint=checkpoint, clock=clock, state=state)
+        ctl = cls._from_state(model, state, command, checkpoint)
         ctl.saved_config = saved.meta["config"] if isinstance(saved.meta.get("config"), dict) else None
         return ctl
 

@@ -8,7 +8,7 @@ wfs: {kind: pyramid, subapertures: 8, modulation_lambda_over_d: 2.0, modulation_
 loop: {frame_rate_hz: 1000, delay_frames: 2, gain: 0.5, kl_fraction: 0.85}
 science: {wavelength_m: 1.65e-6, coronagraph: perfect, strehl_every: 5}
 po4ao: {history_obs: 4, history_act: 4, ensemble_size: 3, filters: 16, episode_frames: 200,
-        warmup_episodes: 5, warmup_noise_nm: 40, dynamics_iterations: 20, policy_iterations: 10}
+        warmup_episodes: 5, warmup_noise: 40, dynamics_iterations: 20, policy_iterations: 10}
 eval: {frames: 200, settle_frames: 50, gain_candidates: [0.2, 0.4, 0.6, 0.8, 1.0, 1.2], gain_search_frames: 150}
 eof: {bootstrap_frames: 50}
 # one torch thread: tiny's networks gain nothing from more, and the test suite runs two workers on two cores

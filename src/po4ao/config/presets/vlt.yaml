@@ -16,6 +16,6 @@ eval: {gain_candidates: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]}
 # recapture_frames 100: a loop the fallback has lost is flattened and closed again with the modulated pyramid
 # (benchmarks/trip_recovery.py --recapture-frames 0 100)
 supervisor: {action_ratio: 2.0, recapture_frames: 100}
-# warmup_noise_nm 20: at 9 mag the default 40 nm of exploration lost the non-modulated loop in the first warm-up
+# warmup_noise 20: at 9 mag the default 40 nm of exploration lost the non-modulated loop in the first warm-up
 # episode (115 -> 324 nm over 500 frames, growing); 20 nm held 84-103 nm (plain integrator: 73-85)
-po4ao: {history_obs: 15, history_act: 15, episode_frames: 500, warmup_episodes: 10, warmup_noise_nm: 20}
+po4ao: {history_obs: 15, history_act: 15, episode_frames: 500, warmup_episodes: 10, warmup_noise: 20}

@@ -169,7 +169,7 @@ class PO4AOTraining:
 
     # -- episodes ---------------------------------------------------------------------------------------
     def _begin_episode(self) -> None:
-        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise_nm)
+        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise)
         fallback: Any = (NoisyIntegrator(self.gain, sigma, self.projection, self.grid, self.noise_rng)
                          if sigma > 0 else Integrator(self.gain))
         sup = self.supervisor
