@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from po4ao.io import atomic_write_text
+from po4ao.infra.io import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -8,14 +8,14 @@ and m actions, the KL projection, the histories updated. Three implementations o
 
 * ``eager``: :class:`~po4ao.control.po4ao.RealTimePipeline` (PyTorch, preallocated ring buffers, inference mode), what
   :class:`~po4ao.control.po4ao.PO4AOAgent` runs in the loop;
-* ``torchscript``: ``po4ao export``'s :class:`~po4ao.export.ExportedStep`, traced, frozen and optimised for inference,
+* ``torchscript``: ``po4ao export``'s :class:`~po4ao.rtc.export.ExportedStep`, traced, frozen and optimised for inference,
   its histories fed back as tensors;
 * ``onnxruntime``: the same step exported to ONNX, run by onnxruntime (the ``onnx`` extra) on numpy arrays;
-* ``numpy``: :class:`po4ao.runtime.NumpyStep` (``po4ao export --format npz``), each convolution one BLAS GEMM on
+* ``numpy``: :class:`po4ao.rtc.runtime.NumpyStep` (``po4ao export --format npz``), each convolution one BLAS GEMM on
   the padded image, the histories rings, numpy's BLAS pool limited to the case's threads;
-* ``numpy-split``: the same step with its frame split at the measurement: :meth:`~po4ao.runtime.NumpyStep.prepare`
+* ``numpy-split``: the same step with its frame split at the measurement: :meth:`~po4ao.rtc.runtime.NumpyStep.prepare`
   (the first layer on the older frames) runs untimed between frames, as an RTC runs it while the next frame is read
-  out, and the time is that of :meth:`~po4ao.runtime.NumpyStep.finish`: signals in, command out (the latency).
+  out, and the time is that of :meth:`~po4ao.rtc.runtime.NumpyStep.finish`: signals in, command out (the latency).
 
 Each case times ``--steps`` consecutive steps one by one (median, p99, p99.9, worst). The step's FLOP count (the
 convolutions over the whole grid, the reconstructor and the projection as dense products) over the machine's float32
@@ -24,7 +24,7 @@ just before the case) is its *FLOP bound*: what the step would take at the GEMM'
 projection are matrix-vector products, which read each matrix element once for two FLOPs: their floor is the memory
 read, so the *roofline bound* counts them at the rate a matrix-vector product of the reconstructor's size reads
 memory (best of 20, same threads) and the convolutions at the GEMM rate. ``numpy-split`` rows are against the
-bounds of what :meth:`~po4ao.runtime.NumpyStep.finish` computes. Geometries are those of the presets (active actuators, sensor signals);
+bounds of what :meth:`~po4ao.rtc.runtime.NumpyStep.finish` computes. Geometries are those of the presets (active actuators, sensor signals);
 matrix values are random, which does not change the cost. Writes ``benchmarks/results/control_latency[_cuda].json``.
 """
 
@@ -49,7 +49,7 @@ from _common import machine, write_json
 from po4ao.config import load_config
 from po4ao.control.po4ao import KLProjection, PO4AOAgent, Policy, RealTimePipeline
 from po4ao.loop import ActuatorGrid
-from po4ao.optics import active_actuators, make_pupil, valid_subapertures
+from po4ao.sim.optics import active_actuators, make_pupil, valid_subapertures
 
 
 def geometry(preset: str) -> dict:
@@ -196,11 +196,11 @@ def stepper(backend: str, policy: Policy, model: SimpleNamespace, device: torch.
                 torch.cuda.synchronize()
             return out
         return step, None
-    from po4ao.export import ExportedStep, _write_npz, _write_onnx
+    from po4ao.rtc.export import ExportedStep, _write_npz, _write_onnx
 
     exported = ExportedStep(policy.cpu(), 1.0, model, "signals")
     if backend in ("numpy", "numpy-split"):
-        from po4ao.runtime import NumpyStep
+        from po4ao.rtc.runtime import NumpyStep
 
         path = tmp / f"step_{model.n_actuators}.npz"
         _write_npz(exported, str(path))  # as `po4ao export --format npz` writes it

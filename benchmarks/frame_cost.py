@@ -18,9 +18,9 @@ import numpy as np
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
 from _common import machine, timeit, write_json
 
-from po4ao.calibration import cache_path, get_calibration
 from po4ao.config import load_config
-from po4ao.optics import Bench
+from po4ao.sim.calibration import cache_path, get_calibration
+from po4ao.sim.optics import Bench
 
 
 def bench_preset(name: str, frames: int, calibrate: bool) -> dict:

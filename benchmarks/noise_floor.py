@@ -23,8 +23,8 @@ from _common import machine, write_json
 
 from po4ao.config import load_config
 from po4ao.control.integrator import Integrator
+from po4ao.infra.threads import apply_threads
 from po4ao.sim import make_env
-from po4ao.threads import apply_threads
 
 GAINS = {0: 0.8, 5: 0.8, 9: 0.5}
 

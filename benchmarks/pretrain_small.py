@@ -9,7 +9,7 @@
    measure whether the exploration noise matters.
 2. Per training seed, on that seed's turbulence and evaluation (the same for all three):
    (a) ``scratch``: the preset's training, ``warmup_episodes`` of fresh warm-up then ``--policy-episodes``;
-   (b) ``pretrained``: :func:`po4ao.training.pretrain.pretrain_command` on the plain telemetry (the same gain as (a)),
+   (b) ``pretrained``: :func:`po4ao.experiments.pretrain.pretrain_command` on the plain telemetry (the same gain as (a)),
        then ``--warmup-left`` episodes of fresh warm-up and the same ``--policy-episodes``;
    (c) ``pretrained_noisy``: as (b) on the noisy telemetry.
    Reported: the final evaluation's true residual (nm) and Strehl of the deployed policy (the training's own final
@@ -35,17 +35,18 @@ from _common import machine, write_json
 
 from po4ao.config import load_config
 from po4ao.control import Integrator
+from po4ao.control.controllers import IntegratorController, LoopController
 from po4ao.control.po4ao import NoisyIntegrator, warmup_sigma
-from po4ao.controllers import IntegratorController, LoopController
-from po4ao.drive import run_loop
-from po4ao.recording import TelemetryRecorder
-from po4ao.runner import evaluate, summarise
+from po4ao.control.po4ao.checkpoint import read_training, resume_state
+from po4ao.control.po4ao.controller import deployed_supervisor
+from po4ao.experiments.pretrain import pretrain_command
+from po4ao.experiments.train import run_training
+from po4ao.infra.threads import apply_threads
+from po4ao.run.frames import run_loop
+from po4ao.run.recording import TelemetryRecorder
+from po4ao.run.rollout import evaluate, summarise
+from po4ao.run.telemetry import LoopTelemetry, read_aot, write_aot
 from po4ao.sim import make_env
-from po4ao.telemetry import LoopTelemetry, read_aot, write_aot
-from po4ao.threads import apply_threads
-from po4ao.training import deployed_supervisor, read_training, resume_state
-from po4ao.training.bench import run_training
-from po4ao.training.pretrain import pretrain_command
 from po4ao.tuning import gain_search
 
 SCRATCH = Path(os.environ.get("PO4AO_SCRATCH", "/work/scratch/pretrain_small"))
@@ -67,7 +68,7 @@ def record(env: Any, gain: float, seed: int, episodes: int, frames: int, noise_n
 
 
 def final_evaluation(out: Path, env: Any, cfg: Any, integrator: bool = False) -> dict[str, Any]:
-    """The final evaluation (as :func:`po4ao.training.bench.final_evaluation`, less the delay-free reference), from
+    """The final evaluation (as :func:`po4ao.experiments.train.final_evaluation`, less the delay-free reference), from
     the run's checkpoint: the deployed policy under a fresh supervisor on the seed's evaluation turbulence, and with
     ``integrator`` the tuned integrator on the same."""
     state = resume_state(read_training(out), env.model)

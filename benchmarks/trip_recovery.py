@@ -33,9 +33,9 @@ from _common import machine, write_json
 from po4ao.config import load_config
 from po4ao.control.integrator import Integrator
 from po4ao.control.supervisor import Supervisor, command_coefficients
-from po4ao.runner import rollout
+from po4ao.infra.threads import apply_threads
+from po4ao.run.rollout import rollout
 from po4ao.sim import NM, make_env
-from po4ao.threads import apply_threads
 
 
 class Rogue:

@@ -3,11 +3,11 @@ import warnings
 import numpy as np
 import pytest
 
-from po4ao.calibration import CacheError, cache_path, get_calibration, load_calibration, save_calibration
 from po4ao.config import load_config
 from po4ao.control import Integrator
-from po4ao.runner import rollout
+from po4ao.run.rollout import rollout
 from po4ao.sim import make_env
+from po4ao.sim.calibration import CacheError, cache_path, get_calibration, load_calibration, save_calibration
 
 
 def test_kl_modes_are_pupil_orthonormal_and_piston_free(tiny_env):
@@ -67,7 +67,7 @@ def test_corrupt_cache_is_rebuilt(tiny_cfg, tiny_env, tmp_path):
 
 
 def test_key_changes_with_what_determines_calibration(tiny_cfg):
-    from po4ao.calibration import calibration_key
+    from po4ao.sim.calibration import calibration_key
 
     base = calibration_key(tiny_cfg)
     assert calibration_key(load_config("tiny", overrides=["wfs.magnitude=9"])) == base
@@ -108,8 +108,8 @@ def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
     read back as written, and a corrupt, NaN or wrong-shaped file is rebuilt with a warning."""
     from astropy.io import fits
 
-    from po4ao.calibration import bootstrap_cache_path, get_bootstrap_reconstructor
     from po4ao.sim import make_env
+    from po4ao.sim.calibration import bootstrap_cache_path, get_bootstrap_reconstructor
 
     cfg = load_config("tiny", overrides=["wfs.modulation_lambda_over_d=0", "wfs.modulation_steps=1",
                                          "wfs.pupil_separation=1.5", "loop.bootstrap=modulated"])

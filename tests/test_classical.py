@@ -10,8 +10,8 @@ from po4ao.control import Integrator
 from po4ao.control.eof import EOFLaw, regressors, search_predictor
 from po4ao.control.modal import ModalBasis, radial_orders
 from po4ao.control.modal_integrator import ModalIntegrator, optimal_group_gains, replay_residual_power
-from po4ao.registry import Setup, build
-from po4ao.runner import evaluate, summarise
+from po4ao.experiments.registry import Setup, build
+from po4ao.run.rollout import evaluate, summarise
 from po4ao.tuning import gain_search, record_pol, warmup_frames
 
 

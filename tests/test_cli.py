@@ -131,9 +131,9 @@ def test_the_deployed_policy_is_the_one_that_drove_the_best_episode(trained):
     """Training keeps the version that drove its best whole episode (its observed power over the integrator level
     the supervisor measured: no replayed baseline, which a bench would not have); a last round that regressed,
     and never drove the loop, is not what gets evaluated."""
+    from po4ao.control.po4ao.checkpoint import read_training, resume_state
+    from po4ao.experiments.train import final_evaluation
     from po4ao.sim import make_env
-    from po4ao.training import read_training, resume_state
-    from po4ao.training.bench import final_evaluation
 
     saved = read_training(trained / "checkpoint")
     log, ver, W = saved.meta["log"], saved.meta["verified"], saved.cfg.po4ao.warmup_episodes

@@ -17,7 +17,7 @@ from foreign_loop import ForeignLoop
 import po4ao
 from po4ao.config import ConfigError, PO4AOConfig, SupervisorConfig
 from po4ao.control.po4ao.learning import ConcurrentLearning, SimulatedClock
-from po4ao.devices import resolve_device
+from po4ao.infra.devices import resolve_device
 
 PO4AO = PO4AOConfig(history_obs=4, history_act=4, ensemble_size=2, filters=8, episode_frames=120, warmup_episodes=3,
                     warmup_noise=0.02, dynamics_iterations=10, policy_iterations=5, handover_dynamics_iterations=40,
@@ -29,7 +29,8 @@ behind the wall clock), so the versions arrive at once, whatever the machine's l
 
 def _clocked(model, cfg, clock):
     """PO4AO on a simulated loop's clock (the package's own entry: the learner's time charged in frames)."""
-    from po4ao.training import PO4AOController, TrainingState
+    from po4ao.control.po4ao.controller import PO4AOController
+    from po4ao.control.po4ao.state import TrainingState
 
     return PO4AOController._from_state(model, TrainingState.new(model, cfg, SupervisorConfig(), 0.5, 0), clock=clock)
 

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from po4ao.cli import main
-from po4ao.control.po4ao import checkpoint as ckpt
-from po4ao.io import remove_stale, staged_dir
+from po4ao.control.po4ao import files as ckpt
+from po4ao.infra.io import remove_stale, staged_dir
 
 FAST = ["--preset", "tiny", "--set", "po4ao.episode_frames=40", "--set", "po4ao.warmup_episodes=2",
         "--set", "eval.gain_candidates=[0.5]", "--set", "eval.gain_search_frames=30",
@@ -144,7 +144,7 @@ def test_debris_of_a_killed_process_is_removed_and_outputs_follow_the_umask(tmp_
     try:
         with staged_dir(target) as tmp:
             (tmp / "summary.json").write_text("{}")
-            from po4ao.io import atomic_write_text
+            from po4ao.infra.io import atomic_write_text
 
             atomic_write_text(tmp / "config.yaml", "a: 1\n")
     finally:

@@ -59,7 +59,7 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     want = grid.to_vector(agent.act(grid.to_image(ctl.model.observe(first))))
     exec(compile(_python_blocks("your-loop.md")[2], "docs/your-loop.md", "exec"), namespace)  # noqa: S102
     assert (tmp_path / "step.npz").is_file() and (tmp_path / "step.npz.json").is_file()
-    from po4ao.runtime import NumpyStep
+    from po4ao.rtc.runtime import NumpyStep
 
     again = NumpyStep.load(tmp_path / "step.npz").step(first)
     assert np.abs(again - want).max() <= 1e-5 * np.abs(want).max() + 1e-9

@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from po4ao.cli import main
+from po4ao.control.controllers import LoopController
 from po4ao.control.po4ao import PO4AOAgent
-from po4ao.controllers import LoopController
-from po4ao.export import ExportedStep, ExportError, export_checkpoint, export_policy, load_step
+from po4ao.control.po4ao.checkpoint import read_training, resume_state
+from po4ao.rtc.export import ExportedStep, ExportError, export_checkpoint, export_policy, load_step
 from po4ao.sim import make_loop
-from po4ao.training import read_training, resume_state
 
 FAST = ["--preset", "tiny", "--set", "po4ao.episode_frames=40", "--set", "po4ao.warmup_episodes=1",
         "--set", "eval.gain_candidates=[0.5]", "--set", "eval.gain_search_frames=30",
@@ -294,7 +294,7 @@ def test_nothing_half_written_when_export_fails(trained, policy, tmp_path, monke
     """A failure after the file is written (here in its check) leaves neither a file nor a temporary, and an
     earlier export at the same path whole."""
     _needs(fmt)
-    import po4ao.export as ex
+    import po4ao.rtc.export as ex
 
     _, model = trained
     net, scale, version = policy

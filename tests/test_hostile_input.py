@@ -20,10 +20,10 @@ from astropy.io import fits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from po4ao.calibration import CacheError, cache_path, get_calibration, load_calibration
 from po4ao.cli import main
 from po4ao.config import Config, ConfigError, load_config
 from po4ao.config.schema import check_memory
+from po4ao.sim.calibration import CacheError, cache_path, get_calibration, load_calibration
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config)) + ("--set", "config file", "preset")
 

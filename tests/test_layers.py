@@ -3,7 +3,7 @@
 * nothing imports the package root ``po4ao`` (the facade users import) or the command line (``po4ao.cli*``),
   except the entry points themselves;
 * no two modules import each other, directly or through others (no circle);
-* hcipy is imported only inside ``po4ao.optics``; the numpy frame step (``po4ao.runtime``) and the loop layer
+* hcipy is imported only inside ``po4ao.sim.optics``; the numpy frame step (``po4ao.rtc.runtime``) and the loop layer
   (``po4ao.loop``) never import torch or hcipy;
 * the loop layer imports nothing of po4ao above it.
 """
@@ -51,6 +51,28 @@ def _imports(module: str) -> set[str]:
 
 GRAPH = {m: _imports(m) for m in MODULES}
 
+LAYERS = [
+    ("po4ao.errors", "po4ao.version"),
+    ("po4ao.infra",),                       # files written whole, files read with checks, threads, devices
+    ("po4ao.loop", "po4ao.config"),         # the loop and its model (numpy only); the configuration
+    ("po4ao.control",),                     # the classical laws, the supervisor, PO4AO, their LoopController
+    ("po4ao.run",),                         # the one frame path, rollouts, recording, the Gym adapter
+    ("po4ao.tuning",),                      # gains and peers tuned on observations
+    ("po4ao.sim",),                         # our simulated bench (hcipy), one AOLoop among others
+    ("po4ao.experiments", "po4ao.rtc"),     # po4ao train / compare / experiments; the RTC path, export, runtime
+    ("po4ao.cli",),                         # one module per command
+    ("po4ao", "po4ao.__main__"),            # the public facade and the entry point
+]
+"""The house, lowest first. Two groups in one layer do not import each other."""
+
+
+def _layer(module: str) -> tuple[int, str]:
+    for i, groups in enumerate(LAYERS):
+        for g in groups:
+            if module == g or (g != "po4ao" and module.startswith(g + ".")):
+                return i, g
+    raise AssertionError(f"{module}: in no layer of the contract (add it to LAYERS)")
+
 
 def test_nothing_imports_the_package_root_or_the_command_line():
     bad = {m: sorted(t for t in ts if t == "po4ao" or t.startswith("po4ao.cli"))
@@ -67,15 +89,15 @@ def test_no_module_imports_itself_through_others():
 
 
 def test_hcipy_stays_in_optics_and_the_frame_step_and_loop_layer_stay_lean():
-    hcipy = sorted(m for m, ts in GRAPH.items() if "hcipy" in ts and not m.startswith("po4ao.optics"))
+    hcipy = sorted(m for m, ts in GRAPH.items() if "hcipy" in ts and not m.startswith("po4ao.sim.optics"))
     assert hcipy == []
     lean = {m: sorted(ts & {"torch", "hcipy"}) for m, ts in GRAPH.items()
-            if m == "po4ao.runtime" or m.startswith("po4ao.loop")}
+            if m == "po4ao.rtc.runtime" or m.startswith("po4ao.loop")}
     assert {m: ts for m, ts in lean.items() if ts} == {}
 
 
 def test_the_loop_layer_imports_nothing_above_it():
-    allowed = {"po4ao.errors", "po4ao.io", "po4ao.filecheck"}
+    allowed = {"po4ao.errors", "po4ao.infra.io", "po4ao.infra.filecheck"}
     above = {m: sorted(t for t in ts if t.startswith("po4ao") and not t.startswith("po4ao.loop") and t not in allowed)
              for m, ts in GRAPH.items() if m.startswith("po4ao.loop")}
     assert {m: ts for m, ts in above.items() if ts} == {}
@@ -91,3 +113,4 @@ def test_the_contract_sees_a_circle_and_a_root_import():
     else:  # pragma: no cover
         raise AssertionError("graphlib missed a circle")
     assert "po4ao.loop.grid" in GRAPH["po4ao.loop.model"] and "po4ao.errors" in GRAPH["po4ao.loop.errors"]
+    assert _layer("po4ao.sim.optics.wfs") > _layer("po4ao.run.frames") > _layer("po4ao.loop.model")

@@ -5,7 +5,7 @@ import pytest
 
 from po4ao.config import load_config
 from po4ao.control import InstantaneousReference, Integrator
-from po4ao.runner import rollout
+from po4ao.run.rollout import rollout
 from po4ao.sim import make_env
 from po4ao.tuning import gain_search
 
@@ -155,7 +155,7 @@ def test_leak_and_stroke(tiny_cfg):
 def test_evaluation_exposes_every_frame_after_training_cadence(tiny_env):
     """The bug: `train` left the environment's science cadence at `strehl_every`, so the final evaluation
     exposed every 5th frame. The cadence is now an argument of each rollout and never sticks."""
-    from po4ao.runner import evaluate
+    from po4ao.run.rollout import evaluate
 
     obs = tiny_env.loop.reset(seed=0)
     tel, _ = rollout(tiny_env.loop, Integrator(0.5), 20, obs, science_every=5)
@@ -165,7 +165,7 @@ def test_evaluation_exposes_every_frame_after_training_cadence(tiny_env):
 
 
 def test_contrast_gain_is_the_median_ratio_in_range():
-    from po4ao.metrics import contrast_gain
+    from po4ao.run.metrics import contrast_gain
 
     sep = [1.0, 2.5, 3.5, 4.5, 7.0]
     ref = {"separation_lambda_over_d": sep, "raw_contrast": [1.0, 4.0, 6.0, 10.0, 1.0]}
@@ -175,7 +175,7 @@ def test_contrast_gain_is_the_median_ratio_in_range():
 
 
 def test_contrast_gain_range_is_the_per_annulus_extremes_in_range():
-    from po4ao.metrics import contrast_gain_range, corrected_band
+    from po4ao.run.metrics import contrast_gain_range, corrected_band
 
     sep = [0.5, 1.5, 2.5, 3.5, 6.5]
     ref = {"separation_lambda_over_d": sep, "raw_contrast": [90.0, 4.0, 6.0, 10.0, 1.0]}

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from po4ao.config import AtmosphereConfig, ConfigError, TelescopeConfig, load_config
-from po4ao.optics import Atmosphere, Bench, make_pupil, von_karman_structure_function
-from po4ao.optics.dm import actuator_grid_positions, gaussian_influence_matrix
+from po4ao.sim.optics import Atmosphere, Bench, make_pupil, von_karman_structure_function
+from po4ao.sim.optics.dm import actuator_grid_positions, gaussian_influence_matrix
 
 
 def test_structure_function_matches_von_karman():
@@ -59,7 +59,7 @@ def test_gaussian_influence_coupling():
 
 
 def test_active_actuators_match_alpao97():
-    from po4ao.optics import active_actuators
+    from po4ao.sim.optics import active_actuators
 
     cfg = load_config("lab")
     assert active_actuators(cfg.dm, make_pupil(cfg.telescope)).sum() == 97
@@ -194,7 +194,7 @@ def test_ideal_sensor_integrator_temporal_error_matches_frozen_flow(ideal_small)
     """Integrator on the ideal sensor: residual^2 - fitting^2 against the frozen-flow error of a pure
     ``delay_frames`` delay on the corrected band, within 1.5x (measured 1.06x at g 0.5, 0.80x at g 0.8)."""
     from po4ao.control.integrator import Integrator
-    from po4ao.runner import rollout
+    from po4ao.run.rollout import rollout
 
     env, cfg = ideal_small, ideal_small.cfg
     env.reset(seed=3)
@@ -233,7 +233,7 @@ def test_with_dm_injection_the_integrator_leaves_the_temporal_error_alone():
     (numerically) nothing, and the integrator's whole residual is the frozen-flow error of the delay on the
     corrected band, within 1.5x, with no fitting term to subtract."""
     from po4ao.control.integrator import Integrator
-    from po4ao.runner import rollout
+    from po4ao.run.rollout import rollout
     from po4ao.sim import make_env
 
     env = make_env(load_config("small", overrides=["wfs.kind=ideal", "atmosphere.injection=dm"]))
@@ -313,7 +313,7 @@ def test_separated_pupil_images_cut_the_even_signal_of_a_non_modulated_pyramid()
 @pytest.mark.e2e
 def test_non_modulated_loop_holds_from_open_loop():
     from po4ao.control.integrator import Integrator
-    from po4ao.runner import rollout
+    from po4ao.run.rollout import rollout
     from po4ao.sim import make_env
 
     env = make_env(load_config("tiny", overrides=NON_MODULATED + SEPARATED))
@@ -352,7 +352,7 @@ def test_evaluation_scores_the_noiseless_reward_beside_the_observed_one(tiny_cfg
     import dataclasses
 
     from po4ao.control import Integrator
-    from po4ao.runner import evaluate, rollout, summarise
+    from po4ao.run.rollout import evaluate, rollout, summarise
     from po4ao.sim import make_env
 
     for noise in (False, True):
@@ -378,7 +378,7 @@ def test_modulated_bootstrap_is_the_modulated_loop_then_hands_over_without_a_bum
     frames are, to float precision, the modulated loop's (same turbulence clock, same modes, another interaction matrix measured on them);
     then the non-modulated run starts where it ended, and its integrator holds that level."""
     from po4ao.control.integrator import Integrator
-    from po4ao.runner import rollout
+    from po4ao.run.rollout import rollout
     from po4ao.sim import make_env
 
     quiet = ["wfs.photon_noise=false"]

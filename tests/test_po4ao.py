@@ -264,7 +264,7 @@ def test_bootstrap_fit_starts_a_closed_loop():
     first residual is far below open loop and the integrator holds it."""
     from po4ao.config import load_config
     from po4ao.control import Integrator
-    from po4ao.runner import rollout
+    from po4ao.run.rollout import rollout
     from po4ao.sim import make_loop
 
     open_loop = make_loop(load_config("tiny"))
@@ -355,7 +355,7 @@ def test_rollout_noise_is_measured_and_the_check_is_repeatable(tiny_env):
 
 
 def test_checkpoints_from_before_a_field_keep_what_they_were_trained_with():
-    from po4ao.training.checkpoint import _with_old_defaults
+    from po4ao.control.po4ao.checkpoint import _with_old_defaults
 
     old = {"po4ao": {"history_obs": 15}, "loop": {"gain": 0.5}}
     got = _with_old_defaults(old)

@@ -193,7 +193,7 @@ def test_the_public_surface_is_what_an_rtc_user_needs(tmp_path):
     import inspect
 
     from po4ao.config import config_from_dict, load_config
-    from po4ao.runtime import NumpyStep
+    from po4ao.rtc.runtime import NumpyStep
     from po4ao.sim import make_loop
 
     assert {"state", "clock", "noise_seed"}.isdisjoint(inspect.signature(po4ao.PO4AOController).parameters)

@@ -26,7 +26,7 @@ from pyrtc.streams import clear_shms, open_stream
 
 import po4ao
 from po4ao.config import ConfigError
-from po4ao.pyrtc_loop import PO4AOLoop, PyRTCSettings, loop_model_from_pyrtc
+from po4ao.rtc.pyrtc import PO4AOLoop, PyRTCSettings, loop_model_from_pyrtc
 
 pytestmark = pytest.mark.e2e  # every test reads one soft-RTC pyRTC run with PO4AO
 

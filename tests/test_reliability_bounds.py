@@ -374,7 +374,7 @@ def test_compare_refuses_bad_lists_before_any_folder(extra, flag, tmp_path, caps
 
 
 def test_the_bounds_are_in_the_help(capsys):
-    from po4ao.cli_base import MAX_SEEDS, MAX_WORKERS
+    from po4ao.cli.common import MAX_SEEDS, MAX_WORKERS
 
     with pytest.raises(SystemExit):
         main(["experiment", "--help"])
@@ -393,7 +393,7 @@ def _unused_port():
 
 def test_a_ray_address_nobody_answers_is_one_line_naming_address(tmp_path, capfd):
     pytest.importorskip("ray")
-    from po4ao.sweep import Engine, EngineError
+    from po4ao.experiments.sweep import Engine, EngineError
 
     address = f"127.0.0.1:{_unused_port()}"
     t0 = time.monotonic()
@@ -411,7 +411,7 @@ def test_a_ray_address_that_answers_passes_the_probe():
     """The probe is not a refusal of every address: a port that accepts connections passes it (what is behind it is
     Ray's to judge)."""
     pytest.importorskip("ray")
-    from po4ao.sweep import probe_address
+    from po4ao.experiments.sweep import probe_address
 
     server = socket.socket()
     server.bind(("0.0.0.0", 0))
@@ -424,7 +424,7 @@ def test_a_ray_address_that_answers_passes_the_probe():
 
 @pytest.mark.parametrize("address", ["nonsense", ":80", "host:0", "host:99999", "", "h" * 400])
 def test_a_malformed_ray_address_is_refused(address):
-    from po4ao.sweep import EngineError, probe_address
+    from po4ao.experiments.sweep import EngineError, probe_address
 
     with pytest.raises(EngineError, match="^--address"):
         probe_address(address)

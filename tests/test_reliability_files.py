@@ -21,13 +21,13 @@ import pytest
 import torch
 from test_hostile_input import _run_cli as _cli  # (exit code, stderr lines) of one CLI call
 
-from po4ao.calibration import CacheError, cache_path
 from po4ao.cli import main
 from po4ao.config import load_config
 from po4ao.control.po4ao import CheckpointError
-from po4ao.io import plain_name, printable
-from po4ao.runner import run_dir
-from po4ao.training import read_training
+from po4ao.control.po4ao.checkpoint import read_training
+from po4ao.infra.io import plain_name, printable
+from po4ao.run.rollout import run_dir
+from po4ao.sim.calibration import CacheError, cache_path
 
 FAST = ["--preset", "tiny", "--set", "po4ao.episode_frames=40", "--set", "po4ao.warmup_episodes=1",
         "--set", "eval.gain_candidates=[0.5]", "--set", "eval.gain_search_frames=30",
@@ -212,7 +212,7 @@ def test_a_data_set_that_is_not_the_recorded_one_is_refused(checkpoint, tmp_path
         assert code == 2 and len(err) == 1 and "buffer.npz" in err[0] and "records" in err[0], err
 
 
-_HOLDER = ("import sys, time\nfrom pathlib import Path\nfrom po4ao.io import claim\n"
+_HOLDER = ("import sys, time\nfrom pathlib import Path\nfrom po4ao.infra.io import claim\n"
            "with claim(Path(sys.argv[1])):\n    print('held', flush=True)\n    time.sleep(600)\n")
 
 
@@ -280,9 +280,9 @@ def test_full_disk_during_a_checkpoint_keeps_the_previous_one(checkpoint, tmp_pa
     run = _copy(checkpoint, tmp_path)
     before = {p.name: p.read_bytes() for p in (run / "checkpoint").iterdir()}
     if where == "weights":
-        monkeypatch.setattr("po4ao.control.po4ao.checkpoint.torch.save", _enospc)
+        monkeypatch.setattr("po4ao.control.po4ao.files.torch.save", _enospc)
     else:
-        monkeypatch.setattr("po4ao.control.po4ao.checkpoint.atomic_write_text", _enospc)
+        monkeypatch.setattr("po4ao.control.po4ao.files.atomic_write_text", _enospc)
     code, err = _cli(["train", "--resume", str(run), *RESUME])
     name = "weights.pt" if where == "weights" else "meta.json"
     assert code == 2 and len(err) == 1, err
@@ -325,7 +325,7 @@ def test_a_cache_path_that_cannot_be_written_fails_before_the_calibration(tmp_pa
     def never(*args, **kwargs):
         raise AssertionError("the calibration was measured")
 
-    monkeypatch.setattr("po4ao.calibration.calibration.build_calibration", never)
+    monkeypatch.setattr("po4ao.sim.calibration.calibration.build_calibration", never)
     cache = tmp_path / "cache"
     path = cache_path(load_config("tiny"), cache)
     path.mkdir(parents=True)

@@ -1,4 +1,4 @@
-"""``po4ao.runtime.NumpyStep``: the numpy real-time step computes what the torch step computes, on any grid, ring
+"""``po4ao.rtc.runtime.NumpyStep``: the numpy real-time step computes what the torch step computes, on any grid, ring
 position and split of the frame; its file is checked field by field; it runs without torch."""
 
 import subprocess
@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from po4ao.control.po4ao import KLProjection, Policy
-from po4ao.export import ExportedStep, numpy_arrays
 from po4ao.loop import ActuatorGrid
-from po4ao.runtime import NumpyStep, StepFileError
+from po4ao.rtc.export import ExportedStep, numpy_arrays
+from po4ao.rtc.runtime import NumpyStep, StepFileError
 
 
 def _random_step(mask, k, m, layers, complement, n_signals=23, seed=0):
@@ -153,7 +153,7 @@ def test_runs_without_torch(tmp_path):
     """An RTC host needs numpy only: importing and running the step loads no torch."""
     _, step, model = _random_step(_disc(6, 6), 2, 2, 3, False)
     step.save(tmp_path / "s.npz")
-    code = ("import sys; from po4ao.runtime import NumpyStep; import numpy as np; "
+    code = ("import sys; from po4ao.rtc.runtime import NumpyStep; import numpy as np; "
             f"s = NumpyStep.load({str(tmp_path / 's.npz')!r}); s.step(np.ones({model.n_signals}, np.float32)); "
             "print('torch' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

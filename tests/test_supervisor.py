@@ -10,7 +10,7 @@ import torch
 from po4ao.config import SupervisorConfig
 from po4ao.control import Integrator
 from po4ao.control.supervisor import Supervisor, command_coefficients
-from po4ao.runner import rollout
+from po4ao.run.rollout import rollout
 from po4ao.sim import NM
 from po4ao.tuning import gain_search
 
@@ -444,8 +444,8 @@ def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episo
     the stroke check armed) until the stroke trips it: the supervisor hands back a loop the integrator holds, and
     no episode after the hand-over is worse than 1.5x the integrator's on the same turbulence (the record's truth)."""
     from po4ao.config import load_config
-    from po4ao.training.bench import new_controller, train_segment
-    from po4ao.training.summary import build_summary
+    from po4ao.experiments.summary import build_summary
+    from po4ao.experiments.train import new_controller, train_segment
 
     loose = ["supervisor.trip_ratio=1000", "supervisor.spike_ratio=10000", "supervisor.action_ratio=1000",
              "supervisor.command_ratio=1000", "supervisor.stroke_fraction=1.0"]

@@ -9,7 +9,7 @@ import pytest
 from conftest import QUICK
 
 from po4ao.cli import main
-from po4ao.sweep import Engine, EngineError, run_tasks
+from po4ao.experiments.sweep import Engine, EngineError, run_tasks
 
 
 def _lost(task, exc):

@@ -1,4 +1,4 @@
-"""Telemetry in the AOT standard (po4ao.telemetry, po4ao.recording) and pretraining from it (po4ao.training.pretrain):
+"""Telemetry in the AOT standard (po4ao.run.telemetry, po4ao.run.recording) and pretraining from it (po4ao.experiments.pretrain):
 the exact round trip and its standard fields, refused files named in one line, the data set's conventions (a live
 training and its own telemetry make the same episodes), the dynamics fitted off-policy from integrator telemetry
 (held-out loss), another loop's telemetry refused, and the checkpoint ``train --resume`` continues."""
@@ -16,14 +16,15 @@ from foreign_loop import ForeignLoop
 from test_foreign_loop import _model as foreign_model
 
 from po4ao.cli import main
-from po4ao.controllers import IntegratorController
-from po4ao.drive import run_loop
+from po4ao.control.controllers import IntegratorController
+from po4ao.control.po4ao.checkpoint import read_training, resume_state
+from po4ao.control.po4ao.controller import PO4AOController
+from po4ao.control.po4ao.state import TrainingState
+from po4ao.experiments.pretrain import TelemetryMismatch, dynamics_error, pretrain, pretrain_command, telemetry_episodes
 from po4ao.loop import LoopModel
-from po4ao.recording import TelemetryRecorder, record_telemetry
-from po4ao.telemetry import LoopTelemetry, TelemetryError, read_aot, write_aot
-from po4ao.training import PO4AOController, read_training, resume_state
-from po4ao.training.pretrain import TelemetryMismatch, dynamics_error, pretrain, pretrain_command, telemetry_episodes
-from po4ao.training.state import TrainingState
+from po4ao.run.frames import run_loop
+from po4ao.run.recording import TelemetryRecorder, record_telemetry
+from po4ao.run.telemetry import LoopTelemetry, TelemetryError, read_aot, write_aot
 
 GAIN = 0.6
 
@@ -215,7 +216,7 @@ def test_telemetry_of_another_loop_is_refused_naming_the_field(recorded, tiny_cf
 @pytest.mark.e2e
 def test_pretrain_command_writes_a_checkpoint_that_training_resumes(recorded, tiny_cfg, tiny_env, tmp_path):
     pytest.importorskip("aotpy")
-    from po4ao.training.bench import run_training
+    from po4ao.experiments.train import run_training
 
     cfg = replace(tiny_cfg, po4ao=_short(tiny_cfg.po4ao))
     path = write_aot(recorded[0], tmp_path / "integrator.fits")

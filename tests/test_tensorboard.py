@@ -1,4 +1,4 @@
-"""``po4ao.tensorboard``: a point per episode for each tag, equal to the training record; truth tags only where the
+"""``po4ao.experiments.tensorboard``: a point per episode for each tag, equal to the training record; truth tags only where the
 loop reports truth; a missing extra is one line naming it."""
 
 import sys
@@ -10,7 +10,7 @@ from foreign_loop import ForeignLoop
 from test_foreign_loop import _model as loop_model
 
 import po4ao
-from po4ao.tensorboard import TAGS, TensorBoardError, TensorBoardLog
+from po4ao.experiments.tensorboard import TAGS, TensorBoardError, TensorBoardLog
 
 pytest.importorskip("tensorboard")  # CI installs the extra (.[tensorboard])
 

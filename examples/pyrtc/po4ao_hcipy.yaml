@@ -22,7 +22,7 @@ hcipy:                      # the shared simulation: pupil, mirror, sensor, froz
     seed: 1
 
 wfs:
-  class_name: po4ao.pyrtc_loop.PacedHCIPyWFSensor
+  class_name: po4ao.rtc.pyrtc.PacedHCIPyWFSensor
   resource: hcipy
   name: hcipy_shwfs
   width: 96
@@ -53,7 +53,7 @@ loop:                       # pyRTC's own loop (required): its integrator, stopp
   functions: []
 
 po4ao:                      # the PO4AO loop: a pyRTC Loop, calibrated as one (compute_im, im_file)
-  class_name: po4ao.pyrtc_loop.PO4AOLoop
+  class_name: po4ao.rtc.pyrtc.PO4AOLoop
   resource: wfc             # hands it the corrector: its M2C, 2-D layout and command_cap
   gain: 0.3                 # the integrator's: PO4AO's warm-up, policy base and supervisor fallback
   poke_amp: 2.0e-8          # m of surface per KL coefficient (peak)

@@ -19,17 +19,17 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
-from .version import __version__ as __version__
+from po4ao.version import __version__ as __version__
 
 _EXPORTS = {
     "ActuatorGrid": "po4ao.loop", "LoopModel": "po4ao.loop", "AOLoop": "po4ao.loop", "Modulation": "po4ao.loop",
     "Diagnostics": "po4ao.loop", "ProjectionFactors": "po4ao.loop", "LoopModelError": "po4ao.loop",
     "GridError": "po4ao.loop",
-    "LoopController": "po4ao.controllers", "IntegratorController": "po4ao.controllers",
-    "ModalIntegratorController": "po4ao.controllers", "SignalError": "po4ao.controllers",
-    "EOFController": "po4ao.controllers",
-    "PO4AOController": "po4ao.training", "LoopEnv": "po4ao.env", "gain_search": "po4ao.tuning",
-    "run_loop": "po4ao.drive", "LoopRecord": "po4ao.drive",
+    "LoopController": "po4ao.control.controllers", "IntegratorController": "po4ao.control.controllers",
+    "ModalIntegratorController": "po4ao.control.controllers", "SignalError": "po4ao.control.controllers",
+    "EOFController": "po4ao.control.controllers",
+    "PO4AOController": "po4ao.control.po4ao.controller", "LoopEnv": "po4ao.run.gym", "gain_search": "po4ao.tuning",
+    "run_loop": "po4ao.run.frames", "LoopRecord": "po4ao.run.frames",
     "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
@@ -39,18 +39,17 @@ __all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFContr
            "run_loop"]
 
 if TYPE_CHECKING:
-    from .config import PO4AOConfig, SupervisorConfig
-    from .control.po4ao import CheckpointError
-    from .controllers import (
+    from po4ao.config import PO4AOConfig, SupervisorConfig
+    from po4ao.control.controllers import (
         EOFController,
         IntegratorController,
         LoopController,
         ModalIntegratorController,
         SignalError,
     )
-    from .drive import LoopRecord, run_loop
-    from .env import LoopEnv
-    from .loop import (
+    from po4ao.control.po4ao import CheckpointError
+    from po4ao.control.po4ao.controller import PO4AOController
+    from po4ao.loop import (
         ActuatorGrid,
         AOLoop,
         Diagnostics,
@@ -60,8 +59,9 @@ if TYPE_CHECKING:
         Modulation,
         ProjectionFactors,
     )
-    from .training import PO4AOController
-    from .tuning import gain_search
+    from po4ao.run.frames import LoopRecord, run_loop
+    from po4ao.run.gym import LoopEnv
+    from po4ao.tuning import gain_search
 
 
 def __getattr__(name: str) -> Any:

@@ -22,15 +22,15 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .config import Config, ModalIntegratorConfig
-from .control.base import Controller
-from .control.eof import EOFLaw, search_predictor
-from .control.integrator import Integrator
-from .control.modal import CommandTrack, ModalBasis
-from .control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
-from .controllers import DivergedLaw, LoopController
-from .drive import Frame, run_frames
-from .loop import AOLoop
+from po4ao.config import Config, ModalIntegratorConfig
+from po4ao.control.base import Controller
+from po4ao.control.controllers import DivergedLaw, LoopController
+from po4ao.control.eof import EOFLaw, search_predictor
+from po4ao.control.integrator import Integrator
+from po4ao.control.modal import CommandTrack, ModalBasis
+from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
+from po4ao.loop import AOLoop
+from po4ao.run.frames import Frame, run_frames
 
 GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 """The integrator gains :func:`gain_search` tries first (then upwards, until the optimum is bracketed)."""
@@ -63,7 +63,7 @@ class Trial:
 class Trials:
     """Runs candidate controllers for a score on ``loop``: each from ``seed``'s realisation on a replayable loop,
     one after the other on the loop as it runs otherwise (the first starts the loop). Each trial steps a
-    :class:`~po4ao.controllers.LoopController` through the one frame path (:func:`po4ao.drive.run_frames`)."""
+    :class:`~po4ao.control.controllers.LoopController` through the one frame path (:func:`po4ao.run.frames.run_frames`)."""
 
     def __init__(self, loop: AOLoop, seed: int | None) -> None:
         self.loop, self.seed = _loop_of(loop), seed

@@ -1,6 +1,6 @@
 """Configuration: frozen dataclasses per part, YAML presets, validation with field-named errors."""
 
-from .loader import (
+from po4ao.config.loader import (
     CHANGEABLE_ON_CHECKPOINT,
     TRAINING_RATES,
     changed_config,
@@ -12,7 +12,7 @@ from .loader import (
     parse_override,
     read_yaml_file,
 )
-from .schema import (
+from po4ao.config.schema import (
     AtmosphereConfig,
     Config,
     ConfigError,

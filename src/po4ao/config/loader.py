@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from .schema import Config, ConfigError
+from po4ao.config.schema import Config, ConfigError
 
 PRESET_PACKAGE = "po4ao.config.presets"
 MAX_FILE_BYTES = 1 << 20

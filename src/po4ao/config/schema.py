@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
-from ..errors import UserError
+from po4ao.errors import UserError
 
 
 class ConfigError(UserError, ValueError):

@@ -1,5 +1,5 @@
 """The controller interfaces shared by the integrator, the reference, PO4AO and the supervisor: an increment law on the actuator grid's image,
-stepped by :class:`po4ao.controllers.LoopController`."""
+stepped by :class:`po4ao.control.controllers.LoopController`."""
 
 from __future__ import annotations
 

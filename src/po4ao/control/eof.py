@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .integrator import Integrator
-from .modal import CommandTrack, ModalBasis
+from po4ao.control.integrator import Integrator
+from po4ao.control.modal import CommandTrack, ModalBasis
 
 
 @dataclass

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..loop import ActuatorGrid
+from po4ao.loop import ActuatorGrid
 
 if TYPE_CHECKING:
-    from ..loop import LoopModel
+    from po4ao.loop import LoopModel
 
 
 class ModalBasis:

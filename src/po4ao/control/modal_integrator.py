@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .modal import CommandTrack, ModalBasis, radial_orders
+from po4ao.control.modal import CommandTrack, ModalBasis, radial_orders
 
 
 def mode_groups(n_modes: int, orders_per_group: int) -> np.ndarray:

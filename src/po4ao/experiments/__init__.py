@@ -9,13 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .cnn_table import DESCRIPTION as CNN_TABLE
-from .elt_scale import DESCRIPTION as ELT_SCALE
-from .elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
-from .elt_scale import SHORT as ELT_SHORT
-from .geometry import DESCRIPTION as GEOMETRY
-from .geometry import POLICY_EPISODES as GEOMETRY_POLICY_EPISODES
-from .paper import PAPER
+from po4ao.experiments.cnn_table import DESCRIPTION as CNN_TABLE
+from po4ao.experiments.elt_scale import DESCRIPTION as ELT_SCALE
+from po4ao.experiments.elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
+from po4ao.experiments.elt_scale import SHORT as ELT_SHORT
+from po4ao.experiments.geometry import DESCRIPTION as GEOMETRY
+from po4ao.experiments.geometry import POLICY_EPISODES as GEOMETRY_POLICY_EPISODES
+from po4ao.experiments.paper import PAPER
 
 EXPERIMENTS = {
     "robustness": "PO4AO vs the per-condition tuned integrator over winds, r0 and magnitudes (one factor at a time)",
@@ -50,16 +50,16 @@ def grid_conditions(name: str, preset: str, config_file: str | None = None,
     if name not in GRIDS:
         raise ValueError(f"{name}: not a grid experiment")
     if name in ("robustness", "geometry"):
-        from ..config import load_config
+        from po4ao.config import load_config
 
         cfg = load_config(preset, config_file, base_overrides)
         if name == "robustness":
-            from .robustness import conditions
+            from po4ao.experiments.robustness import conditions
         else:
-            from .geometry import conditions
+            from po4ao.experiments.geometry import conditions
         return conditions(cfg)
     if name == "cnn-table":
-        from .cnn_table import DESIGNS
+        from po4ao.experiments.cnn_table import DESIGNS
 
         return [d.condition for d in DESIGNS]
     return [p.condition for p in PAPER[name].points]
@@ -73,29 +73,29 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
             if kw.pop(key, default) not in (None, default):
                 raise ValueError(f"{name}: runs one protocol per seed, in sequence; it takes no {key}")
     if name == "robustness":
-        from .robustness import run_robustness
+        from po4ao.experiments.robustness import run_robustness
 
         return run_robustness(preset, seeds, episodes, out, **kw)
     if name == "geometry":
-        from .geometry import run_geometry
+        from po4ao.experiments.geometry import run_geometry
 
         return run_geometry(preset, seeds, episodes, out, **kw)
     if name == "cnn-table":
-        from .cnn_table import run_cnn_table
+        from po4ao.experiments.cnn_table import run_cnn_table
 
         return run_cnn_table(preset, seeds, episodes, out, **kw)
     if name == "optical-gain":
-        from .optical_gain import run_optical_gain
+        from po4ao.experiments.optical_gain import run_optical_gain
 
         return run_optical_gain(preset, seeds, episodes, out, **kw)
     if name == "data-mismatch":
-        from .mismatch import run_mismatch
+        from po4ao.experiments.mismatch import run_mismatch
 
         return run_mismatch(preset, seeds, episodes, out, **kw)
     if name == "elt-scale":
-        from .elt_scale import run_elt_scale
+        from po4ao.experiments.elt_scale import run_elt_scale
 
         return run_elt_scale(preset, seeds, episodes, out, **kw)
-    from .paper import run_paper
+    from po4ao.experiments.paper import run_paper
 
     return run_paper(name, preset, seeds, episodes, out, **kw)

@@ -17,9 +17,9 @@ from typing import Any
 
 import torch
 
-from ..config import load_config
-from ..control.po4ao.models import EnsembleConv
-from .grid import Condition, fmt, run_grid, select
+from po4ao.config import load_config
+from po4ao.control.po4ao.models import EnsembleConv
+from po4ao.experiments.grid import Condition, fmt, run_grid, select
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import Config
-from ..control.po4ao import EpisodeBuffer, PO4AOLearner
-from ..loop import ActuatorGrid, ProjectionFactors
-from ..optics import Bench
+from po4ao.config import Config
+from po4ao.control.po4ao import EpisodeBuffer, PO4AOLearner
+from po4ao.loop import ActuatorGrid, ProjectionFactors
+from po4ao.sim.optics import Bench
 
 HOURS = 3600.0
 

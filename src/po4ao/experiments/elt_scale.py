@@ -26,17 +26,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..calibration import cache_path, get_bootstrap_reconstructor, get_calibration
-from ..config import Config, load_config
-from ..control.po4ao import PO4AOAgent
-from ..controllers import IntegratorController
-from ..optics import Bench
-from ..sim import SimulatedLoop, needs_modulated_reconstructor
-from ..threads import apply_threads
-from ..training.bench import run_training
-from ..training.state import build_learner
-from .cost import duration, measure_costs, median_seconds, run_seconds
-from .grid import command_line, fmt, is_done, metrics, write_results
+from po4ao.config import Config, load_config
+from po4ao.control.controllers import IntegratorController
+from po4ao.control.po4ao import PO4AOAgent
+from po4ao.control.po4ao.state import build_learner
+from po4ao.experiments.cost import duration, measure_costs, median_seconds, run_seconds
+from po4ao.experiments.grid import command_line, fmt, is_done, metrics, write_results
+from po4ao.experiments.train import run_training
+from po4ao.infra.threads import apply_threads
+from po4ao.sim import SimulatedLoop, needs_modulated_reconstructor
+from po4ao.sim.calibration import cache_path, get_bootstrap_reconstructor, get_calibration
+from po4ao.sim.optics import Bench
 
 DESCRIPTION = "the 40 m bench: calibration built once (cached), PO4AO's inference and training time, a short loop"
 

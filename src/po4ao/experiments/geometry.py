@@ -1,7 +1,7 @@
 """Learning on loops unlike our presets: one factor at a time around ``small`` (telescope and pitch, the wind's shift
 per frame, the sensor's sampling), plus a coarse-pitch 8 m geometry at its own winds and at 2.5x them.
 
-Each point is one ``po4ao compare`` seed (:func:`po4ao.compare.compare_seed`): the integrator gain searched on
+Each point is one ``po4ao compare`` seed (:func:`po4ao.experiments.compare.compare_seed`): the integrator gain searched on
 observations, PO4AO trained, the tuned EOF predictor and the delay-free noiseless reference, every controller
 evaluated on the same turbulence and noise. Reported per point: each one's true residual (total and in the
 controlled modes), the share of the integrator's excess residual power over the reference that PO4AO and the EOF
@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config, load_config
-from ..sweep import Engine, run_tasks
-from ..threads import apply_threads, cpus_per_task, thread_environment
-from .grid import Condition, command_line, excess_removed, fmt, point_config, select, write_results
+from po4ao.config import Config, load_config
+from po4ao.experiments.grid import Condition, command_line, excess_removed, fmt, point_config, select, write_results
+from po4ao.experiments.sweep import Engine, run_tasks
+from po4ao.infra.threads import apply_threads, cpus_per_task, thread_environment
 
 DESCRIPTION = ("PO4AO, the tuned EOF and the reference across telescope, pitch, wind and sensor sampling, one "
                "factor at a time around small, plus a coarse 8 m geometry")
@@ -81,7 +81,7 @@ def shift_per_frame(cfg: Config) -> dict[str, float]:
 def _point(preset: str, config_file: str | None, base: tuple[str, ...], cond: Condition, seed: int, episodes: int,
            out: str, cache_dir: str | None) -> dict[str, Any]:
     """One point in a worker process; never raises (an error is the result)."""
-    from ..compare import compare_seed
+    from po4ao.experiments.compare import compare_seed
 
     t0 = time.perf_counter()
     folder = Path(out) / f"{cond.name}__seed{seed}"
@@ -108,7 +108,7 @@ def _finished(folder: Path) -> dict[str, Any] | None:
 
 def metrics(result: dict[str, Any], cfg: Config) -> dict[str, Any]:
     """The per-point numbers, from a compare seed's ``results.json``."""
-    from ..metrics import contrast_gains
+    from po4ao.run.metrics import contrast_gains
 
     res = result["results"]
     cr = result["control_radius_lambda_over_d"]

@@ -4,7 +4,7 @@ Each point runs in its own folder ``out/CONDITION__seedS`` (gain search on that 
 episodes, final evaluation); a finished one (its ``summary.json`` exists) is skipped on a re-run, and a
 point that fails is recorded with its error, never allowed to stop the grid. ``results.json`` (every run,
 and mean/min/max per condition) and ``report.md`` (the experiment's own table) are rewritten after every
-point, atomically. The points run as tasks of :mod:`po4ao.sweep`: worker processes here, or Ray (local or a
+point, atomically. The points run as tasks of :mod:`po4ao.experiments.sweep`: worker processes here, or Ray (local or a
 cluster).
 """
 
@@ -23,13 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config, ConfigError, config_from_dict, flat_fields, load_config, read_yaml_file
-from ..io import atomic_write_text
-from ..metrics import contrast_gains
-from ..sweep import Engine, run_tasks
-from ..threads import apply_threads, cpus_per_task, thread_environment
-from ..training.bench import run_training
-from .cost import HOURS, Costs, duration, measure_costs, run_seconds
+from po4ao.config import Config, ConfigError, config_from_dict, flat_fields, load_config, read_yaml_file
+from po4ao.experiments.cost import HOURS, Costs, duration, measure_costs, run_seconds
+from po4ao.experiments.sweep import Engine, run_tasks
+from po4ao.experiments.train import run_training
+from po4ao.infra.io import atomic_write_text
+from po4ao.infra.threads import apply_threads, cpus_per_task, thread_environment
+from po4ao.run.metrics import contrast_gains
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ AGGREGATED = ("reward_ratio", "reward_ratio_noiseless", "contrast_gain_2_6", "co
 
 
 def _gains(s: dict[str, Any]) -> dict[str, float | None]:
-    """The evaluation's gains over the integrator (:func:`~po4ao.metrics.contrast_gains`): raw contrast and speckle
+    """The evaluation's gains over the integrator (:func:`~po4ao.run.metrics.contrast_gains`): raw contrast and speckle
     variance, the median over 2-6 lambda/D and the per-annulus extremes over the corrected band (from the profiles,
     so older summaries get them too)."""
     out: dict[str, float | None] = {}
@@ -216,7 +216,7 @@ def run_grid(experiment: str, preset: str, grid: Sequence[Condition], seeds: lis
              report: Report, workers: int = 1, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
              progress: bool = True, config_file: str | None = None, extra: dict[str, Any] | None = None,
              engine: str = "processes", address: str | None = None) -> dict[str, Any]:
-    """Run (or complete) ``grid`` x ``seeds``, ``workers`` points at once on ``engine`` (:mod:`po4ao.sweep`);
+    """Run (or complete) ``grid`` x ``seeds``, ``workers`` points at once on ``engine`` (:mod:`po4ao.experiments.sweep`);
     returns what ``results.json`` holds."""
     cfg = load_config(preset, config_file, base_overrides)
     command = command_line(experiment, preset, seeds, episodes, cfg.po4ao.episode_frames, base_overrides, config_file,

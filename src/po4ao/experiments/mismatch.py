@@ -19,15 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from ..config import load_config
-from ..metrics import contrast_gains
-from ..sim import make_loop
-from ..threads import apply_threads
-from ..training import read_training, resume_state
-from ..training.bench import controller_for, final_evaluation, integrator_level, run_training, train_segment
-from ..training.summary import build_summary, write_outputs
-from ..tuning import gain_search
-from .grid import command_line, fmt, is_done, write_results
+from po4ao.config import load_config
+from po4ao.control.po4ao.checkpoint import read_training, resume_state
+from po4ao.experiments.grid import command_line, fmt, is_done, write_results
+from po4ao.experiments.summary import build_summary, write_outputs
+from po4ao.experiments.train import controller_for, final_evaluation, integrator_level, run_training, train_segment
+from po4ao.infra.threads import apply_threads
+from po4ao.run.metrics import contrast_gains
+from po4ao.sim import make_loop
+from po4ao.tuning import gain_search
 
 PAPER = "PO4AO still better than the integrator close to the star; more wind-driven halo further out (Fig. mismatch)"
 

@@ -23,16 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from ..config import load_config
-from ..control.po4ao import PO4AOAgent
-from ..controllers import IntegratorController
-from ..drive import Frame, run_frames
-from ..io import save_npz
-from ..sim import NM, SimulatedLoop, make_loop
-from ..threads import apply_threads
-from ..training import read_training, resume_state
-from ..training.bench import run_training
-from .grid import command_line, fmt, is_done, write_results
+from po4ao.config import load_config
+from po4ao.control.controllers import IntegratorController
+from po4ao.control.po4ao import PO4AOAgent
+from po4ao.control.po4ao.checkpoint import read_training, resume_state
+from po4ao.experiments.grid import command_line, fmt, is_done, write_results
+from po4ao.experiments.train import run_training
+from po4ao.infra.io import save_npz
+from po4ao.infra.threads import apply_threads
+from po4ao.run.frames import Frame, run_frames
+from po4ao.sim import NM, SimulatedLoop, make_loop
 
 PAPER = ("PO4AO's modal gain std(a)/std(o) is higher at the shorter WFS wavelength, where the optical gains are "
          "lower: it compensates them (Fig. og)")
@@ -153,7 +153,7 @@ def _figure(out: Path, res: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..report import save_figure
+    from po4ao.experiments.report import save_figure
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     for r in res["runs"]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .grid import Condition, fmt, run_grid, select
+from po4ao.experiments.grid import Condition, fmt, run_grid, select
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ def _report(exp: PaperExperiment, points: dict[str, PaperPoint], res: dict[str, 
              f"Command: `{res['command']}`."), "",
              ("The paper states its gains as ranges over separation. Beside our median over a band, the last "
               "gain column gives the smallest and largest per-annulus gain from 1 lambda/D to 3/4 of the control "
-              "radius, where the mirror corrects fully (`po4ao.metrics.corrected_band`), the mean over seeds of each."),
+              "radius, where the mirror corrects fully (`po4ao.run.metrics.corrected_band`), the mean over seeds of each."),
              "",
              ("| paper | condition | metric | paper's value | ours: mean [min, max] | ours: per-annulus range | runs "
              "| residual int / PO4AO (nm) | reward ratio | trips |"), "|---|---|---|---|---|---|---|---|---|---|"]

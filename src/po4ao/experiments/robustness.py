@@ -6,9 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, load_config
-from .geometry import coarse
-from .grid import Condition, fmt, run_grid, select
+from po4ao.config import Config, load_config
+from po4ao.experiments.geometry import coarse
+from po4ao.experiments.grid import Condition, fmt, run_grid, select
 
 TARGETS = {"worst_episode_rms_ratio": 1.5, "reward_ratio": 1.5, "reward_ratio_at_preset": 3.0}
 

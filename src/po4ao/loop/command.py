@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import LoopModel
+from po4ao.loop.model import LoopModel
 
 
 class CommandStage:

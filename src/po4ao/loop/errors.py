@@ -3,7 +3,7 @@ and the model's files all raise them without importing one another."""
 
 from __future__ import annotations
 
-from ..errors import UserError
+from po4ao.errors import UserError
 
 
 class GridError(UserError, ValueError):

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ..filecheck import check_fits, read_npz
-from ..io import atomic_write, save_npz
-from .errors import LoopModelError
+from po4ao.infra.filecheck import check_fits, read_npz
+from po4ao.infra.io import atomic_write, save_npz
+from po4ao.loop.errors import LoopModelError
 
 FORMAT = 1
 """Version of the loop model's file layout (``PO4AOLM`` in FITS, ``format`` in npz)."""

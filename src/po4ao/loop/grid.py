@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import GridError
+from po4ao.loop.errors import GridError
 
 MAX_GRID = 1024
 """The largest grid side (cells) a mapping may have: an ELT mirror is 121 across."""

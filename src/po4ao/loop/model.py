@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import GridError, LoopModelError
-from .files import read_model, write_model
-from .grid import ActuatorGrid
-from .projection import ProjectionFactors
+from po4ao.loop.errors import GridError, LoopModelError
+from po4ao.loop.files import read_model, write_model
+from po4ao.loop.grid import ActuatorGrid
+from po4ao.loop.projection import ProjectionFactors
 
 MAX_DELAY = 100
 """Version of the on-disk layout written by :meth:`LoopModel.save`."""

@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .model import LoopModel
+from po4ao.loop.model import LoopModel
 
 
 @runtime_checkable

@@ -13,9 +13,9 @@ Needs the ``rtc`` extra (``pip install 'po4ao[rtc]'``: pyshmem).
 
 from __future__ import annotations
 
-from .client import BenchFinished, BenchLost, ControlRecord, SharedMemoryLoop, control
-from .server import BenchRecord, ServeSettings, serve, summarise
-from .streams import StreamError, StreamNames
+from po4ao.rtc.client import BenchFinished, BenchLost, ControlRecord, SharedMemoryLoop, control
+from po4ao.rtc.server import BenchRecord, ServeSettings, serve, summarise
+from po4ao.rtc.streams import StreamError, StreamNames
 
 __all__ = ["BenchFinished", "BenchLost", "BenchRecord", "ControlRecord", "ServeSettings", "SharedMemoryLoop",
            "StreamError", "StreamNames", "control", "serve", "summarise"]

@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from ..controllers import LoopController
-from ..drive import Frame, run_frames
-from ..loop import LoopModel
-from . import streams as st
-from .server import END_OF_RUN
+from po4ao.control.controllers import LoopController
+from po4ao.loop import LoopModel
+from po4ao.rtc import streams as st
+from po4ao.rtc.server import END_OF_RUN
+from po4ao.run.frames import Frame, run_frames
 
 
 class BenchLost(RuntimeError):
@@ -150,7 +150,7 @@ class ControlRecord:
 def control(loop: SharedMemoryLoop, controller: LoopController, max_frames: int | None = None,
             on_frame: Callable[[int], None] | None = None) -> ControlRecord:
     """Close the loop until the bench finishes (or is lost, or ``max_frames`` frames): an RTC's main loop, the one
-    frame path (:func:`po4ao.drive.run_frames`). A lost bench ends the run with :attr:`ControlRecord.lost` set, not
+    frame path (:func:`po4ao.run.frames.run_frames`). A lost bench ends the run with :attr:`ControlRecord.lost` set, not
     an exception. ``on_frame(frame)``: after each frame, with the bench frame it answered."""
     rec = ControlRecord()
     answered = [loop.frame]

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from ..loop import AOLoop, Diagnostics
-from . import streams as st
+from po4ao.loop import AOLoop, Diagnostics
+from po4ao.rtc import streams as st
 
 END_OF_RUN = 2**62
 """``frame_id`` of the bench's last ``wfs`` publication: the run is over (its payload repeats the last signals)."""

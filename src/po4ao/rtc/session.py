@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
-from ..io import atomic_write_text, save_npz
-from .server import ServeSettings, serve, summarise
-from .streams import StreamNames, check_prefix
+from po4ao.errors import UserError
+from po4ao.infra.io import atomic_write_text, save_npz
+from po4ao.rtc.server import ServeSettings, serve, summarise
+from po4ao.rtc.streams import StreamNames, check_prefix
 
 CONTROLLERS = ("integrator", "po4ao")
 BENCH_LOST = 3
@@ -46,12 +46,12 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
     """Serve ``cfg``'s simulated bench behind the streams ``prefix`` until its frames are run; write its folder
     ``out`` (see the module) and return its report. ``telemetry``: also write the run as an AOT file there (the
     ``aot`` extra): each frame's signals and the command the mirror got, the loop's matrices, the atmosphere."""
-    from ..sim import make_loop
+    from po4ao.sim import make_loop
 
     names = StreamNames(check_prefix(prefix))
     loop: Any = make_loop(cfg, cache_dir, progress=progress)
     if telemetry is not None:
-        from ..recording import TelemetryRecorder
+        from po4ao.run.recording import TelemetryRecorder
 
         loop = TelemetryRecorder(loop)
     out.mkdir(parents=True, exist_ok=True)
@@ -77,7 +77,7 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
 
     attempt(out / "bench_telemetry.npz", lambda: save_npz(out / "bench_telemetry.npz", rec.arrays()))
     if telemetry is not None:
-        from ..telemetry import write_aot
+        from po4ao.run.telemetry import write_aot
 
         # the controller is the other process's
         attempt(telemetry, lambda: write_aot(loop.telemetry(controller="served"), telemetry))
@@ -92,8 +92,8 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
                      checkpoint: Path | None) -> Any:
     """The controller ``name`` on ``model``: the integrator at ``gain``; PO4AO training beside the loop (a learner
     process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor."""
-    from ..controllers import IntegratorController
-    from ..training import PO4AOController
+    from po4ao.control.controllers import IntegratorController
+    from po4ao.control.po4ao.controller import PO4AOController
 
     if name == "integrator":
         return IntegratorController(model, gain, command=command)
@@ -108,9 +108,9 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
                 max_frames: int | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
     ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended)."""
-    from ..loop import LoopModel
-    from ..training import PO4AOController
-    from .client import SharedMemoryLoop, control
+    from po4ao.control.po4ao.controller import PO4AOController
+    from po4ao.loop import LoopModel
+    from po4ao.rtc.client import SharedMemoryLoop, control
 
     model = LoopModel.load(model_path)
     loop = SharedMemoryLoop(model, prefix, timeout_s=timeout_s, connect_timeout_s=connect_timeout_s)

@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
-from ..io import plain_name
+from po4ao.errors import UserError
+from po4ao.infra.io import plain_name
 
 STATE_FIELDS = ("status", "frame", "frames", "rate_hz", "missed", "lost_at", "pid", "overruns")
 """``P.state``'s float64 fields, in order."""

@@ -8,12 +8,12 @@
 * :mod:`.algorithm`: Algorithm 1 (run an episode, fit, improve, offer), with the safe hand-over.
 """
 
-from .agent import HistoryRing, PO4AOAgent, PolicySnapshot, RealTimePipeline
-from .buffer import Batch, EpisodeBuffer
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .models import DynamicsEnsemble, EnsembleConv, KLProjection, Policy
-from .trainer import HandoverCheck, ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
-from .warmup import NoisyIntegrator, warmup_sigma
+from po4ao.control.po4ao.agent import HistoryRing, PO4AOAgent, PolicySnapshot, RealTimePipeline
+from po4ao.control.po4ao.buffer import Batch, EpisodeBuffer
+from po4ao.control.po4ao.files import CheckpointError, load_checkpoint, save_checkpoint
+from po4ao.control.po4ao.models import DynamicsEnsemble, EnsembleConv, KLProjection, Policy
+from po4ao.control.po4ao.trainer import HandoverCheck, ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
+from po4ao.control.po4ao.warmup import NoisyIntegrator, warmup_sigma
 
 __all__ = [
     "Batch",

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ...loop import ActuatorGrid
-from .models import Policy
+from po4ao.control.po4ao.models import Policy
+from po4ao.loop import ActuatorGrid
 
 
 class HistoryRing:

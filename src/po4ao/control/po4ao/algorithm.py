@@ -27,14 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from ...config import PO4AOConfig
-from ...loop import ActuatorGrid, ProjectionFactors
-from ..integrator import Integrator
-from ..supervisor import Supervisor
-from .buffer import EpisodeBuffer
-from .learning import ConcurrentLearning, InlineLearning, RoundResult
-from .trainer import PO4AOLearner, RoundStats
-from .warmup import NoisyIntegrator, warmup_sigma
+from po4ao.config import PO4AOConfig
+from po4ao.control.integrator import Integrator
+from po4ao.control.po4ao.buffer import EpisodeBuffer
+from po4ao.control.po4ao.learning import ConcurrentLearning, InlineLearning, RoundResult
+from po4ao.control.po4ao.trainer import PO4AOLearner, RoundStats
+from po4ao.control.po4ao.warmup import NoisyIntegrator, warmup_sigma
+from po4ao.control.supervisor import Supervisor
+from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
 @dataclass

@@ -28,9 +28,9 @@ from typing import Any
 import torch
 import torch.multiprocessing as mp
 
-from .agent import PolicySnapshot
-from .buffer import EpisodeBuffer, Split
-from .trainer import PO4AOLearner, RoundStats
+from po4ao.control.po4ao.agent import PolicySnapshot
+from po4ao.control.po4ao.buffer import EpisodeBuffer, Split
+from po4ao.control.po4ao.trainer import PO4AOLearner, RoundStats
 
 
 @dataclass

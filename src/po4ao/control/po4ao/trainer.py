@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ...config import PO4AOConfig
-from ...loop import ActuatorGrid, ProjectionFactors
-from .agent import PolicySnapshot
-from .buffer import EpisodeBuffer
-from .models import DynamicsEnsemble, KLProjection, Policy
+from po4ao.config import PO4AOConfig
+from po4ao.control.po4ao.agent import PolicySnapshot
+from po4ao.control.po4ao.buffer import EpisodeBuffer
+from po4ao.control.po4ao.models import DynamicsEnsemble, KLProjection, Policy
+from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
 def shift_state(state: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, k: int) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...loop import ActuatorGrid, ProjectionFactors
+from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
 def warmup_sigma(episode: int, warmup_episodes: int, sigma0: float) -> float:

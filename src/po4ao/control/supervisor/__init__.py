@@ -37,9 +37,9 @@ Its parts:
 * :mod:`.watch`: the loop judged while the fallback drives: lost, and recovered.
 """
 
-from .core import ACCEPTED, FALLBACK, PROBATION, Supervisable, Supervisor, Trip
-from .memory import CommandMemory
-from .watch import LOOK_EVERY, CommandLooks, PowerWatch, command_coefficients
+from po4ao.control.supervisor.core import ACCEPTED, FALLBACK, PROBATION, Supervisable, Supervisor, Trip
+from po4ao.control.supervisor.memory import CommandMemory
+from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch, command_coefficients
 
 __all__ = ["ACCEPTED", "FALLBACK", "LOOK_EVERY", "PROBATION", "CommandLooks", "CommandMemory", "PowerWatch",
            "Supervisable", "Supervisor", "Trip", "command_coefficients"]

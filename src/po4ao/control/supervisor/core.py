@@ -10,10 +10,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ...config import SupervisorConfig
-from ..base import Controller
-from .memory import CommandMemory
-from .watch import LOOK_EVERY, CommandLooks, PowerWatch
+from po4ao.config import SupervisorConfig
+from po4ao.control.base import Controller
+from po4ao.control.supervisor.memory import CommandMemory
+from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch
 
 
 class Supervisable(Protocol):
@@ -99,7 +99,7 @@ class Supervisor:
         """Recoveries closed with the sensor's recapture mode (the modulated pyramid)."""
         self.modulation_request = False
         """True while a recapture wants the sensor's recapture mode; whoever steps the loop passes it on
-        (:func:`po4ao.runner.rollout` calls ``env.set_modulated``)."""
+        (:func:`po4ao.run.rollout.rollout` calls ``env.set_modulated``)."""
         self.fallback_clean = True
         self.trips: list[Trip] = []
         self.events: list[tuple[int, str]] = []

@@ -15,7 +15,7 @@ from collections import deque
 
 import numpy as np
 
-from ...config import SupervisorConfig
+from po4ao.config import SupervisorConfig
 
 
 class CommandMemory:

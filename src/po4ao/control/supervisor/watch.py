@@ -20,8 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ...config import SupervisorConfig
-from ...loop import LoopModel
+from po4ao.config import SupervisorConfig
+from po4ao.loop import LoopModel
 
 LOOK_EVERY = 10
 """Frames between two looks at the command's modes for a lost loop (the statistic is one dense product)."""

@@ -1,0 +1,160 @@
+"""Controllers for your own loop: sensor signals in, the absolute mirror command out, once a frame.
+
+Every controller of the package (the integrator, the optimised modal integrator, the EOF predictor, PO4AO under its
+supervisor) computes an *increment* from the observation image; :class:`LoopController` wraps one into what a
+real-time computer runs::
+
+    o_t = R s_t                      the observation (the loop model's reconstructor)
+    a_t = law(o_t)                   the controller's increment, on the actuator grid's image
+    v_t = clip(leak v_{t-1} + a_t)   the command stage (:class:`~po4ao.loop.CommandStage`)
+
+so ``command = ctl.step(signals)``. The same arithmetic drives our simulated bench (:class:`~po4ao.run.gym.LoopEnv`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from po4ao.control.base import Controller
+from po4ao.control.eof import EOFLaw, LinearPredictor
+from po4ao.control.integrator import Integrator
+from po4ao.control.modal import ModalBasis
+from po4ao.control.modal_integrator import ModalIntegrator
+from po4ao.errors import UserError
+from po4ao.loop import CommandStage, LoopModel
+
+
+class SignalError(UserError, ValueError):
+    """Signals or an observation the controller cannot use (wrong length, NaN): nothing is sent."""
+
+
+class DivergedLaw(SignalError):
+    """The law computed a non-finite increment: nothing is sent (the command on the mirror stays)."""
+
+
+class LoopController:
+    """A controller law at frame rate on a loop described by ``model``.
+
+    Parameters
+    ----------
+    model
+        The loop's calibration and timing.
+    law
+        The increment law (:class:`~po4ao.control.Controller`): ``act(o_t) -> a_t`` on grid images.
+    command
+        The command on the mirror when the loop starts (flat if None).
+    """
+
+    def __init__(self, model: LoopModel, law: Controller, command: np.ndarray | None = None) -> None:
+        self.model = model
+        self.law = law
+        self.name = law.name
+        self.stage = CommandStage(model, command)
+        self.observation: np.ndarray | None = None
+        """The last observation (n_act,) the controller acted on (command units)."""
+        self.action: np.ndarray = np.zeros(model.grid.shape, dtype=np.float32)
+        """The law's last increment ``a_t`` (grid image, command units), before the command stage."""
+        self._recapture = False
+
+    @property
+    def command(self) -> np.ndarray:
+        """The command last returned (n_act,), in the model's unit."""
+        return self.stage.command
+
+    @property
+    def modulation_request(self) -> bool:
+        """Whether the controller asks the loop for its sensor's recapture mode from the next frame on (the
+        supervisor's recapture of a lost non-modulated loop). Pass it on to a loop that has the capability; the
+        next signals are then read with ``model.recapture_reconstructor``."""
+        return bool(getattr(self.law, "modulation_request", False))
+
+    def reset(self, command: np.ndarray | None = None) -> None:
+        """A new run: the law forgets its history; ``command`` is the one on the mirror (flat if None)."""
+        self.stage.reset(command)
+        if hasattr(self.law, "initial_command"):
+            self.law.initial_command = self.model.grid.to_image(self.stage.command)
+        self.law.reset()
+        self._recapture = False
+        self.observation = None
+
+    def sync(self, command: np.ndarray) -> None:
+        """The mirror's command was changed outside the controller (an offload, a test kick): go on from
+        ``command``. A law that tracks the mirror (the supervisor) is told too."""
+        self.stage.reset(command)
+        sync = getattr(self.law, "sync_command", None)
+        if sync is not None:
+            sync(self.model.grid.to_image(self.stage.command))
+
+    def continue_from(self, command: np.ndarray) -> None:
+        """Go on from ``command``, the mirror's now, after frames this controller did not command (another drove,
+        this one observed them). The law keeps its history; unlike :meth:`sync`, it is not told of a change."""
+        self.stage.reset(command)
+
+    def observe_signals(self, signals: np.ndarray) -> np.ndarray:
+        """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
+        reconstructor while the controller has asked for the recapture mode."""
+        s = np.asarray(signals)
+        expected = self.model.n_signals
+        rec = self.model.recapture_reconstructor
+        if self._recapture and rec is not None:
+            expected = rec.shape[1]
+        if s.shape != (expected,):
+            raise SignalError(f"signals: expected {expected} values, got shape {s.shape}")
+        if not np.all(np.isfinite(s)):
+            raise SignalError("signals: hold NaN or infinite values (the sensor, or its read-out?); nothing sent")
+        return self.model.observe(s, recapture=self._recapture and rec is not None)
+
+    def step(self, signals: np.ndarray) -> np.ndarray:
+        """One frame: the sensor's ``signals`` -> the absolute command to send now."""
+        return self.step_observation(self.observe_signals(signals))
+
+    def step_observation(self, observation: np.ndarray) -> np.ndarray:
+        """One frame from the observation ``o_t`` ((n_act,), command units) instead of the signals."""
+        o = np.asarray(observation, dtype=np.float32)
+        if o.shape != (self.model.n_actuators,):
+            raise SignalError(f"observation: expected {self.model.n_actuators} values, got shape {o.shape}")
+        if not np.all(np.isfinite(o)):
+            raise SignalError("observation: holds NaN or infinite values (the signals, or the reconstructor?); "
+                              "nothing sent")
+        self.observation = o
+        grid = self.model.grid
+        self.action = action = self.law.act(grid.to_image(o))
+        increment = grid.to_vector(np.asarray(action, dtype=np.float64))
+        if not np.all(np.isfinite(increment)):
+            raise DivergedLaw(f"{self.name}: its increment holds NaN or infinite values (a diverged law?); nothing "
+                              "sent, the command stays")
+        command = self.stage.apply(increment)
+        self._recapture = self.modulation_request
+        return command
+
+
+class IntegratorController(LoopController):
+    """The classical integrator ``v_t = leak v_{t-1} + g R s_t``."""
+
+    def __init__(self, model: LoopModel, gain: float, command: np.ndarray | None = None) -> None:
+        super().__init__(model, Integrator(gain), command)
+        self.gain = float(gain)
+
+
+class ModalIntegratorController(LoopController):
+    """An integrator with one gain per controlled mode: ``v_t = leak v_{t-1} + K diag(g) A R s_t``."""
+
+    def __init__(self, model: LoopModel, gains: np.ndarray, command: np.ndarray | None = None) -> None:
+        super().__init__(model, ModalIntegrator(ModalBasis.of(model), gains), command)
+
+
+class EOFController(LoopController):
+    """The EOF predictor (Guyon & Males 2017) on the model's controlled modes: a linear filter of the last
+    ``history`` pseudo-open-loop coefficient vectors predicts them ``delay`` frames ahead, refitted from a rolling
+    buffer. ``predictor``: a fitted :class:`~po4ao.control.eof.LinearPredictor` (``fit_predictor`` or
+    ``search_predictor`` on a recorded integrator loop, :func:`po4ao.tuning.record_pol`; or
+    :func:`po4ao.tuning.tune_eof`, which also picks the predictive gain on the loop), or None to start as the
+    integrator and fit from the buffer."""
+
+    def __init__(self, model: LoopModel, predictor: LinearPredictor | None, gain: float, predictive_gain: float = 1.0,
+                 refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0, history: int = 2,
+                 bootstrap_frames: int = 0, command: np.ndarray | None = None) -> None:
+        law = EOFLaw(ModalBasis.of(model), predictor, gain, model.delay_frames, model.leak, refit_every_frames,
+                     buffer_frames, neighbours, history=history, predictive_gain=predictive_gain,
+                     bootstrap_frames=bootstrap_frames)
+        super().__init__(model, law, command)

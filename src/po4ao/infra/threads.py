@@ -1,0 +1,34 @@
+"""Thread pools of one process: BLAS/OpenMP for the simulation, torch for training.
+
+Call :func:`apply_threads` when a command starts and in every process the project starts (experiment
+workers): on shared cores, oversubscribed BLAS threads made the same run 12x slower.
+"""
+
+from __future__ import annotations
+
+import os
+
+from po4ao.config import ThreadsConfig
+
+_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_environment(cfg: ThreadsConfig) -> dict[str, str]:
+    """Variables that fix the BLAS/OpenMP pools of a process started with them (set before it imports numpy)."""
+    return {name: str(cfg.simulation) for name in _ENV}
+
+
+def apply_threads(cfg: ThreadsConfig) -> None:
+    """Set this process's pools now: BLAS/OpenMP through threadpoolctl, torch through set_num_threads."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    os.environ.update(thread_environment(cfg))  # for any child process
+    threadpool_limits(limits=cfg.simulation)
+    torch.set_num_threads(cfg.training if cfg.training else (os.cpu_count() or 1))
+
+
+def cpus_per_task(cfg: ThreadsConfig) -> int:
+    """CPUs a task with these pools should reserve from a scheduler: its largest pool (``training=0``, one
+    thread per core, counts as one: on a shared machine the scheduler's share is what it gets)."""
+    return max(1, cfg.simulation, cfg.training)

@@ -1,0 +1,326 @@
+"""The real-time step of a PO4AO policy in numpy alone: no torch, no allocation per frame, the frame split in two.
+
+:class:`NumpyStep` runs what :class:`~po4ao.rtc.export.ExportedStep` computes (reconstruction, the policy's convolutions,
+the integrator term, the KL projection, the histories), written for batch 1 on a CPU:
+
+* every convolution is one GEMM over the whole grid: the image is kept padded and flattened, so the nine shifted
+  copies a 3x3 kernel reads are nine contiguous slices (no index gather), and the bias rides in the GEMM on a row
+  of ones; the last layer (one output channel) is a ``(9, C) x (C, cells)`` product read back at the actuators;
+* the histories are rings: a new frame writes its own nine shifted rows, and the first layer's weights come
+  pre-permuted for each position of the ring, so nothing shifts;
+* the frame is split at the measurement. :meth:`NumpyStep.prepare` does everything that does not depend on the
+  next signals (the first layer on the k-1 older observations and the m actions, about half the network's FLOPs
+  at ``vlt`` size) and belongs in the time between sending a command and the next frame's last pixel;
+  :meth:`NumpyStep.finish` is the latency: reconstruction, the newest observation's share of the first layer,
+  the other layers, the projection. :meth:`NumpyStep.step` does both.
+
+Threads: the products use numpy's BLAS; set its pool with threadpoolctl (``threadpool_limits(1)``) or
+``OPENBLAS_NUM_THREADS`` before numpy is imported.
+
+A step file (``po4ao export --format npz``) is an ``.npz`` of the network's own weights and the loop's geometry;
+:meth:`NumpyStep.load` reads it without pickle and checks every array against the others.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from po4ao.errors import UserError
+from po4ao.infra.filecheck import REAL_KINDS, read_npz
+from po4ao.loop.grid import MAX_GRID
+
+FORMAT = "po4ao-numpy-step/1"
+MAX_STEP_BYTES = 8 << 30
+"""The most a step file's arrays may hold once read (a 40 m telescope's reconstructor is well under 1 GiB)."""
+_SCALARS = ("k", "m", "scale", "base_gain", "leaky_slope", "complement")
+
+
+class StepFileError(UserError, ValueError):
+    """A step file or array set that cannot be run; the message names the file and the field."""
+
+
+class NumpyStep:
+    """``increment = step(x)`` once a frame, with the last ``k`` observations and ``m`` actions held inside.
+
+    ``x``: the ``(n_signals,)`` sensor signals, or the ``(n_actuators,)`` observation when built without a
+    reconstructor. ``increment``: the action ``a_t`` on the actuator vector, in the command unit (the RTC applies
+    ``v_t = clip(leak v_{t-1} + a_t, -stroke, stroke)``). Histories start at zero, as the exported steps' do.
+    """
+
+    def __init__(self, arrays: dict[str, Any], source: str = "arrays") -> None:
+        """``arrays``: the fields :func:`po4ao.rtc.export.numpy_arrays` makes (the step file's); ``source`` names them
+        in errors."""
+        a = _checked(arrays, source)
+        self.k, self.m = int(a["k"]), int(a["m"])
+        self.grid_shape = (int(a["grid_shape"][0]), int(a["grid_shape"][1]))
+        self.index = a["index"].astype(np.int64)
+        self.n_actuators = int(self.index.size)
+        self.reconstructor = a.get("reconstructor")
+        self.n_signals = None if self.reconstructor is None else int(self.reconstructor.shape[1])
+        self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
+        self.scale, self.base_gain = float(a["scale"]), float(a["base_gain"])
+        self.slope, self.complement = float(a["leaky_slope"]), bool(a["complement"])
+        self._arrays = a
+        self._build(a)
+        self.reset()
+
+    # ---- construction -------------------------------------------------------------------------------------------
+    def _build(self, a: dict[str, np.ndarray]) -> None:
+        ny, nx = self.grid_shape
+        k, m, n = self.k, self.m, self.n_actuators
+        w = nx + 2
+        self._P = (ny + 2) * w
+        self._q0 = w + 1  # the first interior cell of the padded, flattened image
+        self._L = (ny - 1) * w + nx  # interior rows, pad columns between them included (zeroed after each layer)
+        shifts = np.array([dy * w + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)])  # torch's kernel order
+        iy, ix = np.divmod(self.index, nx)
+        self._pos = (iy + 1) * w + ix + 1  # each actuator's padded flat cell
+        where = np.full(self._P, n, dtype=np.int64)  # padded cell -> actuator number, n: no actuator (a zero)
+        where[self._pos] = np.arange(n)
+        rows = self._q0 + np.arange(self._L)
+        self._gather = where[rows[None, :] + shifts[:, None]]  # (9, L): a vector's nine shifted images
+        self._shifts = shifts
+        cols = rows % w
+        self._junk = np.flatnonzero((cols == 0) | (cols == w - 1))
+        convs = [(a[f"conv{i}_weight"], a[f"conv{i}_bias"]) for i in range(_layers(a))]
+        f = np.float32
+        # first layer: (F, C, 3, 3) in the state's scale (1/scale folded in), split by channel into rings
+        w1, b1 = convs[0]
+        w1 = (w1 / self.scale).reshape(w1.shape[0], k + m, 9).astype(f)
+        self._b1 = b1.astype(f)[:, None]
+        self._w_new = np.ascontiguousarray(w1[:, k - 1, :])  # (F, 9): the newest observation
+        self._w_obs = np.zeros((k, w1.shape[0], 9 * k), f)  # [p]: obs ring with the newest in slot p, left out
+        for p in range(k):
+            for slot in range(k):
+                i = (slot - p - 1) % k
+                if i != k - 1:
+                    self._w_obs[p][:, slot::k] = w1[:, i, :]
+        self._w_act = np.zeros((m, w1.shape[0], 9 * m), f)  # [q]: act ring with the newest in slot q
+        for q in range(m):
+            for slot in range(m):
+                self._w_act[q][:, slot::m] = w1[:, k + (slot - q - 1) % m, :]
+        # middle layers: (F_out, 9 F_in + 1) against the image's nine shifted copies and a row of ones
+        self._mid = [np.ascontiguousarray(np.concatenate([wt.transpose(0, 2, 3, 1).reshape(wt.shape[0], -1),
+                                                          bt[:, None]], axis=1)).astype(f)
+                     for wt, bt in convs[1:-1]]
+        # last layer (one channel), the policy's output scale folded in: (9, F), read at each actuator
+        w3, b3 = convs[-1]
+        self._w_last = np.ascontiguousarray((w3[0] * self.scale).reshape(w3.shape[1], 9).T).astype(f)
+        self._b_last = f(b3[0] * self.scale)
+        self._last_gather = (np.arange(9)[:, None] * self._P + self._pos[None, :] + shifts[:, None])
+        self._left = np.ascontiguousarray(a["proj_left"], dtype=f)
+        self._right = np.ascontiguousarray(a["proj_right"], dtype=f)
+        if self.reconstructor is not None:
+            self.reconstructor = np.ascontiguousarray(self.reconstructor, dtype=f)
+        widths = [w1.shape[0]] + [wt.shape[0] for wt, _ in convs[1:-1]]
+        L, P = self._L, self._P
+        self._obs_ring = np.zeros((9 * k, L), f)  # row o*k + slot: shift o of the frame in that slot
+        self._act_ring = np.zeros((9 * m, L), f)
+        self._images = [np.zeros((c, P), f) for c in widths]  # each hidden layer's padded output
+        self._cols = [np.ones((9 * c + 1, L), f) for c in widths[:-1]]  # im2col of the middle layers' inputs
+        self._partial = np.zeros((widths[0], L), f)
+        self._tmp = [np.zeros((c, L), f) for c in widths]
+        self._new = np.zeros((9, L), f)
+        self._vec = np.zeros(n + 1, f)  # the newest observation, a zero after it
+        self._inc = np.zeros(n + 1, f)  # the newest action, a zero after it
+        self._last = np.zeros((9, P), f)
+        self._taps = np.zeros((9, n), f)
+        self._mode = np.zeros(self._left.shape[1], f)
+        self._v = np.zeros(n, f)
+        self._gv = np.zeros(n, f)
+
+    # ---- the frame ----------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Zero histories (the start of a run)."""
+        self._obs_ring[:] = 0
+        self._act_ring[:] = 0
+        self._p, self._q = self.k - 1, self.m - 1  # ring slots of the newest observation and action
+        self._pending = False
+        self._prepared = False
+
+    def _commit(self) -> None:
+        """Write the last finished frame's observation and action into the rings."""
+        if self._pending:
+            self._obs_ring[self._p::self.k] = self._new
+            self._q = (self._q + 1) % self.m
+            np.take(self._inc, self._gather, out=self._new)
+            self._act_ring[self._q::self.m] = self._new
+            self._pending = False
+
+    def prepare(self) -> None:
+        """The part of the next frame that the next signals do not change: call it after the command is sent."""
+        self._commit()
+        p_next = (self._p + 1) % self.k
+        np.matmul(self._w_obs[p_next], self._obs_ring, out=self._partial)
+        np.matmul(self._w_act[self._q], self._act_ring, out=self._tmp[0])
+        self._partial += self._tmp[0]
+        self._partial += self._b1
+        self._prepared = True
+
+    def finish(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The frame's latency: signals (or observation) in, increment out (into ``out`` if given)."""
+        if not self._prepared:
+            self.prepare()
+        x = np.asarray(x, dtype=np.float32)
+        if x.shape != self._x_shape:
+            raise ValueError(f"x: expected shape {self._x_shape}, got {x.shape}")
+        o = self._vec[:-1]
+        if self.reconstructor is not None:
+            np.matmul(self.reconstructor, x, out=o)
+        else:
+            o[:] = x
+        np.take(self._vec, self._gather, out=self._new)
+        q0, L = self._q0, self._L
+        img = self._images[0]
+        y = img[:, q0:q0 + L]
+        np.matmul(self._w_new, self._new, out=self._tmp[0])
+        np.add(self._partial, self._tmp[0], out=y)
+        self._activate(y, self._tmp[0])
+        for i, weights in enumerate(self._mid):
+            cols, c = self._cols[i], img.shape[0]
+            for j, s in enumerate(self._shifts):
+                cols[j * c:(j + 1) * c] = img[:, q0 + s:q0 + s + L]
+            img = self._images[i + 1]
+            y = img[:, q0:q0 + L]
+            np.matmul(weights, cols, out=y)
+            self._activate(y, self._tmp[i + 1])
+        np.matmul(self._w_last, img, out=self._last)
+        np.take(self._last, self._last_gather, out=self._taps)
+        np.add.reduce(self._taps, axis=0, out=self._v)
+        self._v += self._b_last
+        np.multiply(o, self.base_gain, out=self._gv)
+        self._v += self._gv  # the integrator term on the newest observation
+        inc = self._inc[:-1]
+        np.matmul(self._v, self._left, out=self._mode)
+        np.matmul(self._mode, self._right, out=inc)
+        if self.complement:
+            np.subtract(self._v, inc, out=inc)
+        self._p = (self._p + 1) % self.k
+        self._pending, self._prepared = True, False
+        if out is None:
+            return inc.copy()
+        out[:] = inc
+        return out
+
+    def _activate(self, y: np.ndarray, tmp: np.ndarray) -> None:
+        np.multiply(y, self.slope, out=tmp)
+        np.maximum(y, tmp, out=y)
+        y[:, self._junk] = 0  # pad columns: the next layer reads them as the image's border
+
+    def step(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`prepare` (if not done yet) and :meth:`finish`."""
+        return self.finish(x, out)
+
+    # ---- the state as images ------------------------------------------------------------------------------------
+    def histories(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last ``k`` observations and ``m`` actions as ``(k, ny, nx)``, ``(m, ny, nx)`` images, oldest first,
+        in the command unit (what the exported steps take and return)."""
+        self._commit()
+        return (self._ring_images(self._obs_ring, self.k, self._p), self._ring_images(self._act_ring, self.m, self._q))
+
+    def set_histories(self, obs: np.ndarray, act: np.ndarray) -> None:
+        """Start from these histories (oldest first; cells off the active actuators are taken as zero)."""
+        self.reset()
+        for ring, images, depth, name in ((self._obs_ring, obs, self.k, "obs"), (self._act_ring, act, self.m, "act")):
+            images = np.asarray(images, dtype=np.float32)
+            if images.shape != (depth, *self.grid_shape):
+                raise ValueError(f"{name}: expected shape {(depth, *self.grid_shape)}, got {images.shape}")
+            vec = np.zeros(self.n_actuators + 1, np.float32)
+            for i in range(depth):  # channel i (oldest first) in slot i: the newest in slot depth-1
+                vec[:-1] = images[i].reshape(-1)[self.index]
+                ring[i::depth] = vec[self._gather]
+
+    def _ring_images(self, ring: np.ndarray, depth: int, newest: int) -> np.ndarray:
+        center = ring[4 * depth:5 * depth]  # shift (0, 0) of every slot: the image itself on the padded rows
+        order = [(newest + 1 + i) % depth for i in range(depth)]
+        out = np.zeros((depth, self.grid_shape[0] * self.grid_shape[1]), np.float32)
+        out[:, self.index] = center[order][:, self._pos - self._q0]
+        return out.reshape(depth, *self.grid_shape)
+
+    # ---- files --------------------------------------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The fields this step was built from (what :meth:`save` writes)."""
+        return dict(self._arrays)
+
+    def save(self, path: str | Path) -> None:
+        """Write the step file (``np.savez``, no pickle) to ``path`` as it is given."""
+        with open(path, "wb") as f:
+            np.savez(f, **self._arrays)  # type: ignore[arg-type]
+
+    @classmethod
+    def load(cls, path: str | Path) -> NumpyStep:
+        """Read a step file written by :meth:`save` (or ``po4ao export --format npz``)."""
+        arrays = read_npz(path, StepFileError, max_bytes=MAX_STEP_BYTES, kinds={"format": "U"}, what="step file")
+        return cls(arrays, str(path))
+
+
+def _layers(a: dict[str, np.ndarray]) -> int:
+    n = 0
+    while f"conv{n}_weight" in a:
+        n += 1
+    return n
+
+
+def _checked(arrays: dict[str, Any], source: str) -> dict[str, np.ndarray]:
+    """The arrays as numpy, every shape checked against the others; :class:`StepFileError` names the field."""
+
+    def fail(field: str, why: str) -> StepFileError:
+        return StepFileError(f"{source}: {field}: {why}")
+
+    a: dict[str, np.ndarray] = {}
+    for name, value in arrays.items():
+        try:
+            a[name] = np.asarray(value)
+        except (TypeError, ValueError):
+            raise fail(name, "is not an array") from None
+        if name != "format" and (a[name].dtype.kind not in REAL_KINDS or a[name].dtype.fields is not None):
+            raise fail(name, f"must be a real array, got dtype {a[name].dtype}")
+    fmt = a.get("format")
+    if fmt is None or fmt.shape != () or str(fmt) != FORMAT:
+        raise fail("format", f"must be {FORMAT!r}, got {str(fmt)[:40] if fmt is not None else 'none'}")
+    for name in (*_SCALARS, "grid_shape", "index", "proj_left", "proj_right", "conv0_weight"):
+        if name not in a:
+            raise fail(name, "missing")
+    for name in _SCALARS:
+        if a[name].shape != () or a[name].dtype.kind not in "biuf" or not math.isfinite(float(a[name])):
+            raise fail(name, f"must be a finite number, got {str(a[name])[:40]}")
+    for name, value in a.items():
+        if value.dtype.kind in "iufb" and value.size and not np.all(np.isfinite(value)):
+            raise fail(name, "holds NaN or infinite values")
+    k, m = int(a["k"]), int(a["m"])
+    if not (k >= 1 and m >= 1 and k == float(a["k"]) and m == float(a["m"])):
+        raise fail("k, m", f"must be whole numbers >= 1, got {a['k']}, {a['m']}")
+    if not float(a["scale"]) > 0:
+        raise fail("scale", f"must be > 0, got {float(a['scale'])}")
+    shape = a["grid_shape"]
+    if shape.shape != (2,) or shape.dtype.kind not in "iu" or shape.min() < 1 or shape.max() > MAX_GRID:
+        raise fail("grid_shape", f"must be two whole numbers from 1 to {MAX_GRID}, got {shape.tolist()[:4]}")
+    cells = int(shape[0]) * int(shape[1])
+    index = a["index"]
+    if index.ndim != 1 or index.dtype.kind not in "iu" or index.size < 1 or index.min() < 0 or index.max() >= cells \
+            or np.unique(index).size != index.size:
+        raise fail("index", f"must be distinct cells of the {shape[0]}x{shape[1]} grid")
+    n = index.size
+    layers = _layers(a)
+    if layers < 2:
+        raise fail("conv1_weight", "missing: the policy has at least two layers")
+    width = k + m
+    for i in range(layers):
+        wt, bt = a[f"conv{i}_weight"], a.get(f"conv{i}_bias")
+        last = i == layers - 1
+        if wt.ndim != 4 or wt.shape[1] != width or wt.shape[2:] != (3, 3) or (last and wt.shape[0] != 1):
+            raise fail(f"conv{i}_weight", f"expected ({'1' if last else 'F'}, {width}, 3, 3), got {wt.shape}")
+        if bt is None or bt.shape != (wt.shape[0],):
+            raise fail(f"conv{i}_bias", f"expected ({wt.shape[0]},), got {None if bt is None else bt.shape}")
+        width = wt.shape[0]
+    left, right = a["proj_left"], a["proj_right"]
+    if left.ndim != 2 or left.shape[0] != n or right.shape != (left.shape[1], n):
+        raise fail("proj_left, proj_right", f"expected ({n}, w) and (w, {n}), got {left.shape}, {right.shape}")
+    rec = a.get("reconstructor")
+    if rec is not None and (rec.ndim != 2 or rec.shape[0] != n or rec.shape[1] < 1):
+        raise fail("reconstructor", f"expected ({n}, n_signals), got {rec.shape}")
+    return a
