@@ -1,33 +1,35 @@
-"""What every command of the command line shares: the user error, the output claim, the common arguments, the
-bounds on counts and the checks made before any work. Imported by :mod:`po4ao.cli` and :mod:`po4ao.cli.rtc`."""
+"""What every command of the command line shares: the user error, the output claim_output, the common arguments, the
+bounds on counts and the checks made before any work. Imported by every command's module."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from po4ao.errors import UserError
-from po4ao.infra.io import atomic_write_text, claim, probe_writable
+from po4ao.infra.io import atomic_write_text, check_output_dir, claim, printable, probe_writable
 
 
 class CLIError(UserError):
     """A user error: printed as one line, exit code 2."""
 
 
-_CLAIMS = ExitStack()
-"""The outputs this command holds (:func:`_claim`), released when :func:`main` returns."""
+CLAIMS = ExitStack()
+"""The outputs this command holds (:func:`claim_output`), released when :func:`main` returns."""
 
 
-def _claim(out: Path) -> None:
+def claim_output(out: Path) -> None:
     """Claim ``out`` for the rest of the command: another po4ao command writing there is refused in one line (a
-    killed one's claim dies with it)."""
-    _CLAIMS.enter_context(claim(out, CLIError))
+    killed one's claim_output dies with it)."""
+    CLAIMS.enter_context(claim(out, CLIError))
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="small", help="built-in preset (see `po4ao presets`); default: small")
     p.add_argument("--config", default=None, metavar="FILE.yaml", help="YAML file of overrides, by section")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
@@ -37,14 +39,14 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (``po4ao: error: ...``) and exit 2, like every other user error."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"po4ao: error: {message}\n")
 
 
-def _seed(text: str) -> int:
+def seed_arg(text: str) -> int:
     try:
         value = int(text)
     except ValueError:  # also an integer of thousands of digits
@@ -58,7 +60,7 @@ MAX_FRAMES = 10**8
 """The most frames one command runs (28 hours of a 1 kHz loop; days of simulation on a CPU)."""
 
 
-def _positive(name: str, value: int | None, high: int = MAX_FRAMES) -> None:
+def check_positive(name: str, value: int | None, high: int = MAX_FRAMES) -> None:
     if value is not None and not 1 <= value <= high:
         raise CLIError(f"--{name}: must be in [1, {high}], got {str(value)[:40]}")
 
@@ -69,7 +71,7 @@ MAX_WORKERS = 64
 """The most ``--workers`` (processes, or tasks of a local Ray instance) an experiment runs at once."""
 
 
-def _seeds(seeds: list[int]) -> list[int]:
+def check_seeds(seeds: list[int]) -> list[int]:
     """``--seeds``, refused when there are more than :data:`MAX_SEEDS` or one is named twice."""
     if len(seeds) > MAX_SEEDS:
         raise CLIError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
@@ -79,7 +81,7 @@ def _seeds(seeds: list[int]) -> list[int]:
     return list(seeds)
 
 
-def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ignore[no-untyped-def]
+def preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ignore[no-untyped-def]
     """What can be checked before any expensive step: memory for this bench and these frames, the cache folder and
     the calibration file (writable if it is to be built)."""
     from po4ao.config.schema import check_memory
@@ -98,7 +100,7 @@ def _preflight(cfg, cache_dir: str | None, frames: int = 0) -> None:  # type: ig
     check_cache(cfg, cache_dir)
 
 
-def _writable(out: Path) -> None:
+def check_writable(out: Path) -> None:
     """Prove ``out`` (a folder written in place, as training's) writable before any work, without creating it: the
     work creates it, after its own checks, so a command refused on the way leaves no empty folder behind."""
     import tempfile
@@ -111,7 +113,7 @@ def _writable(out: Path) -> None:
         raise CLIError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
 
 
-def _episodes(frames: int | None, default_episodes: int, episode_frames: int) -> int:
+def episodes_for(frames: int | None, default_episodes: int, episode_frames: int) -> int:
     """Whole episodes in ``--frames`` (``default_episodes`` when not given); at least one."""
     frames = frames if frames is not None else default_episodes * episode_frames
     if frames < episode_frames:
@@ -119,7 +121,7 @@ def _episodes(frames: int | None, default_episodes: int, episode_frames: int) ->
     return frames // episode_frames
 
 
-def _load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
+def load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
     """The config of ``args``; ``protocol``: an experiment's own overrides, before the user's (which win)."""
     from po4ao.config import load_config
     from po4ao.infra.threads import apply_threads
@@ -129,11 +131,11 @@ def _load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
     return cfg
 
 
-def _write_summary(path: Path, summary: dict) -> None:
+def write_summary(path: Path, summary: dict) -> None:
     atomic_write_text(path, json.dumps(summary, indent=2, allow_nan=True))
 
 
-def _need_aotpy() -> None:
+def need_aotpy() -> None:
     """``--telemetry``: the aot extra is installed (checked before any work)."""
     from po4ao.run.telemetry import EXTRA
 
@@ -143,10 +145,10 @@ def _need_aotpy() -> None:
         raise CLIError(f"--telemetry: AOT files need the aotpy package ({EXTRA})") from None
 
 
-def _aot_file(text: str, made: Path | None = None) -> Path:
+def aot_file(text: str, made: Path | None = None) -> Path:
     """``--telemetry FILE``: the aot extra installed, FILE a file (not a folder) in a folder that exists or is
     ``made`` by the command itself (checked before any work)."""
-    _need_aotpy()
+    need_aotpy()
     path = Path(text)
     if not text.strip() or (path.exists() and not path.is_file()):
         raise CLIError(f"--telemetry {text!r}: name the file to write")
@@ -154,3 +156,110 @@ def _aot_file(text: str, made: Path | None = None) -> Path:
         raise CLIError(f"--telemetry {path}: the folder {path.parent} does not exist")
     probe_writable(path, "--telemetry", CLIError, folder=False)  # refused now, not after the whole run
     return path
+
+
+def check_devices(cfg: Any) -> None:
+    """Refuse, before any work, a training or inference device this machine lacks (one line naming the field)."""
+    from po4ao.infra.devices import inference_device, resolve_device
+
+    inference_device(cfg.po4ao.inference_device, resolve_device(cfg.po4ao.device))
+
+
+def print_summary(s: dict) -> None:
+    print(f"PO4AO on {s['preset']}: {s['episodes']} episodes ({s['frames']} frames), integrator gain {s['gain']:.2f}, "
+          f"{s['train_seconds_per_episode']:.2f} s training per episode"
+          + (f", concurrent (time scale {s['time_scale']:g})" if s.get("training_mode") == "concurrent" else ""))
+    if "reward_ratio" in s:
+        cg = s["contrast_gain"]
+        print(f"  residual RMS: integrator {s['residual_rms_nm_integrator']:.1f} nm, PO4AO {s['residual_rms_nm']:.1f} nm,"
+              f" reference {s['residual_rms_nm_ideal']:.1f} nm")
+        print(f"  Strehl: integrator {s['strehl_integrator']:.4f}, PO4AO {s['strehl_po4ao']:.4f}, "
+              f"reference {s['strehl_ideal']:.4f}")
+        print(f"  reward ratio (integrator/PO4AO residual power) {s['reward_ratio']:.2f}; contrast gain "
+              + ", ".join(f"{k}: {'n/a' if v is None else format(v, '.2f')}" for k, v in cg.items()))
+        band = s.get("contrast_gain_range")
+        if band and band["min"] is not None:
+            print(f"  per-annulus contrast gain {band['min']:.1f}-{band['max']:.1f}x over "
+                  f"{band['from_lambda_over_d']:g}-{band['to_lambda_over_d']:g} lambda/D")
+    sv = s["supervisor"]
+    print(f"  supervisor: {sv['trips']} trips, {sv['fallback_frames_after_warmup']} frames on the integrator after "
+          f"warm-up, {sv.get('mirror_restores', 0)} mirror restores, {sv.get('recoveries', 0)} lost loops recovered "
+          f"({sv.get('recaptures', 0)} with modulation), {sv.get('frames_lost_after_handover', 0)} frames lost after "
+          f"the hand-over, {sv['rollbacks']} rollbacks; worst episode after warm-up "
+          f"{'n/a' if s['worst_episode_rms_ratio'] is None else format(s['worst_episode_rms_ratio'], '.2f')}x "
+          f"the integrator's residual")
+    print(f"  first episode beating the integrator: "
+          f"{'none' if s['frames_to_beat_integrator'] is None else str(s['frames_to_beat_integrator']) + ' frames'}")
+
+
+MAX_SERVED_FRAMES = 10**7
+
+
+def add_clock(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rate-hz", type=float, default=0.0, metavar="HZ",
+                   help="the bench's frame rate; 0 (default): lock-step, each frame waits for its command (as fast "
+                        "as both sides can); a command later than its frame boundary misses it and the mirror holds")
+
+
+def add_controller(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", choices=("integrator", "po4ao"), default="integrator")
+    p.add_argument("--gain", type=float, default=None, help="the integrator's gain (PO4AO's base and fallback), in "
+                                                            "(0, 2] (default: loop.gain of the configuration)")
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="po4ao: run this training's deployed policy under its supervisor, without training (default: "
+                        "train from scratch beside the loop, in a learner process)")
+    p.add_argument("--seed", type=seed_arg, default=0)
+
+
+def run_target(args: argparse.Namespace, cfg: Any, kind: str) -> Path:
+    from po4ao.run.rollout import run_dir
+
+    target = run_dir(args.out, cfg.preset, kind, args.seed)
+    check_output_dir(target, error=CLIError)
+    claim_output(target)
+    return target
+
+
+def check_rate_and_gain(args: argparse.Namespace, cfg: Any) -> float:
+    from po4ao.rtc.streams import check_prefix
+
+    if getattr(args, "streams", None) is not None:
+        check_prefix(args.streams)
+    high = 10**7
+    check_positive("frames", args.frames, MAX_SERVED_FRAMES)
+    for name in ("rate_hz", "timeout", "connect_timeout"):
+        value = getattr(args, name, None)
+        if value is not None and not (0 <= value <= (1e5 if name == "rate_hz" else high) and math.isfinite(value)):
+            raise CLIError(f"--{name.replace('_', '-')}: out of range, got {value:g}")
+    for name in ("timeout", "connect_timeout"):
+        if getattr(args, name, 1) == 0:
+            raise CLIError(f"--{name.replace('_', '-')}: must be positive")
+    gain = getattr(args, "gain", None)
+    gain = cfg.loop.gain if gain is None else gain
+    if not 0 < gain <= 2:
+        raise CLIError(f"--gain: must be in (0, 2], got {gain:g}")
+    checkpoint = getattr(args, "checkpoint", None)
+    if checkpoint is not None and args.controller != "po4ao":
+        raise CLIError("--checkpoint: only with --controller po4ao")
+    return float(gain)
+
+
+def say(quiet: bool) -> Callable[[str], None]:
+    return (lambda _m: None) if quiet else (lambda m: print(f"po4ao: {printable(m)}", flush=True))
+
+
+def print_timing(r: dict[str, Any]) -> None:
+    lat = r["latency_ms"]
+    if lat["median"] is not None:
+        print(f"loop latency: median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, worst {lat['worst']:.3f} ms "
+              f"({r['clock']}, {r['achieved_rate_hz']:.1f} frames/s achieved)")
+    per = r["jitter"]["period_ms"]
+    if per["median"] is not None:
+        print(f"frame period: median {per['median']:.3f} ms, std {r['jitter']['period_std_ms']:.3f} ms, worst "
+              f"{per['worst']:.3f} ms; missed frames {r['missed_frames']} ({100 * r['missed_fraction']:.2f} %), "
+              f"bench overruns {r['overruns']}")
+    for e in r["events"]:
+        print(f"  frame {e['frame']}: {e['event']}")
+    if r.get("residual_rms_nm") is not None:
+        print(f"true residual (reports only): {r['residual_rms_nm']:.1f} nm RMS over the run, "
+              f"{r['residual_rms_nm_last_quarter']:.1f} nm over its last quarter")
