@@ -73,9 +73,7 @@ def final_evaluation(out: Path, env: Any, cfg: Any, integrator: bool = False) ->
     ``integrator`` the tuned integrator on the same."""
     state = resume_state(read_training(out), env.model)
     seed = state.seed + cfg.eval.seed_offset
-    env.reset(seed=seed)
-    sup = deployed_supervisor(state, env.model)
-    sup.initial_command = env.to_grid(env.loop.command)
+    sup = deployed_supervisor(state, env.model)  # evaluate starts it from the mirror's command
     out_: dict[str, Any] = {}
     for name, ctrl in (("po4ao", sup), ("integrator", Integrator(state.gain)))[: 2 if integrator else 1]:
         s = summarise(evaluate(env.loop, ctrl, seed, cfg.eval.frames, cfg.eval.settle_frames, state.gain), env.loop)
@@ -133,7 +131,7 @@ def main() -> None:
         result["runs"][str(seed)] = runs
         t1 = time.perf_counter()
         out = SCRATCH / f"{args.preset}_scratch_{seed}"
-        scratch = run_training(cfg, seed, W + N, out, evaluate=False, env=env)
+        scratch = run_training(cfg, seed, W + N, out, evaluate=False, loop=env.loop)
         ev = final_evaluation(out, env, cfg, integrator=True)
         runs["scratch"] = {**brief(scratch), "fresh_warmup_frames": W * T, "telemetry_frames": 0,
                            "residual_rms_nm": ev["po4ao"]["residual_rms_nm"], "strehl": ev["po4ao"]["strehl"],
@@ -146,9 +144,9 @@ def main() -> None:
             t1 = time.perf_counter()
             out = SCRATCH / f"{args.preset}_pretrained_{name}_{seed}"
             pre = pretrain_command(cfg, files[name], out, seed=seed, warmup_episodes=args.warmup_left,
-                                   gain=scratch["gain"], env=env)
+                                   gain=scratch["gain"], loop=env.loop)
             saved = read_training(out)
-            summary = run_training(saved.cfg, seed, args.warmup_left + N, out, saved=saved, evaluate=False, env=env)
+            summary = run_training(saved.cfg, seed, args.warmup_left + N, out, saved=saved, evaluate=False, loop=env.loop)
             ev = final_evaluation(out, env, saved.cfg)["po4ao"]
             runs[f"pretrained_{name}"] = {
                 **brief(summary), "fresh_warmup_frames": args.warmup_left * T, "telemetry_frames": pre["frames"],

@@ -153,7 +153,7 @@ def test_the_deployed_policy_is_the_one_that_drove_the_best_episode(trained):
             p.mul_(-40.0)
     newest = state.learner.snapshot()
     assert any(not torch.equal(newest.weights[k], w) for k, w in state.deployed().weights.items())
-    evaluation, _ = final_evaluation(state, env, cfg, 100, False)
+    evaluation, _ = final_evaluation(state, env.loop, cfg, 100, False)
     po, it = evaluation["po4ao"], evaluation["integrator"]
     assert not po["supervisor"]["trips"] and po["residual_rms_nm"] < it["residual_rms_nm"], (po, it)
 

@@ -453,7 +453,7 @@ def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episo
         "po4ao.warmup_episodes=3", "po4ao.handover_dynamics_iterations=60", "po4ao.handover_policy_iterations=30",
         "eval.gain_candidates=[0.4,0.6,0.8]", "eval.gain_search_frames=120"])
     env = saturable_tiny
-    ctl, _ = new_controller(cfg, env, 3, False)
+    ctl, _ = new_controller(cfg, env.loop, 3, False)
     agent, push = ctl.supervisor.primary, 100.0 * env.to_grid(_mix(env))
     fault = {"left": None}
     propose = agent.propose
@@ -468,8 +468,8 @@ def test_a_training_whose_policy_drives_the_mirror_to_the_stroke_keeps_its_episo
         return action
 
     agent.propose = pushing
-    train_segment(ctl, env, cfg, 8)
-    s = build_summary(ctl.state, cfg, env, None, 0)["supervisor"]
+    train_segment(ctl, env.loop, cfg, 8)
+    s = build_summary(ctl.state, cfg, env.loop, None, 0)["supervisor"]
     assert fault["left"] is not None, "the policy never earned the loop"
     assert any("trip (stroke)" in e["event"] for e in s["events"]), s["events"]
     worst = s["worst_episode_after_handover"]

@@ -220,13 +220,13 @@ def test_pretrain_command_writes_a_checkpoint_that_training_resumes(recorded, ti
 
     cfg = replace(tiny_cfg, po4ao=_short(tiny_cfg.po4ao))
     path = write_aot(recorded[0], tmp_path / "integrator.fits")
-    summary = pretrain_command(cfg, path, tmp_path / "run", seed=0, warmup_episodes=1, env=tiny_env)
+    summary = pretrain_command(cfg, path, tmp_path / "run", seed=0, warmup_episodes=1, loop=tiny_env.loop)
     assert summary["gain"] == GAIN and summary["episodes"] == 4 and summary["warmup_episodes_left"] == 1
     saved = read_training(tmp_path / "run")
     assert saved.cfg.po4ao.warmup_episodes == 1
     state = resume_state(saved, tiny_env.model)
     assert len(state.buffer) == 4 and state.learner.scale > 0 and state.episodes_done == 0
-    out = run_training(saved.cfg, 0, 1, tmp_path / "run", saved=saved, evaluate=False, env=tiny_env)
+    out = run_training(saved.cfg, 0, 1, tmp_path / "run", saved=saved, evaluate=False, loop=tiny_env.loop)
     assert out["episodes"] == 1
     assert resume_state(read_training(tmp_path / "run"), tiny_env.model).buffer.ids == [0, 1, 2, 3, 4]
 

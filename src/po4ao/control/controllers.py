@@ -55,6 +55,7 @@ class LoopController:
         self.action: np.ndarray = np.zeros(model.grid.shape, dtype=np.float32)
         """The law's last increment ``a_t`` (grid image, command units), before the command stage."""
         self._recapture = False
+        self._told = getattr(law, "commanded", None)
 
     @property
     def command(self) -> np.ndarray:
@@ -124,6 +125,8 @@ class LoopController:
             raise DivergedLaw(f"{self.name}: its increment holds NaN or infinite values (a diverged law?); nothing "
                               "sent, the command stays")
         command = self.stage.apply(increment)
+        if self._told is not None:  # a law that follows the mirror (the EOF's command track) hears what was sent
+            self._told(grid.to_image(command))
         self._recapture = self.modulation_request
         return command
 

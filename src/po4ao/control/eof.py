@@ -195,6 +195,10 @@ class EOFLaw:
         self.track.push(delta)
         return self.basis.image(delta)
 
+    def commanded(self, command: np.ndarray) -> None:
+        """The command the stage sent after :meth:`act` (grid image): the track follows it (with the stroke's clip)."""
+        self.track.sent(self.basis.coefficients(command))
+
     def describe(self) -> dict:
         return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
                 "predictive_gain": self.predictive_gain, "bootstrap_frames": self.bootstrap_frames,

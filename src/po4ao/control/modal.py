@@ -64,8 +64,9 @@ def radial_orders(n_modes: int) -> np.ndarray:
 
 
 class CommandTrack:
-    """The KL coefficients of the last ``delay`` mirror commands, followed from the actions as the
-    environment applies them (``v <- leak * v + a``; clipping at the stroke is not followed).
+    """The KL coefficients of the last ``delay`` mirror commands, followed from the actions as the command stage
+    applies them (``v <- leak * v + a``), or, where the law is told the command sent (:meth:`sent`, through
+    :class:`~po4ao.control.controllers.LoopController`), that command itself, its clip at the stroke included.
 
     With it, the pseudo-open-loop (POL) coefficients of the turbulence seen in frame t are
     ``p_t = c(o_t) + c(v)`` of the command applied in that frame, ``delay - 1`` actions before the latest.
@@ -94,4 +95,10 @@ class CommandTrack:
         return obs_coefficients + self.applied
 
     def push(self, action_coefficients: np.ndarray) -> None:
+        """The command an increment makes, as the command stage would (``v <- leak v + a``, without the clip)."""
         self._cmds.append(self.leak * self._cmds[-1] + action_coefficients)
+
+    def sent(self, command_coefficients: np.ndarray) -> None:
+        """The command actually sent for the last increment pushed (its leak and its clip at the stroke included),
+        in place of what :meth:`push` derived: the track then follows the mirror, not a model of it."""
+        self._cmds[-1] = np.asarray(command_coefficients, dtype=np.float64)

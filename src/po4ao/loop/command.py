@@ -12,6 +12,12 @@ import numpy as np
 from po4ao.loop.model import LoopModel
 
 
+def next_command(previous: np.ndarray, increment: np.ndarray, leak: float, stroke: float) -> np.ndarray:
+    """``clip(leak v_{t-1} + a_t, -stroke, stroke)``: the one definition of the command's evolution, used by the
+    stage below and by the supervisor's memory of the mirror (which asks what a proposed increment would send)."""
+    return np.clip(leak * previous + increment, -stroke, stroke)
+
+
 class CommandStage:
     """Holds the command last sent and applies the leak and the stroke to each increment."""
 
@@ -38,5 +44,5 @@ class CommandStage:
     def apply(self, increment: np.ndarray) -> np.ndarray:
         """The next command for the increment ``a_t`` ((n_act,) in the model's unit); returns it (a copy)."""
         m = self.model
-        self._v = np.clip(m.leak * self._v + np.asarray(increment, dtype=np.float64), -m.stroke, m.stroke)
+        self._v = next_command(self._v, np.asarray(increment, dtype=np.float64), m.leak, m.stroke)
         return self._v.copy()

@@ -16,6 +16,7 @@ from collections import deque
 import numpy as np
 
 from po4ao.config import SupervisorConfig
+from po4ao.loop.command import next_command
 
 
 class CommandMemory:
@@ -53,7 +54,7 @@ class CommandMemory:
     def next_command(self, action: np.ndarray) -> np.ndarray:
         """The command ``action`` would make (leak, then the stroke's clip, as the command stage applies them)."""
         assert self.command is not None
-        return np.clip(self.leak * self.command + action, -self.stroke, self.stroke)
+        return next_command(self.command, action, self.leak, self.stroke)
 
     def advance(self, action: np.ndarray, index: int) -> None:
         """The command the mirror now holds after ``action`` was sent at frame ``index``."""
