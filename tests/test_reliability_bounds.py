@@ -132,6 +132,60 @@ def test_every_numeric_field_refuses_edge_values_naming_itself(name, tp, is_tupl
         assert not loaded or (label == "1e-300" and zero_ok), f"dict {name}={label} was accepted"
 
 
+def _declared(cls=Config, prefix=""):
+    """(dotted name, Bounds) of every field whose bounds are declared beside it (``schema.bounded``)."""
+    out = []
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += _declared(tp, f"{prefix}{f.name}.")
+        elif "bounds" in f.metadata:
+            out.append((f"{prefix}{f.name}", f.metadata["bounds"]))
+    return out
+
+
+DECLARED = _declared()
+
+
+def _outside(bounds, integer):
+    """Values the declared bounds refuse: just past each end (the end itself where it is open), a wrong choice."""
+    if bounds.choices is not None:
+        return ["not-a-choice", bounds.choices[0].upper() + "x"]
+    values = []
+    for end, is_open, step in ((bounds.low, bounds.low_open, -1), (bounds.high, bounds.high_open, 1)):
+        if end is None:
+            continue
+        past = end if is_open else end + step * (1 if integer else max(abs(end) * 1e-6, 1e-9))
+        if not (bounds.or_zero and past == 0):
+            values.append(past)
+    return values
+
+
+def test_the_declared_bounds_cover_the_single_field_ranges():
+    names = {n for n, _ in DECLARED}
+    assert len(DECLARED) >= 90 and {"po4ao.layers", "po4ao.warmup_noise", "loop.bootstrap", "wfs.kind",
+                                    "supervisor.trip_ratio", "threads.training"} <= names
+
+
+@pytest.mark.parametrize("name, bounds", DECLARED, ids=[n for n, _ in DECLARED])
+def test_every_declared_bound_is_what_the_validator_refuses(name, bounds):
+    """The one validator reads the bounds declared beside each field: a value past either end (or the open end
+    itself, or a string outside the choices) is one ConfigError naming the field and the range it states."""
+    integer = typing.get_type_hints(_section(name))[name.rsplit(".", 1)[1]] is int
+    for value in _outside(bounds, integer):
+        with pytest.raises(ConfigError) as info:
+            config_from_dict(_merged(name, value))
+        msg = str(info.value)
+        assert msg.startswith(f"{name}:") and bounds.describe() in msg, msg
+
+
+def _section(name):
+    cls = Config
+    for part in name.split(".")[:-1]:
+        cls = typing.get_type_hints(cls)[part]
+    return cls
+
+
 def _yaml_value(name, is_tuple, text):
     """``{field: text}`` nested below the section, as YAML flow text."""
     parts = name.split(".")[1:]

@@ -351,7 +351,7 @@ def export_checkpoint(checkpoint_dir: str | Path | SavedTraining, out: str | Pat
                       model: LoopModel | str | Path | None = None, cache_dir: str | Path | None = None,
                       input: str = "signals") -> ExportResult:
     """Export the deployed policy (:meth:`TrainingState.deployed`) of the training saved in ``checkpoint_dir`` (a
-    run folder or its ``checkpoint/``, or the checkpoint already read with :func:`~po4ao.control.po4ao.read_training`).
+    run folder or its ``checkpoint/``, or the checkpoint already read with :func:`~po4ao.control.po4ao.checkpoint.read_training`).
 
     ``model``: the loop it runs on (a :class:`LoopModel` or its file, :meth:`LoopModel.load`), which must be the
     one it was trained on; None rebuilds our simulated bench's from the checkpoint's config (calibration cache in
