@@ -13,7 +13,7 @@ from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "src" / "po4ao"
-ENTRY_POINTS = {"po4ao", "po4ao.__main__"}
+ENTRY_POINTS = {"po4ao", "po4ao.__main__", "po4ao.cli.__main__"}
 
 
 def _name(path: Path) -> str:

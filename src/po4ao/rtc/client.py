@@ -21,7 +21,7 @@ from po4ao.control.controllers import LoopController
 from po4ao.loop import LoopModel
 from po4ao.rtc import streams as st
 from po4ao.rtc.server import END_OF_RUN
-from po4ao.run.frames import Frame, run_frames
+from po4ao.run.frames import run_frames
 
 
 class BenchLost(RuntimeError):
@@ -151,22 +151,19 @@ def control(loop: SharedMemoryLoop, controller: LoopController, max_frames: int 
             on_frame: Callable[[int], None] | None = None) -> ControlRecord:
     """Close the loop until the bench finishes (or is lost, or ``max_frames`` frames): an RTC's main loop, the one
     frame path (:func:`po4ao.run.frames.run_frames`). A lost bench ends the run with :attr:`ControlRecord.lost` set, not
-    an exception. ``on_frame(frame)``: after each frame, with the bench frame it answered."""
+    an exception. ``on_frame(frame)``: as each command is about to be sent, with the bench frame it answers."""
     rec = ControlRecord()
-    answered = [loop.frame]
 
-    def note(f: Frame) -> None:
-        rec.compute_s.append(f.compute_s)
-        rec.frames.append(answered[0])
+    def sending(command: np.ndarray, compute_s: float) -> None:  # loop.frame: the frame whose signals it answers
+        rec.compute_s.append(compute_s)
+        rec.frames.append(loop.frame)
         if on_frame is not None:
-            on_frame(answered[0])
-        answered[0] = loop.frame
+            on_frame(loop.frame)
 
     try:
         signals = loop.reset()
         controller.reset(loop.command)
-        answered[0] = loop.frame
-        run_frames(loop, controller, max_frames if max_frames is not None else 2**62, signals, hook=note)
+        run_frames(loop, controller, max_frames if max_frames is not None else 2**62, signals, sending=sending)
         rec.ended = f"stopped after {len(rec.frames)} frames"
     except BenchFinished as end:
         rec.ended = str(end)

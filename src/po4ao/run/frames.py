@@ -74,9 +74,11 @@ class Truth:
 
 def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: np.ndarray, *,
                hook: FrameHook | None = None, truth: Truth | None = None, progress: bool = False,
-               desc: str = "", stop: Callable[[Frame], bool] | None = None) -> np.ndarray:
+               desc: str = "", stop: Callable[[Frame], bool] | None = None,
+               sending: Callable[[np.ndarray, float], None] | None = None) -> np.ndarray:
     """Run up to ``frames`` frames from ``signals`` (the last ones the loop returned) and return the last signals.
-    ``stop(frame)``: end the run after a frame (a trial that went unstable)."""
+    ``stop(frame)``: end the run after a frame (a trial that went unstable). ``sending(command, compute_s)``: called
+    with each command just before it is sent (what an RTC logs as it sends; a loop may end in its ``step``)."""
     switch = loop if isinstance(loop, Modulation) and controller.model.recapture_reconstructor is not None else None
     clock = time.perf_counter
     t0 = clock()
@@ -88,6 +90,8 @@ def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: n
         t0 = clock()
         command = controller.step_observation(o)
         compute = reading + clock() - t0
+        if sending is not None:
+            sending(command, compute)
         if switch is not None and controller.modulation_request != switch.modulated:
             switch.set_modulated(controller.modulation_request)
         signals = loop.step(command)
