@@ -410,3 +410,24 @@ def test_an_episode_with_a_recapture_is_not_data_for_the_dynamics():
     algo.finish(obs)
     # the first has a recovery but the data set is empty: kept (and said so); the third is left out
     assert seen == [(0, True, 1), (1, True, 2), (2, False, 2), (3, True, 3)]
+
+
+def test_the_policy_objective_and_the_supervisor_measure_one_power():
+    """One power metric: PO4AO's objective (the trainer's ResidualPower) is the loop model's power, the one the
+    supervisor and the tuners measure, scaled to the metric's trace, with the same sparse operator above 256
+    actuators."""
+    import po4ao
+    from po4ao.control.po4ao.trainer import ResidualPower
+
+    n = 18  # 324 actuators: above SPARSE_FROM
+    xy = np.stack(np.unravel_index(np.arange(n * n), (n, n)), 1)
+    d2 = ((xy[:, None] - xy[None]) ** 2).sum(-1)
+    w = np.exp(-d2 / 0.8) * (d2 <= 4)  # the Gram matrix of local influence functions: banded
+    model = po4ao.LoopModel(grid=np.ones((n, n), bool), reconstructor=np.eye(n * n), modal_basis=np.eye(n * n),
+                            n_controlled=n * n, inner_product=w)
+    assert not isinstance(model.power_operator, np.ndarray)  # applied as a sparse matrix
+    power = ResidualPower(torch.tensor(model.grid.index), n * n, model.metric(), torch.device("cpu"))
+    o = np.random.default_rng(0).normal(size=(4, n * n))
+    got = power(torch.tensor(model.grid.to_image(o)))
+    want = model.power(o) * (n * n / np.trace(w)) / (n * n)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-4)

@@ -69,6 +69,24 @@ def _number(value: Any, name: str, low: float, high: float, integer: bool = Fals
     return v
 
 
+SPARSE_FROM = 256
+"""Above this many actuators a metric that is mostly zeros is applied as a sparse matrix."""
+
+
+def power_operator(w: np.ndarray) -> Any:
+    """A metric ``W`` (n_act, n_act) as the cheapest operator to apply: a scipy CSR matrix where it is large and
+    sparse (the Gram matrix of local influence functions has about a hundred non-zeros a row: the ELT's costs 1e6
+    products instead of 1e8), else the dense array. The one rule for every residual power of the package: the
+    tuners' and the supervisor's (:meth:`LoopModel.power`) and PO4AO's objective (its trainer)."""
+    if w.shape[0] > SPARSE_FROM:
+        import scipy.sparse as sp
+
+        cut = np.abs(w) > 1e-12 * float(np.abs(w).max())
+        if cut.mean() < 0.2:
+            return sp.csr_matrix(np.where(cut, w, 0.0))
+    return w
+
+
 @dataclass(frozen=True, eq=False)
 class LoopModel:
     """The calibration and timing of one AO loop (see the module's conventions for signs and units)."""
@@ -206,18 +224,8 @@ class LoopModel:
 
     @cached_property
     def power_operator(self) -> Any:
-        """:attr:`inner_product` as the cheapest operator to apply: a scipy CSR matrix where it is sparse (the Gram
-        matrix of local influence functions is), else the dense array; None when Euclidean."""
-        w = self.inner_product
-        if w is None:
-            return None
-        if w.shape[0] > 256:
-            import scipy.sparse as sp
-
-            cut = np.abs(w) > 1e-12 * float(np.abs(w).max())
-            if cut.mean() < 0.2:
-                return sp.csr_matrix(np.where(cut, w, 0.0))
-        return w
+        """:attr:`inner_product` as the cheapest operator to apply (:func:`power_operator`); None when Euclidean."""
+        return None if self.inner_product is None else power_operator(self.inner_product)
 
     def power(self, observation: np.ndarray) -> np.ndarray | float:
         """The residual power of observations ((..., n_act)): ``o^T W o`` in :attr:`inner_product` (Euclidean if

@@ -19,6 +19,7 @@ from po4ao.control.po4ao.agent import PolicySnapshot
 from po4ao.control.po4ao.buffer import EpisodeBuffer
 from po4ao.control.po4ao.models import DynamicsEnsemble, KLProjection, Policy
 from po4ao.loop import ActuatorGrid, ProjectionFactors
+from po4ao.loop.model import power_operator
 
 
 def shift_state(state: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, k: int) -> torch.Tensor:
@@ -32,27 +33,25 @@ class ResidualPower:
     """The power of a batch of images ``(B, ny, nx) -> (B,)``, normalised per actuator: ``v^T W v / n_act`` over the
     actuator vector ``v`` (``W`` the loop model's metric, trace ``n_act``), or ``||v||^2 / n_act`` (the paper's).
 
-    ``W`` is held dense up to 4096 actuators and as a sparse CSR tensor beyond (the Gram matrix of local influence
-    functions has about a hundred non-zeros a row, so the ELT's costs 1e6 products instead of 1e8)."""
+    ``W`` is held as the loop model holds it (:func:`po4ao.loop.model.power_operator`: a sparse CSR tensor where it
+    is large and sparse, else dense), so the policy minimises the power the supervisor and the tuners measure."""
 
     def __init__(self, index: torch.Tensor, n_active: int, metric: np.ndarray | None, device: torch.device) -> None:
         self.index = index.to(device)
         self.n_active = n_active
         self.w: torch.Tensor | None = None
         if metric is not None:
-            w = np.asarray(metric, dtype=np.float32)
-            if w.shape[0] > 4096:
+            op = power_operator(np.asarray(metric, dtype=np.float64))
+            if not isinstance(op, np.ndarray):
                 import warnings
 
-                import scipy.sparse as sp
-
-                m = sp.csr_matrix(np.where(np.abs(w) > 1e-7 * float(np.abs(w).max()), w, 0.0))
+                m = op.astype(np.float32)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", UserWarning)  # torch's sparse CSR is marked beta
                     self.w = torch.sparse_csr_tensor(torch.tensor(m.indptr), torch.tensor(m.indices),
                                                      torch.tensor(m.data), size=m.shape, device=device)
             else:
-                self.w = torch.tensor(w, device=device)
+                self.w = torch.tensor(op, dtype=torch.float32, device=device)
 
     def __call__(self, img: torch.Tensor) -> torch.Tensor:
         if self.w is None:
