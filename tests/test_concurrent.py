@@ -15,24 +15,26 @@ import torch
 from foreign_loop import ForeignLoop
 
 import po4ao
-from po4ao.config import ConfigError, PO4AOConfig, SupervisorConfig
+from po4ao.config import ConfigError, PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.control.po4ao.learning import ConcurrentLearning, SimulatedClock
 from po4ao.infra.devices import resolve_device
 
 PO4AO = PO4AOConfig(history_obs=4, history_act=4, ensemble_size=2, filters=8, episode_frames=120, warmup_episodes=3,
                     warmup_noise=0.02, dynamics_iterations=10, policy_iterations=5, handover_dynamics_iterations=40,
-                    handover_policy_iterations=20, concurrent=True, learner_threads=1, learner_restarts=1)
+                    handover_policy_iterations=20)
+RUNTIME = RuntimeConfig(concurrent=True, learner_threads=1, learner_restarts=1)
 FAST = SimulatedClock(1000.0, time_scale=1e6)
 """Every round costs one frame of this clock: the loop waits for the learner at the next frame (to keep its clock
 behind the wall clock), so the versions arrive at once, whatever the machine's load."""
 
 
-def _clocked(model, cfg, clock):
+def _clocked(model, cfg, clock, runtime=RUNTIME):
     """PO4AO on a simulated loop's clock (the package's own entry: the learner's time charged in frames)."""
     from po4ao.control.po4ao.controller import PO4AOController
     from po4ao.control.po4ao.state import TrainingState
 
-    return PO4AOController._from_state(model, TrainingState.new(model, cfg, SupervisorConfig(), 0.5, 0), clock=clock)
+    state = TrainingState.new(model, cfg, SupervisorConfig(), 0.5, 0, runtime=runtime)
+    return PO4AOController._from_state(model, state, clock=clock)
 
 
 @pytest.fixture
@@ -123,8 +125,7 @@ def test_versions_arrive_beside_the_loop_and_a_killed_learner_is_replaced(loop_a
 def test_no_restart_left_keeps_the_loop_running(loop_and_model, controllers):
     loop, model = loop_and_model
     T = PO4AO.episode_frames
-    cfg = replace(PO4AO, learner_restarts=0)
-    ctl = _clocked(model, cfg, FAST)
+    ctl = _clocked(model, PO4AO, FAST, replace(RUNTIME, learner_restarts=0))
     controllers.append(ctl)
     signals = loop.reset(4)
     ctl.reset(loop.command)
@@ -180,7 +181,7 @@ def test_a_real_loop_never_blocks_on_large_episodes(loop_and_model, controllers,
     loop, model = loop_and_model
     T = 600
     cfg = replace(PO4AO, episode_frames=T, warmup_episodes=2)
-    ctl = po4ao.PO4AOController(model, 0.5, cfg, SupervisorConfig(), seed=0)
+    ctl = po4ao.PO4AOController(model, 0.5, cfg, SupervisorConfig(), seed=0, runtime=RUNTIME)
     controllers.append(ctl)
     alarm(240)
     signals = loop.reset(6)
@@ -193,20 +194,20 @@ def test_a_real_loop_never_blocks_on_large_episodes(loop_and_model, controllers,
 
 def test_paused_mode_is_the_default_and_has_no_process(loop_and_model):
     _, model = loop_and_model
-    ctl = po4ao.PO4AOController(model, 0.5, replace(PO4AO, concurrent=False), seed=0)
+    ctl = po4ao.PO4AOController(model, 0.5, PO4AO, seed=0)  # no runtime given: rounds between frames
     assert not ctl.concurrent
     ctl.close()  # nothing to do
 
 
 def test_device_settings():
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
-    with pytest.raises(ConfigError, match="po4ao.device"):
-        PO4AOConfig(device="gpu")
-    with pytest.raises(ConfigError, match="po4ao.inference_device"):
-        PO4AOConfig(inference_device="tpu")
-    PO4AOConfig(inference_device="same")
+    with pytest.raises(ConfigError, match="runtime.device"):
+        RuntimeConfig(device="gpu")
+    with pytest.raises(ConfigError, match="runtime.inference_device"):
+        RuntimeConfig(inference_device="tpu")
+    RuntimeConfig(inference_device="same")
     if not torch.cuda.is_available():
-        with pytest.raises(ConfigError, match="po4ao.device: 'cuda' asked for"):
+        with pytest.raises(ConfigError, match="runtime.device: 'cuda' asked for"):
             resolve_device("cuda")
 
 
@@ -224,7 +225,7 @@ def test_cli_refuses_a_missing_cuda_device_before_any_work(tmp_path):
         pytest.skip("this machine has a CUDA device")
     r = subprocess.run([sys.executable, "-m", "po4ao.cli", "train", "--preset", "tiny", "--device", "cuda",
                         "--out", str(tmp_path / "x")], check=False, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "po4ao.device: 'cuda'" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "runtime.device: 'cuda'" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
 
 

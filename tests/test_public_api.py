@@ -202,6 +202,13 @@ def test_the_public_surface_is_what_an_rtc_user_needs(tmp_path):
     saved = cfg.to_dict()  # as a checkpoint's config.yaml of the previous format names it
     saved["po4ao"] = {**{k: v for k, v in saved["po4ao"].items() if k != "warmup_noise"}, "warmup_noise_nm": 7.0}
     assert config_from_dict(saved).po4ao.warmup_noise == 7.0
+    # Table 1 apart from how it runs: the runtime fields moved to their own section, and still read where they were
+    assert "concurrent" not in {f for f in po4ao.PO4AOConfig.__dataclass_fields__}
+    saved["po4ao"] = {**saved["po4ao"], "concurrent": True, "learner_threads": 2}
+    saved.pop("runtime")
+    moved = config_from_dict(saved)
+    assert moved.runtime.concurrent and moved.runtime.learner_threads == 2
+    assert load_config("tiny", overrides=["po4ao.concurrent=true"]).runtime.concurrent
     assert load_config("tiny", overrides=["po4ao.warmup_noise_nm=3"]).po4ao.warmup_noise == 3.0
     loop = make_loop(cfg)
     search = po4ao.gain_search(loop, (0.4, 0.8), 60, seed=2)  # the loop itself: no Gym adapter, the seed by name

@@ -77,6 +77,7 @@ po4ao:                      # the PO4AO loop: a pyRTC Loop, calibrated as one (c
       filters: 16
       handover_dynamics_iterations: 100
       handover_policy_iterations: 50
+    runtime:
       concurrent: true      # train in a learner process beside the loop: the frames never wait
       device: cpu
     supervisor:

@@ -30,16 +30,16 @@ _EXPORTS = {
     "EOFController": "po4ao.control.controllers",
     "PO4AOController": "po4ao.control.po4ao.controller", "LoopEnv": "po4ao.run.gym", "gain_search": "po4ao.tuning",
     "run_loop": "po4ao.run.frames", "LoopRecord": "po4ao.run.frames",
-    "PO4AOConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
+    "PO4AOConfig": "po4ao.config", "RuntimeConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
 __all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFController", "GridError", "IntegratorController", "LoopController",
            "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
-           "PO4AOConfig", "PO4AOController", "ProjectionFactors", "SignalError", "SupervisorConfig", "gain_search",
+           "PO4AOConfig", "PO4AOController", "ProjectionFactors", "RuntimeConfig", "SignalError", "SupervisorConfig", "gain_search",
            "run_loop"]
 
 if TYPE_CHECKING:
-    from po4ao.config import PO4AOConfig, SupervisorConfig
+    from po4ao.config import PO4AOConfig, RuntimeConfig, SupervisorConfig
     from po4ao.control.controllers import (
         EOFController,
         IntegratorController,

@@ -162,7 +162,7 @@ def check_devices(cfg: Any) -> None:
     """Refuse, before any work, a training or inference device this machine lacks (one line naming the field)."""
     from po4ao.infra.devices import inference_device, resolve_device
 
-    inference_device(cfg.po4ao.inference_device, resolve_device(cfg.po4ao.device))
+    inference_device(cfg.runtime.inference_device, resolve_device(cfg.runtime.device))
 
 
 def print_summary(s: dict) -> None:

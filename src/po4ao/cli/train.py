@@ -38,11 +38,11 @@ def add_parser(sub: Any) -> None:
                         "the data set empty (refused otherwise)")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--concurrent", action="store_true",
-                   help="train in a learner process beside the loop (po4ao.concurrent): the bench never pauses, the "
+                   help="train in a learner process beside the loop (runtime.concurrent): the bench never pauses, the "
                         "learner's time is charged in frames at loop.frame_rate_hz")
     p.add_argument("--time-scale", type=float, default=None, metavar="S",
-                   help="with --concurrent: the simulated clock runs S times slower (po4ao.time_scale; default 1)")
-    p.add_argument("--device", default=None, help="where the networks train: auto, cpu, cuda, cuda:N (po4ao.device)")
+                   help="with --concurrent: the simulated clock runs S times slower (runtime.time_scale; default 1)")
+    p.add_argument("--device", default=None, help="where the networks train: auto, cpu, cuda, cuda:N (runtime.device)")
     p.add_argument("--tensorboard", default=None, metavar="DIR",
                    help="write each episode's scalars for TensorBoard to DIR (the tensorboard extra)")
 
@@ -51,13 +51,13 @@ def _train_overrides(args: argparse.Namespace) -> list[str]:
     """``train``'s own flags as ``--set`` overrides (after the user's, so the flags win)."""
     extra = []
     if args.concurrent:
-        extra.append("po4ao.concurrent=true")
+        extra.append("runtime.concurrent=true")
     if args.time_scale is not None:
         if not args.concurrent:
             raise CLIError("--time-scale: only with --concurrent (a paused training charges no time)")
-        extra.append(f"po4ao.time_scale={args.time_scale!r}")
+        extra.append(f"runtime.time_scale={args.time_scale!r}")
     if args.device is not None:
-        extra.append(f"po4ao.device={args.device}")
+        extra.append(f"runtime.device={args.device}")
     return list(args.overrides or []) + extra
 
 

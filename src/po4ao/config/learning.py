@@ -1,4 +1,4 @@
-"""PO4AO's hyper-parameters (the paper's Table 1) and the safety supervisor's settings."""
+"""PO4AO's hyper-parameters (the paper's Table 1), how and where it runs, and the safety supervisor's settings."""
 
 from __future__ import annotations
 
@@ -94,6 +94,19 @@ class PO4AOConfig:
     (a basis whose poorly seen modes move little optical path per unit command), a policy minimising the Euclidean
     power trades the optical path for the noise of those modes: measured on a loop with a hexagonal mirror and a
     Shack-Hartmann sensor, 0.5x the integrator's Euclidean power and 3.5x its true residual power."""
+    def __post_init__(self) -> None:
+        _finite(self, "po4ao")
+        _bounds(self, "po4ao")
+        _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
+               "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How and where PO4AO runs, not what it is (that is :class:`PO4AOConfig`, the paper's Table 1): the devices,
+    whether the rounds train in a learner process beside the loop, its threads and restarts, a simulated loop's
+    time scale. A checkpoint may be resumed or evaluated with other values."""
+
     device: str = "auto"
     """Where the networks train: ``auto`` (the first CUDA device if torch sees one, else the CPU), ``cpu``,
     ``cuda`` or ``cuda:N``. The data set lives there too."""
@@ -112,15 +125,13 @@ class PO4AOConfig:
     while charging the learner's time (2: a second of training costs half ``loop.frame_rate_hz`` frames)."""
 
     def __post_init__(self) -> None:
-        _finite(self, "po4ao")
-        _bounds(self, "po4ao")
-        _check(self.episode_frames > max(self.history_obs, self.history_act) + self.planning_horizon,
-               "po4ao.episode_frames", "must exceed max(history_obs, history_act) + planning_horizon")
+        _finite(self, "runtime")
+        _bounds(self, "runtime")
         for name, extra in (("device", ""), ("inference_device", "|same")):
             value = getattr(self, name)
             _check(isinstance(value, str) and re.fullmatch(r"auto|cpu|cuda(:\d{1,2})?" + extra, value) is not None,
-                   f"po4ao.{name}", f"must be auto, cpu, cuda or cuda:N{', same' if extra else ''}; got {value!r:.40}")
-        _check(isinstance(self.concurrent, bool), "po4ao.concurrent", "must be true or false")
+                   f"runtime.{name}", f"must be auto, cpu, cuda or cuda:N{', same' if extra else ''}; got {value!r:.40}")
+        _check(isinstance(self.concurrent, bool), "runtime.concurrent", "must be true or false")
 
 
 @dataclass(frozen=True)

@@ -124,12 +124,31 @@ def _current_names(data: dict[str, Any], cls: Any) -> dict[str, Any]:
         return data
     hints = typing.get_type_hints(cls)
     renamed: dict[str, str] = getattr(cls, "RENAMED", {})
+    data = _moved(data, getattr(cls, "MOVED", {}))
     out: dict[str, Any] = {}
     for key, value in data.items():
         name = renamed.get(key, key)
         if name != key and name in data:
             raise ConfigError(f"{key}: the earlier name of {name}; give one of them")
         out[name] = _current_names(value, hints[name]) if name in hints else value
+    return out
+
+
+def _moved(data: dict[str, Any], moves: dict[str, str]) -> dict[str, Any]:
+    """``data`` with each field of ``moves`` (``section.field`` -> ``section.field``) taken to its new section."""
+    if not moves:
+        return data
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for old, new in moves.items():
+        (s1, f1), (s2, f2) = old.split("."), new.split(".")
+        section = out.get(s1)
+        if isinstance(section, dict) and f1 in section:
+            target = out.setdefault(s2, {})
+            if not isinstance(target, dict):
+                continue  # a wrong type: named by the section's own check
+            if f2 in target:
+                raise ConfigError(f"{old}: moved to {new}; give one of them")
+            target[f2] = section.pop(f1)
     return out
 
 
@@ -266,8 +285,9 @@ def load_config(preset: str = "small", config_file: str | Path | None = None,
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:
-    """Rebuild a config from :meth:`Config.to_dict` output (e.g. a saved ``config.yaml``)."""
-    return _build(Config, data, "")
+    """Rebuild a config from :meth:`Config.to_dict` output (e.g. a saved ``config.yaml``, earlier names read as the
+    fields they became)."""
+    return _build(Config, _current_names(data, Config) if isinstance(data, dict) else data, "")
 
 
 def dump_config(cfg: Config) -> str:
@@ -284,14 +304,13 @@ def _plain(obj: Any) -> Any:
 
 CHANGEABLE_ON_CHECKPOINT = ("atmosphere.", "wfs.magnitude", "wfs.photons_per_frame_0mag", "wfs.photon_noise",
                             "wfs.read_noise_e", "loop.bootstrap", "eval.", "supervisor.", "threads.",
-                            "po4ao.device", "po4ao.inference_device")
+                            "runtime.device", "runtime.inference_device")
 """What a trained checkpoint may be evaluated or trained on with other values: the turbulence, the star and the
 detector noise, how a run starts (``loop.bootstrap*``), the evaluation, the supervisor and the thread pools. The
 grid, the mirror, the sensor's optics, the rest of the loop and the networks' shapes are what was trained."""
-TRAINING_RATES = tuple(f"po4ao.{k}" for k in ("dynamics_lr", "policy_lr", "dynamics_iterations", "policy_iterations",
-                                               "batch_size", "action_penalty", "disagreement_penalty", "grad_clip",
-                                               "capacity_episodes", "handover_margin", "device", "inference_device",
-                                               "concurrent", "learner_threads", "learner_restarts", "time_scale"))
+TRAINING_RATES = (*(f"po4ao.{k}" for k in ("dynamics_lr", "policy_lr", "dynamics_iterations", "policy_iterations",
+                                            "batch_size", "action_penalty", "disagreement_penalty", "grad_clip",
+                                            "capacity_episodes", "handover_margin")), "runtime.")
 """Also changeable when training goes on (``train --resume``): optimiser and data-set settings, where the networks
 train and run, and whether training runs beside the loop."""
 

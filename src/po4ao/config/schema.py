@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from po4ao.config.bench import (
     AtmosphereConfig,
@@ -35,12 +35,12 @@ from po4ao.config.bounds import (
     _within,
     bounded,
 )
-from po4ao.config.learning import PO4AOConfig, SupervisorConfig
+from po4ao.config.learning import PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.config.peers import EOFConfig, EvalConfig, ModalIntegratorConfig, ThreadsConfig
 
 __all__ = ["MAX_LAYERS", "MIN_GAIN", "MIN_RATE", "MIN_SHARE", "NON_MODULATED_SEPARATION", "AtmosphereConfig", "Bounds",
            "Config", "ConfigError", "DMConfig", "EOFConfig", "EvalConfig", "LoopConfig", "MisregistrationConfig",
-           "ModalIntegratorConfig", "PO4AOConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig",
+           "ModalIntegratorConfig", "PO4AOConfig", "RuntimeConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig",
            "ThreadsConfig", "WFSConfig", "_check", "_finite", "_within", "bounded", "check_memory",
            "estimated_memory_bytes"]
 
@@ -48,6 +48,10 @@ __all__ = ["MAX_LAYERS", "MIN_GAIN", "MIN_RATE", "MIN_SHARE", "NON_MODULATED_SEP
 @dataclass(frozen=True)
 class Config:
     """The whole configuration tree."""
+
+    MOVED: ClassVar[dict[str, str]] = {f"po4ao.{k}": f"runtime.{k}" for k in (
+        "device", "inference_device", "concurrent", "learner_threads", "learner_restarts", "time_scale")}
+    """Fields that moved to another section (read where they were: a checkpoint's config, an older file, ``--set``)."""
 
     preset: str = "small"
     telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
@@ -57,6 +61,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     modal_integrator: ModalIntegratorConfig = field(default_factory=ModalIntegratorConfig)

@@ -50,7 +50,7 @@ def resumed_controller(cfg: Config, loop: SimulatedLoop, saved: SavedTraining) -
 def controller_for(cfg: Config, loop: SimulatedLoop, state: TrainingState) -> PO4AOController:
     """The controller that goes on with ``state`` on ``loop`` (a new segment), checkpoints storing ``cfg``: the same
     object, with the same seeds, as a user's ``PO4AOController(model, gain, cfg.po4ao, cfg.supervisor, seed)``."""
-    clock = SimulatedClock(loop.model.frame_rate_hz, cfg.po4ao.time_scale) if cfg.po4ao.concurrent else None
+    clock = SimulatedClock(loop.model.frame_rate_hz, cfg.runtime.time_scale) if cfg.runtime.concurrent else None
     ctl = PO4AOController._from_state(loop.model, state, clock=clock)
     ctl.saved_config = cfg.to_dict()
     return ctl

@@ -7,7 +7,7 @@ import torch
 from po4ao.config import ConfigError
 
 
-def resolve_device(name: str, field: str = "po4ao.device") -> torch.device:
+def resolve_device(name: str, field: str = "runtime.device") -> torch.device:
     """The device ``name`` stands for on this machine: ``auto`` is the first CUDA device if torch sees one, else the
     CPU. A CUDA device this machine lacks is refused in one line naming ``field``."""
     if name == "auto":
@@ -25,4 +25,4 @@ def resolve_device(name: str, field: str = "po4ao.device") -> torch.device:
 
 def inference_device(name: str, training: torch.device) -> torch.device:
     """Where the policy runs: ``same`` is the training device."""
-    return training if name == "same" else resolve_device(name, "po4ao.inference_device")
+    return training if name == "same" else resolve_device(name, "runtime.inference_device")

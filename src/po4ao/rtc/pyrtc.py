@@ -23,14 +23,14 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from pyrtc.hardware.hcipy_interface import HCIPyWFSensor
 from pyrtc.loop import Loop
 
-from po4ao.config import ConfigError, PO4AOConfig, SupervisorConfig, ThreadsConfig
-from po4ao.config.loader import _build
+from po4ao.config import ConfigError, PO4AOConfig, RuntimeConfig, SupervisorConfig, ThreadsConfig
+from po4ao.config.loader import _build, _current_names
 from po4ao.config.schema import _check, _finite, _within
 from po4ao.control.controllers import IntegratorController, LoopController, SignalError
 from po4ao.infra.threads import apply_threads
@@ -144,7 +144,13 @@ class PyRTCSettings:
     blas_threads: int = 1
     config: PO4AOConfig = field(default_factory=PO4AOConfig)
     """PO4AO's settings (:class:`~po4ao.config.PO4AOConfig`, by field)."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """How and where it runs (:class:`~po4ao.config.RuntimeConfig`: devices, the learner process)."""
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    MOVED: ClassVar[dict[str, str]] = {f"config.{k}": f"runtime.{k}" for k in (
+        "device", "inference_device", "concurrent", "learner_threads", "learner_restarts", "time_scale")}
+    """Settings that moved from ``config`` to ``runtime`` (an older YAML still reads)."""
 
     def __post_init__(self) -> None:
         _finite(self, "po4ao")
@@ -163,11 +169,11 @@ class PyRTCSettings:
         if not isinstance(data, dict):
             raise ConfigError(f"po4ao: expected a mapping, got {type(data).__name__}")
         try:
-            return _build(cls, data, "po4ao")  # type: ignore[no-any-return]
+            return _build(cls, _current_names(data, cls), "po4ao")  # type: ignore[no-any-return]
         except ConfigError as exc:  # PO4AO's own sections name themselves 'po4ao.' and 'supervisor.': say where
             text = str(exc)
             head = text.split(":", 1)[0].split(".")
-            if head[0] == "supervisor":
+            if head[0] in ("supervisor", "runtime"):
                 raise ConfigError("po4ao." + text) from None
             if head[0] == "po4ao" and len(head) == 2 and head[1] in {f.name for f in fields(PO4AOConfig)}:
                 raise ConfigError("po4ao.config." + text[len("po4ao."):]) from None
@@ -244,7 +250,8 @@ class PO4AOLoop(Loop):
         self.model, self._synthesis = model, model.controlled_modes * s.command_scale
         self._analysis = model.analysis / s.command_scale
         command = self._command_of(self.read_stream("wfc", block=False))
-        self.po4ao = PO4AOController(model, self.gain, s.config, s.supervisor, seed=s.seed, command=command,
+        self.po4ao = PO4AOController(model, self.gain, s.config, s.supervisor, seed=s.seed, runtime=s.runtime,
+                                     command=command,
                                      checkpoint=s.checkpoint or None)
         self.controller, self.failure, self._restart = self.po4ao, None, True
         self.logger.info("PO4AO ready: %s; round trip measured %s frames", model.describe(),

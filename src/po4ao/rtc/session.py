@@ -99,8 +99,8 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
         return IntegratorController(model, gain, command=command)
     if checkpoint is not None:
         return PO4AOController.load(checkpoint, model, command=command).deployed(command)
-    return PO4AOController(model, gain, config=replace(cfg.po4ao, concurrent=True), supervisor=cfg.supervisor,
-                                 seed=seed, command=command)
+    return PO4AOController(model, gain, config=cfg.po4ao, runtime=replace(cfg.runtime, concurrent=True),
+                           supervisor=cfg.supervisor, seed=seed, command=command)
 
 
 def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float, seed: int, out: Path,

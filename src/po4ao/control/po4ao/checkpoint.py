@@ -74,7 +74,8 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
     if v is not None:
         tensors["verified_policy"] = v.snapshot.weights
     if config is None:
-        config = {"po4ao": asdict(state.po4ao), "supervisor": asdict(state.supervisor_cfg)}
+        config = {"po4ao": asdict(state.po4ao), "runtime": asdict(state.runtime),
+                  "supervisor": asdict(state.supervisor_cfg)}
     meta = {"config": config, "seed": state.seed, "gain": state.gain,
             "gain_scores": {str(k): v for k, v in state.gain_scores.items()}, "scale_nm": state.learner.scale,
             "episodes_done": state.episodes_done, "segments": state.segments, "log": state.log.to_dict(),
@@ -306,7 +307,7 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = No
     check_loop(meta.get("loop_model"), model, saved.where)
     seed = int(meta["seed"])
     segments = int(meta["segments"])
-    learner, buffer = build_learner(model, cfg.po4ao, seed, float(meta["gain"]), segments, device)
+    learner, buffer = build_learner(model, cfg.po4ao, seed, float(meta["gain"]), segments, device or cfg.runtime.device)
     try:
         learner.policy.load_state_dict(t["policy"])
         learner.dynamics.load_state_dict(t["dynamics"])
@@ -364,4 +365,5 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = No
     return TrainingState(cfg.po4ao, cfg.supervisor, seed, float(meta["gain"]), learner, buffer, log,
                          gain_scores={float(k): v for k, v in meta["gain_scores"].items()},
                          episodes_done=done, segments=segments, handed_over=bool(meta.get("handed_over", False)),
-                         integrator_level=None if level is None else float(level), verified=verified)
+                         integrator_level=None if level is None else float(level), verified=verified,
+                         runtime=cfg.runtime)

@@ -22,7 +22,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from po4ao.config import PO4AOConfig, SupervisorConfig
+from po4ao.config import PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.control.controllers import LoopController
 from po4ao.control.po4ao import PO4AOAgent
 from po4ao.control.po4ao.algorithm import Episode, PO4AOTraining
@@ -55,17 +55,22 @@ class PO4AOController(LoopController):
     checkpoint
         A folder to save the training to after every episode (None: only :meth:`save`).
     device
-        Where the networks train (``auto``, ``cpu``, ``cuda``, ``cuda:1``; None: ``config.device``). The policy runs
-        on ``config.inference_device``.
+        Where the networks train (``auto``, ``cpu``, ``cuda``, ``cuda:1``; None: ``runtime.device``). The policy runs
+        on ``runtime.inference_device``.
+    runtime
+        How and where it runs, apart from what it is (:class:`~po4ao.config.RuntimeConfig`: the devices, a learner
+        process beside the loop with ``concurrent``, its threads and restarts). The default trains between frames on
+        the first CUDA device, else the CPU.
 
-    With ``config.concurrent`` the rounds train in a learner process beside the loop (:meth:`step` never waits for
+    With ``runtime.concurrent`` the rounds train in a learner process beside the loop (:meth:`step` never waits for
     one); call :meth:`close` at the end (or use the controller as a context manager) to take the last round and stop
     the process.
     """
 
     def __init__(self, model: LoopModel, gain: float, config: PO4AOConfig | None = None,
                  supervisor: SupervisorConfig | None = None, seed: int = 0, command: np.ndarray | None = None,
-                 checkpoint: str | Path | None = None, device: str | None = None) -> None:
+                 checkpoint: str | Path | None = None, device: str | None = None,
+                 runtime: RuntimeConfig | None = None) -> None:
         if not 0 < float(gain) <= 2:
             raise ValueError(f"gain: must be in (0, 2], got {gain}")
         if not (isinstance(seed, int) and 0 <= seed < 2**31):
@@ -75,7 +80,7 @@ class PO4AOController(LoopController):
                              f"({model.unit!r}); the default {PO4AOConfig.warmup_noise:g} is nm for our benches: "
                              "set it for your loop (a few % of the open-loop residual)")
         state = TrainingState.new(model, config or PO4AOConfig(), supervisor or SupervisorConfig(), float(gain),
-                                  int(seed), device)
+                                  int(seed), device, runtime)
         self._start(model, state, command, checkpoint)
 
     @classmethod
@@ -96,9 +101,9 @@ class PO4AOController(LoopController):
         agent = state.agent(model)
         sup = state.supervisor(agent, model)
         rng = np.random.default_rng([state.seed, self.segment, 7])
-        pc = state.po4ao
-        learning = ConcurrentLearning(state.learner, state.buffer, clock, pc.learner_threads, pc.learner_restarts) \
-            if pc.concurrent else None
+        rt = state.runtime
+        learning = ConcurrentLearning(state.learner, state.buffer, clock, rt.learner_threads, rt.learner_restarts) \
+            if rt.concurrent else None
         self.training = PO4AOTraining(state.learner, state.buffer, sup, state.gain, model.projection, model.grid,
                                       rng, first_episode=state.episodes_done, learning=learning)
         self.supervisor: Supervisor = sup
@@ -128,7 +133,7 @@ class PO4AOController(LoopController):
         """Start the learner process again now, from the last round received (a concurrent training only)."""
         learning = self.training.learning
         if not isinstance(learning, ConcurrentLearning):
-            raise RuntimeError("restart_learner: this training has no learner process (config.concurrent is false)")  # noqa: TRY004
+            raise RuntimeError("restart_learner: this training has no learner process (runtime.concurrent is false)")  # noqa: TRY004
         learning.start()
         learning.events.append(f"learner process restarted by the user from policy v{self.state.learner.version}")
 

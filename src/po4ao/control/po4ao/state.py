@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from po4ao.config import PO4AOConfig, SupervisorConfig
+from po4ao.config import PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.control.integrator import Integrator
 from po4ao.control.po4ao import EpisodeBuffer, PO4AOAgent, PO4AOLearner, PolicySnapshot
 from po4ao.control.supervisor import Supervisor, command_coefficients
@@ -126,13 +126,16 @@ class TrainingState:
     """The supervisor's last measured integrator level (mean ||o_t||^2, unit^2), carried to evaluations."""
     verified: Verified | None = None
     """What an evaluation deploys; None until a policy has driven a whole episode (then the newest)."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """How and where it runs (devices, the learner process)."""
 
     @classmethod
     def new(cls, model: LoopModel, po4ao: PO4AOConfig, supervisor: SupervisorConfig, gain: float, seed: int,
-            device: str | None = None) -> TrainingState:
-        """``device``: where the networks train (None: ``po4ao.device``)."""
-        learner, buffer = build_learner(model, po4ao, seed, gain, segments=0, device=device)
-        return cls(po4ao, supervisor, seed, float(gain), learner, buffer, TrainingLog())
+            device: str | None = None, runtime: RuntimeConfig | None = None) -> TrainingState:
+        """``device``: where the networks train (None: ``runtime.device``)."""
+        runtime = runtime or RuntimeConfig()
+        learner, buffer = build_learner(model, po4ao, seed, gain, segments=0, device=device or runtime.device)
+        return cls(po4ao, supervisor, seed, float(gain), learner, buffer, TrainingLog(), runtime=runtime)
 
     def deployed(self) -> PolicySnapshot:
         """The policy to deploy: the verified one, else the newest. The newest version comes out of the last
@@ -143,7 +146,7 @@ class TrainingState:
     def agent(self, model: LoopModel) -> PO4AOAgent:
         """An agent running the learner's current policy on ``model``'s grid."""
         lr = self.learner
-        device = inference_device(self.po4ao.inference_device, lr.device)
+        device = inference_device(self.runtime.inference_device, lr.device)
         return PO4AOAgent(lr.policy, lr.scale or 1.0, model.grid.shape, device, lr.version)
 
     def supervisor(self, agent: PO4AOAgent, model: LoopModel) -> Supervisor:
@@ -159,8 +162,8 @@ class TrainingState:
 def build_learner(model: LoopModel, po4ao: PO4AOConfig, seed: int, gain: float, segments: int,
                   device: str | None = None) -> tuple[PO4AOLearner, EpisodeBuffer]:
     """The one way to make the learner and its data set (new training and resume alike), both on ``device``
-    (None: ``po4ao.device``)."""
-    where = resolve_device(device or po4ao.device, "po4ao.device" if device is None else "device")
+    (None: ``auto``, the first CUDA device if torch sees one, else the CPU)."""
+    where = resolve_device(device or "auto", "runtime.device")
     learner = PO4AOLearner(po4ao, model.grid, model.projection, seed=seed, base_gain=gain,
                            delay=model.delay_frames, device=where, metric=model.metric())
     buffer = EpisodeBuffer(po4ao.history_obs, po4ao.history_act, po4ao.ensemble_size, po4ao.capacity_episodes,
