@@ -35,8 +35,8 @@ WINDOW = 80
 """Frames of one measurement (a second at the sensor's 80 Hz)."""
 TRAINING = {"episode_frames": 100, "warmup_episodes": 2, "history_obs": 2, "history_act": 2, "ensemble_size": 2,
             "filters": 8, "layers": 2, "dynamics_iterations": 10, "policy_iterations": 5, "batch_size": 16,
-            "handover_dynamics_iterations": 20, "handover_policy_iterations": 10, "warmup_noise": 5.0,
-            "concurrent": True, "learner_threads": 1, "device": "cpu"}
+            "handover_dynamics_iterations": 20, "handover_policy_iterations": 10, "warmup_noise": 5.0}
+RUNTIME = {"concurrent": True, "learner_threads": 1, "device": "cpu"}
 SUPERVISOR = {"reference_frames": 80, "probation_frames": 40, "holdoff_frames": 400}
 STREAMS = {"wfs": {"output_streams": ("wfs_raw", "wfs")},
            "slopes": {"input_streams": ("wfs",), "output_streams": ("signal", "signal_2d")},
@@ -54,6 +54,7 @@ def _config(folder: Path) -> tuple[Path, list[str]]:
             conf[section][direction] = {name: prefix + name for name in names}
     settings = conf["po4ao"]["po4ao"]
     settings["config"].update(TRAINING)
+    settings["runtime"].update(RUNTIME)
     settings["supervisor"].update(SUPERVISOR)
     settings["checkpoint"] = str(folder / "po4ao")
     path = folder / "po4ao_hcipy.yaml"
@@ -260,3 +261,7 @@ def test_wrong_calibrations_are_refused_naming_the_field(run):
         PyRTCSettings.from_conf({"config": {"filters": 0}})
     with pytest.raises(ConfigError, match="^po4ao.gain: unknown field"):
         PyRTCSettings.from_conf({"gain": 0.3})
+    # the runtime settings were under config before: still read there, refused in both places at once
+    assert PyRTCSettings.from_conf({"config": {"concurrent": True}}).runtime.concurrent
+    with pytest.raises(ConfigError, match="config.device: moved to runtime.device"):
+        PyRTCSettings.from_conf({"config": {"device": "cpu"}, "runtime": {"device": "cpu"}})
