@@ -31,11 +31,7 @@ def _finite(section: Any, prefix: str) -> None:
 
 
 def _within(value: float, low: float, high: float, name: str, unit: str = "") -> None:
-    def fmt(v: float) -> str:
-        text = f"{v:g}" if isinstance(v, float) else str(v)
-        return text if len(text) <= 24 else text[:20] + "..."  # a 400-digit integer is not printed whole
-
-    _check(low <= value <= high, name, f"must be in [{fmt(low)}, {fmt(high)}]{unit}, got {fmt(value)}")
+    _check(low <= value <= high, name, f"must be in [{_fmt(low)}, {_fmt(high)}]{unit}, got {_fmt(value)}")
 
 
 @dataclass(frozen=True)

@@ -117,7 +117,7 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def _current_names(data: dict[str, Any], cls: Any) -> dict[str, Any]:
+def _current_names(data: dict[str, Any], cls: Any, prefix: str = "") -> dict[str, Any]:
     """``data`` with every earlier field name (a section's ``RENAMED``) replaced by the field it became, so that a
     later source overrides an earlier one whichever name each used."""
     if not isinstance(data, dict) or not dataclasses.is_dataclass(cls):
@@ -128,9 +128,10 @@ def _current_names(data: dict[str, Any], cls: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in data.items():
         name = renamed.get(key, key)
+        where = f"{prefix}{key}"
         if name != key and name in data:
-            raise ConfigError(f"{key}: the earlier name of {name}; give one of them")
-        out[name] = _current_names(value, hints[name]) if name in hints else value
+            raise ConfigError(f"{where}: the earlier name of {prefix}{name}; give one of them")
+        out[name] = _current_names(value, hints[name], f"{prefix}{name}.") if name in hints else value
     return out
 
 
@@ -241,12 +242,7 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
-    renamed: dict[str, str] = getattr(cls, "RENAMED", {})
-    for key, value in data.items():
-        if key in renamed:  # an earlier name (a checkpoint's config, an old file): read as the field it became
-            if renamed[key] in data:
-                raise ConfigError(f"{prefix}.{key}: the earlier name of {prefix}.{renamed[key]}; give one of them")
-            key = renamed[key]
+    for key, value in data.items():  # earlier names were read as the fields they became (_current_names)
         full = f"{prefix}.{key}" if prefix else str(key)
         if key not in names:
             raise ConfigError(f"{full[:80]}: unknown field; known: {', '.join(sorted(names))}")
@@ -263,7 +259,9 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
 
 
 def _apply(data: dict[str, Any], config_file: str | Path | None, overrides: Sequence[str]) -> dict[str, Any]:
-    """``data`` with a YAML file of overrides, then ``--set`` lines, merged in (``preset`` may not be set there)."""
+    """``data`` with a YAML file of overrides, then ``--set`` lines, merged in (``preset`` may not be set there); every
+    source read with its earlier names as the fields they became."""
+    data = _current_names(data, Config)
     if config_file is not None:
         extra = read_yaml_file(config_file)
         if "preset" in extra:
