@@ -63,9 +63,7 @@ class Truth:
         self.every_frame = every_frame
         self.science_every = int(science_every)
 
-    def of(self, loop: AOLoop, index: int) -> dict[str, Any] | None:
-        if not isinstance(loop, Diagnostics):
-            return None
+    def of(self, loop: Diagnostics, index: int) -> dict[str, Any] | None:
         science = bool(self.science_every) and index % self.science_every == 0
         if not (science or self.every_frame):
             return None
@@ -80,6 +78,8 @@ def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: n
     ``stop(frame)``: end the run after a frame (a trial that went unstable). ``sending(command, compute_s)``: called
     with each command just before it is sent (what an RTC logs as it sends; a loop may end in its ``step``)."""
     switch = loop if isinstance(loop, Modulation) and controller.model.recapture_reconstructor is not None else None
+    truthful = loop if truth is not None and isinstance(loop, Diagnostics) else None  # asked once, not every frame
+    framed = hook is not None or stop is not None  # the served controller's loop builds no Frame, computes no power
     clock = time.perf_counter
     t0 = clock()
     o = controller.observe_signals(signals)
@@ -98,13 +98,14 @@ def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: n
         t0 = clock()
         nxt = controller.observe_signals(signals)
         reading = clock() - t0
-        frame = Frame(t, o, controller.action, command, signals, nxt, float(model.power(nxt)), compute,
-                      truth.of(loop, t) if truth is not None else None)
-        if hook is not None:
-            hook(frame)
+        if framed:
+            frame = Frame(t, o, controller.action, command, signals, nxt, float(model.power(nxt)), compute,
+                          truth.of(truthful, t) if truth is not None and truthful is not None else None)
+            if hook is not None:
+                hook(frame)
+            if stop is not None and stop(frame):
+                break
         o = nxt
-        if stop is not None and stop(frame):
-            break
     return signals
 
 
