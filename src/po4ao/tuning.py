@@ -30,7 +30,7 @@ from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
 from po4ao.loop import AOLoop
-from po4ao.run.frames import Frame, run_frames
+from po4ao.run.frames import Frame, loop_of, run_frames
 
 GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 """The integrator gains :func:`gain_search` tries first (then upwards, until the optimum is bracketed)."""
@@ -66,7 +66,7 @@ class Trials:
     :class:`~po4ao.control.controllers.LoopController` through the one frame path (:func:`po4ao.run.frames.run_frames`)."""
 
     def __init__(self, loop: AOLoop, seed: int | None) -> None:
-        self.loop, self.seed = _loop_of(loop), seed
+        self.loop, self.seed = loop_of(loop), seed
         self.replay = bool(getattr(self.loop, "replayable", False))
         self.signals: np.ndarray | None = None
 
@@ -101,12 +101,6 @@ class Trials:
             third = max(scored.size // 3, 1)
             stable = float(np.mean(scored[-third:])) <= GROWTH * float(np.mean(scored[:third]))
         return Trial(float(np.mean(scored)) if stable else math.inf, stable, len(powers))
-
-
-def _loop_of(loop: Any) -> AOLoop:
-    """The loop itself, given either a loop or a Gymnasium adapter around one (``LoopEnv(loop)``)."""
-    inner = getattr(loop, "loop", None)
-    return inner if inner is not None and hasattr(loop, "observation_space") else loop
 
 
 @dataclass
@@ -212,7 +206,7 @@ def observed_score(loop: AOLoop, controller: Controller, seed: int | None, frame
 def record_pol(loop: AOLoop, seed: int | None, gain: float, frames: int, progress: bool = False) -> np.ndarray:
     """(frames, n_modes) pseudo-open-loop coefficients (command units) of an integrator loop of gain ``gain``, from
     ``seed``'s realisation (a bench: from now)."""
-    loop = _loop_of(loop)
+    loop = loop_of(loop)
     model = loop.model
     basis = ModalBasis.of(model)
     signals = loop.reset(seed=seed)

@@ -55,6 +55,12 @@ class Frame:
 FrameHook = Callable[[Frame], None]
 
 
+def loop_of(loop: Any) -> AOLoop:
+    """The loop itself, given either a loop or a Gymnasium adapter around one (``LoopEnv(loop)``)."""
+    inner = getattr(loop, "loop", None)
+    return inner if inner is not None and hasattr(loop, "observation_space") else loop
+
+
 class Truth:
     """Which frames a driver wants the truth of: every frame's ``residual_rms_nm`` (``every_frame``), a science
     exposure every ``science_every`` frames (0: never)."""

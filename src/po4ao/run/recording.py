@@ -136,11 +136,9 @@ def record_telemetry(loop: AOLoop, controller: Any, frames: int, seed: int | Non
     if not 1 <= int(frames) <= 10**8:
         raise ValueError(f"frames: must be in [1, 1e8], got {frames}")
     name, gain = _describe(controller)
-    from po4ao.run.frames import run_loop
+    from po4ao.run.frames import loop_of, run_loop
 
-    inner = getattr(loop, "loop", None)
-    if inner is not None and hasattr(loop, "observation_space"):  # a Gymnasium adapter: record the loop inside it
-        loop = inner
+    loop = loop_of(loop)  # a Gymnasium adapter: record the loop inside it
     if not isinstance(controller, LoopController):
         if not hasattr(controller, "act"):
             raise TypeError(f"controller: a loop is driven by a LoopController (signals in, commands out) or a law "
