@@ -9,11 +9,13 @@ import typing
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
 from po4ao.config.schema import Config, ConfigError
+
+T = TypeVar("T")
 
 PRESET_PACKAGE = "po4ao.config.presets"
 MAX_FILE_BYTES = 1 << 20
@@ -286,6 +288,14 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     """Rebuild a config from :meth:`Config.to_dict` output (e.g. a saved ``config.yaml``, earlier names read as the
     fields they became)."""
     return _build(Config, _current_names(data, Config) if isinstance(data, dict) else data, "")
+
+
+def section_from_dict(cls: type[T], data: Any, prefix: str) -> T:
+    """One section (a config dataclass, e.g. :class:`SupervisorConfig`) from a mapping written by ``asdict``, earlier
+    names read as the fields they became; a bad field is refused in one :class:`ConfigError` naming ``prefix.field``."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix}: expected a mapping, got {type(data).__name__}")
+    return _build(cls, _current_names(data, cls), prefix)  # type: ignore[no-any-return]
 
 
 def dump_config(cfg: Config) -> str:

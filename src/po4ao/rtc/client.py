@@ -54,9 +54,15 @@ class SharedMemoryLoop:
         self.model = model
         self.names = st.StreamNames(st.check_prefix(prefix))
         self.timeout_s = float(timeout_s)
-        self._wfs = st.attach(self.names.wfs, model.n_signals, connect_timeout_s)
-        self._applied = st.attach(self.names.applied, model.n_actuators)
-        self._state = st.attach(self.names.state, len(st.STATE_FIELDS))
+        # The bench creates its three streams one after another: each gets what is left of one connect deadline.
+        deadline = time.monotonic() + float(connect_timeout_s)
+
+        def left() -> float:
+            return max(0.0, deadline - time.monotonic())
+
+        self._wfs = st.attach(self.names.wfs, model.n_signals, left())
+        self._applied = st.attach(self.names.applied, model.n_actuators, left())
+        self._state = st.attach(self.names.state, len(st.STATE_FIELDS), left())
         self._dm: Any = None
         self._count = 0
         self.frame = -1

@@ -12,7 +12,8 @@ A real-time computer (RTC) runs, once a frame, ``(increment, obs', act') = step(
   applies ``v_t = clip(leak v_{t-1} + a_t, -stroke, stroke)`` itself (the sidecar states leak and stroke).
 
 Each export writes the model file and a JSON sidecar ``<path>.json`` (shapes, names, units, the grid, the loop's
-timing, the policy version, the file's sha256), each to a temporary file beside it that is renamed into place only
+timing, the policy version, the file's sha256, and the supervisor the step must run under: its settings, the
+integrator's gain and level, whether the hand-over was earned), each to a temporary file beside it that is renamed into place only
 once the exported file has been loaded back and checked against the network it came from.
 """
 
@@ -34,11 +35,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from po4ao.config import SupervisorConfig
 from po4ao.control.po4ao import PO4AOAgent, Policy, PolicySnapshot
 from po4ao.control.po4ao.checkpoint import SavedTraining, read_training, resume_state
+from po4ao.control.po4ao.state import TrainingState
 from po4ao.errors import UserError
 from po4ao.infra.io import remove_stale, temp_prefix
 from po4ao.loop import LoopModel
+from po4ao.rtc.supervised import SIDECAR_SUPERVISOR, supervisor_meta
 
 FORMATS = ("onnx", "torchscript", "npz")
 INPUTS = ("signals", "observation")
@@ -290,13 +294,29 @@ def _source(source: PO4AOAgent | PolicySnapshot, policy: Policy | None) -> tuple
     raise ExportError(f"source: must be a PO4AOAgent or a PolicySnapshot, got {type(source).__name__}")
 
 
+def export_training(state: TrainingState, model: LoopModel, path: str | Path, format: str = "onnx",
+                    input: str = "signals") -> ExportResult:
+    """Export the deployed policy of a training (:meth:`TrainingState.deployed`) with the supervisor it ran under:
+    its settings, the tuned integrator's gain and measured level, and whether the hand-over was earned."""
+    if not state.learner.scale > 0:
+        raise ExportError("export: no episode was trained yet, there is no policy to export")
+    return export_policy(state.deployed(), model, path, format, gain=state.gain, input=input,
+                         policy=state.learner.policy, supervisor=state.supervisor_cfg,
+                         level=state.integrator_level, handed_over=state.handed_over)
+
+
 def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: str | Path, format: str = "onnx",
-                  gain: float | None = None, input: str = "signals", policy: Policy | None = None) -> ExportResult:
+                  gain: float | None = None, input: str = "signals", policy: Policy | None = None,
+                  supervisor: SupervisorConfig | None = None, level: float | None = None,
+                  handed_over: bool = False) -> ExportResult:
     """Write the real-time step of ``source`` on ``model``'s loop to ``path`` (and its sidecar ``<path>.json``).
 
     ``source``: an agent (its network, scale and version) or a snapshot, whose weights are loaded into a copy of
     ``policy`` (the network they belong to, e.g. ``TrainingState.learner.policy``). ``gain``: the integrator gain
-    the policy is built on (default: the policy's own base gain). Both files appear whole or not at all."""
+    the policy is built on (default: the policy's own base gain). The sidecar's ``supervisor`` says what the step
+    runs under (:func:`po4ao.rtc.supervised.load_supervised` builds it): ``supervisor`` (default settings if None),
+    the integrator ``gain`` and ``level``, and ``handed_over`` (the hand-over was earned: the step is offered at
+    once). Both files appear whole or not at all."""
     from po4ao.version import __version__
 
     check_format(format)
@@ -304,6 +324,7 @@ def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: s
     step = ExportedStep(net, float(scale), model, input)
     base_gain = float(net.base_gain)
     gain = base_gain if gain is None else float(gain)
+    guard = supervisor_meta(supervisor or SupervisorConfig(), gain, level, handed_over)
     target = Path(path)
     sidecar = target.with_name(target.name + ".json")
     if target.is_dir() or not target.parent.is_dir():
@@ -330,7 +351,7 @@ def export_policy(source: PO4AOAgent | PolicySnapshot, model: LoopModel, path: s
                 "histories": "images in the command unit, oldest first, zeros at the start; feed back the new ones",
                 "command": "v_t = clip(leak * v_{t-1} + increment, -stroke, stroke) (stroke null: no clip)",
                 "file": target.name, "bytes": size, "sha256": _sha256(temps[0]),
-                "po4ao_version": __version__, "torch_version": torch.__version__}
+                SIDECAR_SUPERVISOR: guard, "po4ao_version": __version__, "torch_version": torch.__version__}
         Path(temps[1]).write_text(json.dumps(meta, indent=2) + "\n")
         mask = os.umask(0)
         os.umask(mask)
@@ -366,6 +387,4 @@ def export_checkpoint(checkpoint_dir: str | Path | SavedTraining, out: str | Pat
         loop_model = make_loop(saved.cfg, cache_dir).model
     else:
         loop_model = model if isinstance(model, LoopModel) else LoopModel.load(model)
-    state = resume_state(saved, loop_model)
-    return export_policy(state.deployed(), loop_model, out, format, gain=state.gain, input=input,
-                         policy=state.learner.policy)
+    return export_training(resume_state(saved, loop_model), loop_model, out, format, input)

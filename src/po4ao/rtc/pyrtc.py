@@ -30,7 +30,7 @@ from pyrtc.hardware.hcipy_interface import HCIPyWFSensor
 from pyrtc.loop import Loop
 
 from po4ao.config import ConfigError, PO4AOConfig, RuntimeConfig, SupervisorConfig, ThreadsConfig
-from po4ao.config.loader import _build, _current_names
+from po4ao.config.loader import section_from_dict
 from po4ao.config.schema import _check, _finite, _within
 from po4ao.control.controllers import IntegratorController, LoopController, SignalError
 from po4ao.infra.threads import apply_threads
@@ -166,10 +166,8 @@ class PyRTCSettings:
         """From the YAML mapping; a bad field is refused in one line that names it (``po4ao.config.filters``)."""
         if data is None:
             return cls()
-        if not isinstance(data, dict):
-            raise ConfigError(f"po4ao: expected a mapping, got {type(data).__name__}")
         try:
-            return _build(cls, _current_names(data, cls), "po4ao")  # type: ignore[no-any-return]
+            return section_from_dict(cls, data, "po4ao")
         except ConfigError as exc:  # PO4AO's own sections name themselves 'po4ao.' and 'supervisor.': say where
             text = str(exc)
             head = text.split(":", 1)[0].split(".")

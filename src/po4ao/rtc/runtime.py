@@ -165,15 +165,7 @@ class NumpyStep:
         """The frame's latency: signals (or observation) in, increment out (into ``out`` if given)."""
         if not self._prepared:
             self.prepare()
-        x = np.asarray(x, dtype=np.float32)
-        if x.shape != self._x_shape:
-            raise ValueError(f"x: expected shape {self._x_shape}, got {x.shape}")
-        o = self._vec[:-1]
-        if self.reconstructor is not None:
-            np.matmul(self.reconstructor, x, out=o)
-        else:
-            o[:] = x
-        np.take(self._vec, self._gather, out=self._new)
+        o = self._take_observation(x)
         q0, L = self._q0, self._L
         img = self._images[0]
         y = img[:, q0:q0 + L]
@@ -205,6 +197,54 @@ class NumpyStep:
             return inc.copy()
         out[:] = inc
         return out
+
+    def commit(self, applied: np.ndarray) -> None:
+        """The increment actually applied for the frame just finished (the proposal, or a supervisor's fallback's,
+        ``(n_actuators,)``): it, not the proposal, enters the action history. Call it between :meth:`finish` and
+        the next :meth:`prepare`; without it the proposal is taken as applied."""
+        if not self._pending:
+            raise RuntimeError("commit: no frame was finished since the last one was committed")
+        np.copyto(self._inc[:-1], self._checked_vector(applied, "applied"), casting="same_kind")
+
+    def observe(self, x: np.ndarray, applied: np.ndarray) -> None:
+        """A frame another controller drove (a warm-up, the supervisor's fallback): ``x`` (the signals, or the
+        observation) enters the observation history and ``applied`` the action history; the network does not run."""
+        self._commit()
+        self._take_observation(x)
+        self._p = (self._p + 1) % self.k
+        np.copyto(self._inc[:-1], self._checked_vector(applied, "applied"), casting="same_kind")
+        self._pending, self._prepared = True, False
+
+    def take_histories(self, other: NumpyStep) -> None:
+        """Go on from ``other``'s histories (a new policy version taking over a running loop at a frame boundary):
+        nothing is recomputed, the rings are copied. Both must have the same ``k``, ``m`` and actuators."""
+        if (other.k, other.m, other.grid_shape) != (self.k, self.m, self.grid_shape) \
+                or not np.array_equal(other.index, self.index):
+            raise StepFileError("take_histories: the two steps differ in k, m or actuators")
+        other._commit()
+        self._obs_ring[:] = other._obs_ring
+        self._act_ring[:] = other._act_ring
+        self._p, self._q = other._p, other._q
+        self._pending = self._prepared = False
+
+    def _take_observation(self, x: np.ndarray) -> np.ndarray:
+        """The frame's observation (reconstructed from signals, or ``x`` itself) into its buffer and its nine shifted
+        copies; returns the buffer."""
+        x = self._checked_vector(x, "x", self._x_shape)
+        o = self._vec[:-1]
+        if self.reconstructor is not None:
+            np.matmul(self.reconstructor, x, out=o)
+        else:
+            o[:] = x
+        np.take(self._vec, self._gather, out=self._new)
+        return o
+
+    def _checked_vector(self, v: np.ndarray, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+        v = np.asarray(v, dtype=np.float32)
+        want = shape or (self.n_actuators,)
+        if v.shape != want:
+            raise ValueError(f"{name}: expected shape {want}, got {v.shape}")
+        return v
 
     def _activate(self, y: np.ndarray, tmp: np.ndarray) -> None:
         np.multiply(y, self.slope, out=tmp)

@@ -115,14 +115,7 @@ class SimulatedLoop:
         return self._measure(self._noise_rng())
 
     def step(self, command: np.ndarray) -> np.ndarray:
-        v = np.asarray(command, dtype=np.float64)
-        if v.shape != self._v.shape:
-            raise ValueError(f"command: expected {self._v.shape[0]} actuator values, got shape {v.shape}")
-        if not np.all(np.isfinite(v)):
-            raise NonFiniteCommand(f"command: contains NaN or infinite values at frame {self._t + 1} "
-                                   "(a diverged controller?)")
-        stroke = self.model.stroke
-        v = np.clip(v, -stroke, stroke)  # the mirror cannot go further
+        v = mirror_command(command, self._v.shape[0], self.model.stroke, self._t + 1)
         self._advance(v * NM)
         self._sent = v
         return self._measure(self._noise_rng())
@@ -293,6 +286,17 @@ class InstantaneousLoop:
 
 class NonFiniteCommand(UserError, ValueError):
     """A controller sent NaN or inf: the bench refuses it (nothing reaches the mirror)."""
+
+
+def mirror_command(command: np.ndarray, n_act: int, stroke: float, frame: int) -> np.ndarray:
+    """A command as a simulated mirror takes it at ``frame``: ``n_act`` finite values (else refused: a wrong
+    length, or :class:`NonFiniteCommand`), clipped to the stroke (the mirror cannot go further)."""
+    v = np.asarray(command, dtype=np.float64)
+    if v.shape != (n_act,):
+        raise ValueError(f"command: expected {n_act} actuator values, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise NonFiniteCommand(f"command: contains NaN or infinite values at frame {frame} (a diverged controller?)")
+    return np.clip(v, -stroke, stroke)
 
 
 def needs_modulated_reconstructor(cfg: Config) -> bool:

@@ -233,14 +233,13 @@ class PO4AOController(LoopController):
     def export(self, path: str | Path, format: str = "npz", input: str = "signals") -> Any:
         """Write the deployed policy's real-time step to ``path`` (``npz``: numpy only; ``onnx``; ``torchscript``)
         with its sidecar ``<path>.json`` (:func:`po4ao.rtc.export.export_policy`). Returns what was written
-        (:class:`~po4ao.rtc.export.ExportResult`). The step is the policy alone: the RTC that runs it guards it
-        (docs: concepts/export)."""
-        from po4ao.rtc.export import ExportError, export_policy
+        (:class:`~po4ao.rtc.export.ExportResult`). The sidecar carries the supervisor this controller runs under
+        (its settings, the integrator's gain and level): :func:`po4ao.rtc.supervised.load_supervised` runs an npz
+        step under it in numpy alone; an RTC running ONNX or TorchScript guards the step itself (docs:
+        concepts/export)."""
+        from po4ao.rtc.export import export_training
 
-        if not self.state.learner.scale > 0:
-            raise ExportError("export: no episode was trained yet, there is no policy to export")
-        return export_policy(self.state.deployed(), self.model, path, format, gain=self.state.gain, input=input,
-                             policy=self.state.learner.policy)
+        return export_training(self.state, self.model, path, format, input)
 
     def save(self, path: str | Path) -> Path:
         """Write the training (weights, optimisers, data set, record, the loop it was trained on) to ``path``."""

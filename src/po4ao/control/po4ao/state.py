@@ -9,15 +9,13 @@ reports, and NaN where the loop has none.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from po4ao.config import PO4AOConfig, RuntimeConfig, SupervisorConfig
-from po4ao.control.integrator import Integrator
 from po4ao.control.po4ao import EpisodeBuffer, PO4AOAgent, PO4AOLearner, PolicySnapshot
-from po4ao.control.supervisor import Supervisor, command_coefficients
+from po4ao.control.supervisor import Supervisor, supervise
 from po4ao.infra.devices import inference_device, resolve_device
 from po4ao.loop import LoopModel
 
@@ -151,12 +149,7 @@ class TrainingState:
 
     def supervisor(self, agent: PO4AOAgent, model: LoopModel) -> Supervisor:
         """The supervised PO4AO controller: ``agent`` under watch, the tuned integrator as fallback."""
-        sup = Supervisor(agent, Integrator(self.gain), self.supervisor_cfg, model.stroke, model.leak,
-                         model.delay_frames, self.supervisor_cfg.recapture_gain,
-                         command_coefficients(model) if self.supervisor_cfg.recapture_frames else None,
-                         image_power(model))
-        sup.accepted_once = self.handed_over
-        return sup
+        return supervise(agent, model, self.supervisor_cfg, self.gain, self.handed_over)
 
 
 def build_learner(model: LoopModel, po4ao: PO4AOConfig, seed: int, gain: float, segments: int,
@@ -169,16 +162,6 @@ def build_learner(model: LoopModel, po4ao: PO4AOConfig, seed: int, gain: float, 
     buffer = EpisodeBuffer(po4ao.history_obs, po4ao.history_act, po4ao.ensemble_size, po4ao.capacity_episodes,
                            seed=seed + 1 + segments, validation_fraction=po4ao.validation_fraction, device=where)
     return learner, buffer
-
-
-def image_power(model: LoopModel) -> Callable[[np.ndarray], float]:
-    """An observation image -> its power in the model's metric (:meth:`LoopModel.power`)."""
-    grid = model.grid
-
-    def power(img: np.ndarray) -> float:
-        return float(model.power(grid.to_vector(img)))
-
-    return power
 
 
 def episode_power(model: LoopModel, obs: np.ndarray) -> float:

@@ -35,11 +35,13 @@ Its parts:
 * :mod:`.core`: who drives, the checks, the hand-over (offer, probation, acceptance, trips, hold-off).
 * :mod:`.memory`: the commands sent, the last good one, the integrator's usual motion (the restore on a trip).
 * :mod:`.watch`: the loop judged while the fallback drives: lost, and recovered.
+* :mod:`.build`: :func:`supervise`, a learned controller under watch on a loop (PO4AO's agent, or a numpy step).
 """
 
+from po4ao.control.supervisor.build import image_power, supervise
 from po4ao.control.supervisor.core import ACCEPTED, FALLBACK, PROBATION, Supervisable, Supervisor, Trip
 from po4ao.control.supervisor.memory import CommandMemory
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch, command_coefficients
 
 __all__ = ["ACCEPTED", "FALLBACK", "LOOK_EVERY", "PROBATION", "CommandLooks", "CommandMemory", "PowerWatch",
-           "Supervisable", "Supervisor", "Trip", "command_coefficients"]
+           "Supervisable", "Supervisor", "Trip", "command_coefficients", "image_power", "supervise"]

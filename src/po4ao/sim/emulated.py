@@ -1,0 +1,288 @@
+"""A linear emulation of one of our benches, cheap enough to serve at 1 kHz on a CPU: :class:`EmulatedLoop`.
+
+The full bench costs milliseconds a frame (a pyramid's propagations); a real-time test of a controller needs the
+loop at its real rate. The emulation keeps what a controller's timing and learning meet, and drops what costs:
+
+* **the turbulence**: the full bench's own frozen-flow screens, evolved at the loop's frame rate and recorded as
+  their least-squares fit on the mirror, frame by frame (``u_t``, command units), with the power the mirror cannot
+  fit (the fitting error, ``e_t``) beside it. The same layers, winds and seed as the bench's;
+* **the sensor**: linear in the residual on the mirror, ``s_t = D (u_t - v_t) + n_t``, with ``D`` the bench's
+  interaction matrix (measured on the operating mirror where the calibration's registration differs from it) and
+  ``n_t`` white noise of the per-signal standard deviation measured on the full bench's closed loop (its photon
+  noise at the closed loop's intensities);
+* **the loop**: the same delay line, leak-free command stage, stroke clip and calibration (:class:`LoopModel`).
+
+Dropped: the pyramid's optical gain (its response shrinks as the residual grows: here it is the calibration's at
+every residual), its aliasing (the unfitted part of the turbulence, ``e_t``, reaches the truth but not the sensor),
+its non-linearity far from the working point, and the science camera (no exposure: the truth is the residual's
+RMS, total and in the controlled modes). A run longer than the recorded series plays it on backwards, then
+forwards again (frozen flow played backwards is frozen flow with the wind reversed): ``facts()`` counts the turns.
+
+:func:`record_emulation` measures it on a :class:`~po4ao.sim.SimulatedLoop`; :func:`get_emulation` caches it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from po4ao.errors import UserError
+from po4ao.infra.filecheck import read_npz
+from po4ao.infra.io import save_npz
+from po4ao.loop import LoopModel
+from po4ao.sim.calibration import default_cache_dir
+from po4ao.sim.calibration.interaction import push_pull
+from po4ao.sim.loop import NM, SimulatedLoop, mirror_command
+
+DROPS = ("the pyramid's optical gain (its response is the calibration's at every residual)",
+         "aliasing (the mirror's unfitted turbulence reaches the truth, not the sensor)",
+         "the sensor's non-linearity away from the working point", "the science camera")
+FORMAT = "po4ao-emulation/1"
+MAX_EMULATION_BYTES = 4 << 30
+
+
+class EmulationError(UserError, ValueError):
+    """An emulation that cannot be built or read; the message names the file or the field."""
+
+
+@dataclass(frozen=True)
+class Emulation:
+    """What :class:`EmulatedLoop` plays: the bench's linear response, its noise and its recorded turbulence."""
+
+    response: np.ndarray
+    """(n_signals, n_act) float32: the sensor's signals per command unit of residual on the mirror."""
+    noise_std: np.ndarray
+    """(n_signals,) float32: each signal's noise standard deviation, measured on the closed loop."""
+    turbulence: np.ndarray
+    """(frames + 1, n_act) float32: the turbulence's least-squares fit on the mirror at each frame (command units)."""
+    unfitted: np.ndarray
+    """(frames + 1,) float32: the piston-removed mean square of what the mirror cannot fit (command unit^2)."""
+    gram: np.ndarray
+    """(n_act, n_act): the mirror's pupil inner product (``c^T G c`` is a shape's mean square over the pupil)."""
+    piston: np.ndarray
+    """(n_act,): the mirror's piston command (removed from the truth, as the bench's RMS removes it)."""
+    start: np.ndarray
+    """(n_act,): the command on the mirror at frame 0 (the bench's bootstrap: flat, or the fit on the controlled
+    modes)."""
+    seed: int
+    """The turbulence's seed (the bench's :meth:`~po4ao.sim.SimulatedLoop.reset` seed it was recorded with)."""
+
+    @property
+    def frames(self) -> int:
+        return int(self.turbulence.shape[0]) - 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"format": np.array(FORMAT), "response": self.response, "noise_std": self.noise_std,
+                "turbulence": self.turbulence, "unfitted": self.unfitted, "gram": self.gram, "piston": self.piston,
+                "start": self.start, "seed": np.array(self.seed)}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray], source: str) -> Emulation:
+        def fail(field: str, why: str) -> EmulationError:
+            return EmulationError(f"{source}: {field}: {why}")
+
+        if str(a.get("format", "")) != FORMAT:
+            raise fail("format", f"must be {FORMAT!r}")
+        for name in ("response", "noise_std", "turbulence", "unfitted", "gram", "piston", "start", "seed"):
+            if name not in a:
+                raise fail(name, "missing")
+            if not np.all(np.isfinite(a[name])):
+                raise fail(name, "holds NaN or infinite values")
+        n_sig, n_act = a["response"].shape if a["response"].ndim == 2 else (-1, -1)
+        shapes = {"noise_std": (n_sig,), "gram": (n_act, n_act), "piston": (n_act,), "start": (n_act,)}
+        for name, shape in shapes.items():
+            if a[name].shape != shape:
+                raise fail(name, f"expected shape {shape}, got {a[name].shape}")
+        t = a["turbulence"]
+        if t.ndim != 2 or t.shape[1] != n_act or t.shape[0] < 2 or a["unfitted"].shape != (t.shape[0],):
+            raise fail("turbulence, unfitted", f"expected (frames + 1, {n_act}) and (frames + 1,)")
+        return cls(a["response"].astype(np.float32), a["noise_std"].astype(np.float32), t.astype(np.float32),
+                   a["unfitted"].astype(np.float32), a["gram"].astype(np.float64), a["piston"].astype(np.float64),
+                   a["start"].astype(np.float64), int(a["seed"]))
+
+
+class EmulatedLoop:
+    """The linear emulation of a bench (see the module's docstring), frame by frame. Implements ``AOLoop`` and
+    ``Diagnostics``.
+
+    ``reset(seed)`` starts the recorded turbulence from its first frame and draws the noise from ``seed``:
+    replayable (the same seed, the same numbers). Nothing is allocated per frame but the signals returned.
+    """
+
+    replayable = True
+
+    def __init__(self, model: LoopModel, emulation: Emulation) -> None:
+        e = emulation
+        if e.response.shape != (model.n_signals, model.n_actuators):
+            raise EmulationError(f"emulation: response is {e.response.shape[0]}x{e.response.shape[1]}, the loop "
+                                 f"model has {model.n_signals} signals and {model.n_actuators} actuators")
+        self.model, self.emulation = model, e
+        self._D = np.ascontiguousarray(e.response, dtype=np.float32)
+        self._std = e.noise_std.astype(np.float32)
+        self._G = e.gram.astype(np.float64)
+        p = e.piston
+        self._pg = (self._G @ p) / float(p @ self._G @ p)  # the piston's dual: (pg . r) p is r's piston
+        self._p = p
+        self._analysis = np.asarray(model.analysis, dtype=np.float64)
+        n_act = model.n_actuators
+        self._r = np.zeros(n_act, np.float32)
+        self._noise = np.zeros(model.n_signals, np.float32)
+        self._stroke = model.stroke
+        self._seed, self._t = 0, 0
+        self._rng = np.random.default_rng(0)
+        self._sent = e.start.copy()
+        self._delay: deque[np.ndarray] = deque()
+        self._applied = e.start.copy()
+        self.turns = 0
+
+    # -- the loop ---------------------------------------------------------------------------------------
+    @property
+    def command(self) -> np.ndarray:
+        """The command last sent (clipped to the stroke), or the start's."""
+        return self._sent.copy()
+
+    @property
+    def frame(self) -> int:
+        return self._t
+
+    def _index(self, t: int) -> int:
+        n = self.emulation.frames
+        i = t % (2 * n)
+        return i if i <= n else 2 * n - i
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self._seed = int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1))
+        self._rng = np.random.default_rng([self._seed, 2])
+        self._t = 0
+        self.turns = 0
+        self._sent = self.emulation.start.copy()
+        self._applied = self._sent
+        self._delay = deque(self._sent.copy() for _ in range(self.model.delay_frames - 1))
+        return self._measure()
+
+    def step(self, command: np.ndarray) -> np.ndarray:
+        v = mirror_command(command, self._sent.shape[0], self._stroke, self._t + 1)
+        self._sent = v
+        self._delay.append(v)
+        self._applied = self._delay.popleft()
+        self._t += 1
+        if self._t % self.emulation.frames == 0:
+            self.turns += 1
+        return self._measure()
+
+    def _measure(self) -> np.ndarray:
+        np.subtract(self.emulation.turbulence[self._index(self._t)], self._applied, out=self._r, casting="unsafe")
+        s = self._D @ self._r
+        self._rng.standard_normal(out=self._noise, dtype=np.float32)
+        self._noise *= self._std
+        s += self._noise
+        return s
+
+    # -- truth (reports only) ---------------------------------------------------------------------------
+    def diagnostics(self, science: bool = False) -> dict[str, Any]:
+        """The residual's RMS (command units, ``residual_rms_nm`` when they are nm): the mirror's share, piston
+        removed, plus the turbulence the mirror cannot fit; with ``science`` its share in the controlled modes."""
+        r = self._r.astype(np.float64)
+        r = r - (self._pg @ r) * self._p
+        fitted = float(r @ self._G @ r)
+        info: dict[str, Any] = {"residual_rms_nm": float(np.sqrt(fitted + self.emulation.unfitted[self._index(self._t)]))}
+        if science:
+            info["residual_controlled_rms_nm"] = float(np.linalg.norm(self._analysis @ r))
+        return info
+
+    def facts(self) -> dict[str, Any]:
+        return {"emulated": True, "drops": list(DROPS), "series_frames": self.emulation.frames,
+                "series_turns": self.turns, "turbulence_seed": self.emulation.seed}
+
+
+# -- measuring it on the full bench -------------------------------------------------------------------------
+
+def _zonal_response(loop: SimulatedLoop) -> np.ndarray:
+    """The sensor's signals per nm of each actuator: the calibration's interaction matrix made zonal (a modal one
+    through ``K^T G``), re-measured on the operating mirror where its registration is not the calibration's."""
+    cal, bench, cfg = loop.calibration, loop.bench, loop.cfg
+    if cfg.dm.calibration_misregistration != cfg.dm.misregistration:
+        im = push_pull(lambda c: bench.measure(bench.dm.opd(c), None), cal.kl_modes, cfg.loop.poke_amplitude_m)
+        modal = True
+    else:
+        im, modal = cal.interaction_matrix, cfg.loop.reconstructor == "modal"
+    zonal = im @ (cal.kl_modes.T @ cal.gram) if modal else im
+    return (zonal * NM).astype(np.float32)
+
+
+def _noise_std(loop: SimulatedLoop, frames: int, seed: int, gain: float) -> np.ndarray:
+    """Each signal's noise on the full bench closed by an integrator of ``gain``: the noisy signals less the
+    noiseless ones of the same residual, over ``frames`` frames (the first ten, while the loop closes, left out)."""
+    s = loop.reset(seed=seed)
+    v = loop.command
+    model = loop.model
+    diffs = []
+    for t in range(frames + 10):
+        v = np.clip(model.leak * v + gain * model.observe(s), -model.stroke, model.stroke)
+        s = loop.step(v)
+        if t >= 10:
+            diffs.append(s - loop.bench.measure(loop.residual_opd, None))
+    return np.std(np.array(diffs), axis=0).astype(np.float32)
+
+
+def record_emulation(loop: SimulatedLoop, frames: int, seed: int, noise_frames: int = 200, gain: float = 0.5,
+                     progress: bool = False) -> Emulation:
+    """Measure the emulation of ``loop``'s bench: its response, its noise (``noise_frames`` frames closed by an
+    integrator of ``gain``) and ``frames`` frames of its turbulence from ``seed`` (the bench's own screens). Leaves
+    the bench reset."""
+    if frames < 1:
+        raise EmulationError(f"frames: must be >= 1, got {frames}")
+    response = _zonal_response(loop)
+    noise = _noise_std(loop, noise_frames, seed, gain)
+    bench, cal = loop.bench, loop.calibration
+    loop.reset(seed=seed)
+    start = loop.command.copy()
+    bench.reset(seed)
+    rate = loop.cfg.loop.frame_rate_hz
+    n_act = bench.n_actuators
+    turb = np.zeros((frames + 1, n_act), np.float32)
+    unfitted = np.zeros(frames + 1, np.float32)
+    for t in tqdm(range(frames + 1), desc="emulation: the turbulence", disable=not progress, leave=False):
+        bench.evolve_until(t / rate)
+        opd = bench.turbulence_opd()
+        c = bench.fit(opd).astype(np.float64)
+        turb[t] = c / NM
+        unfitted[t] = bench.rms_nm(opd - bench.dm.opd(c)) ** 2
+    loop.reset(seed=seed)
+    return Emulation(response, noise, turb, unfitted, cal.gram, cal.piston, start, int(seed))
+
+
+def emulation_key(loop: SimulatedLoop, frames: int, seed: int, noise_frames: int, gain: float) -> str:
+    parts = {"config": loop.cfg.to_dict(), "frames": frames, "seed": seed, "noise_frames": noise_frames,
+             "gain": gain, "format": FORMAT}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def get_emulation(loop: SimulatedLoop, frames: int, seed: int, cache_dir: str | Path | None = None,
+                  noise_frames: int = 200, gain: float = 0.5, progress: bool = False) -> Emulation:
+    """:func:`record_emulation`, cached (``emulation-<preset>-<key>.npz`` beside the calibration)."""
+    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = d / f"emulation-{loop.cfg.preset}-{emulation_key(loop, frames, seed, noise_frames, gain)}.npz"
+    if path.is_file():
+        try:
+            return Emulation.from_arrays(read_npz(path, EmulationError, max_bytes=MAX_EMULATION_BYTES,
+                                                  kinds={"format": "U"}, what="emulation"), str(path))
+        except EmulationError:
+            pass  # a stale or broken cache file: measured again and replaced
+    emulation = record_emulation(loop, frames, seed, noise_frames, gain, progress)
+    d.mkdir(parents=True, exist_ok=True)
+    save_npz(path, emulation.arrays(), compressed=False)
+    return emulation
+
+
+def make_emulated_loop(loop: SimulatedLoop, frames: int, seed: int, cache_dir: str | Path | None = None,
+                       progress: bool = False) -> EmulatedLoop:
+    """The emulation of ``loop``'s bench over ``frames`` frames of the turbulence of ``seed``, ready to run."""
+    return EmulatedLoop(loop.model, get_emulation(loop, frames, seed, cache_dir, progress=progress))
