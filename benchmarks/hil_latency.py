@@ -3,7 +3,9 @@ through shared memory), and what each costs in loop latency, jitter and missed f
 
     python benchmarks/hil_latency.py [--cases tiny:integrator:0 small:po4ao:50 ...] [--frames N] [--out NAME]
 
-A case is PRESET:CONTROLLER:RATE_HZ[:FRAMES] (0: lock-step; FRAMES: default --frames). The integrator gain (PO4AO's
+A case is PRESET:CONTROLLER:RATE_HZ[:FRAMES[:emulated]] (0: lock-step; FRAMES: default --frames; ``emulated``: the
+bench's linear emulation, ``serve-bench --emulated``). CONTROLLER ``po4ao-step``: the npz step given by ``--step``,
+under its supervisor, in numpy alone. The integrator gain (PO4AO's
 base and fallback) is the tuned one where it is known (--gain PRESET=G; `small`: 0.897, its gain search's choice),
 else the configuration's loop.gain. Writes benchmarks/results/hil_latency.json with each case's
 `hil.json` headline (and the load average when it ran: this 2-core machine is shared, say so beside a number).
@@ -34,19 +36,26 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="passed to every run")
     ap.add_argument("--gain", nargs="*", default=["small=0.897"], metavar="PRESET=G")
     ap.add_argument("--out", default="hil_latency.json")
+    ap.add_argument("--step", default=None, help="the npz step of the po4ao-step cases (benchmarks/emulated_step.py)")
     args = ap.parse_args()
     gains = dict(g.split("=") for g in args.gain)
     results = []
     for case in args.cases:
         preset, controller, rate, *rest = case.split(":")
-        frames = int(rest[0]) if rest else args.frames
+        frames = int(rest[0]) if rest and rest[0] else args.frames
+        emulated = "emulated" in rest[1:]
+        extra = ["--emulated"] if emulated else []
+        if controller == "po4ao-step":  # the exported npz step under its supervisor: no torch in the controller
+            if not args.step:
+                raise SystemExit(f"{case}: needs --step FILE.npz")
+            controller, extra = "po4ao", [*extra, "--step", str(Path(args.step).resolve())]
         with tempfile.TemporaryDirectory() as d:
             out = Path(d) / "hil"
             load0 = os.getloadavg()
             t0 = time.perf_counter()
             cmd = [sys.executable, "-m", "po4ao", "hil", "--preset", preset, "--controller", controller, "--frames",
                    str(frames), "--rate-hz", rate, "--out", str(out), "--quiet",
-                   *(["--gain", gains[preset]] if preset in gains else []),
+                   *(["--gain", gains[preset]] if preset in gains else []), *extra,
                    *[x for o in args.overrides for x in ("--set", o)]]
             r = subprocess.run(cmd, check=False, capture_output=True, text=True)
             if r.returncode != 0:
@@ -56,6 +65,12 @@ def main() -> None:
         keep = {k: h[k] for k in ("clock", "latency_ms", "jitter", "missed_frames", "missed_fraction", "overruns",
                                   "achieved_rate_hz", "controller_compute_ms", "frames_skipped_by_controller",
                                   "residual_rms_nm", "residual_rms_nm_last_quarter", "events")}
+        keep["emulated"] = emulated
+        keep["torch_in_controller"] = h.get("torch_in_controller")
+        if h["control"].get("supervisor"):
+            sup = h["control"]["supervisor"]
+            keep["supervisor"] = {"trips": [t["reason"] for t in sup["trips"]], "fallback_frames": sup["fallback_frames"],
+                                  "frames": sup["frames"], "recoveries": sup["recoveries"]}
         po = h["control"].get("po4ao")
         if po:
             keep["po4ao"] = {k: po[k] for k in ("frames_by_policy", "frames_by_integrator", "handed_over",

@@ -64,6 +64,9 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     again = NumpyStep.load(tmp_path / "step.npz").step(first)
     assert np.abs(again - want).max() <= 1e-5 * np.abs(want).max() + 1e-9
     assert np.isfinite(namespace["command"]).all() and np.abs(namespace["command"]).max() > 0
+    from po4ao.rtc.supervised import supervisor_of
+
+    assert supervisor_of(namespace["rtc"]).frame == 100  # the step ran under its supervisor
 
 
 @pytest.mark.e2e

@@ -305,7 +305,7 @@ def _experiment_configs():
     """(label, preset, overrides) of every config the experiments run: each grid's conditions on its default preset
     and, for those around `small`, on `tiny` (the tests'; the geometry grid is around `small` alone), and the
     protocols' own overrides."""
-    from po4ao.experiments import DEFAULT_PRESETS, GRIDS, PROTOCOL_OVERRIDES, grid_conditions
+    from po4ao.experiments.catalog import DEFAULT_PRESETS, GRIDS, PROTOCOL_OVERRIDES, grid_conditions
     from po4ao.experiments.mismatch import mismatched
 
     out = []

@@ -76,6 +76,12 @@ def test_the_numpy_frame_sends_what_the_deployed_controller_sends(trained, close
     assert [t.to_dict() for t in sup.trips] == [t.to_dict() for t in torch_sup.trips]
     scale = np.abs(want).max()
     assert np.abs(got - want).max() <= 2e-4 * scale, np.abs(got - want).max() / scale
+    split = load_supervised(where / "step.npz", model)  # the frame split: the older history's share after sending
+    again = []
+    for s in signals:
+        again.append(split.step(s))
+        split.prepare()
+    np.testing.assert_allclose(np.array(again), got, rtol=0, atol=1e-5 * scale)
 
 
 def test_a_trip_puts_the_fallback_increment_into_the_step_history(trained, closed):

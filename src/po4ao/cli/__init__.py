@@ -20,7 +20,7 @@ from po4ao.cli.common import CLAIMS, Parser
 from po4ao.infra.io import printable
 
 COMMANDS = ("presets", "calibrate", "run", "train", "experiment", "compare", "evaluate", "export", "serve-bench",
-            "control", "hil", "pretrain")
+            "control", "learn", "hil", "pretrain")
 """Every command, each a module of this package (``serve-bench``: :mod:`po4ao.cli.serve_bench`) with
 ``add_parser(sub)`` and ``run(args) -> int``."""
 

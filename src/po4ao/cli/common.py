@@ -121,13 +121,14 @@ def episodes_for(frames: int | None, default_episodes: int, episode_frames: int)
     return frames // episode_frames
 
 
-def load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = ()):
-    """The config of ``args``; ``protocol``: an experiment's own overrides, before the user's (which win)."""
+def load_cfg(args: argparse.Namespace, protocol: tuple[str, ...] = (), torch: bool = True):
+    """The config of ``args``; ``protocol``: an experiment's own overrides, before the user's (which win). The
+    process's thread pools are set from it (``torch`` False: BLAS only, torch is not loaded)."""
     from po4ao.config import load_config
     from po4ao.infra.threads import apply_threads
 
     cfg = load_config(args.preset, args.config, (*protocol, *args.overrides))
-    apply_threads(cfg.threads)
+    apply_threads(cfg.threads, torch=torch)
     return cfg
 
 
@@ -201,6 +202,13 @@ def add_clock(p: argparse.ArgumentParser) -> None:
                         "as both sides can); a command later than its frame boundary misses it and the mirror holds")
 
 
+def add_emulated(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--emulated", action="store_true",
+                   help="serve the bench's linear emulation (its interaction matrix, its noise, its turbulence "
+                        "recorded from its own screens; no optical gain, no aliasing): about 0.1 ms a frame, for a "
+                        "1 kHz clock")
+
+
 def add_controller(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=("integrator", "po4ao"), default="integrator")
     p.add_argument("--gain", type=float, default=None, help="the integrator's gain (PO4AO's base and fallback), in "
@@ -208,6 +216,13 @@ def add_controller(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, metavar="DIR",
                    help="po4ao: run this training's deployed policy under its supervisor, without training (default: "
                         "train from scratch beside the loop, in a learner process)")
+    p.add_argument("--step", default=None, metavar="FILE.npz",
+                   help="po4ao: run this exported step (po4ao export --format npz) under the supervisor its sidecar "
+                        "carries, in numpy alone: the controller process imports no torch")
+    p.add_argument("--numpy-frame", action="store_true",
+                   help="po4ao, training: the frame in numpy under the supervisor (no torch in the controller's "
+                        "process), the learner in a process of its own fed by a telemetry ring (po4ao learn), its "
+                        "versions taken at frame boundaries")
     p.add_argument("--seed", type=seed_arg, default=0)
 
 
@@ -238,9 +253,16 @@ def check_rate_and_gain(args: argparse.Namespace, cfg: Any) -> float:
     gain = cfg.loop.gain if gain is None else gain
     if not 0 < gain <= 2:
         raise CLIError(f"--gain: must be in (0, 2], got {gain:g}")
-    checkpoint = getattr(args, "checkpoint", None)
-    if checkpoint is not None and args.controller != "po4ao":
-        raise CLIError("--checkpoint: only with --controller po4ao")
+    checkpoint, step = getattr(args, "checkpoint", None), getattr(args, "step", None)
+    for name, value in (("checkpoint", checkpoint), ("step", step)):
+        if value is not None and args.controller != "po4ao":
+            raise CLIError(f"--{name}: only with --controller po4ao")
+    if checkpoint is not None and step is not None:
+        raise CLIError("--step: not with --checkpoint (a step file is the exported policy of one)")
+    if getattr(args, "numpy_frame", False) and (args.controller != "po4ao" or checkpoint or step):
+        raise CLIError("--numpy-frame: only with --controller po4ao, training (not with --checkpoint or --step)")
+    if step is not None and not Path(step).is_file():
+        raise CLIError(f"--step {printable(step)}: no such file")
     return float(gain)
 
 

@@ -53,9 +53,12 @@ def run(args: argparse.Namespace) -> int:
 
     die_with_parent()
 
-    cfg = load_cfg(args)
-    _torch_threads(cfg)
+    # the integrator, a numpy step and the numpy frame load no torch
+    torch = args.controller == "po4ao" and args.step is None and not args.numpy_frame
+    cfg = load_cfg(args, torch=torch)
     gain = check_rate_and_gain(args, cfg)
+    if torch:
+        _torch_threads(cfg)
     model = Path(args.model)
     if not model.is_file():
         raise CLIError(f"--model {model}: no such file")
@@ -63,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     with staged_dir(target, error=CLIError) as tmp:
         report = run_control(model, args.streams, args.controller, cfg, gain, args.seed, tmp,
                              Path(args.checkpoint) if args.checkpoint else None, args.timeout, args.connect_timeout,
-                             args.frames, log=say(args.quiet))
+                             args.frames, log=say(args.quiet), step=Path(args.step) if args.step else None,
+                             numpy_frame=args.numpy_frame, cache_dir=args.cache_dir)
     c = report["compute_ms"]
     print(f"{args.controller}: {report['frames_answered']} frames answered, {report['frames_skipped']} skipped"
           + (f"; compute median {c['median']:.3f} ms, p99 {c['p99']:.3f} ms" if c else ""))

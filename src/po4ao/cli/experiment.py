@@ -49,7 +49,7 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from po4ao.experiments import (
+    from po4ao.experiments.catalog import (
         DEFAULT_PRESETS,
         EXPERIMENTS,
         GRIDS,
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_cfg(args, PROTOCOL_OVERRIDES.get(args.name, ()))
     only = None
     if args.conditions is not None:  # checked here, before any folder is made
-        from po4ao.experiments import grid_conditions
+        from po4ao.experiments.catalog import grid_conditions
         from po4ao.experiments.grid import parse_names, select
 
         only = parse_names(args.conditions)

@@ -12,6 +12,7 @@ from po4ao.cli.common import (
     add_clock,
     add_common,
     add_controller,
+    add_emulated,
     check_rate_and_gain,
     load_cfg,
     need_aotpy,
@@ -33,6 +34,7 @@ def add_parser(sub: Any) -> None:
     add_controller(p)
     p.add_argument("--frames", type=int, default=1000, help="frames to run (default: 1000)")
     add_clock(p)
+    add_emulated(p)
     p.add_argument("--timeout", type=float, default=3600.0, metavar="S", help="the longest the run may take "
                                                                              "(default: 3600 s)")
     p.add_argument("--telemetry", action="store_true", help="also write the bench's run as an AOT file, "
@@ -44,7 +46,7 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from po4ao.rtc.session import run_hil
 
-    cfg = load_cfg(args)
+    cfg = load_cfg(args, torch=False)  # it only starts the two processes
     gain = check_rate_and_gain(args, cfg)
     preflight(cfg, args.cache_dir)
     if args.telemetry:
@@ -61,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     with staged_dir(target, error=CLIError, on_stale=said) as tmp:
         report = run_hil(common, args.controller, args.frames, args.rate_hz, args.seed, gain, tmp,
                          Path(args.checkpoint).resolve() if args.checkpoint else None, args.timeout,
-                         log=say(args.quiet), telemetry=args.telemetry)
+                         log=say(args.quiet), telemetry=args.telemetry, emulated=args.emulated,
+                         step=Path(args.step).resolve() if args.step else None, numpy_frame=args.numpy_frame)
     print_timing(report)
     c = report["controller_compute_ms"]
     if c:

@@ -11,6 +11,7 @@ from po4ao.cli.common import (
     CLIError,
     add_clock,
     add_common,
+    add_emulated,
     aot_file,
     check_rate_and_gain,
     load_cfg,
@@ -38,6 +39,7 @@ def add_parser(sub: Any) -> None:
                    help="how long to wait for a controller before frame 0 (default: 120 s)")
     p.add_argument("--out", default=None, help="bench folder: its loop_model.fits, bench.json, and at the end "
                                                "bench_report.json (default runs/{preset}__bench__{seed}__{time})")
+    add_emulated(p)
     p.add_argument("--telemetry", default=None, metavar="FILE.fits",
                    help="also write the run as an AOT file (the aot extra): each frame's signals and the command the "
                         "mirror got, the loop's matrices, the atmosphere")
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     die_with_parent()  # started by `po4ao hil`: not one frame longer than it
 
-    cfg = load_cfg(args)
+    cfg = load_cfg(args, torch=False)  # the bench loads no torch: its core is the loop's
     check_rate_and_gain(args, cfg)
     try:
         settings = ServeSettings(frames=args.frames, rate_hz=args.rate_hz, seed=args.seed,
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     made = not target.exists()
     try:
         report = serve_bench(cfg, args.cache_dir, args.streams, settings, target, log=say(False),
-                             progress=not args.quiet, telemetry=aot)
+                             progress=not args.quiet, telemetry=aot, emulated=args.emulated)
     except BaseException:
         if made:
             shutil.rmtree(target, ignore_errors=True)  # nothing half-written: the folder was this command's

@@ -91,6 +91,14 @@ class LoopController:
         this one observed them). The law keeps its history; unlike :meth:`sync`, it is not told of a change."""
         self.stage.reset(command)
 
+    def prepare(self) -> None:
+        """The next frame's work that its signals do not change (a numpy step's first layer on the older history):
+        call it once the command is sent, while the next frame is being measured. A law without such work does
+        nothing."""
+        prepare = getattr(self.law, "prepare", None)
+        if prepare is not None:
+            prepare()
+
     def observe_signals(self, signals: np.ndarray) -> np.ndarray:
         """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
         reconstructor while the controller has asked for the recapture mode."""

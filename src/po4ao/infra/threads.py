@@ -18,13 +18,22 @@ def thread_environment(cfg: ThreadsConfig) -> dict[str, str]:
     return {name: str(cfg.simulation) for name in _ENV}
 
 
-def apply_threads(cfg: ThreadsConfig) -> None:
-    """Set this process's pools now: BLAS/OpenMP through threadpoolctl, torch through set_num_threads."""
-    import torch
+def apply_threads(cfg: ThreadsConfig, torch: bool = True) -> None:
+    """Set this process's pools now: BLAS/OpenMP through threadpoolctl, torch through set_num_threads. ``torch``
+    False: a process that must not load torch (a served bench, an RTC's numpy controller) sets BLAS only; should it
+    import torch later anyway, it sets torch's pool when it does (:func:`torch_threads`)."""
     from threadpoolctl import threadpool_limits
 
     os.environ.update(thread_environment(cfg))  # for any child process
     threadpool_limits(limits=cfg.simulation)
+    if torch:
+        torch_threads(cfg)
+
+
+def torch_threads(cfg: ThreadsConfig) -> None:
+    """Set torch's intra-op pool (``training``; 0: one thread per core)."""
+    import torch
+
     torch.set_num_threads(cfg.training if cfg.training else (os.cpu_count() or 1))
 
 

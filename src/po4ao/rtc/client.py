@@ -70,6 +70,9 @@ class SharedMemoryLoop:
         self.skipped = 0
         """Frames the bench published that this side never saw (it was busy when they came)."""
         self._command = np.asarray(self._applied.read(), dtype=np.float64)
+        self.after_send: Callable[[], None] | None = None
+        """Called in :meth:`step` once the command is written, before the wait for the next frame
+        (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.prepare`)."""
 
     @property
     def command(self) -> np.ndarray:
@@ -99,6 +102,8 @@ class SharedMemoryLoop:
         v = np.asarray(command, dtype=np.float32)
         self._dm.write(v, frame_id=max(self.frame, 0))
         self._command = v.astype(np.float64)
+        if self.after_send is not None:
+            self.after_send()  # the next frame's work that needs no new signals, while they are on their way
         return self._next(after=self._count, since=self.frame)
 
     def _next(self, after: int, since: int | None) -> np.ndarray:
@@ -166,6 +171,7 @@ def control(loop: SharedMemoryLoop, controller: LoopController, max_frames: int 
         if on_frame is not None:
             on_frame(loop.frame)
 
+    loop.after_send = controller.prepare
     try:
         signals = loop.reset()
         controller.reset(loop.command)

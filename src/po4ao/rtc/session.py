@@ -42,14 +42,20 @@ def _json(path: Path, data: dict[str, Any]) -> None:
 
 def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSettings, out: Path,
                 log: Callable[[str], None] = print, progress: bool = False, telemetry: Path | None = None,
-                ) -> dict[str, Any]:
+                emulated: bool = False) -> dict[str, Any]:
     """Serve ``cfg``'s simulated bench behind the streams ``prefix`` until its frames are run; write its folder
     ``out`` (see the module) and return its report. ``telemetry``: also write the run as an AOT file there (the
-    ``aot`` extra): each frame's signals and the command the mirror got, the loop's matrices, the atmosphere."""
+    ``aot`` extra): each frame's signals and the command the mirror got, the loop's matrices, the atmosphere.
+    ``emulated``: serve the bench's linear emulation (:class:`~po4ao.sim.emulated.EmulatedLoop`, its turbulence
+    recorded from the bench's screens for the run's frames and seed, cached), fast enough for a 1 kHz clock."""
     from po4ao.sim import make_loop
 
     names = StreamNames(check_prefix(prefix))
     loop: Any = make_loop(cfg, cache_dir, progress=progress)
+    if emulated:
+        from po4ao.sim.emulated import make_emulated_loop
+
+        loop = make_emulated_loop(loop, settings.frames + 1, settings.seed, cache_dir, progress=progress)
     if telemetry is not None:
         from po4ao.run.recording import TelemetryRecorder
 
@@ -89,14 +95,20 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
 
 
 def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, command: np.ndarray,
-                     checkpoint: Path | None) -> Any:
+                     checkpoint: Path | None, step: Path | None = None) -> Any:
     """The controller ``name`` on ``model``: the integrator at ``gain``; PO4AO training beside the loop (a learner
-    process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor."""
+    process: the loop never waits for a round), or, with ``checkpoint``, its deployed policy under the supervisor;
+    with ``step``, an exported step file under the supervisor its sidecar carries, in numpy alone (no torch)."""
     from po4ao.control.controllers import IntegratorController
-    from po4ao.control.po4ao.controller import PO4AOController
 
     if name == "integrator":
         return IntegratorController(model, gain, command=command)
+    if step is not None:
+        from po4ao.rtc.supervised import load_supervised
+
+        return load_supervised(step, model, command)
+    from po4ao.control.po4ao.controller import PO4AOController
+
     if checkpoint is not None:
         return PO4AOController.load(checkpoint, model, command=command).deployed(command)
     return PO4AOController(model, gain, config=cfg.po4ao, runtime=replace(cfg.runtime, concurrent=True),
@@ -105,17 +117,23 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
 
 def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float, seed: int, out: Path,
                 checkpoint: Path | None = None, timeout_s: float = 5.0, connect_timeout_s: float = 60.0,
-                max_frames: int | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+                max_frames: int | None = None, log: Callable[[str], None] = print,
+                step: Path | None = None, numpy_frame: bool = False, cache_dir: str | None = None) -> dict[str, Any]:
     """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
-    ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended)."""
-    from po4ao.control.po4ao.controller import PO4AOController
+    ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended).
+    ``numpy_frame``: PO4AO's frame in numpy here, its learner in a process of its own (:func:`start_streamed`)."""
     from po4ao.loop import LoopModel
     from po4ao.rtc.client import SharedMemoryLoop, control
 
     model = LoopModel.load(model_path)
     loop = SharedMemoryLoop(model, prefix, timeout_s=timeout_s, connect_timeout_s=connect_timeout_s)
+    streamed = None
     try:
-        ctl = build_controller(name, model, cfg, gain, seed, loop.command, checkpoint)
+        if numpy_frame:
+            streamed = start_streamed(model_path, model, prefix, cfg, gain, seed, loop.command, out, cache_dir)
+            ctl = streamed.controller
+        else:
+            ctl = build_controller(name, model, cfg, gain, seed, loop.command, checkpoint, step)
         log(f"{name} attached to streams {prefix}.* (pid {os.getpid()})")
         try:
             rec = control(loop, ctl, max_frames=max_frames)
@@ -124,8 +142,10 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
             if callable(close):
                 close()  # a learner process: take the rounds in flight and stop it
         report: dict[str, Any] = {"controller": name, "gain": gain, "seed": seed, "streams": prefix,
-                                  **rec.summary(loop)}
-        if isinstance(ctl, PO4AOController):
+                                  "step": None if step is None else str(step),
+                                  "torch_imported": "torch" in sys.modules, **rec.summary(loop)}
+        po4ao_module = sys.modules.get("po4ao.control.po4ao.controller")
+        if po4ao_module is not None and isinstance(ctl, po4ao_module.PO4AOController):
             versions = ctl.frame_versions
             report["po4ao"] = {**ctl.describe(), "frames_by_policy": int(np.sum(versions >= 0)),
                                "frames_by_integrator": int(np.sum(versions < 0)),
@@ -133,12 +153,88 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
             ctl.save(out / "checkpoint")
         elif hasattr(ctl.law, "summary"):
             report["supervisor"] = ctl.law.summary()
+        if streamed is not None:
+            report["learner"] = streamed.finish(report)
+            streamed = None
     finally:
+        if streamed is not None:
+            streamed.stop()
         loop.close()
     out.mkdir(parents=True, exist_ok=True)
     _json(out / "control_report.json", report)
     log(rec.ended)
     return report
+
+
+class Streamed:
+    """A streamed PO4AO controller (:class:`~po4ao.rtc.streamed.StreamedPO4AO`), its telemetry ring, the mailbox of
+    its versions and its learner process (``po4ao learn``)."""
+
+    def __init__(self, controller: Any, writer: Any, mailbox: Any, process: subprocess.Popen[bytes],
+                 folder: Path, log_file: Any) -> None:
+        self.controller, self.writer, self.mailbox, self.process = controller, writer, mailbox, process
+        self.folder, self._log_file = folder, log_file
+
+    def stop(self, timeout_s: float = 60.0) -> int | None:
+        """Stop the learner (SIGTERM: it finishes its round and writes its report), then the ring and the mailbox."""
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.mailbox.close()
+        self.writer.close()
+        self._log_file.close()
+        return self.process.returncode
+
+    def finish(self, report: dict[str, Any]) -> dict[str, Any]:
+        """Stop everything; the learner's record beside the controller's: versions received and offered, and the lag
+        from the end of the episode a version was trained through to the frame it was offered at."""
+        alive = self.process.poll() is None
+        code = self.stop()
+        law = self.controller.law
+        path = self.folder / "learner_report.json"
+        learned = json.loads(path.read_text()) if path.is_file() else None
+        episode_of = {r["version"]: r["episode"] for r in self.mailbox.received}
+        T = law.cfg.episode_frames
+        lags = [o["frame"] - (episode_of[o["version"]] + 1) * T for o in law.offers if o["version"] in episode_of]
+        report["supervisor"] = law.summary()
+        return {"alive_at_end": alive, "exit_code": code, "received": self.mailbox.received,
+                "errors": self.mailbox.errors, "offer_lag_frames": lags, "report": learned,
+                "folder": str(self.folder)}
+
+
+def start_streamed(model_path: Path, model: Any, prefix: str, cfg: Any, gain: float, seed: int,
+                   command: np.ndarray, out: Path, cache_dir: str | None = None) -> Streamed:
+    """The torch-free PO4AO frame on ``model`` and its learner process on the telemetry ring of ``prefix``; the
+    learner's folder is ``out/learner``."""
+    import yaml
+
+    from po4ao.config.loader import dump_config
+    from po4ao.control.controllers import LoopController
+    from po4ao.rtc.ring import TelemetryWriter
+    from po4ao.rtc.streamed import StreamedPO4AO, VersionMailbox, row_width
+
+    folder = out / "learner"
+    (folder / "versions").mkdir(parents=True, exist_ok=True)
+    writer = TelemetryWriter(f"{prefix}.learner", row_width(model))
+    mailbox = VersionMailbox(folder / "versions")
+    law = StreamedPO4AO(model, cfg.po4ao, cfg.supervisor, gain, seed, writer, mailbox)
+    controller = LoopController(model, law, command)
+    controller.reset(command)
+    config = out / "learner_config.yaml"  # the whole configuration, over its preset: the learner's is this one
+    sections = {k: v for k, v in yaml.safe_load(dump_config(cfg)).items() if k != "preset"}
+    config.write_text(yaml.safe_dump(sections, sort_keys=False))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
+    log_file = open(out / "learner.log", "w")  # noqa: SIM115 - kept open for the process's life, closed in stop()
+    cmd = [sys.executable, "-m", "po4ao", "learn", "--preset", cfg.preset, "--config", str(config), "--quiet",
+           "--streams", prefix, "--model", str(model_path), "--gain", f"{gain:.17g}", "--seed", str(seed),
+           "--out", str(folder), *(["--cache-dir", cache_dir] if cache_dir else [])]
+    process = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=env)
+    return Streamed(controller, writer, mailbox, process, folder, log_file)
 
 
 def _tail(path: Path, lines: int = 6) -> str:
@@ -173,7 +269,8 @@ def die_with_parent() -> None:
 
 def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float, seed: int, gain: float, out: Path,
             checkpoint: Path | None = None, timeout_s: float = 600.0, log: Callable[[str], None] = print,
-            telemetry: bool = False) -> dict[str, Any]:
+            telemetry: bool = False, emulated: bool = False, step: Path | None = None,
+            numpy_frame: bool = False) -> dict[str, Any]:
     """Start ``po4ao serve-bench`` and ``po4ao control`` as two processes (one BLAS and one torch thread each) on
     the streams of a fresh prefix, wait for both, and write ``out/hil.json`` from their reports. ``common``: the
     configuration arguments both get (``--preset``, ``--set``, ...)."""
@@ -187,7 +284,8 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
     with open(bench_log, "w") as blog, open(control_log, "w") as clog:
         bench = subprocess.Popen([*cmd, "serve-bench", *common, "--streams", prefix, "--frames", str(frames),
                                   "--rate-hz", f"{rate_hz:g}", "--seed", str(seed), "--out", str(bench_dir),
-                                  *(["--telemetry", str(bench_dir / "telemetry_aot.fits")] if telemetry else [])],
+                                  *(["--telemetry", str(bench_dir / "telemetry_aot.fits")] if telemetry else []),
+                                  *(["--emulated"] if emulated else [])],
                                  stdout=blog, stderr=subprocess.STDOUT, env=env)
         ctl: subprocess.Popen[bytes] | None = None
         try:
@@ -202,7 +300,9 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
             ctl = subprocess.Popen([*cmd, "control", *common, "--streams", prefix, "--model",
                                     str(bench_dir / "loop_model.fits"), "--controller", controller, "--gain",
                                     f"{gain:g}", "--seed", str(seed), "--out", str(control_dir),
-                                    *(["--checkpoint", str(checkpoint)] if checkpoint else [])],
+                                    *(["--checkpoint", str(checkpoint)] if checkpoint else []),
+                                    *(["--step", str(step)] if step else []),
+                                    *(["--numpy-frame"] if numpy_frame else [])],
                                    stdout=clog, stderr=subprocess.STDOUT, env=env)
             # both polled (so a dead one is reaped at once, and the other sees it gone); a failed controller stops
             # the bench
@@ -236,6 +336,7 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
               "frames_skipped_by_controller": c["frames_skipped"], "residual_rms_nm": b["residual_rms_nm"],
               "residual_rms_nm_last_quarter": b["residual_rms_nm_last_quarter"],
               "events": b["events"], "bench": b, "control": c,
+              "emulated": emulated, "torch_in_controller": c.get("torch_imported"), "learner": c.get("learner"),
               "processes": "bench and controller in separate processes, 1 BLAS thread and 1 torch thread each"}
     _json(out / "hil.json", report)
     return report

@@ -49,17 +49,23 @@ class StepVersion:
 class NumpyPrimary:
     """A numpy step as the supervisor's primary: observation images in, increment images out (command units).
 
-    The step must take observations (built without a reconstructor): the controller around it reconstructs.
+    The step must take observations (built without a reconstructor): the controller around it reconstructs. It may
+    start without one (``step=None``, with the history lengths ``k`` and ``m``): it then keeps the last frames itself,
+    and the first version it loads starts from them.
     """
 
     name = "po4ao"
 
-    def __init__(self, step: NumpyStep, grid: ActuatorGrid, version: int = 0) -> None:
-        self._check(step, grid)
+    def __init__(self, step: NumpyStep | None, grid: ActuatorGrid, version: int = 0, k: int = 0, m: int = 0) -> None:
+        if step is not None:
+            self._check(step, grid)
+            k, m = step.k, step.m
         self.step, self.grid, self.version = step, grid, int(version)
         n = grid.n_active
         self._x = np.zeros(n, np.float32)
         self._a = np.zeros(n, np.float32)
+        self._history = (np.zeros((max(k, 1), *grid.shape), np.float32), np.zeros((max(m, 1), *grid.shape), np.float32))
+        """Without a step: the last ``k`` observations and ``m`` actions, oldest first."""
 
     @staticmethod
     def _check(step: NumpyStep, grid: ActuatorGrid) -> None:
@@ -71,32 +77,52 @@ class NumpyPrimary:
                                 f"{step.n_actuators} active) are not the loop model's")
 
     def reset(self) -> None:
-        self.step.reset()
+        if self.step is not None:
+            self.step.reset()
+        for h in self._history:
+            h[:] = 0
 
     def _vector(self, image: np.ndarray, out: np.ndarray) -> np.ndarray:
         np.take(np.asarray(image, dtype=np.float32).reshape(-1), self.grid.index, out=out)
         return out
 
+    @staticmethod
+    def _push(history: np.ndarray, image: np.ndarray) -> None:
+        history[:-1] = history[1:]
+        history[-1] = image
+
     def propose(self, obs: np.ndarray) -> np.ndarray:
+        if self.step is None:
+            raise RuntimeError("propose: no policy version loaded yet")
         self.step.finish(self._vector(obs, self._x), out=self._a)
         return self.grid.to_image(self._a).astype(np.float32, copy=False)
 
     def commit(self, action: np.ndarray) -> None:
-        self.step.commit(self._vector(action, self._a))
+        if self.step is not None:
+            self.step.commit(self._vector(action, self._a))
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        if self.step is None:
+            self._push(self._history[0], obs)
+            self._push(self._history[1], action)
+            return
         self.step.observe(self._vector(obs, self._x), self._vector(action, self._a))
 
     def load(self, snapshot: StepVersion) -> None:
         """Swap in a new version at this frame boundary; the histories go on (copied, nothing recomputed)."""
         self._check(snapshot.step, self.grid)
-        snapshot.step.take_histories(self.step)
+        if self.step is not None:
+            snapshot.step.take_histories(self.step)
+        else:
+            obs, act = self._history
+            snapshot.step.set_histories(obs[-snapshot.step.k:], act[-snapshot.step.m:])
         self.step, self.version = snapshot.step, int(snapshot.version)
 
     def prepare(self) -> None:
         """The next frame's work that its signals do not change (:meth:`NumpyStep.prepare`): call it after the
         command is sent."""
-        self.step.prepare()
+        if self.step is not None:
+            self.step.prepare()
 
 
 def observation_step(arrays: dict[str, Any], source: str = "arrays") -> NumpyStep:
@@ -115,7 +141,9 @@ def supervised_step(step: NumpyStep, model: LoopModel, cfg: SupervisorConfig, ga
     sup = supervise(primary, model, cfg, gain, handed_over, level)
     if handed_over:
         sup.offer(StepVersion(step, version))
-    return LoopController(model, sup, command)
+    ctl = LoopController(model, sup, command)
+    ctl.reset(ctl.command)  # the supervisor tracks the mirror from this command on (the offer stands)
+    return ctl
 
 
 def supervisor_meta(cfg: SupervisorConfig, gain: float, level: float | None, handed_over: bool) -> dict[str, Any]:

@@ -5,7 +5,8 @@
 * :mod:`.trainer`: dynamics fitting and the policy objective through the frozen model.
 * :mod:`.agent`: the controller that runs at frame rate.
 * :mod:`.checkpoint`: safe save and load.
-* :mod:`.algorithm`: Algorithm 1 (run an episode, fit, improve, offer), with the safe hand-over.
+* :mod:`.algorithm`: Algorithm 1 (run an episode, fit, improve, offer), with the safe hand-over (the warm-up's noisy
+  integrator is :mod:`po4ao.control.warmup`, torch-free).
 """
 
 from po4ao.control.po4ao.agent import HistoryRing, PO4AOAgent, PolicySnapshot, RealTimePipeline
@@ -13,7 +14,7 @@ from po4ao.control.po4ao.buffer import Batch, EpisodeBuffer
 from po4ao.control.po4ao.files import CheckpointError, load_checkpoint, save_checkpoint
 from po4ao.control.po4ao.models import DynamicsEnsemble, EnsembleConv, KLProjection, Policy
 from po4ao.control.po4ao.trainer import HandoverCheck, ModelRolloutLoss, PO4AOLearner, RoundStats, shift_state
-from po4ao.control.po4ao.warmup import NoisyIntegrator, warmup_sigma
+from po4ao.control.warmup import NoisyIntegrator, warmup_sigma
 
 __all__ = [
     "Batch",

@@ -32,8 +32,8 @@ from po4ao.control.integrator import Integrator
 from po4ao.control.po4ao.buffer import EpisodeBuffer
 from po4ao.control.po4ao.learning import ConcurrentLearning, InlineLearning, RoundResult
 from po4ao.control.po4ao.trainer import PO4AOLearner, RoundStats
-from po4ao.control.po4ao.warmup import NoisyIntegrator, warmup_sigma
-from po4ao.control.supervisor import Supervisor
+from po4ao.control.supervisor import SupervisedLaw, Supervisor
+from po4ao.control.warmup import NoisyIntegrator, warmup_sigma
 from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
@@ -58,7 +58,7 @@ EpisodeCallback = Callable[[int, Episode, RoundStats], None]
 """Called after each episode's training round with (episode index, episode, round statistics)."""
 
 
-class PO4AOTraining:
+class PO4AOTraining(SupervisedLaw):
     """Algorithm 1 driven by the loop's frames. Implements :class:`~po4ao.control.Controller`.
 
     Parameters
@@ -101,24 +101,6 @@ class PO4AOTraining:
 
     # -- the controller ---------------------------------------------------------------------------------
     @property
-    def modulation_request(self) -> bool:
-        """The supervisor's request for the sensor's recapture mode (passed on by whoever steps the loop)."""
-        return self.supervisor.modulation_request
-
-    def sync_command(self, command: np.ndarray) -> None:
-        """The mirror's command changed outside the loop: the supervisor tracks it from now on."""
-        self.supervisor.sync_command(command)
-
-    @property
-    def initial_command(self) -> np.ndarray | None:
-        """The command image the supervisor starts from at a reset (None: unknown)."""
-        return self.supervisor.initial_command
-
-    @initial_command.setter
-    def initial_command(self, image: np.ndarray | None) -> None:
-        self.supervisor.initial_command = image
-
-    @property
     def frames_in_episode(self) -> int:
         return len(self._act)
 
@@ -126,9 +108,6 @@ class PO4AOTraining:
         """A new run of the loop: the episode in progress is dropped (its frames are not data any more)."""
         self.supervisor.reset()
         self._begin_episode()
-
-    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
-        self.supervisor.observe(obs, action)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if len(self._act) == self.cfg.episode_frames:

@@ -38,10 +38,10 @@ Its parts:
 * :mod:`.build`: :func:`supervise`, a learned controller under watch on a loop (PO4AO's agent, or a numpy step).
 """
 
-from po4ao.control.supervisor.build import image_power, supervise
+from po4ao.control.supervisor.build import SupervisedLaw, image_power, supervise
 from po4ao.control.supervisor.core import ACCEPTED, FALLBACK, PROBATION, Supervisable, Supervisor, Trip
 from po4ao.control.supervisor.memory import CommandMemory
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch, command_coefficients
 
 __all__ = ["ACCEPTED", "FALLBACK", "LOOK_EVERY", "PROBATION", "CommandLooks", "CommandMemory", "PowerWatch",
-           "Supervisable", "Supervisor", "Trip", "command_coefficients", "image_power", "supervise"]
+           "Supervisable", "SupervisedLaw", "Supervisor", "Trip", "command_coefficients", "image_power", "supervise"]

@@ -35,3 +35,36 @@ def supervise(primary: Supervisable, model: LoopModel, cfg: SupervisorConfig, ga
     sup.accepted_once = bool(handed_over)
     sup.primed_level = level
     return sup
+
+
+class SupervisedLaw:
+    """What a law built around a supervisor (PO4AO's training, the streamed numpy frame) hands on to it: the
+    recapture request, the mirror's command, the history of frames another controller drove. Subclasses set
+    :attr:`supervisor`."""
+
+    supervisor: Supervisor
+
+    @property
+    def modulation_request(self) -> bool:
+        """The supervisor's request for the sensor's recapture mode (passed on by whoever steps the loop)."""
+        return self.supervisor.modulation_request
+
+    def sync_command(self, command: np.ndarray) -> None:
+        """The mirror's command changed outside the loop: the supervisor tracks it from now on."""
+        self.supervisor.sync_command(command)
+
+    @property
+    def initial_command(self) -> np.ndarray | None:
+        """The command image the supervisor starts from at a reset (None: unknown)."""
+        return self.supervisor.initial_command
+
+    @initial_command.setter
+    def initial_command(self, image: np.ndarray | None) -> None:
+        self.supervisor.initial_command = image
+
+    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
+        self.supervisor.observe(obs, action)
+
+    def prepare(self) -> None:
+        """The primary's next-frame work that needs no new signals (:meth:`Supervisor.prepare`)."""
+        self.supervisor.prepare()

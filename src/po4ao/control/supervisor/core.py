@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from array import array
-from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
@@ -12,7 +11,7 @@ import numpy as np
 
 from po4ao.config import SupervisorConfig
 from po4ao.control.base import Controller
-from po4ao.control.supervisor.memory import CommandMemory
+from po4ao.control.supervisor.memory import CommandMemory, MeanWindow
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch
 
 
@@ -111,8 +110,8 @@ class Supervisor:
         mirror at its stroke), or a recovery was under way."""
         self.frame = 0
         self.accepted_once = False
-        self._refs: deque[float] = deque(maxlen=cfg.reference_frames)
-        self._cmd_refs: deque[float] = deque(maxlen=cfg.reference_frames)
+        self._refs = MeanWindow(cfg.reference_frames)
+        self._cmd_refs = MeanWindow(cfg.reference_frames)
         self._offered: int | None = None
         self._failed: int | None = None
         self._trip_count = 0
@@ -183,7 +182,7 @@ class Supervisor:
     def reference(self) -> float | None:
         """The integrator's mean observed power (unit^2, :attr:`power`), or None while it is not measured yet."""
         ready = self._since_reset >= 2 * self.cfg.reference_frames and len(self._refs) == self.cfg.reference_frames
-        return float(np.mean(self._refs)) if ready else self.primed_level
+        return self._refs.mean() if ready else self.primed_level
 
     @property
     def driving(self) -> str:
@@ -217,6 +216,13 @@ class Supervisor:
         self.power_watch.reset()
 
     # -- the loop -----------------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """The primary's work for the next frame that needs no new signals (:meth:`NumpyStep.prepare`), when it
+        drives: call it once the command is sent. Nothing for a primary without it."""
+        prepare = getattr(self.primary, "prepare", None)
+        if prepare is not None and self.mode != FALLBACK:
+            prepare()
+
     def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
         cfg = self.cfg
         if not np.all(np.isfinite(action)):
@@ -234,7 +240,7 @@ class Supervisor:
             nxt = self.leak * command + action
             if float(np.max(np.abs(nxt))) > cfg.stroke_fraction * self.stroke:
                 return "stroke"
-            if self._cmd_refs and float(np.sum(np.square(nxt))) > cfg.command_ratio**2 * float(np.mean(self._cmd_refs)):
+            if self._cmd_refs and float(np.sum(np.square(nxt))) > cfg.command_ratio**2 * self._cmd_refs.mean():
                 return "command size"
         return None
 
@@ -341,7 +347,8 @@ class Supervisor:
             lost, score = self.looks.judge(self._look)
             if lost:
                 return f"the command's modes at {score:.1f}x their usual power for {self.cfg.lost_frames} frames"
-        if self.cfg.enabled and self.cfg.recover_lost and ref is not None and self._closed():
+        # a recovery flattens the mirror: only where its command is known
+        if self.cfg.enabled and self.cfg.recover_lost and ref is not None and self._closed() and mem.command is not None:
             self.power_watch.update(power, ref, None if mem.command is None else mem.next_command(action))
             if self.power_watch.lost:
                 if self._after_recovery:

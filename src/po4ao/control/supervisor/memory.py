@@ -19,6 +19,32 @@ from po4ao.config import SupervisorConfig
 from po4ao.loop.command import next_command
 
 
+class MeanWindow(deque[float]):
+    """The last ``maxlen`` values and their mean, computed once after each change (a supervisor reads a window's
+    mean several times a frame and changes it at most once)."""
+
+    def __init__(self, maxlen: int) -> None:
+        super().__init__(maxlen=maxlen)
+        self._mean: float | None = None
+
+    def append(self, value: float) -> None:
+        super().append(value)
+        self._mean = None
+
+    def popleft(self) -> float:
+        self._mean = None
+        return super().popleft()
+
+    def clear(self) -> None:
+        super().clear()
+        self._mean = None
+
+    def mean(self) -> float:
+        if self._mean is None:
+            self._mean = float(np.mean(list(self)))
+        return self._mean
+
+
 class CommandMemory:
     """Commands sent since a reset (as frame-indexed images), the good-command chain and the integrator's motion.
 
@@ -39,6 +65,8 @@ class CommandMemory:
         self._max_lag = self.cfg.restore_frames + self.delay - 1
         self._recent: deque[tuple[int, int, np.ndarray]] = deque(maxlen=self._max_lag)
         self._moves: dict[int, deque[tuple[int, float]]] = {}
+        self._motion: dict[int, float | None] = {}
+        """Mean of each lag's moves, computed once after a change (None: to compute)."""
         self._remembered = 0
 
     @property
@@ -108,17 +136,27 @@ class CommandMemory:
         first = self._remembered - self.cfg.reference_frames  # the oldest command still in the window
         while moves and moves[0][0] < first:
             moves.popleft()
-        return float(np.mean([m for _, m in moves])) if len(moves) >= 10 else None
+            self._motion[lag] = None
+        if len(moves) < 10:
+            return None
+        mean = self._motion.get(lag)
+        if mean is None:
+            mean = self._motion[lag] = float(np.mean([m for _, m in moves]))
+        return mean
 
     def remember_integrator(self) -> None:
         """Keep the plain integrator's newest command (its motion per lag, up to the largest a restore asks for)."""
         if self.command is None or self.cfg.restore_frames == 0:
             return
         index, command = self._sent[-1]
-        for count, i, v in self._recent:  # the earlier command of a pair up to _max_lag apart is among these
-            lag = index - i
-            if lag <= self._max_lag:
-                pairs = self._moves.setdefault(lag, deque(maxlen=self.cfg.reference_frames))
-                pairs.append((count, float(np.sum(np.square(command - v)))))
+        if self._recent:  # the earlier command of a pair up to _max_lag apart is among these: one product for all
+            diff = np.array([v for _, _, v in self._recent]).reshape(len(self._recent), -1) - command.reshape(-1)
+            moved = np.einsum("ij,ij->i", diff, diff)
+            for (count, i, _), m in zip(self._recent, moved.tolist()):
+                lag = index - i
+                if lag <= self._max_lag:
+                    pairs = self._moves.setdefault(lag, deque(maxlen=self.cfg.reference_frames))
+                    pairs.append((count, m))
+                    self._motion[lag] = None
         self._recent.append((self._remembered, index, command))
         self._remembered += 1

@@ -1,0 +1,156 @@
+"""PO4AO at a real loop's rate: the frame in numpy under the supervisor, the learner in its own process, fed by
+telemetry.
+
+The controller's process runs :class:`StreamedPO4AO` (a :class:`~po4ao.control.Controller`, no torch): the warm-up's
+noisy integrator, then the newest policy version under the supervisor, the integrator as its fallback, exactly as
+:class:`~po4ao.control.po4ao.algorithm.PO4AOTraining` drives them. Each frame it writes one row to a telemetry ring
+(:mod:`.ring`): the observation ``o_t``, the increment ``a_t`` that was sent, the version that drove and whether the
+supervisor was recovering the loop. It never waits for the learner.
+
+The learner (:mod:`po4ao.rtc.learner`, ``po4ao learn``, started beside it) copies the ring, cuts it into the same
+episodes, keeps each in its data set and on disk once, trains a round after each, and publishes a version that
+passed its hand-over check as a numpy step file (``versions/vNNNN.npz``, then ``versions/latest.json``).
+:class:`VersionMailbox` watches that folder from a thread of the controller's process, builds the step there
+(its arrays checked, its weights laid out), and the frame takes it at a boundary without waiting
+(:meth:`Supervisor.offer`). A killed learner leaves the loop on its last version.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from array import array
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from po4ao.config import PO4AOConfig, SupervisorConfig
+from po4ao.control.integrator import Integrator
+from po4ao.control.supervisor import SupervisedLaw, supervise
+from po4ao.control.warmup import NoisyIntegrator, warmup_sigma
+from po4ao.loop import LoopModel
+from po4ao.rtc.ring import TelemetryWriter
+from po4ao.rtc.runtime import NumpyStep, StepFileError
+from po4ao.rtc.supervised import NumpyPrimary, StepVersion
+
+LATEST = "latest.json"
+
+
+def row_width(model: LoopModel) -> int:
+    """A telemetry row: ``o_t`` and ``a_t`` (actuator vectors), the driving version, the recovery flag."""
+    return 2 * model.n_actuators + 2
+
+
+class VersionMailbox:
+    """The learner's newest version, read from ``folder`` by a thread of this process and built there; the frame
+    takes it with :meth:`take` (a reference swap, no wait, no file read)."""
+
+    def __init__(self, folder: Path, poll_s: float = 0.02) -> None:
+        self.folder, self.poll_s = Path(folder), float(poll_s)
+        self._ready: StepVersion | None = None
+        self._seen = -1
+        self.received: list[dict[str, Any]] = []
+        """Every version built here: its number, the episode it was trained through, when it arrived (s)."""
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="po4ao-versions", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        latest = self.folder / LATEST
+        while not self._stop.wait(self.poll_s):
+            try:
+                meta = json.loads(latest.read_text())
+                version = int(meta["version"])
+            except (OSError, ValueError, KeyError, TypeError):
+                continue  # not there yet, or being replaced
+            if version <= self._seen:
+                continue
+            self._seen = version
+            try:
+                step = NumpyStep.load(self.folder / str(meta["file"]))
+            except (StepFileError, OSError) as exc:
+                self.errors.append(f"v{version}: {exc}")
+                continue
+            self.received.append({"version": version, "episode": int(meta.get("episode", -1)),
+                                  "arrived_s": time.monotonic()})
+            self._ready = StepVersion(step, version)
+
+    def take(self) -> StepVersion | None:
+        ready, self._ready = self._ready, None
+        return ready
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+
+class StreamedPO4AO(SupervisedLaw):
+    """Algorithm 1's behaviour in the loop, torch-free: warm-up, then the learner's versions under the supervisor.
+    Implements :class:`~po4ao.control.Controller` (run it in a :class:`~po4ao.control.controllers.LoopController`).
+
+    ``writer``: the telemetry ring (None: no learner is fed); ``mailbox``: where the learner's versions come from.
+    """
+
+    name = "po4ao"
+
+    def __init__(self, model: LoopModel, cfg: PO4AOConfig, supervisor: SupervisorConfig, gain: float, seed: int,
+                 writer: TelemetryWriter | None, mailbox: VersionMailbox | None) -> None:
+        self.model, self.cfg, self.gain = model, cfg, float(gain)
+        self.primary = NumpyPrimary(None, model.grid, k=cfg.history_obs, m=cfg.history_act)
+        self.supervisor = supervise(self.primary, model, supervisor, gain)
+        self.writer, self.mailbox = writer, mailbox
+        self.noise_rng = np.random.default_rng([seed, 1, 7])
+        self.frame_versions = array("i")
+        """Per frame: the version that drove it (-1: the integrator)."""
+        self.offers: list[dict[str, int]] = []
+        """Every version offered: its number and the frame (since the start) it was offered at."""
+        self.frame = 0
+        self.episode = 0
+        self._row = np.zeros(row_width(model), np.float32) if writer is not None else None
+        self._interventions = 0
+        self._begin_episode()
+
+    def reset(self) -> None:
+        self.supervisor.reset()
+
+    # -- the frame ------------------------------------------------------------------------------------------
+    def _begin_episode(self) -> None:
+        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise)
+        fallback: Any = (NoisyIntegrator(self.gain, sigma, self.model.projection, self.model.grid, self.noise_rng)
+                         if sigma > 0 else Integrator(self.gain))
+        self.supervisor.set_fallback(fallback, clean=sigma == 0)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        sup = self.supervisor
+        if self.frame and self.frame % self.cfg.episode_frames == 0:
+            self.episode += 1
+            self._begin_episode()
+        if self.mailbox is not None:
+            version = self.mailbox.take()
+            if version is not None and version.version != self.primary.version:
+                sup.offer(version)
+                self.offers.append({"version": version.version, "frame": self.frame})
+        action = sup.act(obs)
+        driving = -1 if sup.fallback_frames[-1] else int(self.primary.version)
+        self.frame_versions.append(driving)
+        if self._row is not None and self.writer is not None:
+            n, grid = self.model.n_actuators, self.model.grid
+            interventions = sup.recaptures + sup.recoveries
+            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), grid.index, out=self._row[:n])
+            np.take(np.asarray(action, dtype=np.float32).reshape(-1), grid.index, out=self._row[n:2 * n])
+            self._row[2 * n] = driving
+            self._row[2 * n + 1] = float(interventions != self._interventions or sup.recovering)
+            self._interventions = interventions
+            self.writer.write(self._row)
+        self.frame += 1
+        return action
+
+    def summary(self) -> dict[str, Any]:
+        """The supervisor's record, the versions offered, and what each drove."""
+        versions = np.asarray(self.frame_versions)
+        return {**self.supervisor.summary(), "offers": list(self.offers),
+                "frames_by_policy": int(np.sum(versions >= 0)), "frames_by_integrator": int(np.sum(versions < 0)),
+                "episodes": self.episode + 1}

@@ -1,0 +1,67 @@
+"""The telemetry ring (``po4ao.rtc.ring``) and the learner's episode cutter: rows arrive in order, a reader too slow
+loses the oldest and counts them, the writer never waits; a gap drops the episode it falls in."""
+
+import os
+import subprocess
+import sys
+import uuid
+
+import numpy as np
+import pytest
+
+from po4ao.rtc.learner import EpisodeCutter
+from po4ao.rtc.ring import RingError, TelemetryReader, TelemetryWriter
+
+
+@pytest.fixture
+def prefix():
+    return f"po4ao-ring-{uuid.uuid4().hex[:8]}"
+
+
+def _rows(first, n, width=5):
+    return np.arange(first, first + n, dtype=np.float32)[:, None] * np.ones(width, np.float32)
+
+
+def test_rows_arrive_in_order_and_a_slow_reader_counts_what_it_lost(prefix):
+    w = TelemetryWriter(prefix, 5, capacity=64)
+    try:
+        r = TelemetryReader(prefix)
+        for row in _rows(0, 40):
+            w.write(row)
+        first, rows = r.read()
+        assert first == 0 and np.array_equal(rows, _rows(0, 40)) and r.lost == 0
+        for row in _rows(40, 200):  # 200 rows into a ring of 64 while the reader is away: it keeps the newest 64
+            w.write(row)
+        first, rows = r.read()
+        assert first == 240 - 64 and np.array_equal(rows, _rows(176, 64)) and r.lost == 136
+        assert r.read()[1].shape == (0, 5) and r.writer_alive()
+        r.close()
+    finally:
+        w.close()
+    with pytest.raises(RingError, match="not found"):
+        TelemetryReader(prefix)
+
+
+def test_a_reader_in_another_process_does_not_remove_the_ring_when_it_ends(prefix):
+    w = TelemetryWriter(prefix, 3, capacity=8)
+    try:
+        w.write(np.ones(3, np.float32))
+        code = ("import sys; from po4ao.rtc.ring import TelemetryReader; "
+                f"r = TelemetryReader({prefix!r}); print(r.read()[1].sum()); r.close()")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == "3.0", out.stderr
+        w.write(np.ones(3, np.float32))  # the block is still there for the writer, and for a new reader
+        assert TelemetryReader(prefix).read()[1].shape == (2, 3)
+        assert os.path.exists(f"/dev/shm/{w.name}") or sys.platform != "linux"
+    finally:
+        w.close()
+
+
+def test_episodes_are_cut_at_multiples_of_their_length_and_a_gap_drops_one():
+    c = EpisodeCutter(10)
+    done = c.feed(0, _rows(0, 25))
+    assert [k for k, _ in done] == [0, 1]
+    assert np.array_equal(done[1][1], _rows(10, 11))  # frames 10..20: the episode's ten and the next one's first
+    done = c.feed(32, _rows(32, 25))  # frames 25..31 lost: episode 2 (20..30) is dropped, 3 (30..40) too
+    assert c.dropped == [2] and [k for k, _ in done] == [4]
+    assert np.array_equal(done[0][1], _rows(40, 11))
