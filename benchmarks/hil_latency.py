@@ -5,7 +5,8 @@ through shared memory), and what each costs in loop latency, jitter and missed f
 
 A case is PRESET:CONTROLLER:RATE_HZ[:FRAMES[:emulated]] (0: lock-step; FRAMES: default --frames; ``emulated``: the
 bench's linear emulation, ``serve-bench --emulated``). CONTROLLER ``po4ao-step``: the npz step given by ``--step``,
-under its supervisor, in numpy alone. The integrator gain (PO4AO's
+under its supervisor, in numpy alone; ``po4ao-streamed``: PO4AO trained from scratch with the numpy frame and its
+learner in a process of its own fed by the telemetry ring (``control --numpy-frame``). The integrator gain (PO4AO's
 base and fallback) is the tuned one where it is known (--gain PRESET=G; `small`: 0.897, its gain search's choice),
 else the configuration's loop.gain. Writes benchmarks/results/hil_latency.json with each case's
 `hil.json` headline (and the load average when it ran: this 2-core machine is shared, say so beside a number).
@@ -49,6 +50,8 @@ def main() -> None:
             if not args.step:
                 raise SystemExit(f"{case}: needs --step FILE.npz")
             controller, extra = "po4ao", [*extra, "--step", str(Path(args.step).resolve())]
+        elif controller == "po4ao-streamed":  # the numpy frame, the learner in its own process fed by telemetry
+            controller, extra = "po4ao", [*extra, "--numpy-frame"]
         with tempfile.TemporaryDirectory() as d:
             out = Path(d) / "hil"
             load0 = os.getloadavg()
@@ -71,6 +74,16 @@ def main() -> None:
             sup = h["control"]["supervisor"]
             keep["supervisor"] = {"trips": [t["reason"] for t in sup["trips"]], "fallback_frames": sup["fallback_frames"],
                                   "frames": sup["frames"], "recoveries": sup["recoveries"]}
+        learner = h.get("learner")
+        if learner:
+            rep = learner.get("report") or {}
+            rounds = rep.get("rounds", [])
+            keep["learner"] = {"episodes_trained": rep.get("episodes_trained"), "frames_lost": rep.get("frames_lost"),
+                               "episodes_dropped": rep.get("episodes_dropped"),
+                               "round_seconds_median": rep.get("round_seconds_median"),
+                               "round_seconds": [r["seconds"] for r in rounds], "published": rep.get("published"),
+                               "offer_lag_frames": learner.get("offer_lag_frames"), "exit_code": learner.get("exit_code")}
+            keep["frames_by_policy"] = h["control"]["supervisor"]["frames_by_policy"]
         po = h["control"].get("po4ao")
         if po:
             keep["po4ao"] = {k: po[k] for k in ("frames_by_policy", "frames_by_integrator", "handed_over",

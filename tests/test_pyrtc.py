@@ -8,6 +8,7 @@ nm of optical path) only by the test, never by po4ao.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import replace
@@ -168,6 +169,17 @@ def run(tmp_path_factory):
         loop.ask(crash)
         r["crashed"] = probe.window()
         r["failure"], r["after_crash"] = loop.failure, type(loop.controller).__name__
+        # the training's deployed policy exported as an npz step, run by the same law under its supervisor
+        step = Path(loop.settings.checkpoint).parent / "step.npz"
+        loop.po4ao.export(step, "npz")
+        manager.stop_component("po4ao")
+        loop.settings = replace(loop.settings, step=str(step))
+        loop.start_po4ao()
+        manager.start_component("po4ao")
+        r["stepped"] = probe.window()
+        r["stepped_supervisor"] = loop.ask(lambda ctl: ctl.law.summary())
+        r["stepped_controller"] = type(loop.controller.law.primary).__name__
+        r["stepped_handed_over"] = json.loads(Path(f"{step}.json").read_text())["supervisor"]["handed_over"]
         r["seconds"] = time.perf_counter() - r["t0"]
         print({k: v for k, v in r.items() if k not in ("loop", "context")})
         yield r
@@ -265,3 +277,13 @@ def test_wrong_calibrations_are_refused_naming_the_field(run):
     assert PyRTCSettings.from_conf({"config": {"concurrent": True}}).runtime.concurrent
     with pytest.raises(ConfigError, match="config.device: moved to runtime.device"):
         PyRTCSettings.from_conf({"config": {"device": "cpu"}, "runtime": {"device": "cpu"}})
+
+
+def test_an_exported_step_runs_as_the_law_under_its_supervisor(run):
+    """``po4ao.step``: the training's exported npz step, under the supervisor its sidecar carries, closes the loop."""
+    assert run["stepped_controller"] == "NumpyPrimary"
+    sup = run["stepped_supervisor"]
+    assert sup["frames"] >= WINDOW - 5, sup
+    assert run["stepped_handed_over"] and sup["fallback_frames"] < sup["frames"], sup  # the policy drove
+    assert run["stepped"]["power"] < 0.4 * run["open"]["power"], (run["open"], run["stepped"])
+

@@ -136,6 +136,9 @@ class PyRTCSettings:
     seed: int = 0
     checkpoint: str = ""
     """A folder to save the training to after every episode ("" : none)."""
+    step: str = ""
+    """An exported npz step (``po4ao export --format npz``) to run under the supervisor its sidecar carries, in
+    numpy alone, instead of training ("": train)."""
     m2c_file: str = ""
     """(.npy) the M2C when the loop has no corrector handed to it (hard-RTC); default: the ``wfc`` section's."""
     layout_file: str = ""
@@ -248,6 +251,12 @@ class PO4AOLoop(Loop):
         self.model, self._synthesis = model, model.controlled_modes * s.command_scale
         self._analysis = model.analysis / s.command_scale
         command = self._command_of(self.read_stream("wfc", block=False))
+        if s.step:  # a trained policy's step under its supervisor: no training, no torch in the frame
+            from po4ao.rtc.supervised import load_supervised
+
+            self.controller, self.failure, self._restart = load_supervised(s.step, model, command), None, True
+            self.logger.info("PO4AO step %s ready under its supervisor: %s", s.step, model.describe())
+            return self.controller
         self.po4ao = PO4AOController(model, self.gain, s.config, s.supervisor, seed=s.seed, runtime=s.runtime,
                                      command=command,
                                      checkpoint=s.checkpoint or None)
@@ -325,6 +334,7 @@ class PO4AOLoop(Loop):
         modes = self._modes_of(command)
         self.send_to_wfc(modes, slopes=slopes)
         self._sent = modes
+        ctl.prepare()  # a numpy step's next-frame work that needs no new signals, once the command is out
 
     # -- lifecycle --------------------------------------------------------------------------------------
     def start(self) -> None:

@@ -1,0 +1,92 @@
+"""PO4AO streamed (``po4ao control --numpy-frame``): the frame in numpy under the supervisor, with no torch in the
+controller's process; the learner in its own, fed by the telemetry ring, writing each episode once and publishing
+numpy steps that the loop takes at frame boundaries; a killed learner leaves the loop on its last version."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pyshmem")
+
+pytestmark = pytest.mark.e2e
+
+SHORT = ["--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2", "--set",
+         "supervisor.reference_frames=100", "--set", "po4ao.handover_dynamics_iterations=40", "--set",
+         "po4ao.handover_policy_iterations=20"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+       "PYTHONUNBUFFERED": "1"}
+
+
+def test_the_streamed_loop_learns_beside_a_torch_free_frame(tmp_path):
+    from po4ao.cli import main
+
+    out = tmp_path / "hil"
+    assert main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--numpy-frame", "--frames", "3000",
+                 "--out", str(out), "--timeout", "600", *SHORT]) == 0
+    r = json.loads((out / "hil.json").read_text())
+    assert r["torch_in_controller"] is False
+    learner = r["learner"]
+    rep = learner["report"]
+    assert learner["exit_code"] == 0 and rep["frames_lost"] == 0 and rep["episodes_trained"] >= 3, rep
+    data = sorted((out / "control" / "learner" / "data").glob("episode-*.npz"))
+    assert len(data) == rep["episodes_trained"]  # one file an episode, each written once
+    ep = np.load(data[0])
+    assert ep["obs"].shape[0] == 201 and ep["act"].shape[0] == 200
+    # versions were published, taken at frame boundaries and offered; the policy drove some frames
+    assert rep["published"] and learner["received"], learner
+    sup = r["control"]["supervisor"]
+    assert sup["offers"] and sup["frames_by_policy"] > 0, sup
+    assert all(lag > 0 for lag in learner["offer_lag_frames"])
+    assert r["control"]["frames_answered"] + r["control"]["frames_skipped"] >= 2900
+
+
+def _learner_pid(prefix: str, timeout: float = 120) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = subprocess.run(["pgrep", "-f", f"po4ao learn .*--streams {prefix} "], capture_output=True, text=True)
+        if found.stdout.split():
+            return int(found.stdout.split()[0])
+        time.sleep(0.1)
+    raise AssertionError("no learner process")
+
+
+def test_a_killed_learner_leaves_the_loop_on_its_last_version(tmp_path):
+    prefix = f"po4ao-test-{uuid.uuid4().hex[:10]}"
+    bench = subprocess.Popen([sys.executable, "-m", "po4ao", "serve-bench", "--preset", "tiny", "--quiet", "--streams",
+                              prefix, "--frames", "3500", "--out", str(tmp_path / "bench"), "--connect-timeout", "120",
+                              *SHORT], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV, text=True)
+    deadline = time.monotonic() + 300
+    while not (tmp_path / "bench" / "bench.json").exists():
+        assert bench.poll() is None and time.monotonic() < deadline, bench.stdout.read()
+        time.sleep(0.05)
+    ctl = subprocess.Popen([sys.executable, "-m", "po4ao", "control", "--preset", "tiny", "--quiet", "--streams", prefix,
+                            "--model", str(tmp_path / "bench" / "loop_model.fits"), "--controller", "po4ao",
+                            "--numpy-frame", "--out", str(tmp_path / "ctl"), *SHORT],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV, text=True)
+    try:
+        pid = _learner_pid(prefix)
+        deadline = time.monotonic() + 300
+        while not list(tmp_path.glob(".ctl.tmp-*/learner/versions/latest.json")):  # its first version is out
+            assert ctl.poll() is None and time.monotonic() < deadline, ctl.stdout.read()
+            time.sleep(0.05)
+        os.kill(pid, signal.SIGKILL)
+        text, _ = ctl.communicate(timeout=300)
+        assert ctl.returncode == 0, text
+        assert bench.wait(timeout=60) == 0
+    finally:
+        for p in (ctl, bench):
+            if p.poll() is None:
+                p.kill()
+    r = json.loads((tmp_path / "ctl" / "control_report.json").read_text())
+    learner = r["learner"]
+    assert learner["exit_code"] == -signal.SIGKILL and not learner["alive_at_end"] and learner["report"] is None
+    assert learner["received"] and r["frames_answered"] + r["frames_skipped"] >= 3400
+    sup = r["supervisor"]
+    assert sup["offers"] and sup["frames"] >= 3400  # the loop went on to the end, on the version it had
