@@ -42,7 +42,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=10, help="policy episodes after the warm-up")
     ap.add_argument("--gain", type=float, default=None, help="the integrator's gain (default: loop.gain)")
     ap.add_argument("--eval-frames", type=int, default=1000)
+    ap.add_argument("--full-from", default=None, metavar="JSON",
+                    help="take the full bench's rows from this earlier result (the same preset, seeds and protocol: "
+                         "the full bench does not depend on the emulation)")
+    ap.add_argument("--export-step", default=None, metavar="FILE.npz",
+                    help="export the last seed's emulated-trained policy as an npz step with its supervisor")
     args = ap.parse_args()
+    import json
+
+    earlier = {c["seed"]: c["full"] for c in json.loads(Path(args.full_from).read_text())["cases"]} \
+        if args.full_from else {}
 
     from threadpoolctl import threadpool_limits
 
@@ -69,6 +78,10 @@ def main() -> None:
         record_s = time.perf_counter() - t0
         row: dict = {"seed": seed, "emulation_record_s": record_s}
         for name, train_loop, eval_loop in (("full", full, full), ("emulated", train_emu, eval_emu)):
+            if name == "full" and seed in earlier:
+                row[name] = {**earlier[seed], "from": args.full_from}
+                print(seed, name, row[name], flush=True)
+                continue
             t0 = time.perf_counter()
             integ = _true_power(eval_loop, po4ao.IntegratorController(model, gain), args.eval_frames, seed + 100,
                                 skip)
@@ -80,6 +93,9 @@ def main() -> None:
                          "po4ao_gain": integ / learned, "seconds": time.perf_counter() - t0,
                          "training_s": trained_s, "trips": len(ctl.supervisor.trips)}
             print(seed, name, row[name], flush=True)
+            if name == "emulated" and args.export_step:
+                ctl.export(args.export_step, "npz")
+                row["exported_step"] = args.export_step
         row["integrator_ratio"] = row["emulated"]["integrator_rms_nm"] / row["full"]["integrator_rms_nm"]
         row["gain_ratio"] = row["emulated"]["po4ao_gain"] / row["full"]["po4ao_gain"]
         cases.append(row)

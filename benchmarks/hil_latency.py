@@ -37,6 +37,9 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="passed to every run")
     ap.add_argument("--gain", nargs="*", default=["small=0.897"], metavar="PRESET=G")
     ap.add_argument("--out", default="hil_latency.json")
+    ap.add_argument("--realtime", action="store_true", help="every case with `hil --realtime` (pinned, SCHED_FIFO)")
+    ap.add_argument("--emulation-frames", type=int, default=None,
+                    help="emulated cases: the turbulence series' length (a longer run plays it back and forth)")
     ap.add_argument("--step", default=None, help="the npz step of the po4ao-step cases (benchmarks/emulated_step.py)")
     args = ap.parse_args()
     gains = dict(g.split("=") for g in args.gain)
@@ -45,7 +48,9 @@ def main() -> None:
         preset, controller, rate, *rest = case.split(":")
         frames = int(rest[0]) if rest and rest[0] else args.frames
         emulated = "emulated" in rest[1:]
-        extra = ["--emulated"] if emulated else []
+        extra = (["--emulated"] if emulated else []) + (["--realtime"] if args.realtime else [])
+        if emulated and args.emulation_frames:
+            extra += ["--emulation-frames", str(args.emulation_frames)]
         if controller == "po4ao-step":  # the exported npz step under its supervisor: no torch in the controller
             if not args.step:
                 raise SystemExit(f"{case}: needs --step FILE.npz")
@@ -69,6 +74,7 @@ def main() -> None:
                                   "achieved_rate_hz", "controller_compute_ms", "frames_skipped_by_controller",
                                   "residual_rms_nm", "residual_rms_nm_last_quarter", "events")}
         keep["emulated"] = emulated
+        keep["scheduling"] = h.get("scheduling")
         keep["torch_in_controller"] = h.get("torch_in_controller")
         if h["control"].get("supervisor"):
             sup = h["control"]["supervisor"]

@@ -1,6 +1,7 @@
 """The emulated loop (``po4ao.sim.emulated``): its signals are its definition (a linear response to the residual on
-the mirror, two frames of delay, white noise of the measured level), it replays, its cache is checked, and on the
-same turbulence the integrator leaves the residual the full bench leaves (within 10 %)."""
+the mirror with the closed loop's optical gains, two frames of delay, the unfitted turbulence's signals, white noise
+of the measured level), it replays, its cache is checked, and on the same turbulence the integrator leaves the
+residual the full bench leaves (within 10 %)."""
 
 from dataclasses import replace
 
@@ -27,8 +28,8 @@ def test_signals_are_the_linear_response_to_the_delayed_residual(full, emulation
     quiet = replace(emulation, noise_std=np.zeros_like(emulation.noise_std))
     loop = EmulatedLoop(full.model, quiet)
     s0 = loop.reset(seed=1)
-    np.testing.assert_allclose(s0, quiet.response @ (quiet.turbulence[0] - quiet.start).astype(np.float32),
-                               rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(s0, quiet.response @ (quiet.turbulence[0] - quiet.start).astype(np.float32)
+                               + quiet.aliasing[0], rtol=1e-5, atol=1e-7)
     rng = np.random.default_rng(0)
     sent = [quiet.start]
     for t in range(1, 6):
@@ -36,12 +37,32 @@ def test_signals_are_the_linear_response_to_the_delayed_residual(full, emulation
         s = loop.step(v)
         sent.append(loop.command)
         applied = sent[t - 1]  # the command sent at step t - 1 acts at frame t: two frames after its measurement
-        want = quiet.response @ (quiet.turbulence[t] - applied).astype(np.float32)
+        want = quiet.response @ (quiet.turbulence[t] - applied).astype(np.float32) + quiet.aliasing[t]
         np.testing.assert_allclose(s, want, rtol=1e-4, atol=1e-6 * np.abs(want).max())
 
 
+def test_the_optical_gains_are_a_closed_loop_pyramids(full, emulation):
+    """Each controlled mode's gain measured on the closed loop: below 1 (a residual on the pyramid lowers its
+    response) and above 0.2 on a loop that closes; the response is the calibration's with them on the modes."""
+    og = emulation.optical_gain
+    assert og.shape == (full.model.n_controlled,) and 0.2 < float(np.median(og)) < 1.0, og
+    cal = full.calibration
+    k = cal.controlled_modes
+    modal = emulation.response @ k  # signals per nm of each controlled mode (its coefficient: 1 nm RMS)
+    calibrated = cal.interaction_matrix[:, : k.shape[1]] * 1e-9
+    np.testing.assert_allclose(modal, calibrated * og[None, :].astype(np.float32), rtol=1e-3,
+                               atol=1e-4 * float(np.abs(calibrated).max()))
+
+
+def test_the_aliasing_is_the_sensors_view_of_the_unfitted_turbulence(full, emulation):
+    """Each frame's aliasing signals are the pyramid's of what the mirror cannot fit: zero where nothing is left."""
+    assert emulation.aliasing.shape == (FRAMES + 1, full.model.n_signals)
+    power = np.mean(emulation.aliasing**2, axis=1)
+    assert np.all(power > 0) and np.corrcoef(power, emulation.unfitted)[0, 1] > 0.3  # more unfitted, more aliasing
+
+
 def test_the_noise_is_white_at_the_measured_level(full, emulation):
-    flat = replace(emulation, turbulence=np.zeros_like(emulation.turbulence),
+    flat = replace(emulation, turbulence=np.zeros_like(emulation.turbulence), aliasing=np.zeros_like(emulation.aliasing),
                    start=np.zeros_like(emulation.start))
     loop = EmulatedLoop(full.model, flat)
     loop.reset(seed=4)
@@ -91,12 +112,16 @@ def test_the_integrator_leaves_the_residual_the_full_bench_leaves(full, emulatio
 
 def test_the_cache_is_checked_and_a_bad_file_replaced(full, tmp_path):
     a = get_emulation(full, 20, seed=2, cache_dir=tmp_path, noise_frames=20)
-    (path,) = tmp_path.glob("emulation-*.npz")
+    (turbulence,) = tmp_path.glob("emulation-turbulence-*.npz")
+    (response,) = tmp_path.glob("emulation-response-*.npz")
     b = get_emulation(full, 20, seed=2, cache_dir=tmp_path, noise_frames=20)
     np.testing.assert_array_equal(a.turbulence, b.turbulence)
-    path.write_bytes(b"not an npz")
-    c = get_emulation(full, 20, seed=2, cache_dir=tmp_path, noise_frames=20)
-    np.testing.assert_array_equal(a.turbulence, c.turbulence)
+    np.testing.assert_array_equal(a.response, b.response)
+    for path in (turbulence, response):
+        path.write_bytes(b"not an npz")
+        c = get_emulation(full, 20, seed=2, cache_dir=tmp_path, noise_frames=20)
+        np.testing.assert_array_equal(a.turbulence, c.turbulence)
+        np.testing.assert_array_equal(a.response, c.response)
     arrays = a.arrays()
     arrays["noise_std"] = arrays["noise_std"][:-1]
     with pytest.raises(EmulationError, match="noise_std: expected shape"):

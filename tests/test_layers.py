@@ -3,8 +3,9 @@
 * nothing imports the package root ``po4ao`` (the facade users import) or the command line (``po4ao.cli*``),
   except the entry points themselves;
 * no two modules import each other, directly or through others (no circle);
-* hcipy is imported only inside ``po4ao.sim.optics``; the numpy frame step (``po4ao.rtc.runtime``) and the loop layer
-  (``po4ao.loop``) never import torch or hcipy;
+* hcipy is imported only inside ``po4ao.sim.optics``; the numpy frame (``po4ao.rtc.runtime``, ``.supervised``,
+  ``.streamed``, ``.ring``, the supervisor, the warm-up's integrator) and the loop layer (``po4ao.loop``) never import
+  torch or hcipy;
 * the loop layer imports nothing of po4ao above it.
 """
 
@@ -91,8 +92,10 @@ def test_no_module_imports_itself_through_others():
 def test_hcipy_stays_in_optics_and_the_frame_step_and_loop_layer_stay_lean():
     hcipy = sorted(m for m, ts in GRAPH.items() if "hcipy" in ts and not m.startswith("po4ao.sim.optics"))
     assert hcipy == []
+    frame = {"po4ao.rtc.runtime", "po4ao.rtc.supervised", "po4ao.rtc.streamed", "po4ao.rtc.ring", "po4ao.control.warmup"}
     lean = {m: sorted(ts & {"torch", "hcipy"}) for m, ts in GRAPH.items()
-            if m == "po4ao.rtc.runtime" or m.startswith("po4ao.loop")}
+            if m in frame or m.startswith(("po4ao.loop", "po4ao.control.supervisor"))}
+    assert frame <= set(GRAPH)  # the names are the modules
     assert {m: ts for m, ts in lean.items() if ts} == {}
 
 

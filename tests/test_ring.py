@@ -65,3 +65,20 @@ def test_episodes_are_cut_at_multiples_of_their_length_and_a_gap_drops_one():
     done = c.feed(32, _rows(32, 25))  # frames 25..31 lost: episode 2 (20..30) is dropped, 3 (30..40) too
     assert c.dropped == [2] and [k for k, _ in done] == [4]
     assert np.array_equal(done[0][1], _rows(40, 11))
+
+
+def test_realtime_scheduling_is_asked_for_and_given_back():
+    """``--realtime``: pinned and SCHED_FIFO where the host allows it (else said, nothing changed); a process it
+    starts goes back to the ordinary scheduler (run in a child: this test process keeps its own)."""
+    code = ("import os; from po4ao.infra.threads import ordinary, realtime; print(realtime(0, 10)); ordinary(); "
+            "print(os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)) == list(range(os.cpu_count())))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out[0].startswith(("pinned to CPU 0", "not pinned")) and "SCHED_FIFO" in out[0], out
+    assert out[1] == f"{os.SCHED_OTHER} True", out
+
+
+def test_cpu_without_realtime_is_one_line(capsys):
+    from po4ao.cli import main
+
+    assert main(["serve-bench", "--preset", "tiny", "--cpu", "0", "--frames", "10"]) == 2
+    assert "--cpu: only with --realtime" in capsys.readouterr().err

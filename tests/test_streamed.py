@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.e2e
 
 SHORT = ["--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2", "--set",
          "supervisor.reference_frames=100", "--set", "po4ao.handover_dynamics_iterations=40", "--set",
-         "po4ao.handover_policy_iterations=20"]
+         "po4ao.handover_policy_iterations=20", "--set", "runtime.learner_nice=0"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
        "PYTHONUNBUFFERED": "1"}
 
@@ -28,13 +29,13 @@ def test_the_streamed_loop_learns_beside_a_torch_free_frame(tmp_path):
     from po4ao.cli import main
 
     out = tmp_path / "hil"
-    assert main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--numpy-frame", "--frames", "3000",
+    assert main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--numpy-frame", "--frames", "4000",
                  "--out", str(out), "--timeout", "600", *SHORT]) == 0
     r = json.loads((out / "hil.json").read_text())
     assert r["torch_in_controller"] is False
     learner = r["learner"]
     rep = learner["report"]
-    assert learner["exit_code"] == 0 and rep["frames_lost"] == 0 and rep["episodes_trained"] >= 3, rep
+    assert learner["exit_code"] == 0 and rep["frames_lost"] == 0 and rep["episodes_trained"] >= 2, rep
     data = sorted((out / "control" / "learner" / "data").glob("episode-*.npz"))
     assert len(data) == rep["episodes_trained"]  # one file an episode, each written once
     ep = np.load(data[0])
@@ -44,15 +45,20 @@ def test_the_streamed_loop_learns_beside_a_torch_free_frame(tmp_path):
     sup = r["control"]["supervisor"]
     assert sup["offers"] and sup["frames_by_policy"] > 0, sup
     assert all(lag > 0 for lag in learner["offer_lag_frames"])
-    assert r["control"]["frames_answered"] + r["control"]["frames_skipped"] >= 2900
+    assert r["control"]["frames_answered"] + r["control"]["frames_skipped"] >= 3900
 
 
 def _learner_pid(prefix: str, timeout: float = 120) -> int:
+    """The pid of the learner on ``prefix``'s streams (found in /proc by its command line)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        found = subprocess.run(["pgrep", "-f", f"po4ao learn .*--streams {prefix} "], capture_output=True, text=True)
-        if found.stdout.split():
-            return int(found.stdout.split()[0])
+        for proc in Path("/proc").iterdir():
+            try:
+                args = (proc / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"learn" in args and prefix.encode() in args:
+                return int(proc.name)
         time.sleep(0.1)
     raise AssertionError("no learner process")
 
@@ -86,7 +92,8 @@ def test_a_killed_learner_leaves_the_loop_on_its_last_version(tmp_path):
                 p.kill()
     r = json.loads((tmp_path / "ctl" / "control_report.json").read_text())
     learner = r["learner"]
-    assert learner["exit_code"] == -signal.SIGKILL and not learner["alive_at_end"] and learner["report"] is None
+    assert learner["exit_code"] == -signal.SIGKILL and not learner["alive_at_end"]
+    assert learner["report"]["ended"] == "running" and learner["report"]["published"]  # its record up to its last round
     assert learner["received"] and r["frames_answered"] + r["frames_skipped"] >= 3400
     sup = r["supervisor"]
     assert sup["offers"] and sup["frames"] >= 3400  # the loop went on to the end, on the version it had

@@ -202,11 +202,25 @@ def add_clock(p: argparse.ArgumentParser) -> None:
                         "as both sides can); a command later than its frame boundary misses it and the mirror holds")
 
 
+def add_realtime(p: argparse.ArgumentParser, hil: bool = False) -> None:
+    p.add_argument("--realtime", action="store_true",
+                   help=("run the bench and the controller as an RTC would: each pinned to a CPU of its own and under "
+                         "the real-time FIFO scheduler (needs CAP_SYS_NICE; else said in the report, and ignored); "
+                         "the learner stays an ordinary process" if hil else
+                         "run this process under the real-time FIFO scheduler (needs CAP_SYS_NICE; else said in the "
+                         "report, and ignored)"))
+    if not hil:
+        p.add_argument("--cpu", type=int, default=None, help="with --realtime: pin this process to this CPU")
+
+
 def add_emulated(p: argparse.ArgumentParser) -> None:
     p.add_argument("--emulated", action="store_true",
-                   help="serve the bench's linear emulation (its interaction matrix, its noise, its turbulence "
-                        "recorded from its own screens; no optical gain, no aliasing): about 0.1 ms a frame, for a "
-                        "1 kHz clock")
+                   help="serve the bench's linear emulation (its interaction matrix with the closed loop's optical "
+                        "gains, its noise, its turbulence and aliasing recorded from its own screens): about 0.1 ms a "
+                        "frame, for a 1 kHz clock")
+    p.add_argument("--emulation-frames", type=int, default=None, metavar="N",
+                   help="with --emulated: record N frames of turbulence (default: the run's); a longer run plays them "
+                        "backwards, then forwards again")
 
 
 def add_controller(p: argparse.ArgumentParser) -> None:
@@ -253,6 +267,11 @@ def check_rate_and_gain(args: argparse.Namespace, cfg: Any) -> float:
     gain = cfg.loop.gain if gain is None else gain
     if not 0 < gain <= 2:
         raise CLIError(f"--gain: must be in (0, 2], got {gain:g}")
+    emulation = getattr(args, "emulation_frames", None)
+    if emulation is not None:
+        if not getattr(args, "emulated", False):
+            raise CLIError("--emulation-frames: only with --emulated")
+        check_positive("emulation_frames", emulation, MAX_SERVED_FRAMES)
     checkpoint, step = getattr(args, "checkpoint", None), getattr(args, "step", None)
     for name, value in (("checkpoint", checkpoint), ("step", step)):
         if value is not None and args.controller != "po4ao":

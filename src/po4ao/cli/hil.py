@@ -13,6 +13,7 @@ from po4ao.cli.common import (
     add_common,
     add_controller,
     add_emulated,
+    add_realtime,
     check_rate_and_gain,
     load_cfg,
     need_aotpy,
@@ -35,6 +36,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--frames", type=int, default=1000, help="frames to run (default: 1000)")
     add_clock(p)
     add_emulated(p)
+    add_realtime(p, hil=True)
     p.add_argument("--timeout", type=float, default=3600.0, metavar="S", help="the longest the run may take "
                                                                              "(default: 3600 s)")
     p.add_argument("--telemetry", action="store_true", help="also write the bench's run as an AOT file, "
@@ -64,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         report = run_hil(common, args.controller, args.frames, args.rate_hz, args.seed, gain, tmp,
                          Path(args.checkpoint).resolve() if args.checkpoint else None, args.timeout,
                          log=say(args.quiet), telemetry=args.telemetry, emulated=args.emulated,
-                         step=Path(args.step).resolve() if args.step else None, numpy_frame=args.numpy_frame)
+                         step=Path(args.step).resolve() if args.step else None, numpy_frame=args.numpy_frame,
+                         emulation_frames=args.emulation_frames, realtime=args.realtime)
     print_timing(report)
     c = report["controller_compute_ms"]
     if c:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +25,16 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from po4ao.infra.threads import ordinary
     from po4ao.loop import LoopModel
     from po4ao.rtc.learner import run_learner, stop_on_sigterm
     from po4ao.rtc.session import die_with_parent
 
     die_with_parent()
     stop = stop_on_sigterm()
+    ordinary()  # started by a real-time controller: not its scheduler, nor its CPU
     cfg = load_cfg(args, torch=False)
+    os.nice(cfg.runtime.learner_nice)  # the bench and the controller first, on the cores it shares with them
     import torch
 
     torch.set_num_threads(cfg.runtime.learner_threads)

@@ -12,6 +12,7 @@ from po4ao.cli.common import (
     add_clock,
     add_common,
     add_emulated,
+    add_realtime,
     aot_file,
     check_rate_and_gain,
     load_cfg,
@@ -40,6 +41,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", default=None, help="bench folder: its loop_model.fits, bench.json, and at the end "
                                                "bench_report.json (default runs/{preset}__bench__{seed}__{time})")
     add_emulated(p)
+    add_realtime(p)
     p.add_argument("--telemetry", default=None, metavar="FILE.fits",
                    help="also write the run as an AOT file (the aot extra): each frame's signals and the command the "
                         "mirror got, the loop's matrices, the atmosphere")
@@ -52,10 +54,14 @@ def run(args: argparse.Namespace) -> int:
     die_with_parent()  # started by `po4ao hil`: not one frame longer than it
 
     cfg = load_cfg(args, torch=False)  # the bench loads no torch: its core is the loop's
+    scheduling = _scheduling(args)
     check_rate_and_gain(args, cfg)
     try:
+        # per-frame signals and commands in bench_telemetry.npz up to a million frames (about 5 GB at `small`'s
+        # 408 signals beyond); the timing and the truth always
         settings = ServeSettings(frames=args.frames, rate_hz=args.rate_hz, seed=args.seed,
-                                 connect_timeout_s=args.connect_timeout)
+                                 connect_timeout_s=args.connect_timeout,
+                                 record_signals=args.frames <= 200_000 or args.telemetry is not None)
     except ValueError as exc:
         raise CLIError(f"--{str(exc).replace('_s:', ':').replace('_', '-')}") from None
     preflight(cfg, args.cache_dir)
@@ -64,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     made = not target.exists()
     try:
         report = serve_bench(cfg, args.cache_dir, args.streams, settings, target, log=say(False),
-                             progress=not args.quiet, telemetry=aot, emulated=args.emulated)
+                             progress=not args.quiet, telemetry=aot, emulated=args.emulated,
+                             emulation_frames=args.emulation_frames, scheduling=scheduling)
     except BaseException:
         if made:
             shutil.rmtree(target, ignore_errors=True)  # nothing half-written: the folder was this command's
@@ -75,3 +82,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"po4ao: error: {printable(path)}: not written ({printable(why)}); the rest of {target} is whole",
               file=sys.stderr)
     return 2 if report["not_written"] else 0
+
+
+def _scheduling(args: argparse.Namespace) -> str:
+    """``--realtime``: pinned and SCHED_FIFO where allowed; what was done, for the report."""
+    if not args.realtime:
+        if args.cpu is not None:
+            raise CLIError("--cpu: only with --realtime")
+        return "ordinary scheduling"
+    from po4ao.infra.threads import realtime
+
+    return realtime(args.cpu)
+

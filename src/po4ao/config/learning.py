@@ -120,6 +120,9 @@ class RuntimeConfig:
     """torch and BLAS threads of the learner process (``concurrent``)."""
     learner_restarts: int = bounded(3, low=0, high=1000)
     """Times a learner process that died is started again, at the next episode, from the last round received."""
+    learner_nice: int = bounded(19, low=0, high=19)
+    """The niceness of the streamed loop's learner process (``po4ao control --numpy-frame``): 19, the lowest
+    priority, lets the bench and the controller run first on cores the learner shares with them."""
     time_scale: float = bounded(1.0, low=0.01, high=1e4)
     """A simulated loop only (``concurrent``): its clock runs this many times slower than the loop's frame rate
     while charging the learner's time (2: a second of training costs half ``loop.frame_rate_hz`` frames)."""

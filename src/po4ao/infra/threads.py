@@ -41,3 +41,33 @@ def cpus_per_task(cfg: ThreadsConfig) -> int:
     """CPUs a task with these pools should reserve from a scheduler: its largest pool (``training=0``, one
     thread per core, counts as one: on a shared machine the scheduler's share is what it gets)."""
     return max(1, cfg.simulation, cfg.training)
+
+
+def realtime(cpu: int | None = None, priority: int = 50) -> str:
+    """Run this process as an RTC's loop would: pinned to ``cpu`` (None: where it is) and under the real-time
+    FIFO scheduler at ``priority`` (it then runs whenever it is ready, ahead of every ordinary process; it must
+    block between frames, as the bench and the controller do). Needs ``CAP_SYS_NICE`` (root, or a granted
+    ``rtprio``); without it, or on a system without these calls, nothing changes. Returns what was done, for the
+    report."""
+    done = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {int(cpu)})
+            done.append(f"pinned to CPU {cpu}")
+        except (OSError, AttributeError, ValueError) as exc:
+            done.append(f"not pinned ({exc})")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        done.append(f"SCHED_FIFO priority {priority}")
+    except (OSError, AttributeError) as exc:
+        done.append(f"ordinary scheduling (SCHED_FIFO refused: {exc})")
+    return ", ".join(done)
+
+
+def ordinary() -> None:
+    """Back to the ordinary scheduler on every CPU (a process a real-time one started inherits its policy)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (OSError, AttributeError):
+        pass

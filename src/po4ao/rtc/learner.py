@@ -10,7 +10,8 @@ Each episode is written once, as ``data/episode-NNNNN.npz`` (observations, incre
 data set on disk grows by one file an episode, never rewritten. After each episode a round trains
 (:meth:`PO4AOLearner.train_round`; the last warm-up episode's is the hand-over round); a version that passes its
 hand-over check is published as a numpy step on observations (``versions/vNNNN.npz``, then ``versions/latest.json``
-names it) and the learner's state is written (``learner_state.pt``). ``learner_report.json`` holds the record.
+names it) and the learner's state is written (``learner_state.pt``). ``learner_report.json`` holds the record, written
+after every round (``ended: running``) and at the end.
 """
 
 from __future__ import annotations
@@ -154,6 +155,15 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
                               "published_at_frame": reader.next, "seconds_after_start": time.monotonic() - t_start})
             log(f"policy v{stats.version} published (episode {k}, check {check.ratio:.2f})")
         atomic_write(out / "learner_state.pt", lambda tmp: torch.save(learner.state(), tmp))
+        write_report("running")
+
+    def write_report(ended: str) -> dict[str, Any]:
+        """The record so far (after every round: a learner killed in the next one leaves this one)."""
+        report = {"episodes_trained": episodes, "episodes_dropped": cutter.dropped, "frames_lost": reader.lost,
+                  "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
+                  "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
+        atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
+        return report
 
     ended = "stopped"
     try:
@@ -172,11 +182,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
     finally:
         copier.close()
         reader.close()
-    report = {"episodes_trained": episodes, "episodes_dropped": cutter.dropped, "frames_lost": reader.lost,
-              "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
-              "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
-    atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
-    return report
+    return write_report(ended)
 
 
 def _publish(learner: Any, model: LoopModel, folder: Path, version: int, episode: int, frame: int) -> None:

@@ -263,16 +263,18 @@ def serve(loop: AOLoop, names: st.StreamNames, settings: ServeSettings,
                 if commands.newest is not None and commands.newest_frame > answered_now:
                     current, answered_now = commands.newest, commands.newest_frame
                 rec.answered[t] = answered_now
-                applied.write(current, frame_id=t)
                 signals = np.asarray(loop.step(current), dtype=np.float32)
-            if truth is not None:
-                rec.residual_rms_nm[t] = float(truth.diagnostics().get("residual_rms_nm", np.nan))
-            if rec.signals is not None and rec.commands is not None:
-                rec.signals[t], rec.commands[t] = signals, current
+            # the signals first: what a frame's latency counts from; the bookkeeping below is in the controller's time
             # stamped before the write: the reader it wakes may run at once on this core and delay this process
             rec.published[t] = time.monotonic()
             wfs.write(signals, frame_id=t)
             commands.published = t
+            if t:
+                applied.write(current, frame_id=t)
+            if truth is not None:
+                rec.residual_rms_nm[t] = float(truth.diagnostics().get("residual_rms_nm", np.nan))
+            if rec.signals is not None and rec.commands is not None:
+                rec.signals[t], rec.commands[t] = signals, current
             if t == 0:
                 t_start = rec.published[0]
             elif period and rec.published[t] > t_start + (t + 1) * period:

@@ -42,12 +42,14 @@ def _json(path: Path, data: dict[str, Any]) -> None:
 
 def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSettings, out: Path,
                 log: Callable[[str], None] = print, progress: bool = False, telemetry: Path | None = None,
-                emulated: bool = False) -> dict[str, Any]:
+                emulated: bool = False, emulation_frames: int | None = None,
+                scheduling: str = "ordinary scheduling") -> dict[str, Any]:
     """Serve ``cfg``'s simulated bench behind the streams ``prefix`` until its frames are run; write its folder
     ``out`` (see the module) and return its report. ``telemetry``: also write the run as an AOT file there (the
     ``aot`` extra): each frame's signals and the command the mirror got, the loop's matrices, the atmosphere.
     ``emulated``: serve the bench's linear emulation (:class:`~po4ao.sim.emulated.EmulatedLoop`, its turbulence
-    recorded from the bench's screens for the run's frames and seed, cached), fast enough for a 1 kHz clock."""
+    recorded from the bench's screens for ``emulation_frames`` (default: the run's) and the run's seed, cached), fast
+    enough for a 1 kHz clock."""
     from po4ao.sim import make_loop
 
     names = StreamNames(check_prefix(prefix))
@@ -55,7 +57,8 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
     if emulated:
         from po4ao.sim.emulated import make_emulated_loop
 
-        loop = make_emulated_loop(loop, settings.frames + 1, settings.seed, cache_dir, progress=progress)
+        loop = make_emulated_loop(loop, emulation_frames or settings.frames + 1, settings.seed, cache_dir,
+                                  progress=progress)
     if telemetry is not None:
         from po4ao.run.recording import TelemetryRecorder
 
@@ -70,7 +73,7 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
     log(f"bench {cfg.preset} serving on streams {prefix}.* (pid {os.getpid()}); waiting for a controller")
     rec = serve(loop, names, settings, log)
     report = {"preset": cfg.preset, **summarise(rec, settings), "facts": loop.facts(),
-              "frame_rate_hz_model": loop.model.frame_rate_hz}
+              "frame_rate_hz_model": loop.model.frame_rate_hz, "scheduling": scheduling}
     # the run is over: each output from here on is written on its own, and one the machine refuses costs only
     # itself (the report names it under "not_written"; what was written stays)
     missing: dict[str, str] = {}
@@ -118,7 +121,8 @@ def build_controller(name: str, model: Any, cfg: Any, gain: float, seed: int, co
 def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float, seed: int, out: Path,
                 checkpoint: Path | None = None, timeout_s: float = 5.0, connect_timeout_s: float = 60.0,
                 max_frames: int | None = None, log: Callable[[str], None] = print,
-                step: Path | None = None, numpy_frame: bool = False, cache_dir: str | None = None) -> dict[str, Any]:
+                step: Path | None = None, numpy_frame: bool = False, cache_dir: str | None = None,
+                scheduling: str = "ordinary scheduling") -> dict[str, Any]:
     """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
     ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended).
     ``numpy_frame``: PO4AO's frame in numpy here, its learner in a process of its own (:func:`start_streamed`)."""
@@ -142,7 +146,7 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
             if callable(close):
                 close()  # a learner process: take the rounds in flight and stop it
         report: dict[str, Any] = {"controller": name, "gain": gain, "seed": seed, "streams": prefix,
-                                  "step": None if step is None else str(step),
+                                  "step": None if step is None else str(step), "scheduling": scheduling,
                                   "torch_imported": "torch" in sys.modules, **rec.summary(loop)}
         po4ao_module = sys.modules.get("po4ao.control.po4ao.controller")
         if po4ao_module is not None and isinstance(ctl, po4ao_module.PO4AOController):
@@ -219,6 +223,7 @@ def start_streamed(model_path: Path, model: Any, prefix: str, cfg: Any, gain: fl
 
     folder = out / "learner"
     (folder / "versions").mkdir(parents=True, exist_ok=True)
+    sys.setswitchinterval(5e-4)  # the mailbox thread gives the GIL back within half a frame
     writer = TelemetryWriter(f"{prefix}.learner", row_width(model))
     mailbox = VersionMailbox(folder / "versions")
     law = StreamedPO4AO(model, cfg.po4ao, cfg.supervisor, gain, seed, writer, mailbox)
@@ -270,7 +275,7 @@ def die_with_parent() -> None:
 def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float, seed: int, gain: float, out: Path,
             checkpoint: Path | None = None, timeout_s: float = 600.0, log: Callable[[str], None] = print,
             telemetry: bool = False, emulated: bool = False, step: Path | None = None,
-            numpy_frame: bool = False) -> dict[str, Any]:
+            numpy_frame: bool = False, emulation_frames: int | None = None, realtime: bool = False) -> dict[str, Any]:
     """Start ``po4ao serve-bench`` and ``po4ao control`` as two processes (one BLAS and one torch thread each) on
     the streams of a fresh prefix, wait for both, and write ``out/hil.json`` from their reports. ``common``: the
     configuration arguments both get (``--preset``, ``--set``, ...)."""
@@ -285,7 +290,9 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
         bench = subprocess.Popen([*cmd, "serve-bench", *common, "--streams", prefix, "--frames", str(frames),
                                   "--rate-hz", f"{rate_hz:g}", "--seed", str(seed), "--out", str(bench_dir),
                                   *(["--telemetry", str(bench_dir / "telemetry_aot.fits")] if telemetry else []),
-                                  *(["--emulated"] if emulated else [])],
+                                  *(["--emulated"] if emulated else []),
+                                  *(["--emulation-frames", str(emulation_frames)] if emulation_frames else []),
+                                  *(["--realtime", "--cpu", "0"] if realtime else [])],
                                  stdout=blog, stderr=subprocess.STDOUT, env=env)
         ctl: subprocess.Popen[bytes] | None = None
         try:
@@ -302,7 +309,8 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
                                     f"{gain:g}", "--seed", str(seed), "--out", str(control_dir),
                                     *(["--checkpoint", str(checkpoint)] if checkpoint else []),
                                     *(["--step", str(step)] if step else []),
-                                    *(["--numpy-frame"] if numpy_frame else [])],
+                                    *(["--numpy-frame"] if numpy_frame else []),
+                                    *(["--realtime", "--cpu", str(1 % (os.cpu_count() or 1))] if realtime else [])],
                                    stdout=clog, stderr=subprocess.STDOUT, env=env)
             # both polled (so a dead one is reaped at once, and the other sees it gone); a failed controller stops
             # the bench
@@ -337,6 +345,7 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
               "residual_rms_nm_last_quarter": b["residual_rms_nm_last_quarter"],
               "events": b["events"], "bench": b, "control": c,
               "emulated": emulated, "torch_in_controller": c.get("torch_imported"), "learner": c.get("learner"),
+              "scheduling": {"bench": b.get("scheduling"), "controller": c.get("scheduling")},
               "processes": "bench and controller in separate processes, 1 BLAS thread and 1 torch thread each"}
     _json(out / "hil.json", report)
     return report

@@ -59,6 +59,9 @@ class VersionMailbox:
         self._thread.start()
 
     def _watch(self) -> None:
+        from po4ao.infra.threads import ordinary
+
+        ordinary()  # this thread only: the loop's thread keeps its real-time priority (Linux schedules threads)
         latest = self.folder / LATEST
         while not self._stop.wait(self.poll_s):
             try:
