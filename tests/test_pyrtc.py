@@ -176,6 +176,9 @@ def run(tmp_path_factory):
         loop.settings = replace(loop.settings, step=str(step))
         loop.start_po4ao()
         manager.start_component("po4ao")
+        # a restart's first frames may spike (the turbulence went on while the law was stopped) and trip the step at
+        # once: past one hold-off, the supervisor gives the step back (the hand-over was earned)
+        _until(loop, lambda ctl: ctl.law.frame >= SUPERVISOR["holdoff_frames"] + SUPERVISOR["probation_frames"], 60)
         r["stepped"] = probe.window()
         r["stepped_supervisor"] = loop.ask(lambda ctl: ctl.law.summary())
         r["stepped_controller"] = type(loop.controller.law.primary).__name__
