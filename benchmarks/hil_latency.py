@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--realtime", action="store_true", help="every case with `hil --realtime` (pinned, SCHED_FIFO)")
     ap.add_argument("--emulation-frames", type=int, default=None,
                     help="emulated cases: the turbulence series' length (a longer run plays it back and forth)")
-    ap.add_argument("--step", default=None, help="the npz step of the po4ao-step cases (benchmarks/emulated_step.py)")
+    ap.add_argument("--step", default=None, help="the npz step of the po4ao-step cases (benchmarks/emulated_validation.py --export-step)")
     args = ap.parse_args()
     gains = dict(g.split("=") for g in args.gain)
     results = []

@@ -213,6 +213,18 @@ def add_realtime(p: argparse.ArgumentParser, hil: bool = False) -> None:
         p.add_argument("--cpu", type=int, default=None, help="with --realtime: pin this process to this CPU")
 
 
+def scheduling(args: argparse.Namespace) -> str:
+    """``--realtime`` (``--cpu``): this process pinned and under SCHED_FIFO where allowed; what was done, for the
+    report."""
+    if not args.realtime:
+        if args.cpu is not None:
+            raise CLIError("--cpu: only with --realtime")
+        return "ordinary scheduling"
+    from po4ao.infra.threads import realtime
+
+    return realtime(args.cpu)
+
+
 def add_emulated(p: argparse.ArgumentParser) -> None:
     p.add_argument("--emulated", action="store_true",
                    help="serve the bench's linear emulation (its interaction matrix with the closed loop's optical "

@@ -16,6 +16,7 @@ from po4ao.cli.common import (
     load_cfg,
     run_target,
     say,
+    scheduling,
 )
 from po4ao.infra.io import (
     printable,
@@ -64,15 +65,13 @@ def run(args: argparse.Namespace) -> int:
     model = Path(args.model)
     if not model.is_file():
         raise CLIError(f"--model {model}: no such file")
-    from po4ao.cli.serve_bench import _scheduling
-
-    scheduling = _scheduling(args)
+    scheduling_done = scheduling(args)
     target = run_target(args, cfg, f"control-{args.controller}")
     with staged_dir(target, error=CLIError) as tmp:
         report = run_control(model, args.streams, args.controller, cfg, gain, args.seed, tmp,
                              Path(args.checkpoint) if args.checkpoint else None, args.timeout, args.connect_timeout,
                              args.frames, log=say(args.quiet), step=Path(args.step) if args.step else None,
-                             numpy_frame=args.numpy_frame, cache_dir=args.cache_dir, scheduling=scheduling)
+                             numpy_frame=args.numpy_frame, cache_dir=args.cache_dir, scheduling=scheduling_done)
     c = report["compute_ms"]
     print(f"{args.controller}: {report['frames_answered']} frames answered, {report['frames_skipped']} skipped"
           + (f"; compute median {c['median']:.3f} ms, p99 {c['p99']:.3f} ms" if c else ""))

@@ -20,6 +20,7 @@ from po4ao.cli.common import (
     print_timing,
     run_target,
     say,
+    scheduling,
     seed_arg,
 )
 from po4ao.infra.io import (
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     die_with_parent()  # started by `po4ao hil`: not one frame longer than it
 
     cfg = load_cfg(args, torch=False)  # the bench loads no torch: its core is the loop's
-    scheduling = _scheduling(args)
+    scheduling_done = scheduling(args)
     check_rate_and_gain(args, cfg)
     try:
         # per-frame signals and commands in bench_telemetry.npz up to a million frames (about 5 GB at `small`'s
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = serve_bench(cfg, args.cache_dir, args.streams, settings, target, log=say(False),
                              progress=not args.quiet, telemetry=aot, emulated=args.emulated,
-                             emulation_frames=args.emulation_frames, scheduling=scheduling)
+                             emulation_frames=args.emulation_frames, scheduling=scheduling_done)
     except BaseException:
         if made:
             shutil.rmtree(target, ignore_errors=True)  # nothing half-written: the folder was this command's
@@ -82,15 +83,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"po4ao: error: {printable(path)}: not written ({printable(why)}); the rest of {target} is whole",
               file=sys.stderr)
     return 2 if report["not_written"] else 0
-
-
-def _scheduling(args: argparse.Namespace) -> str:
-    """``--realtime``: pinned and SCHED_FIFO where allowed; what was done, for the report."""
-    if not args.realtime:
-        if args.cpu is not None:
-            raise CLIError("--cpu: only with --realtime")
-        return "ordinary scheduling"
-    from po4ao.infra.threads import realtime
-
-    return realtime(args.cpu)
 

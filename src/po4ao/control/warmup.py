@@ -3,8 +3,11 @@ projected on the controlled KL modes, with sigma falling linearly to zero in the
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
+from po4ao.control.integrator import Integrator
 from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
@@ -42,3 +45,14 @@ class NoisyIntegrator:
     def act(self, obs: np.ndarray) -> np.ndarray:
         a = (self.gain * np.asarray(obs)).astype(np.float32)
         return a + self.noise() if self.sigma > 0 else a
+
+
+def warmup_fallback(episode: int, warmup_episodes: int, sigma0: float, gain: float, projection: ProjectionFactors,
+                    grid: ActuatorGrid, rng: np.random.Generator) -> tuple[Any, bool]:
+    """The supervisor's fallback for episode ``episode`` and whether it is *clean* (no exploration noise: its frames
+    measure the integrator's level): the noisy integrator in the warm-up, the plain one after."""
+    sigma = warmup_sigma(episode, warmup_episodes, sigma0)
+    if sigma > 0:
+        return NoisyIntegrator(gain, sigma, projection, grid, rng), False
+    return Integrator(gain), True
+

@@ -52,7 +52,7 @@ def shadow_gains(loop: SimulatedLoop, agent: PO4AOAgent, gain: float, seed: int,
     agent.reset()
     o_coef, a_coef = [], []
     probe_at = set(np.linspace(settle, settle + frames - 1, probes).astype(int).tolist())
-    og = [_optical_gains(loop, k, gk, probe_nm)] if 0 in probe_at else []
+    og = [loop.optical_gains(probe_nm * NM)] if 0 in probe_at else []
 
     def shadow(f: Frame) -> None:  # frame t = f.index - 1, seen after its step
         t = f.index - 1
@@ -62,28 +62,13 @@ def shadow_gains(loop: SimulatedLoop, agent: PO4AOAgent, gain: float, seed: int,
             o_coef.append(f.observation @ gk)
             a_coef.append(grid.to_vector(a_po) @ gk)
         if t + 1 in probe_at:  # the residual before frame t + 1's step
-            og.append(_optical_gains(loop, k, gk, probe_nm))
+            og.append(loop.optical_gains(probe_nm * NM))
 
     run_frames(loop, IntegratorController(loop.model, gain, loop.command), settle + frames, signals, hook=shadow)
     o, a = np.asarray(o_coef), np.asarray(a_coef)
     so = o.std(axis=0)
     return {"std_obs": so, "std_po4ao": a.std(axis=0), "effective_gain": a.std(axis=0) / np.maximum(so, 1e-12),
             "optical_gain": np.mean(og, axis=0)}
-
-
-def _optical_gains(loop: SimulatedLoop, k: np.ndarray, gk: np.ndarray, probe_nm: float) -> np.ndarray:
-    """Push-pull of every controlled mode on top of the current closed-loop residual (noiseless)."""
-    sim = loop
-    bench, rec = sim.bench, sim.calibration.reconstructor  # type: ignore[attr-defined]
-    res = sim.residual_opd  # type: ignore[attr-defined]
-    amp = probe_nm * NM
-    out = np.empty(k.shape[1])
-    for i in range(k.shape[1]):
-        shape = bench.dm.opd(k[:, i] * amp)
-        plus = rec @ bench.measure(res + shape, None)
-        minus = rec @ bench.measure(res - shape, None)
-        out[i] = float((plus - minus) @ gk[:, i]) / (2 * amp)
-    return out
 
 
 def _bands(x: np.ndarray) -> dict[str, float]:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from po4ao.config import Config
+from po4ao.control.po4ao.algorithm import may_offer
 from po4ao.control.po4ao.state import build_learner
 from po4ao.infra.io import atomic_write, atomic_write_text, save_npz
 from po4ao.loop import LoopModel
@@ -149,7 +150,8 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
                        "passed": None if check is None else check.passed, "added": added,
                        "frame_when_done": reader.next})
         episodes += 1
-        if k >= W - 1 and check is not None and check.passed and (not published or published[-1]["version"] != stats.version):
+        if may_offer(k, W, stats, published[-1]["version"] if published else None):
+            assert check is not None  # (may_offer checked it)
             _publish(learner, model, out / "versions", stats.version, k, reader.next)
             published.append({"version": stats.version, "episode": k, "episode_end_frame": (k + 1) * cutter.T,
                               "published_at_frame": reader.next, "seconds_after_start": time.monotonic() - t_start})

@@ -18,6 +18,8 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
+from po4ao.infra.io import pid_alive
+
 MAGIC = 0x504F34414F524E47  # "PO4AORNG"
 _HEADER = 8  # int64 slots (5 used)
 
@@ -118,13 +120,7 @@ class TelemetryReader:
         return first, rows
 
     def writer_alive(self) -> bool:
-        try:
-            os.kill(self.writer_pid, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:
-            return True
-        return True
+        return pid_alive(self.writer_pid)
 
     def close(self) -> None:
         if self._shm is not None:

@@ -158,7 +158,7 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
         elif hasattr(ctl.law, "summary"):
             report["supervisor"] = ctl.law.summary()
         if streamed is not None:
-            report["learner"] = streamed.finish(report)
+            report["learner"] = streamed.finish()
             streamed = None
     finally:
         if streamed is not None:
@@ -193,7 +193,7 @@ class Streamed:
         self._log_file.close()
         return self.process.returncode
 
-    def finish(self, report: dict[str, Any]) -> dict[str, Any]:
+    def finish(self) -> dict[str, Any]:
         """Stop everything; the learner's record beside the controller's: versions received and offered, and the lag
         from the end of the episode a version was trained through to the frame it was offered at."""
         alive = self.process.poll() is None
@@ -204,7 +204,6 @@ class Streamed:
         episode_of = {r["version"]: r["episode"] for r in self.mailbox.received}
         T = law.cfg.episode_frames
         lags = [o["frame"] - (episode_of[o["version"]] + 1) * T for o in law.offers if o["version"] in episode_of]
-        report["supervisor"] = law.summary()
         return {"alive_at_end": alive, "exit_code": code, "received": self.mailbox.received,
                 "errors": self.mailbox.errors, "offer_lag_frames": lags, "report": learned,
                 "folder": str(self.folder)}
@@ -232,8 +231,7 @@ def start_streamed(model_path: Path, model: Any, prefix: str, cfg: Any, gain: fl
     config = out / "learner_config.yaml"  # the whole configuration, over its preset: the learner's is this one
     sections = {k: v for k, v in yaml.safe_load(dump_config(cfg)).items() if k != "preset"}
     config.write_text(yaml.safe_dump(sections, sort_keys=False))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
+    env = child_environment()
     log_file = open(out / "learner.log", "w")  # noqa: SIM115 - kept open for the process's life, closed in stop()
     cmd = [sys.executable, "-m", "po4ao", "learn", "--preset", cfg.preset, "--config", str(config), "--quiet",
            "--streams", prefix, "--model", str(model_path), "--gain", f"{gain:.17g}", "--seed", str(seed),
@@ -253,6 +251,13 @@ def _tail(path: Path, lines: int = 6) -> str:
 PARENT_ENV = "PO4AO_DIE_WITH"
 """Set by :func:`run_hil` to its own pid in its children's environment: a child that finds it calls
 :func:`die_with_parent` first thing."""
+
+
+def child_environment() -> dict[str, str]:
+    """The environment of a process this one starts (a served bench, a controller, a learner): one BLAS thread,
+    unbuffered output, and ``$PO4AO_DIE_WITH`` so that it dies with this process."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+            "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
 
 
 def die_with_parent() -> None:
@@ -280,8 +285,7 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
     the streams of a fresh prefix, wait for both, and write ``out/hil.json`` from their reports. ``common``: the
     configuration arguments both get (``--preset``, ``--set``, ...)."""
     prefix = f"po4ao-hil-{os.getpid()}-{int(time.time() * 1e3) % 10**6}"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}  # the children die with this process
+    env = child_environment()
     cmd = [sys.executable, "-m", "po4ao"]
     bench_dir, control_dir = out / "bench", out / "control"
     out.mkdir(parents=True, exist_ok=True)

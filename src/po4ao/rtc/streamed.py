@@ -27,9 +27,8 @@ from typing import Any
 import numpy as np
 
 from po4ao.config import PO4AOConfig, SupervisorConfig
-from po4ao.control.integrator import Integrator
 from po4ao.control.supervisor import SupervisedLaw, supervise
-from po4ao.control.warmup import NoisyIntegrator, warmup_sigma
+from po4ao.control.warmup import warmup_fallback
 from po4ao.loop import LoopModel
 from po4ao.rtc.ring import TelemetryWriter
 from po4ao.rtc.runtime import NumpyStep, StepFileError
@@ -112,7 +111,7 @@ class StreamedPO4AO(SupervisedLaw):
         """Every version offered: its number and the frame (since the start) it was offered at."""
         self.frame = 0
         self.episode = 0
-        self._row = np.zeros(row_width(model), np.float32) if writer is not None else None
+        self._row = np.zeros(row_width(model), np.float32)
         self._interventions = 0
         self._begin_episode()
 
@@ -121,10 +120,8 @@ class StreamedPO4AO(SupervisedLaw):
 
     # -- the frame ------------------------------------------------------------------------------------------
     def _begin_episode(self) -> None:
-        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise)
-        fallback: Any = (NoisyIntegrator(self.gain, sigma, self.model.projection, self.model.grid, self.noise_rng)
-                         if sigma > 0 else Integrator(self.gain))
-        self.supervisor.set_fallback(fallback, clean=sigma == 0)
+        self.supervisor.set_fallback(*warmup_fallback(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise,
+                                                      self.gain, self.model.projection, self.model.grid, self.noise_rng))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         sup = self.supervisor
@@ -139,7 +136,7 @@ class StreamedPO4AO(SupervisedLaw):
         action = sup.act(obs)
         driving = -1 if sup.fallback_frames[-1] else int(self.primary.version)
         self.frame_versions.append(driving)
-        if self._row is not None and self.writer is not None:
+        if self.writer is not None:
             n, grid = self.model.n_actuators, self.model.grid
             interventions = sup.recaptures + sup.recoveries
             np.take(np.asarray(obs, dtype=np.float32).reshape(-1), grid.index, out=self._row[:n])

@@ -21,7 +21,7 @@ arrays (the power of the observation and of the action, the next command).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -111,11 +111,11 @@ class NumpyPrimary:
     def load(self, snapshot: StepVersion) -> None:
         """Swap in a new version at this frame boundary; the histories go on (copied, nothing recomputed)."""
         self._check(snapshot.step, self.grid)
-        if self.step is not None:
-            snapshot.step.take_histories(self.step)
-        else:
+        if self.step is None:
             obs, act = self._history
             snapshot.step.set_histories(obs[-snapshot.step.k:], act[-snapshot.step.m:])
+        elif snapshot.step is not self.step:  # (a deployment offers the step it already runs: nothing to carry)
+            snapshot.step.take_histories(self.step)
         self.step, self.version = snapshot.step, int(snapshot.version)
 
     def prepare(self) -> None:
@@ -148,8 +148,6 @@ def supervised_step(step: NumpyStep, model: LoopModel, cfg: SupervisorConfig, ga
 
 def supervisor_meta(cfg: SupervisorConfig, gain: float, level: float | None, handed_over: bool) -> dict[str, Any]:
     """What an export's sidecar says of the supervisor the step must run under."""
-    from dataclasses import asdict
-
     return {"settings": asdict(cfg), "integrator_gain": float(gain),
             "integrator_level": None if level is None else float(level), "handed_over": bool(handed_over)}
 

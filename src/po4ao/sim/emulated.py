@@ -156,12 +156,12 @@ class EmulatedLoop:
         self._r = np.zeros(n_act, np.float32)
         self._noise = np.zeros(model.n_signals, np.float32)
         self._stroke = model.stroke
-        self._seed, self._t = 0, 0
+        self._seed, self._t, self._i = 0, 0, 0
+        """The frame, and its row in the recorded series."""
         self._rng = np.random.default_rng(0)
         self._sent = e.start.copy()
         self._delay: deque[np.ndarray] = deque()
         self._applied = e.start.copy()
-        self.turns = 0
 
     # -- the loop ---------------------------------------------------------------------------------------
     @property
@@ -173,6 +173,11 @@ class EmulatedLoop:
     def frame(self) -> int:
         return self._t
 
+    @property
+    def turns(self) -> int:
+        """How many times this run has turned round at an end of the recorded series."""
+        return self._t // self.emulation.frames
+
     def _index(self, t: int) -> int:
         n = self.emulation.frames
         i = t % (2 * n)
@@ -181,8 +186,7 @@ class EmulatedLoop:
     def reset(self, seed: int | None = None) -> np.ndarray:
         self._seed = int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1))
         self._rng = np.random.default_rng([self._seed, 2])
-        self._t = 0
-        self.turns = 0
+        self._t, self._i = 0, 0
         self._sent = self.emulation.start.copy()
         self._applied = self._sent
         self._delay = deque(self._sent.copy() for _ in range(self.model.delay_frames - 1))
@@ -194,14 +198,13 @@ class EmulatedLoop:
         self._delay.append(v)
         self._applied = self._delay.popleft()
         self._t += 1
-        if self._t % self.emulation.frames == 0:
-            self.turns += 1
+        self._i = self._index(self._t)
         return self._measure()
 
     def _measure(self) -> np.ndarray:
-        np.subtract(self.emulation.turbulence[self._index(self._t)], self._applied, out=self._r, casting="unsafe")
+        np.subtract(self.emulation.turbulence[self._i], self._applied, out=self._r, casting="unsafe")
         s = self._D @ self._r
-        s += self.emulation.aliasing[self._index(self._t)]
+        s += self.emulation.aliasing[self._i]
         self._rng.standard_normal(out=self._noise, dtype=np.float32)
         self._noise *= self._std
         s += self._noise
@@ -214,7 +217,7 @@ class EmulatedLoop:
         r = self._r.astype(np.float64)
         r = r - (self._pg @ r) * self._p
         fitted = float(r @ self._G @ r)
-        info: dict[str, Any] = {"residual_rms_nm": float(np.sqrt(fitted + self.emulation.unfitted[self._index(self._t)]))}
+        info: dict[str, Any] = {"residual_rms_nm": float(np.sqrt(fitted + self.emulation.unfitted[self._i]))}
         if science:
             info["residual_controlled_rms_nm"] = float(np.linalg.norm(self._analysis @ r))
         return info
@@ -247,9 +250,7 @@ def _closed_loop_noise_and_gains(loop: SimulatedLoop, frames: int, seed: int, ga
     residual, read through the reconstructor and the mode's dual), averaged."""
     s = loop.reset(seed=seed)
     v = loop.command
-    model, bench, cal = loop.model, loop.bench, loop.calibration
-    k = cal.controlled_modes
-    dual = cal.gram @ k  # (n_act, n_controlled): a command's coefficient on mode i is dual[:, i] @ command
+    model, bench = loop.model, loop.bench
     amp = float(loop.cfg.loop.poke_amplitude_m)  # the calibration's push-pull amplitude
     at = set(np.linspace(10, frames + 9, max(samples, 1)).astype(int).tolist()) if samples else set()
     diffs, gains = [], []
@@ -259,14 +260,8 @@ def _closed_loop_noise_and_gains(loop: SimulatedLoop, frames: int, seed: int, ga
         if t >= 10:
             diffs.append(s - bench.measure(loop.residual_opd, None))
         if t in at:
-            res = loop.residual_opd
-            g = np.empty(k.shape[1])
-            for i in range(k.shape[1]):
-                shape = bench.dm.opd(k[:, i] * amp)
-                push = cal.reconstructor @ (bench.measure(res + shape, None) - bench.measure(res - shape, None))
-                g[i] = float(push @ dual[:, i]) / (2 * amp)
-            gains.append(g)
-    og = np.mean(gains, axis=0) if gains else np.ones(k.shape[1])
+            gains.append(loop.optical_gains(amp))
+    og = np.mean(gains, axis=0) if gains else np.ones(model.n_controlled)
     return np.std(np.array(diffs), axis=0).astype(np.float32), og
 
 

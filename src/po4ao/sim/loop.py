@@ -213,6 +213,21 @@ class SimulatedLoop:
                 "bootstrap_residual_rms_nm": self.bootstrap_residual_rms_nm}
 
     # -- simulator only -----------------------------------------------------------------------------------
+    def optical_gains(self, amplitude_m: float) -> np.ndarray:
+        """Each controlled mode's optical gain at this frame's residual: a noiseless push-pull of the mode (amplitude
+        ``amplitude_m``, m RMS) on top of the residual, read through the reconstructor and the mode's dual (1: the
+        sensor's calibrated response). For reports and emulations, never for a controller."""
+        bench, cal, res = self.bench, self.calibration, self._residual
+        k = cal.controlled_modes
+        dual = cal.gram @ k  # a command's coefficient on mode i is dual[:, i] @ command (K^T G K = I)
+        out = np.empty(k.shape[1])
+        for i in range(k.shape[1]):
+            shape = bench.dm.opd(k[:, i] * amplitude_m)
+            plus = cal.reconstructor @ bench.measure(res + shape, None)
+            minus = cal.reconstructor @ bench.measure(res - shape, None)
+            out[i] = float((plus - minus) @ dual[:, i]) / (2 * amplitude_m)
+        return out
+
     def noiseless_observation(self) -> np.ndarray:
         """This frame's observation (nm, over the active actuators) as a noiseless sensor would give it: for
         diagnostics such as the noise floor, never for a controller."""

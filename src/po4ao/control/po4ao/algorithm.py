@@ -23,17 +23,15 @@ from __future__ import annotations
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from po4ao.config import PO4AOConfig
-from po4ao.control.integrator import Integrator
 from po4ao.control.po4ao.buffer import EpisodeBuffer
 from po4ao.control.po4ao.learning import ConcurrentLearning, InlineLearning, RoundResult
 from po4ao.control.po4ao.trainer import PO4AOLearner, RoundStats
 from po4ao.control.supervisor import SupervisedLaw, Supervisor
-from po4ao.control.warmup import NoisyIntegrator, warmup_sigma
+from po4ao.control.warmup import warmup_fallback
 from po4ao.loop import ActuatorGrid, ProjectionFactors
 
 
@@ -56,6 +54,13 @@ class Episode:
 
 EpisodeCallback = Callable[[int, Episode, RoundStats], None]
 """Called after each episode's training round with (episode index, episode, round statistics)."""
+
+
+def may_offer(episode: int, warmup_episodes: int, stats: RoundStats, current: int | None) -> bool:
+    """Whether the round trained through ``episode`` gives a version to offer: from the hand-over round on (the last
+    warm-up episode's), one that passed its hand-over check and is not the ``current`` one."""
+    check = stats.check
+    return episode >= warmup_episodes - 1 and check is not None and check.passed and stats.version != current
 
 
 class PO4AOTraining(SupervisedLaw):
@@ -126,10 +131,8 @@ class PO4AOTraining(SupervisedLaw):
             self._take(result)
 
     def _take(self, r: RoundResult) -> None:
-        sup, check = self.supervisor, r.stats.check
-        if r.episode >= self.cfg.warmup_episodes - 1 and check is not None and check.passed \
-                and r.stats.version != sup.primary.version:
-            sup.offer(r.snapshot)
+        if may_offer(r.episode, self.cfg.warmup_episodes, r.stats, self.supervisor.primary.version):
+            self.supervisor.offer(r.snapshot)
         self._fresh.append(r)
 
     def close(self) -> None:
@@ -148,11 +151,9 @@ class PO4AOTraining(SupervisedLaw):
 
     # -- episodes ---------------------------------------------------------------------------------------
     def _begin_episode(self) -> None:
-        sigma = warmup_sigma(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise)
-        fallback: Any = (NoisyIntegrator(self.gain, sigma, self.projection, self.grid, self.noise_rng)
-                         if sigma > 0 else Integrator(self.gain))
         sup = self.supervisor
-        sup.set_fallback(fallback, clean=sigma == 0)
+        sup.set_fallback(*warmup_fallback(self.episode, self.cfg.warmup_episodes, self.cfg.warmup_noise, self.gain,
+                                          self.projection, self.grid, self.noise_rng))
         every = sup.cfg.level_window_every
         after = self.episode - self.cfg.warmup_episodes
         if every and after > 0 and after % every == 0:

@@ -349,7 +349,7 @@ class Supervisor:
                 return f"the command's modes at {score:.1f}x their usual power for {self.cfg.lost_frames} frames"
         # a recovery flattens the mirror: only where its command is known
         if self.cfg.enabled and self.cfg.recover_lost and ref is not None and self._closed() and mem.command is not None:
-            self.power_watch.update(power, ref, None if mem.command is None else mem.next_command(action))
+            self.power_watch.update(power, ref, mem.next_command(action))
             if self.power_watch.lost:
                 if self._after_recovery:
                     # lost again before the recovered loop ever held at the level: the level is what is wrong (the
