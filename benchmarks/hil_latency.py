@@ -30,6 +30,19 @@ DEFAULT = ["tiny:integrator:0", "tiny:integrator:100", "tiny:po4ao:100", "small:
            "small:po4ao:40:9000"]
 
 
+def _quarters(path: Path) -> dict[str, list[float]] | None:
+    """The run by quarters, from the bench's record: missed frames (fraction) and the true residual (nm RMS)."""
+    import numpy as np
+
+    if not path.is_file():
+        return None
+    rec = np.load(path)
+    missed, rms = rec["missed"][:-1], rec["residual_rms_nm"]
+    q = [slice(i * len(missed) // 4, (i + 1) * len(missed) // 4) for i in range(4)]
+    return {"missed_fraction": [float(np.mean(missed[s])) for s in q],
+            "residual_rms_nm": [float(np.nanmean(rms[s])) for s in q]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", nargs="+", default=DEFAULT)
@@ -70,10 +83,12 @@ def main() -> None:
                 print(f"{case}: failed ({r.returncode}): {r.stderr.strip()[-400:]}")
                 continue
             h = json.loads((out / "hil.json").read_text())
+            quarters = _quarters(out / "bench" / "bench_telemetry.npz")
         keep = {k: h[k] for k in ("clock", "latency_ms", "jitter", "missed_frames", "missed_fraction", "overruns",
                                   "achieved_rate_hz", "controller_compute_ms", "frames_skipped_by_controller",
                                   "residual_rms_nm", "residual_rms_nm_last_quarter", "events")}
         keep["emulated"] = emulated
+        keep["by_quarter"] = quarters
         keep["scheduling"] = h.get("scheduling")
         keep["torch_in_controller"] = h.get("torch_in_controller")
         if h["control"].get("supervisor"):
@@ -84,11 +99,16 @@ def main() -> None:
         if learner:
             rep = learner.get("report") or {}
             rounds = rep.get("rounds", [])
-            keep["learner"] = {"episodes_trained": rep.get("episodes_trained"), "frames_lost": rep.get("frames_lost"),
-                               "episodes_dropped": rep.get("episodes_dropped"),
+            keep["learner"] = {"episodes_trained": rep.get("episodes_trained"), "rounds_trained": rep.get("rounds_trained"),
+                               "frames_lost": rep.get("frames_lost"), "episodes_dropped": rep.get("episodes_dropped"),
                                "round_seconds_median": rep.get("round_seconds_median"),
-                               "round_seconds": [r["seconds"] for r in rounds], "published": rep.get("published"),
-                               "offer_lag_frames": learner.get("offer_lag_frames"), "exit_code": learner.get("exit_code")}
+                               "round_seconds": [r["seconds"] for r in rounds],
+                               "round_episodes": [r.get("episodes", 1) for r in rounds],
+                               "handover_round": next(({"seconds": r["seconds"], "episode": r["episode"]}
+                                                       for r in rounds if r.get("handover")), None),
+                               "published": rep.get("published"),
+                               "offer_lag_frames": learner.get("offer_lag_frames"),
+                               "drive_lag_frames": learner.get("drive_lag_frames"), "exit_code": learner.get("exit_code")}
             keep["frames_by_policy"] = h["control"]["supervisor"]["frames_by_policy"]
         po = h["control"].get("po4ao")
         if po:

@@ -77,8 +77,67 @@ def test_realtime_scheduling_is_asked_for_and_given_back():
     assert out[1] == f"{os.SCHED_OTHER} True", out
 
 
+def test_a_process_a_realtime_one_starts_starts_ordinary():
+    """A learner the real-time controller spawns must not share its FIFO priority while it starts (it would hold
+    the loop's CPU through its imports): the child's policy is read before it could change it itself."""
+    code = ("import os, subprocess, sys; from po4ao.infra.threads import realtime; said = realtime(None, 10); "
+            "child = subprocess.run([sys.executable, '-c', 'import os; print(os.sched_getscheduler(0))'], "
+            "capture_output=True, text=True, check=True).stdout.strip(); "
+            "print(said); print(os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), child)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    if "SCHED_FIFO refused" in out[0]:
+        pytest.skip(f"this host refuses SCHED_FIFO: {out[0]}")
+    assert out[1] == f"{os.SCHED_FIFO} {os.SCHED_OTHER}", out
+
+
 def test_cpu_without_realtime_is_one_line(capsys):
     from po4ao.cli import main
 
     assert main(["serve-bench", "--preset", "tiny", "--cpu", "0", "--frames", "10"]) == 2
     assert "--cpu: only with --realtime" in capsys.readouterr().err
+
+
+def test_a_learner_behind_the_loop_trains_one_round_on_every_episode_that_came(prefix, tiny_cfg, tiny_env, tmp_path):
+    """Four episodes are in the ring before the learner's first look (a round takes seconds on a CPU, an episode
+    half a second at 1 kHz): it keeps each (one file each), then trains one round on them all, the hand-over round,
+    and not one round an episode, which would fall ever further behind the loop."""
+    import threading
+    import time
+    from dataclasses import replace
+
+    from po4ao.control.controllers import IntegratorController
+    from po4ao.rtc.learner import run_learner
+    from po4ao.rtc.streamed import row_width
+
+    T, episodes = 30, 4
+    cfg = replace(tiny_cfg, po4ao=replace(tiny_cfg.po4ao, episode_frames=T, warmup_episodes=2,
+                                          dynamics_iterations=3, policy_iterations=2,
+                                          handover_dynamics_iterations=3, handover_policy_iterations=2))
+    loop, model = tiny_env.loop, tiny_env.model
+    ctl = IntegratorController(model, 0.5, command=loop.command)
+    s = loop.reset(seed=1)
+    ctl.reset(loop.command)
+    w = TelemetryWriter(f"{prefix}.learner", row_width(model))
+    try:
+        for _ in range(episodes * T + 1):
+            before = ctl.command
+            obs = model.observe(s)
+            s = loop.step(ctl.step(s))
+            w.write(np.concatenate([obs, ctl.command - model.leak * before, [-1.0, 0.0]]).astype(np.float32))
+        stop = threading.Event()
+        out = tmp_path / "learner"
+        result: dict = {}
+        thread = threading.Thread(target=lambda: result.update(
+            run_learner(prefix, model, cfg, 0.5, 0, out, log=lambda _: None, stop=stop)))
+        thread.start()
+        deadline = time.monotonic() + 120
+        while not (out / "learner_report.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        stop.set()
+        thread.join(timeout=120)
+    finally:
+        w.close()
+    rounds = result["rounds"]
+    assert result["episodes_trained"] == episodes and len(list((out / "data").glob("episode-*.npz"))) == episodes
+    assert len(rounds) == 1 and rounds[0]["episodes"] == episodes and rounds[0]["episode"] == episodes - 1
+    assert rounds[0]["handover"] is True

@@ -128,12 +128,25 @@ def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
         if frame in stall:
             time.sleep(0.06)
 
-    rec = control(loop, po4ao.IntegratorController(model, 0.5, command=loop.command), on_frame=slow)
+    amended: list[tuple[int, np.ndarray]] = []
+
+    class Recording(po4ao.IntegratorController):
+        def amend_applied(self, increment):
+            amended.append((loop.frame, np.array(increment)))
+
+    rec = control(loop, Recording(model, 0.5, command=loop.command), on_frame=slow)
     loop.close()
     code, text = _finish(proc)
     assert code == 0, text
     b = np.load(out / "bench_telemetry.npz")
     missed, answered, commands = b["missed"], b["answered"], b["commands"]
+    # the controller heard of its late answers from the bench's applied stream: at each, the increment the mirror
+    # really got between the two frames it answered (the bench's own record of its commands)
+    assert amended and loop.amended == len(amended)
+    for f, increment in amended:
+        before = rec.frames[rec.frames.index(f) - 1]
+        want = commands[f].astype(np.float64) - model.leak * commands[before]
+        np.testing.assert_allclose(increment, want, rtol=0, atol=1e-6 * np.abs(want).max())
     report = json.loads((out / "bench_report.json").read_text())
     assert missed[8] and missed[16], missed.nonzero()
     assert report["missed_frames"] == int(missed[:frames].sum()) >= 2

@@ -158,3 +158,72 @@ def test_runs_without_torch(tmp_path):
             "print('torch' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == "False", proc.stderr
+
+
+def test_a_late_increment_amended_is_as_if_it_had_been_committed():
+    """``amend_previous``: the increment the mirror got for the frame before (its command missed the boundary)
+    replaces the one committed. From the frame after the amendment on, the step computes what a step that had been
+    given that increment in the first place computes; the frame in between used the one committed, as a real frame
+    must (the bench says it only after the next command)."""
+    _, a, model = _random_step(_disc(7, 7), 3, 3, 3, False)
+    _, b, _ = _random_step(_disc(7, 7), 3, 3, 3, False)
+    rng = np.random.default_rng(3)
+    xs = rng.normal(size=(12, model.n_signals)).astype(np.float32)
+    acts = rng.normal(size=(12, model.n_actuators)).astype(np.float32)
+    late = 5
+    applied = np.zeros(model.n_actuators, np.float32)  # the mirror held: nothing of frame 5's increment yet
+    out_a, out_b = [], []
+    for t in range(12):
+        out_a.append(a.finish(xs[t]))
+        a.commit(acts[t])
+        if t == late + 1:
+            a.amend_previous(applied)
+        a.prepare()
+        out_b.append(b.finish(xs[t]))
+        b.commit(applied if t == late else acts[t])
+        b.prepare()
+    np.testing.assert_array_equal(np.array(out_a[:late + 1]), np.array(out_b[:late + 1]))
+    assert np.abs(out_a[late + 1] - out_b[late + 1]).max() > 1e-3  # frame 6 saw frame 5's increment as committed
+    np.testing.assert_allclose(np.array(out_a[late + 2:]), np.array(out_b[late + 2:]), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(a.histories()[1], b.histories()[1])
+    with pytest.raises(RuntimeError, match="amend_previous"):
+        a.amend_previous(applied)  # after prepare: the frame it would amend is already in use
+
+
+def test_a_version_read_back_from_its_laid_out_weights_computes_what_the_step_computes(tmp_path):
+    """``po4ao.rtc.versions``: a learner's version in the form the loop reads it (weights laid out, one raw file and
+    its JSON) is the same step, bit for bit; a file that lies about its size, a missing JSON, a wrong shape or a
+    NaN is refused, naming the file and the field."""
+    import json
+
+    from po4ao.rtc.versions import load_version, save_version
+
+    _, step, model = _random_step(_disc(7, 7), 3, 2, 4, True)
+    save_version(step, tmp_path / "v.f32")
+    again = load_version(tmp_path / "v.f32")
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        x = rng.normal(size=model.n_signals).astype(np.float32)
+        np.testing.assert_array_equal(step.step(x), again.step(x))
+    with pytest.raises(StepFileError, match="laid-out weights"):
+        again.arrays()
+    raw = (tmp_path / "v.f32").read_bytes()
+    (tmp_path / "short.f32").write_bytes(raw[:-4])
+    (tmp_path / "short.f32.json").write_text((tmp_path / "v.f32.json").read_text())
+    with pytest.raises(StepFileError, match="short.f32: holds"):
+        load_version(tmp_path / "short.f32")
+    with pytest.raises(StepFileError, match="none.f32.json: not found"):
+        load_version(tmp_path / "none.f32")
+    meta = json.loads((tmp_path / "v.f32.json").read_text())
+    wrong = {**meta, "layout": [[name, [*shape[:-1], shape[-1] + 1]] if name == "w_last" else [name, shape]
+                                for name, shape in meta["layout"]]}
+    (tmp_path / "wrong.f32").write_bytes(raw + b"\0" * 4 * 9)
+    (tmp_path / "wrong.f32.json").write_text(json.dumps(wrong))
+    with pytest.raises(StepFileError, match="w_last: expected shape"):
+        load_version(tmp_path / "wrong.f32")
+    bad = np.frombuffer(raw, np.float32).copy()
+    bad[3] = np.nan
+    bad.tofile(tmp_path / "nan.f32")
+    (tmp_path / "nan.f32.json").write_text((tmp_path / "v.f32.json").read_text())
+    with pytest.raises(StepFileError, match="nan.f32: w_new: must be finite"):
+        load_version(tmp_path / "nan.f32")

@@ -519,3 +519,27 @@ def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
     assert any("measured anew" in e for _, e in sup.events)
     assert sup.primed_level is None and sup.reference > level / 2  # the stale level is gone, the loop's measured
     assert np.mean(tel.residual_rms_nm[-200:]) < 1.2 * np.mean(tel.residual_rms_nm[:100])
+
+
+def test_a_loop_the_integrator_is_bringing_back_is_not_lost():
+    """The loss watch after a few late frames at 1 kHz: the power spikes for ten frames (capped at ``spike_ratio``)
+    and falls back to the level; its running mean stays above ``trip_ratio`` for longer than ``lost_frames``, but the
+    frames themselves do not, so the loop is not lost. A loop that stays high is lost after ``lost_frames``."""
+    from po4ao.control.supervisor.watch import PowerWatch
+
+    cfg = SupervisorConfig()
+    transient = [30.0] * 10 + [1.0] * 200
+    watch = PowerWatch(cfg, stroke=1.0)
+    assert not any(watch.update(1.0, 1.0, None) for _ in range(100))
+    flags, lost = [], []
+    for p in transient:
+        flags.append(watch.update(p, 1.0, None))
+        lost.append(watch.lost)
+    assert not any(lost) and sum(flags) == 10 and watch.run == 0
+    ema = [1.0]  # the running mean alone: what judged such loops lost before
+    for p in transient:
+        ema.append(ema[-1] + (min(p, cfg.spike_ratio) - ema[-1]) / cfg.ema_frames)
+    assert sum(e > cfg.trip_ratio for e in ema) > cfg.lost_frames
+    held = PowerWatch(cfg, stroke=1.0)
+    lost_at = next(i for i in range(500) if held.update(3.0, 1.0, None) and held.lost)
+    assert lost_at == cfg.lost_frames - 1  # its first frame starts the running mean at 3x: lost from there

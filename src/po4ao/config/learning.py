@@ -185,8 +185,9 @@ class SupervisorConfig:
     command moves over as many frames (the turbulence's share of a change). A restore from a command the
     present one has not walked off from would cost more in temporal error than the learned actions did."""
     recover_lost: bool = True
-    """Judge the loop while the fallback drives: when the running observed power (time constant ``ema_frames``)
-    stays above ``trip_ratio`` times the integrator's level, or an actuator at ``stroke_fraction`` of the stroke,
+    """Judge the loop while the fallback drives: when the observed power, the frame's and its running mean (time
+    constant ``ema_frames``), stays above ``trip_ratio`` times the integrator's level, or an actuator at
+    ``stroke_fraction`` of the stroke,
     for ``lost_frames`` frames in a row, the loop is lost (the integrator cannot bring it back: measured on a
     coarse-pitch 8 m bench, a walk-off to 1.1 um stayed there for 1500 frames). The mirror is flattened and the
     loop closed again (with ``recapture_frames`` of the modulated pyramid where set), and the integrator's level is

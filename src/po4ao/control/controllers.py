@@ -99,6 +99,16 @@ class LoopController:
         if prepare is not None:
             prepare()
 
+    def amend_applied(self, increment: np.ndarray) -> None:
+        """The increment ``(n_act,)`` the mirror actually got in answer to the previous frame, where it was not the one
+        sent: that command missed its frame's boundary, so the mirror held the older one and took this one with the
+        next (a served loop reads it from the bench, :class:`~po4ao.rtc.client.SharedMemoryLoop`). The command sent
+        next is right as it is (commands are absolute); a law that keeps a history of its increments (the numpy
+        step, the telemetry it streams) writes this one there. Call it after :meth:`step`, before :meth:`prepare`."""
+        amend = getattr(self.law, "amend_applied", None)
+        if amend is not None:
+            amend(self.model.grid.to_image(np.asarray(increment, dtype=np.float64)).astype(np.float32))
+
     def observe_signals(self, signals: np.ndarray) -> np.ndarray:
         """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
         reconstructor while the controller has asked for the recapture mode."""

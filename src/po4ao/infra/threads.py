@@ -46,9 +46,11 @@ def cpus_per_task(cfg: ThreadsConfig) -> int:
 def realtime(cpu: int | None = None, priority: int = 50) -> str:
     """Run this process as an RTC's loop would: pinned to ``cpu`` (None: where it is) and under the real-time
     FIFO scheduler at ``priority`` (it then runs whenever it is ready, ahead of every ordinary process; it must
-    block between frames, as the bench and the controller do). Needs ``CAP_SYS_NICE`` (root, or a granted
-    ``rtprio``); without it, or on a system without these calls, nothing changes. Returns what was done, for the
-    report."""
+    block between frames, as the bench and the controller do). The processes and threads it starts afterwards
+    start ordinary (``SCHED_RESET_ON_FORK``): a learner it spawns must not compete with its loop while it imports
+    (measured: the first 1.5 s of a 1 kHz run missed 1400 frames when it did). Needs ``CAP_SYS_NICE`` (root, or a
+    granted ``rtprio``); without it, or on a system without these calls, nothing changes. Returns what was done,
+    for the report."""
     done = []
     if cpu is not None:
         try:
@@ -57,7 +59,8 @@ def realtime(cpu: int | None = None, priority: int = 50) -> str:
         except (OSError, AttributeError, ValueError) as exc:
             done.append(f"not pinned ({exc})")
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(0, policy, os.sched_param(int(priority)))
         done.append(f"SCHED_FIFO priority {priority}")
     except (OSError, AttributeError) as exc:
         done.append(f"ordinary scheduling (SCHED_FIFO refused: {exc})")

@@ -73,6 +73,16 @@ class SharedMemoryLoop:
         self.after_send: Callable[[], None] | None = None
         """Called in :meth:`step` once the command is written, before the wait for the next frame
         (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.prepare`)."""
+        self.on_applied: Callable[[np.ndarray], None] | None = None
+        """Called in :meth:`step`, before :attr:`after_send`, with the increment the mirror actually got in answer to
+        the previous frame, when it is not the one sent (a command that missed its boundary: the bench held the
+        older one, and applies this one with the next): read from the bench's ``applied`` stream.
+        (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.amend_applied`.)"""
+        self.amended = 0
+        """Frames whose previous increment the mirror got otherwise than sent (told to :attr:`on_applied`)."""
+        self._sent: np.ndarray | None = None
+        self._seen: np.ndarray | None = None
+        self._seen_on_time = True
 
     @property
     def command(self) -> np.ndarray:
@@ -102,9 +112,31 @@ class SharedMemoryLoop:
         v = np.asarray(command, dtype=np.float32)
         self._dm.write(v, frame_id=max(self.frame, 0))
         self._command = v.astype(np.float64)
+        if self.on_applied is not None:
+            self._check_applied()
+            self._sent = v.copy()
         if self.after_send is not None:
             self.after_send()  # the next frame's work that needs no new signals, while they are on their way
         return self._next(after=self._count, since=self.frame)
+
+    def _check_applied(self) -> None:
+        """The bench's command from this frame's boundary on against the one sent in answer to the previous frame:
+        where either end of the previous increment was not on the mirror when it should have been, the increment
+        it actually got goes to :attr:`on_applied`."""
+        try:
+            pub = self._applied.read_publication()
+        except RuntimeError:  # the bench died in the middle of a write: the next wait says so
+            return
+        if int(pub.frame_id) != self.frame:  # not written yet (or a frame this side skipped): nothing to compare
+            self._seen = None
+            return
+        applied = np.asarray(pub.payload, dtype=np.float32)
+        on_time = self._sent is not None and np.array_equal(applied, self._sent)
+        if self._seen is not None and self._sent is not None and not (on_time and self._seen_on_time):
+            self.amended += 1
+            assert self.on_applied is not None
+            self.on_applied(applied.astype(np.float64) - self.model.leak * self._seen.astype(np.float64))
+        self._seen, self._seen_on_time = applied.copy(), on_time
 
     def _next(self, after: int, since: int | None) -> np.ndarray:
         deadline = time.monotonic() + self.timeout_s
@@ -154,7 +186,8 @@ class ControlRecord:
         c = np.array(self.compute_s) * 1e3
         stats = ({"median": float(np.median(c)), "p99": float(np.percentile(c, 99)), "worst": float(np.max(c))}
                  if c.size else None)
-        return {"frames_answered": len(self.frames), "frames_skipped": loop.skipped, "compute_ms": stats,
+        return {"frames_answered": len(self.frames), "frames_skipped": loop.skipped, "increments_amended": loop.amended,
+                "compute_ms": stats,
                 "ended": self.ended, "bench_lost": self.lost}
 
 
@@ -172,6 +205,7 @@ def control(loop: SharedMemoryLoop, controller: LoopController, max_frames: int 
             on_frame(loop.frame)
 
     loop.after_send = controller.prepare
+    loop.on_applied = controller.amend_applied
     try:
         signals = loop.reset()
         controller.reset(loop.command)

@@ -6,10 +6,14 @@ round trains, and cuts it into the loop's episodes (frames ``kT .. kT + T``, as
 count is reported); one in which the supervisor recovered the loop is not data for the dynamics (it is kept only
 while the data set is empty), as in :class:`~po4ao.control.po4ao.algorithm.PO4AOTraining`.
 
-Each episode is written once, as ``data/episode-NNNNN.npz`` (observations, increments, whether it was data): the
-data set on disk grows by one file an episode, never rewritten. After each episode a round trains
-(:meth:`PO4AOLearner.train_round`; the last warm-up episode's is the hand-over round); a version that passes its
-hand-over check is published as a numpy step on observations (``versions/vNNNN.npz``, then ``versions/latest.json``
+Each episode is written once, as it completes, by the copying thread (``data/episode-NNNNN.npz``: observations,
+increments, whether it is data): the data set on disk grows by one file an episode, never rewritten. Then a round trains (:meth:`PO4AOLearner.train_round`;
+the first one with the last warm-up episode in is the hand-over round). A learner slower than the loop (a round of
+seconds on a CPU, against an episode of half a second at 1 kHz) does not queue a round per episode, which would fall
+ever further behind: every episode that came while a round trained joins the data set, and one round trains on
+them all, so a version is never more than about two rounds behind the loop. A version that passes its
+hand-over check is published as a numpy step on observations (``versions/vNNNN.npz``, the step file, and
+``vNNNN.f32``, its weights laid out for the loop's frame, :mod:`po4ao.rtc.versions`; then ``versions/latest.json``
 names it) and the learner's state is written (``learner_state.pt``). ``learner_report.json`` holds the record, written
 after every round (``ended: running``) and at the end.
 """
@@ -37,34 +41,48 @@ from po4ao.rtc.streamed import LATEST
 
 
 class _Copier:
-    """Copies the ring every ``poll_s`` in a thread: rows wait in memory for the episode cutter."""
+    """Copies the ring every ``poll_s`` in a thread, cuts it into episodes and writes each one as it completes
+    (``data/episode-NNNNN.npz``): the disk takes one episode's write an episode, never a round's backlog at once
+    (measured at 1 kHz: 430 episodes, 470 MB, written in one burst after the hand-over round, came with bursts of
+    missed frames in the loop). The episodes wait in memory for the next round."""
 
-    def __init__(self, reader: TelemetryReader, poll_s: float = 0.002) -> None:
-        self.reader, self.poll_s = reader, poll_s
+    def __init__(self, reader: TelemetryReader, cutter: EpisodeCutter, grid: Any, n: int, folder: Path,
+                 poll_s: float = 0.002) -> None:
+        self.reader, self.cutter, self.grid, self.n, self.folder, self.poll_s = reader, cutter, grid, n, folder, poll_s
         self._lock = threading.Lock()
-        self._chunks: list[tuple[int, np.ndarray]] = []
+        self._episodes: list[tuple[int, np.ndarray, np.ndarray, bool]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="po4ao-ring", daemon=True)
         self._thread.start()
 
+    def _cut(self) -> int:
+        """Copy what the ring holds and keep the episodes it completes; the rows copied."""
+        first, rows = self.reader.read()
+        n = self.n
+        for k, ep in self.cutter.feed(first, rows) if len(rows) else ():
+            obs = self.grid.to_image(ep[:, :n])
+            act = self.grid.to_image(ep[:-1, n:2 * n])
+            usable = not bool(np.any(ep[:-1, 2 * n + 1] > 0))
+            save_npz(self.folder / f"episode-{k:05d}.npz", {"obs": obs, "act": act, "usable": np.array(usable)},
+                     compressed=False)
+            with self._lock:
+                self._episodes.append((k, obs, act, usable))
+        return len(rows)
+
     def _run(self) -> None:
         while not self._stop.wait(self.poll_s):
-            first, rows = self.reader.read()
-            if len(rows):
-                with self._lock:
-                    self._chunks.append((first, rows))
+            self._cut()
 
-    def take(self) -> list[tuple[int, np.ndarray]]:
+    def take(self) -> list[tuple[int, np.ndarray, np.ndarray, bool]]:
+        """The episodes completed since the last call: (number, observations, increments, whether it is data)."""
         with self._lock:
-            out, self._chunks = self._chunks, []
+            out, self._episodes = self._episodes, []
         return out
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=1.0)
-        first, rows = self.reader.read()  # the last rows written
-        if len(rows):
-            self._chunks.append((first, rows))
+        self._thread.join(timeout=5.0)
+        self._cut()  # the last rows written
 
 
 class EpisodeCutter:
@@ -121,48 +139,52 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
                 raise
             time.sleep(0.05)
     log(f"learner attached to the telemetry of pid {reader.writer_pid} (pid {os.getpid()})")
-    copier = _Copier(reader)
     cutter = EpisodeCutter(cfg.po4ao.episode_frames)
     n, grid, W = model.n_actuators, model.grid, cfg.po4ao.warmup_episodes
+    copier = _Copier(reader, cutter, grid, n, out / "data")
     rounds: list[dict[str, Any]] = []
     published: list[dict[str, Any]] = []
     episodes = 0
     t_start = time.monotonic()
 
-    def handle(k: int, rows: np.ndarray) -> None:
+    handed_over = False
+
+    def keep(obs: np.ndarray, act: np.ndarray, usable: bool) -> None:
+        """An episode (on disk already) into the data set, if it is data."""
         nonlocal episodes
-        obs = grid.to_image(rows[:, :n])
-        act = grid.to_image(rows[:-1, n:2 * n])
-        usable = not bool(np.any(rows[:-1, 2 * n + 1] > 0))
-        added = usable or len(buffer) == 0
-        save_npz(out / "data" / f"episode-{k:05d}.npz", {"obs": obs, "act": act, "usable": np.array(usable),
-                                                       "added": np.array(added)}, compressed=False)
-        if added:
+        if usable or len(buffer) == 0:
             buffer.add_episode(obs, act)
         if learner.scale == 0.0:
             learner.set_scale(obs)
+        episodes += 1
+
+    def train(first: int, last: int) -> None:
+        """One round on the data set through episode ``last`` (``first..last`` came since the last round); the
+        hand-over round once the warm-up's last episode is in."""
+        nonlocal handed_over
+        handover = not handed_over and last >= W - 1
+        handed_over = handed_over or handover
         t0 = time.perf_counter()
-        stats = learner.train_round(buffer, handover=k == W - 1)
+        stats = learner.train_round(buffer, handover=handover)
         seconds = time.perf_counter() - t0
         check = stats.check
-        rounds.append({"episode": k, "seconds": seconds, "version": stats.version, "dynamics_loss": stats.dynamics_loss,
+        rounds.append({"episode": last, "episodes": last - first + 1, "handover": handover, "seconds": seconds,
+                       "version": stats.version, "dynamics_loss": stats.dynamics_loss,
                        "policy_loss": stats.policy_loss, "check_ratio": None if check is None else check.ratio,
-                       "passed": None if check is None else check.passed, "added": added,
-                       "frame_when_done": reader.next})
-        episodes += 1
-        if may_offer(k, W, stats, published[-1]["version"] if published else None):
+                       "passed": None if check is None else check.passed, "frame_when_done": reader.next})
+        if may_offer(last, W, stats, published[-1]["version"] if published else None):
             assert check is not None  # (may_offer checked it)
-            _publish(learner, model, out / "versions", stats.version, k, reader.next)
-            published.append({"version": stats.version, "episode": k, "episode_end_frame": (k + 1) * cutter.T,
+            _publish(learner, model, out / "versions", stats.version, last, reader.next)
+            published.append({"version": stats.version, "episode": last, "episode_end_frame": (last + 1) * cutter.T,
                               "published_at_frame": reader.next, "seconds_after_start": time.monotonic() - t_start})
-            log(f"policy v{stats.version} published (episode {k}, check {check.ratio:.2f})")
+            log(f"policy v{stats.version} published (episode {last}, check {check.ratio:.2f})")
         atomic_write(out / "learner_state.pt", lambda tmp: torch.save(learner.state(), tmp))
         write_report("running")
 
     def write_report(ended: str) -> dict[str, Any]:
         """The record so far (after every round: a learner killed in the next one leaves this one)."""
-        report = {"episodes_trained": episodes, "episodes_dropped": cutter.dropped, "frames_lost": reader.lost,
-                  "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
+        report = {"episodes_trained": episodes, "rounds_trained": len(rounds), "episodes_dropped": cutter.dropped,
+                  "frames_lost": reader.lost, "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
                   "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
         atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
         return report
@@ -170,13 +192,12 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
     ended = "stopped"
     try:
         while not stop.is_set():
-            chunks = copier.take()
-            for first, rows in chunks:
-                for k, episode in cutter.feed(first, rows):
-                    handle(k, episode)
-                    if stop.is_set():
-                        break
-            if not chunks:
+            done = copier.take()
+            for _, obs, act, usable in done:
+                keep(obs, act, usable)
+            if done and not stop.is_set():
+                train(done[0][0], done[-1][0])  # behind the loop: one round on everything that came meanwhile
+            if not done:
                 if not reader.writer_alive():
                     ended = "the controller's process ended"
                     break
@@ -190,12 +211,14 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
 def _publish(learner: Any, model: LoopModel, folder: Path, version: int, episode: int, frame: int) -> None:
     """The learner's policy as a numpy step on observations (``vNNNN.npz``), then ``latest.json`` naming it."""
     from po4ao.rtc.export import numpy_step
+    from po4ao.rtc.versions import save_version
 
     step = numpy_step(learner.snapshot(), model, "observation", policy=learner.policy)
     name = f"v{version:04d}.npz"
-    atomic_write(folder / name, lambda tmp: step.save(tmp))
+    atomic_write(folder / name, lambda tmp: step.save(tmp))  # the step file, for export and inspection
+    save_version(step, folder / f"v{version:04d}.f32")  # what the loop reads: laid out for its frame
     atomic_write_text(folder / LATEST, json.dumps({"version": version, "episode": episode, "file": name,
-                                                   "frame": frame}) + "\n")
+                                                   "weights": f"v{version:04d}.f32", "frame": frame}) + "\n")
 
 
 def stop_on_sigterm() -> threading.Event:

@@ -23,24 +23,15 @@ A step file (``po4ao export --format npz``) is an ``.npz`` of the network's own 
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from po4ao.errors import UserError
-from po4ao.infra.filecheck import REAL_KINDS, read_npz
-from po4ao.loop.grid import MAX_GRID
+from po4ao.infra.filecheck import read_npz
+from po4ao.rtc.stepfile import FORMAT, MAX_STEP_BYTES, StepFileError, check_laid_out, checked_arrays, layers
 
-FORMAT = "po4ao-numpy-step/1"
-MAX_STEP_BYTES = 8 << 30
-"""The most a step file's arrays may hold once read (a 40 m telescope's reconstructor is well under 1 GiB)."""
-_SCALARS = ("k", "m", "scale", "base_gain", "leaky_slope", "complement")
-
-
-class StepFileError(UserError, ValueError):
-    """A step file or array set that cannot be run; the message names the file and the field."""
+__all__ = ["FORMAT", "NumpyStep", "StepFileError"]
 
 
 class NumpyStep:
@@ -54,7 +45,7 @@ class NumpyStep:
     def __init__(self, arrays: dict[str, Any], source: str = "arrays") -> None:
         """``arrays``: the fields :func:`po4ao.rtc.export.numpy_arrays` makes (the step file's); ``source`` names them
         in errors."""
-        a = _checked(arrays, source)
+        a = checked_arrays(arrays, source)
         self.k, self.m = int(a["k"]), int(a["m"])
         self.grid_shape = (int(a["grid_shape"][0]), int(a["grid_shape"][1]))
         self.index = a["index"].astype(np.int64)
@@ -64,14 +55,20 @@ class NumpyStep:
         self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
         self.scale, self.base_gain = float(a["scale"]), float(a["base_gain"])
         self.slope, self.complement = float(a["leaky_slope"]), bool(a["complement"])
-        self._arrays = a
+        self._arrays: dict[str, np.ndarray] | None = a
         self._build(a)
         self.reset()
 
     # ---- construction -------------------------------------------------------------------------------------------
     def _build(self, a: dict[str, np.ndarray]) -> None:
+        self._structure()
+        self._take_laid_out(self._lay_out(a))
+        self._buffers()
+
+    def _structure(self) -> None:
+        """What the grid alone fixes: the padded, flattened image and the index maps into it."""
         ny, nx = self.grid_shape
-        k, m, n = self.k, self.m, self.n_actuators
+        n = self.n_actuators
         w = nx + 2
         self._P = (ny + 2) * w
         self._q0 = w + 1  # the first interior cell of the padded, flattened image
@@ -86,38 +83,54 @@ class NumpyStep:
         self._shifts = shifts
         cols = rows % w
         self._junk = np.flatnonzero((cols == 0) | (cols == w - 1))
-        convs = [(a[f"conv{i}_weight"], a[f"conv{i}_bias"]) for i in range(_layers(a))]
+        self._last_gather = (np.arange(9)[:, None] * self._P + self._pos[None, :] + shifts[:, None])
+
+    def _lay_out(self, a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The network's weights laid out for the frame (:meth:`laid_out`)."""
+        k, m = self.k, self.m
+        convs = [(a[f"conv{i}_weight"], a[f"conv{i}_bias"]) for i in range(layers(a))]
         f = np.float32
         # first layer: (F, C, 3, 3) in the state's scale (1/scale folded in), split by channel into rings
         w1, b1 = convs[0]
         w1 = (w1 / self.scale).reshape(w1.shape[0], k + m, 9).astype(f)
-        self._b1 = b1.astype(f)[:, None]
-        self._w_new = np.ascontiguousarray(w1[:, k - 1, :])  # (F, 9): the newest observation
-        self._w_obs = np.zeros((k, w1.shape[0], 9 * k), f)  # [p]: obs ring with the newest in slot p, left out
+        w_obs = np.zeros((k, w1.shape[0], 9 * k), f)  # [p]: obs ring with the newest in slot p, left out
         for p in range(k):
             for slot in range(k):
                 i = (slot - p - 1) % k
                 if i != k - 1:
-                    self._w_obs[p][:, slot::k] = w1[:, i, :]
-        self._w_act = np.zeros((m, w1.shape[0], 9 * m), f)  # [q]: act ring with the newest in slot q
+                    w_obs[p][:, slot::k] = w1[:, i, :]
+        w_act = np.zeros((m, w1.shape[0], 9 * m), f)  # [q]: act ring with the newest in slot q
         for q in range(m):
             for slot in range(m):
-                self._w_act[q][:, slot::m] = w1[:, k + (slot - q - 1) % m, :]
+                w_act[q][:, slot::m] = w1[:, k + (slot - q - 1) % m, :]
+        out = {"w_new": np.ascontiguousarray(w1[:, k - 1, :]), "w_obs": w_obs, "w_act": w_act,
+               "b1": b1.astype(f)[:, None]}
         # middle layers: (F_out, 9 F_in + 1) against the image's nine shifted copies and a row of ones
-        self._mid = [np.ascontiguousarray(np.concatenate([wt.transpose(0, 2, 3, 1).reshape(wt.shape[0], -1),
-                                                          bt[:, None]], axis=1)).astype(f)
-                     for wt, bt in convs[1:-1]]
+        for i, (wt, bt) in enumerate(convs[1:-1]):
+            out[f"mid{i}"] = np.ascontiguousarray(np.concatenate([wt.transpose(0, 2, 3, 1).reshape(wt.shape[0], -1),
+                                                                 bt[:, None]], axis=1)).astype(f)
         # last layer (one channel), the policy's output scale folded in: (9, F), read at each actuator
         w3, b3 = convs[-1]
-        self._w_last = np.ascontiguousarray((w3[0] * self.scale).reshape(w3.shape[1], 9).T).astype(f)
-        self._b_last = f(b3[0] * self.scale)
-        self._last_gather = (np.arange(9)[:, None] * self._P + self._pos[None, :] + shifts[:, None])
-        self._left = np.ascontiguousarray(a["proj_left"], dtype=f)
-        self._right = np.ascontiguousarray(a["proj_right"], dtype=f)
+        out["w_last"] = np.ascontiguousarray((w3[0] * self.scale).reshape(w3.shape[1], 9).T).astype(f)
+        out["b_last"] = np.array(b3[0] * self.scale, f)
+        out["left"] = np.ascontiguousarray(a["proj_left"], dtype=f)
+        out["right"] = np.ascontiguousarray(a["proj_right"], dtype=f)
         if self.reconstructor is not None:
-            self.reconstructor = np.ascontiguousarray(self.reconstructor, dtype=f)
-        widths = [w1.shape[0]] + [wt.shape[0] for wt, _ in convs[1:-1]]
-        L, P = self._L, self._P
+            out["reconstructor"] = np.ascontiguousarray(self.reconstructor, dtype=f)
+        return out
+
+    def _take_laid_out(self, w: dict[str, np.ndarray]) -> None:
+        self._w_new, self._w_obs, self._w_act, self._b1 = w["w_new"], w["w_obs"], w["w_act"], w["b1"]
+        self._mid = [w[f"mid{i}"] for i in range(sum(1 for key in w if key.startswith("mid")))]
+        self._w_last, self._b_last = w["w_last"], np.float32(w["b_last"])
+        self._left, self._right = w["left"], w["right"]
+        if "reconstructor" in w:
+            self.reconstructor = w["reconstructor"]
+
+    def _buffers(self) -> None:
+        """The frame's working arrays (allocated once)."""
+        k, m, n, L, P, f = self.k, self.m, self.n_actuators, self._L, self._P, np.float32
+        widths = [self._w_new.shape[0]] + [wt.shape[0] for wt in self._mid]
         self._obs_ring = np.zeros((9 * k, L), f)  # row o*k + slot: shift o of the frame in that slot
         self._act_ring = np.zeros((9 * m, L), f)
         self._images = [np.zeros((c, P), f) for c in widths]  # each hidden layer's padded output
@@ -127,11 +140,53 @@ class NumpyStep:
         self._new = np.zeros((9, L), f)
         self._vec = np.zeros(n + 1, f)  # the newest observation, a zero after it
         self._inc = np.zeros(n + 1, f)  # the newest action, a zero after it
+        self._amend = np.zeros(n + 1, f)  # the one before it as applied (amend_previous), a zero after it
+        self._amended = np.zeros((9, L), f)
         self._last = np.zeros((9, P), f)
         self._taps = np.zeros((9, n), f)
         self._mode = np.zeros(self._left.shape[1], f)
         self._v = np.zeros(n, f)
         self._gv = np.zeros(n, f)
+
+    def laid_out(self) -> dict[str, np.ndarray]:
+        """The weights as the frame uses them (the first layer split by ring position, the scales folded in, the
+        middle layers as GEMM operands): a learner hands a new version over in this form
+        (:mod:`po4ao.rtc.versions`), so that the loop's process only reads them (the lay-out is Python work
+        that would hold the interpreter's lock for milliseconds beside the frame)."""
+        out = {"w_new": self._w_new, "w_obs": self._w_obs, "w_act": self._w_act, "b1": self._b1,
+               "w_last": self._w_last, "b_last": np.array(self._b_last, np.float32), "left": self._left,
+               "right": self._right}
+        out.update({f"mid{i}": wt for i, wt in enumerate(self._mid)})
+        if self.reconstructor is not None:
+            out["reconstructor"] = self.reconstructor
+        return out
+
+    def header(self) -> dict[str, Any]:
+        """What, beside :meth:`laid_out`, builds this step again (:meth:`from_laid_out`): JSON-ready."""
+        return {"k": self.k, "m": self.m, "grid_shape": list(self.grid_shape), "index": self.index.tolist(),
+                "scale": self.scale, "base_gain": self.base_gain, "leaky_slope": self.slope,
+                "complement": self.complement}
+
+    @classmethod
+    def from_laid_out(cls, header: dict[str, Any], weights: dict[str, np.ndarray], source: str) -> NumpyStep:
+        """A step from :meth:`header` and :meth:`laid_out` (a learner's version), every shape checked; it has no
+        step file's fields (:meth:`arrays` and :meth:`save` refuse)."""
+
+        self = cls.__new__(cls)
+        h = check_laid_out(header, weights, source)
+        self.k, self.m, self.grid_shape, self.index = h["k"], h["m"], h["grid_shape"], h["index"]
+        self.scale, self.base_gain, self.slope, self.complement = h["scale"], h["base_gain"], h["slope"], h["complement"]
+        self.n_actuators = int(self.index.size)
+        rec = weights.get("reconstructor")
+        self.reconstructor = rec
+        self.n_signals = None if rec is None else int(rec.shape[1])
+        self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
+        self._arrays = None
+        self._structure()
+        self._take_laid_out(weights)
+        self._buffers()
+        self.reset()
+        return self
 
     # ---- the frame ----------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -205,6 +260,16 @@ class NumpyStep:
         if not self._pending:
             raise RuntimeError("commit: no frame was finished since the last one was committed")
         np.copyto(self._inc[:-1], self._checked_vector(applied, "applied"), casting="same_kind")
+
+    def amend_previous(self, applied: np.ndarray) -> None:
+        """The increment actually applied for the frame before the one just finished (its command missed its
+        boundary: the mirror got ``applied`` ``(n_actuators,)`` instead), into the action history in place of the
+        one committed. Call it between :meth:`finish` (or :meth:`observe`) and the next :meth:`prepare`."""
+        if not self._pending:
+            raise RuntimeError("amend_previous: call it after a frame is finished and before the next is prepared")
+        self._amend[:-1] = self._checked_vector(applied, "applied")
+        np.take(self._amend, self._gather, out=self._amended)
+        self._act_ring[self._q::self.m] = self._amended
 
     def observe(self, x: np.ndarray, applied: np.ndarray) -> None:
         """A frame another controller drove (a warm-up, the supervisor's fallback): ``x`` (the signals, or the
@@ -284,83 +349,19 @@ class NumpyStep:
     # ---- files --------------------------------------------------------------------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
         """The fields this step was built from (what :meth:`save` writes)."""
+        if self._arrays is None:
+            raise StepFileError("arrays: this step was built from laid-out weights (a learner's version); its step "
+                                "file is the version's .npz")
         return dict(self._arrays)
 
     def save(self, path: str | Path) -> None:
         """Write the step file (``np.savez``, no pickle) to ``path`` as it is given."""
+        arrays = self.arrays()
         with open(path, "wb") as f:
-            np.savez(f, **self._arrays)  # type: ignore[arg-type]
+            np.savez(f, **arrays)  # type: ignore[arg-type]
 
     @classmethod
     def load(cls, path: str | Path) -> NumpyStep:
         """Read a step file written by :meth:`save` (or ``po4ao export --format npz``)."""
         arrays = read_npz(path, StepFileError, max_bytes=MAX_STEP_BYTES, kinds={"format": "U"}, what="step file")
         return cls(arrays, str(path))
-
-
-def _layers(a: dict[str, np.ndarray]) -> int:
-    n = 0
-    while f"conv{n}_weight" in a:
-        n += 1
-    return n
-
-
-def _checked(arrays: dict[str, Any], source: str) -> dict[str, np.ndarray]:
-    """The arrays as numpy, every shape checked against the others; :class:`StepFileError` names the field."""
-
-    def fail(field: str, why: str) -> StepFileError:
-        return StepFileError(f"{source}: {field}: {why}")
-
-    a: dict[str, np.ndarray] = {}
-    for name, value in arrays.items():
-        try:
-            a[name] = np.asarray(value)
-        except (TypeError, ValueError):
-            raise fail(name, "is not an array") from None
-        if name != "format" and (a[name].dtype.kind not in REAL_KINDS or a[name].dtype.fields is not None):
-            raise fail(name, f"must be a real array, got dtype {a[name].dtype}")
-    fmt = a.get("format")
-    if fmt is None or fmt.shape != () or str(fmt) != FORMAT:
-        raise fail("format", f"must be {FORMAT!r}, got {str(fmt)[:40] if fmt is not None else 'none'}")
-    for name in (*_SCALARS, "grid_shape", "index", "proj_left", "proj_right", "conv0_weight"):
-        if name not in a:
-            raise fail(name, "missing")
-    for name in _SCALARS:
-        if a[name].shape != () or a[name].dtype.kind not in "biuf" or not math.isfinite(float(a[name])):
-            raise fail(name, f"must be a finite number, got {str(a[name])[:40]}")
-    for name, value in a.items():
-        if value.dtype.kind in "iufb" and value.size and not np.all(np.isfinite(value)):
-            raise fail(name, "holds NaN or infinite values")
-    k, m = int(a["k"]), int(a["m"])
-    if not (k >= 1 and m >= 1 and k == float(a["k"]) and m == float(a["m"])):
-        raise fail("k, m", f"must be whole numbers >= 1, got {a['k']}, {a['m']}")
-    if not float(a["scale"]) > 0:
-        raise fail("scale", f"must be > 0, got {float(a['scale'])}")
-    shape = a["grid_shape"]
-    if shape.shape != (2,) or shape.dtype.kind not in "iu" or shape.min() < 1 or shape.max() > MAX_GRID:
-        raise fail("grid_shape", f"must be two whole numbers from 1 to {MAX_GRID}, got {shape.tolist()[:4]}")
-    cells = int(shape[0]) * int(shape[1])
-    index = a["index"]
-    if index.ndim != 1 or index.dtype.kind not in "iu" or index.size < 1 or index.min() < 0 or index.max() >= cells \
-            or np.unique(index).size != index.size:
-        raise fail("index", f"must be distinct cells of the {shape[0]}x{shape[1]} grid")
-    n = index.size
-    layers = _layers(a)
-    if layers < 2:
-        raise fail("conv1_weight", "missing: the policy has at least two layers")
-    width = k + m
-    for i in range(layers):
-        wt, bt = a[f"conv{i}_weight"], a.get(f"conv{i}_bias")
-        last = i == layers - 1
-        if wt.ndim != 4 or wt.shape[1] != width or wt.shape[2:] != (3, 3) or (last and wt.shape[0] != 1):
-            raise fail(f"conv{i}_weight", f"expected ({'1' if last else 'F'}, {width}, 3, 3), got {wt.shape}")
-        if bt is None or bt.shape != (wt.shape[0],):
-            raise fail(f"conv{i}_bias", f"expected ({wt.shape[0]},), got {None if bt is None else bt.shape}")
-        width = wt.shape[0]
-    left, right = a["proj_left"], a["proj_right"]
-    if left.ndim != 2 or left.shape[0] != n or right.shape != (left.shape[1], n):
-        raise fail("proj_left, proj_right", f"expected ({n}, w) and (w, {n}), got {left.shape}, {right.shape}")
-    rec = a.get("reconstructor")
-    if rec is not None and (rec.ndim != 2 or rec.shape[0] != n or rec.shape[1] < 1):
-        raise fail("reconstructor", f"expected ({n}, n_signals), got {rec.shape}")
-    return a

@@ -5,7 +5,8 @@ as separate processes, and their timing in one report).
 Files of a served bench's folder: ``loop_model.fits`` (its calibration: what the controller is given),
 ``bench.json`` (the streams' prefix and sizes; the streams come up right after it), and at the end ``bench_report.json`` (timing, missed
 frames, events; the true residual for reports) and ``bench_telemetry.npz`` (per frame: signals, the applied
-command, times). A controller's folder: ``control_report.json`` and, for PO4AO, its ``checkpoint``.
+command, times). A controller's folder: ``control_report.json``, ``control_frames.npz`` (per frame it answered: the
+bench frame and its compute time, ms) and, for PO4AO, its ``checkpoint``.
 """
 
 from __future__ import annotations
@@ -124,7 +125,7 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
                 step: Path | None = None, numpy_frame: bool = False, cache_dir: str | None = None,
                 scheduling: str = "ordinary scheduling") -> dict[str, Any]:
     """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
-    ``out/control_report.json`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended).
+    ``out/control_report.json``, ``out/control_frames.npz`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended).
     ``numpy_frame``: PO4AO's frame in numpy here, its learner in a process of its own (:func:`start_streamed`)."""
     from po4ao.loop import LoopModel
     from po4ao.rtc.client import SharedMemoryLoop, control
@@ -165,6 +166,8 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
             streamed.stop()
         loop.close()
     out.mkdir(parents=True, exist_ok=True)
+    save_npz(out / "control_frames.npz", {"bench_frame": np.asarray(rec.frames, dtype=np.int64),
+                                          "compute_ms": np.asarray(rec.compute_s, dtype=np.float32) * 1e3})
     _json(out / "control_report.json", report)
     log(rec.ended)
     return report
@@ -194,8 +197,9 @@ class Streamed:
         return self.process.returncode
 
     def finish(self) -> dict[str, Any]:
-        """Stop everything; the learner's record beside the controller's: versions received and offered, and the lag
-        from the end of the episode a version was trained through to the frame it was offered at."""
+        """Stop everything; the learner's record beside the controller's: versions received and offered, and two
+        lags from the end of the episode a version was trained through: to the frame it was offered at, and to the
+        first frame it drove (its probation's first; absent for one that never drove)."""
         alive = self.process.poll() is None
         code = self.stop()
         law = self.controller.law
@@ -204,8 +208,15 @@ class Streamed:
         episode_of = {r["version"]: r["episode"] for r in self.mailbox.received}
         T = law.cfg.episode_frames
         lags = [o["frame"] - (episode_of[o["version"]] + 1) * T for o in law.offers if o["version"] in episode_of]
+        versions = np.asarray(law.frame_versions)
+        driven = {}
+        for v, episode in episode_of.items():
+            first = np.flatnonzero(versions == v)
+            if first.size:
+                driven[v] = int(first[0]) - (episode + 1) * T
         return {"alive_at_end": alive, "exit_code": code, "received": self.mailbox.received,
-                "errors": self.mailbox.errors, "offer_lag_frames": lags, "report": learned,
+                "errors": self.mailbox.errors, "offer_lag_frames": lags,
+                "drive_lag_frames": [driven[v] for v in sorted(driven)], "report": learned,
                 "folder": str(self.folder)}
 
 

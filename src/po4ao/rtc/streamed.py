@@ -4,14 +4,17 @@ telemetry.
 The controller's process runs :class:`StreamedPO4AO` (a :class:`~po4ao.control.Controller`, no torch): the warm-up's
 noisy integrator, then the newest policy version under the supervisor, the integrator as its fallback, exactly as
 :class:`~po4ao.control.po4ao.algorithm.PO4AOTraining` drives them. Each frame it writes one row to a telemetry ring
-(:mod:`.ring`): the observation ``o_t``, the increment ``a_t`` that was sent, the version that drove and whether the
-supervisor was recovering the loop. It never waits for the learner.
+(:mod:`.ring`): the observation ``o_t``, the increment ``a_t`` the mirror got (the one sent, or, where its command
+missed the boundary, what the bench's ``applied`` stream says it got instead: :meth:`StreamedPO4AO.amend_applied`,
+the same amendment the step's history takes), the version that drove and whether the supervisor was recovering
+the loop. A row is written two frames late, once that is known. It never waits for the learner.
 
 The learner (:mod:`po4ao.rtc.learner`, ``po4ao learn``, started beside it) copies the ring, cuts it into the same
 episodes, keeps each in its data set and on disk once, trains a round after each, and publishes a version that
 passed its hand-over check as a numpy step file (``versions/vNNNN.npz``, then ``versions/latest.json``).
-:class:`VersionMailbox` watches that folder from a thread of the controller's process, builds the step there
-(its arrays checked, its weights laid out), and the frame takes it at a boundary without waiting
+:class:`VersionMailbox` watches that folder from a thread of the controller's process and reads the step there
+(its weights come laid out for the frame, :mod:`.versions`: the thread holds the interpreter's lock the frame needs
+for well under a millisecond), and the frame takes it at a boundary without waiting
 (:meth:`Supervisor.offer`). A killed learner leaves the loop on its last version.
 """
 
@@ -33,6 +36,7 @@ from po4ao.loop import LoopModel
 from po4ao.rtc.ring import TelemetryWriter
 from po4ao.rtc.runtime import NumpyStep, StepFileError
 from po4ao.rtc.supervised import NumpyPrimary, StepVersion
+from po4ao.rtc.versions import load_version
 
 LATEST = "latest.json"
 
@@ -72,7 +76,9 @@ class VersionMailbox:
                 continue
             self._seen = version
             try:
-                step = NumpyStep.load(self.folder / str(meta["file"]))
+                weights = meta.get("weights")
+                step = (load_version(self.folder / str(weights)) if weights
+                        else NumpyStep.load(self.folder / str(meta["file"])))
             except (StepFileError, OSError) as exc:
                 self.errors.append(f"v{version}: {exc}")
                 continue
@@ -111,7 +117,9 @@ class StreamedPO4AO(SupervisedLaw):
         """Every version offered: its number and the frame (since the start) it was offered at."""
         self.frame = 0
         self.episode = 0
-        self._row = np.zeros(row_width(model), np.float32)
+        self._rows = np.zeros((2, row_width(model)), np.float32)
+        """Frame f's row is written at frame f + 2: by then the bench has said whether its increment was applied
+        on time (:meth:`amend_applied`, after frame f + 1's command)."""
         self._interventions = 0
         self._begin_episode()
 
@@ -138,15 +146,25 @@ class StreamedPO4AO(SupervisedLaw):
         self.frame_versions.append(driving)
         if self.writer is not None:
             n, grid = self.model.n_actuators, self.model.grid
+            row = self._rows[self.frame % 2]
+            if self.frame >= 2:
+                self.writer.write(row)  # frame - 2's, amended where its command was late
             interventions = sup.recaptures + sup.recoveries
-            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), grid.index, out=self._row[:n])
-            np.take(np.asarray(action, dtype=np.float32).reshape(-1), grid.index, out=self._row[n:2 * n])
-            self._row[2 * n] = driving
-            self._row[2 * n + 1] = float(interventions != self._interventions or sup.recovering)
+            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), grid.index, out=row[:n])
+            np.take(np.asarray(action, dtype=np.float32).reshape(-1), grid.index, out=row[n:2 * n])
+            row[2 * n] = driving
+            row[2 * n + 1] = float(interventions != self._interventions or sup.recovering)
             self._interventions = interventions
-            self.writer.write(self._row)
         self.frame += 1
         return action
+
+    def amend_applied(self, increment: np.ndarray) -> None:
+        """The previous frame's increment as the mirror got it: into the step's history and its telemetry row."""
+        super().amend_applied(increment)
+        if self.writer is not None and self.frame >= 2:
+            n = self.model.n_actuators
+            np.take(np.asarray(increment, dtype=np.float32).reshape(-1), self.model.grid.index,
+                    out=self._rows[self.frame % 2][n:2 * n])
 
     def summary(self) -> dict[str, Any]:
         """The supervisor's record, the versions offered, and what each drove."""

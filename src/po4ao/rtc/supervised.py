@@ -108,6 +108,14 @@ class NumpyPrimary:
             return
         self.step.observe(self._vector(obs, self._x), self._vector(action, self._a))
 
+    def amend_applied(self, increment: np.ndarray) -> None:
+        """The previous frame's increment (image) as the mirror got it (its command missed the boundary): it replaces
+        the one in the action history. Call it after this frame's :meth:`commit` or :meth:`observe`."""
+        if self.step is None:
+            self._history[1][-2] = increment
+            return
+        self.step.amend_previous(self._vector(increment, self._a))
+
     def load(self, snapshot: StepVersion) -> None:
         """Swap in a new version at this frame boundary; the histories go on (copied, nothing recomputed)."""
         self._check(snapshot.step, self.grid)

@@ -68,3 +68,7 @@ class SupervisedLaw:
     def prepare(self) -> None:
         """The primary's next-frame work that needs no new signals (:meth:`Supervisor.prepare`)."""
         self.supervisor.prepare()
+
+    def amend_applied(self, increment: np.ndarray) -> None:
+        """The previous frame's increment as the mirror got it (:meth:`Supervisor.amend_applied`)."""
+        self.supervisor.amend_applied(increment)

@@ -223,6 +223,14 @@ class Supervisor:
         if prepare is not None and self.mode != FALLBACK:
             prepare()
 
+    def amend_applied(self, increment: np.ndarray) -> None:
+        """The previous frame's increment (image) as the mirror actually got it, where its command missed the
+        boundary (:meth:`LoopController.amend_applied`): into the primary's action history, where it keeps one
+        (:meth:`NumpyPrimary.amend_applied`), so that the policy reads the loop it is in."""
+        amend = getattr(self.primary, "amend_applied", None)
+        if amend is not None:
+            amend(increment)
+
     def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
         cfg = self.cfg
         if not np.all(np.isfinite(action)):

@@ -11,6 +11,7 @@ being vouched for. On a trip the mirror can then be put back on the last good co
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -20,29 +21,38 @@ from po4ao.loop.command import next_command
 
 
 class MeanWindow(deque[float]):
-    """The last ``maxlen`` values and their mean, computed once after each change (a supervisor reads a window's
-    mean several times a frame and changes it at most once)."""
+    """The last ``maxlen`` values and their mean, kept as a running sum (a supervisor reads a window's mean several
+    times a frame and changes it once: no list is built, nothing allocated). The sum is recomputed exactly each time
+    the window has turned over, so rounding does not build up over a long run."""
 
     def __init__(self, maxlen: int) -> None:
         super().__init__(maxlen=maxlen)
-        self._mean: float | None = None
+        self._sum = 0.0
+        self._since_exact = 0
 
     def append(self, value: float) -> None:
+        value = float(value)
+        if len(self) == self.maxlen:
+            self._sum -= self[0]
         super().append(value)
-        self._mean = None
+        self._sum += value
+        self._since_exact += 1
+        if self._since_exact >= len(self):
+            self._sum, self._since_exact = math.fsum(self), 0
 
     def popleft(self) -> float:
-        self._mean = None
-        return super().popleft()
+        value = super().popleft()
+        self._sum -= value
+        return value
 
     def clear(self) -> None:
         super().clear()
-        self._mean = None
+        self._sum, self._since_exact = 0.0, 0
 
     def mean(self) -> float:
-        if self._mean is None:
-            self._mean = float(np.mean(list(self)))
-        return self._mean
+        if not self:
+            raise ValueError("mean of an empty window")
+        return self._sum / len(self)
 
 
 class CommandMemory:
@@ -63,10 +73,13 @@ class CommandMemory:
         self.good: tuple[int, int, np.ndarray] | None = None
         """(frame of the vouching measurement, frame the command was sent, the command)."""
         self._max_lag = self.cfg.restore_frames + self.delay - 1
-        self._recent: deque[tuple[int, int, np.ndarray]] = deque(maxlen=self._max_lag)
-        self._moves: dict[int, deque[tuple[int, float]]] = {}
-        self._motion: dict[int, float | None] = {}
-        """Mean of each lag's moves, computed once after a change (None: to compute)."""
+        self._recent: deque[tuple[int, int, int]] = deque(maxlen=self._max_lag)
+        """The plain integrator's last commands: (count, frame sent, their row in :attr:`_recent_commands`)."""
+        self._recent_commands: np.ndarray | None = None
+        self._diff: np.ndarray | None = None
+        self._moved: np.ndarray | None = None
+        self._moves: dict[int, tuple[deque[int], MeanWindow]] = {}
+        """Per lag: the counts of the pairs' later commands, and their moves (a running mean)."""
         self._remembered = 0
 
     @property
@@ -130,33 +143,46 @@ class CommandMemory:
     def _integrator_motion(self, lag: int) -> float | None:
         """Mean ``||v_{i+lag} - v_i||^2`` over the pairs among the last ``reference_frames`` commands the plain
         integrator sent (None: fewer than 10 pairs)."""
-        moves = self._moves.get(lag)
-        if moves is None:
+        pairs = self._moves.get(lag)
+        if pairs is None:
             return None
+        counts, moves = pairs
         first = self._remembered - self.cfg.reference_frames  # the oldest command still in the window
-        while moves and moves[0][0] < first:
+        while counts and counts[0] < first:
+            counts.popleft()
             moves.popleft()
-            self._motion[lag] = None
         if len(moves) < 10:
             return None
-        mean = self._motion.get(lag)
-        if mean is None:
-            mean = self._motion[lag] = float(np.mean([m for _, m in moves]))
-        return mean
+        return moves.mean()
 
     def remember_integrator(self) -> None:
         """Keep the plain integrator's newest command (its motion per lag, up to the largest a restore asks for)."""
         if self.command is None or self.cfg.restore_frames == 0:
             return
         index, command = self._sent[-1]
-        if self._recent:  # the earlier command of a pair up to _max_lag apart is among these: one product for all
-            diff = np.array([v for _, _, v in self._recent]).reshape(len(self._recent), -1) - command.reshape(-1)
-            moved = np.einsum("ij,ij->i", diff, diff)
-            for (count, i, _), m in zip(self._recent, moved.tolist()):
+        flat = command.reshape(-1)
+        if self._recent_commands is None or self._recent_commands.shape[1] != flat.size:
+            self._recent_commands = np.zeros((self._max_lag, flat.size))
+            self._diff = np.zeros_like(self._recent_commands)
+            self._moved = np.zeros(self._max_lag)
+        assert self._diff is not None and self._moved is not None
+        n = len(self._recent)
+        if n:  # the earlier command of a pair up to _max_lag apart is among these: one product for all, in place
+            diff, moved = self._diff[:n], self._moved[:n]
+            np.subtract(self._recent_commands[:n], flat, out=diff)
+            np.einsum("ij,ij->i", diff, diff, out=moved)
+            for count, i, row in self._recent:
                 lag = index - i
                 if lag <= self._max_lag:
-                    pairs = self._moves.setdefault(lag, deque(maxlen=self.cfg.reference_frames))
-                    pairs.append((count, m))
-                    self._motion[lag] = None
-        self._recent.append((self._remembered, index, command))
+                    pairs = self._moves.get(lag)
+                    if pairs is None:
+                        pairs = self._moves[lag] = (deque(), MeanWindow(self.cfg.reference_frames))
+                    if len(pairs[0]) == self.cfg.reference_frames:
+                        pairs[0].popleft()
+                    pairs[0].append(count)
+                    pairs[1].append(moved[row])
+        # the oldest of a full window gives its row to the newest
+        row = self._recent[0][2] if n == self._max_lag else n
+        self._recent_commands[row] = flat
+        self._recent.append((self._remembered, index, row))
         self._remembered += 1

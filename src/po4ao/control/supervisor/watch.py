@@ -6,8 +6,13 @@ about 1.1 um RMS, handed back to the integrator at gain 1, stayed at 1.0-1.4 um 
 at its stroke; with a 20 um stroke it grew to 4.4 um; flattened and closed again, it was back at 108 nm within 50
 frames). Two signs, both of them things a real-time computer has:
 
-* the observed power: its running mean (time constant ``ema_frames``) above ``trip_ratio`` times the integrator's
-  level, or the mirror at ``stroke_fraction`` of its stroke, for ``lost_frames`` frames in a row;
+* the observed power: the frame's and its running mean (time constant ``ema_frames``) both above ``trip_ratio``
+  times the integrator's level, or the mirror at ``stroke_fraction`` of its stroke, for ``lost_frames`` frames in a
+  row. The frame's own power must be high too: a loop the integrator is bringing back (after a few frames of
+  extra delay, when a real-time computer was late and the mirror held) falls below the bound within frames, while
+  the running mean still remembers the spike (measured at 1 kHz: seven frames late in a row gave a spike of 3.7x
+  the level in RMS; the running mean stayed above twice the level for 50 frames, and the mirror was flattened,
+  20 times in 300,000 frames, each a worse transient than the one it answered);
 * for a non-modulated pyramid, whose saturated signal reads a residual of the usual size, the command itself:
   its controlled-mode coefficients, squared and each in units of its mean square while the plain integrator held
   the loop, averaging beyond ``lost_ratio`` (:class:`CommandLooks`).
@@ -39,13 +44,14 @@ class PowerWatch:
         self.run = 0
 
     def update(self, power: float, reference: float, command: np.ndarray | None) -> bool:
-        """One fallback frame of observed ``power``; whether this frame is a lost one (above the level, or the
-        mirror at its stroke)."""
+        """One fallback frame of observed ``power``; whether this frame is a lost one (it and the running mean above
+        the level, or the mirror at its stroke)."""
         cfg = self.cfg
         capped = min(power, cfg.spike_ratio * reference)
         self.ema = capped if self.ema is None else self.ema + (capped - self.ema) / cfg.ema_frames
         at_stroke = command is not None and float(np.max(np.abs(command))) >= cfg.stroke_fraction * self.stroke
-        bad = self.ema > cfg.trip_ratio * reference or at_stroke
+        bound = cfg.trip_ratio * reference
+        bad = (self.ema > bound and capped > bound) or at_stroke
         self.run = self.run + 1 if bad else 0
         return bad
 
