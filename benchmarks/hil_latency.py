@@ -99,7 +99,8 @@ def main() -> None:
         if learner:
             rep = learner.get("report") or {}
             rounds = rep.get("rounds", [])
-            keep["learner"] = {"episodes_trained": rep.get("episodes_trained"), "rounds_trained": rep.get("rounds_trained"),
+            keep["learner"] = {"episodes_kept": rep.get("episodes_kept"), "episodes_trained": rep.get("episodes_trained"),
+                               "rounds_trained": rep.get("rounds_trained"),
                                "frames_lost": rep.get("frames_lost"), "episodes_dropped": rep.get("episodes_dropped"),
                                "round_seconds_median": rep.get("round_seconds_median"),
                                "round_seconds": [r["seconds"] for r in rounds],

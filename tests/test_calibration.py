@@ -134,3 +134,16 @@ def test_bootstrap_reconstructor_is_cached_checked_and_rebuilt(tmp_path):
             again = get_bootstrap_reconstructor(cfg, env.bench, env.calibration, tmp_path)
         assert any("rebuilding the bootstrap reconstructor" in str(w.message) for w in caught), bad
         np.testing.assert_allclose(again, rec, rtol=1e-6, atol=1e-9)
+
+
+def test_the_run_that_measures_a_calibration_uses_what_the_cache_gives_later(tiny_cfg, tiny_env, tmp_path):
+    """Same seed, same numbers, whether the calibration was measured in this run or read from the cache: the run
+    that measures it uses the cached file's arrays (bit for bit, native byte order, C layout), since a product's
+    rounding can depend on layout and byte order (measured: a tiny training's residuals differed in the 16th digit
+    between the two)."""
+    first = get_calibration(tiny_cfg, tiny_env.bench, tmp_path)
+    again = get_calibration(tiny_cfg, tiny_env.bench, tmp_path)
+    for name in ("kl_modes", "kl_variances", "gram", "interaction_matrix", "reconstructor", "active", "piston"):
+        a, b = getattr(first, name), getattr(again, name)
+        assert a.dtype == b.dtype and a.dtype.isnative and a.flags.c_contiguous and b.flags.c_contiguous, name
+        np.testing.assert_array_equal(a, b)

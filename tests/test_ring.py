@@ -138,6 +138,7 @@ def test_a_learner_behind_the_loop_trains_one_round_on_every_episode_that_came(p
     finally:
         w.close()
     rounds = result["rounds"]
-    assert result["episodes_trained"] == episodes and len(list((out / "data").glob("episode-*.npz"))) == episodes
+    assert result["episodes_trained"] == result["episodes_kept"] == episodes
+    assert len(list((out / "data").glob("episode-*.npz"))) == episodes
     assert len(rounds) == 1 and rounds[0]["episodes"] == episodes and rounds[0]["episode"] == episodes - 1
     assert rounds[0]["handover"] is True

@@ -128,11 +128,18 @@ def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
         if frame in stall:
             time.sleep(0.06)
 
-    amended: list[tuple[int, np.ndarray]] = []
+    amended: dict[int, np.ndarray] = {}
+    sent: dict[int, np.ndarray] = {}
 
     class Recording(po4ao.IntegratorController):
+        def step_observation(self, observation):
+            before = self.command
+            command = super().step_observation(observation)
+            sent[loop.frame] = command - model.leak * before
+            return command
+
         def amend_applied(self, increment):
-            amended.append((loop.frame, np.array(increment)))
+            amended[loop.frame] = np.array(increment)  # for the frame answered before this one
 
     rec = control(loop, Recording(model, 0.5, command=loop.command), on_frame=slow)
     loop.close()
@@ -140,13 +147,19 @@ def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
     assert code == 0, text
     b = np.load(out / "bench_telemetry.npz")
     missed, answered, commands = b["missed"], b["answered"], b["commands"]
-    # the controller heard of its late answers from the bench's applied stream: at each, the increment the mirror
-    # really got between the two frames it answered (the bench's own record of its commands)
+    # the controller heard of its late answers from the bench's applied stream: the increment history it ends with
+    # (each frame's increment as sent, or as amended at the next frame it answered) is, between every two frames it
+    # answered, the one the mirror got (the bench's own record of what it applied), the late frames included
     assert amended and loop.amended == len(amended)
-    for f, increment in amended:
-        before = rec.frames[rec.frames.index(f) - 1]
-        want = commands[f].astype(np.float64) - model.leak * commands[before]
-        np.testing.assert_allclose(increment, want, rtol=0, atol=1e-6 * np.abs(want).max())
+    history = dict(sent)
+    for g, increment in amended.items():
+        history[rec.frames[rec.frames.index(g) - 1]] = increment
+    for p, g in zip(rec.frames[:-1], rec.frames[1:]):
+        want = commands[g].astype(np.float64) - model.leak * commands[p]
+        np.testing.assert_allclose(history[p], want, rtol=0, atol=1e-5 * max(np.abs(want).max(), 1.0), err_msg=str(p))
+    late = [p for p, g in zip(rec.frames[:-1], rec.frames[1:]) if not np.allclose(sent[p], history[p])]
+    assert late and all(missed[p] or missed[p - 1] or g > p + 1 for p, g in zip(rec.frames[:-1], rec.frames[1:])
+                        if p in late), (late, missed.nonzero())
     report = json.loads((out / "bench_report.json").read_text())
     assert missed[8] and missed[16], missed.nonzero()
     assert report["missed_frames"] == int(missed[:frames].sum()) >= 2

@@ -227,3 +227,31 @@ def test_a_version_read_back_from_its_laid_out_weights_computes_what_the_step_co
     (tmp_path / "nan.f32.json").write_text((tmp_path / "v.f32.json").read_text())
     with pytest.raises(StepFileError, match="nan.f32: w_new: must be finite"):
         load_version(tmp_path / "nan.f32")
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"header": {"k": float("inf")}}, "header"),
+    ({"header": {"k": 2.5}}, "header"),
+    ({"header": {"complement": "false"}}, "header"),
+    ({"header": {"scale": 10**400}}, "header"),
+    ({"layout": "negative"}, "layout"),
+])
+def test_a_version_with_a_hostile_header_or_layout_is_refused_by_name(tmp_path, change, field):
+    """Values json accepts but a version cannot hold (an infinite or fractional k, a string flag, a number beyond a
+    float, a negative dimension) are a StepFileError naming the field, never another exception."""
+    import json
+
+    from po4ao.rtc.versions import load_version, save_version
+
+    _, step, _ = _random_step(_disc(7, 7), 3, 2, 3, False)
+    save_version(step, tmp_path / "v.f32")
+    meta = json.loads((tmp_path / "v.f32.json").read_text())
+    if "header" in change:
+        meta["header"].update(change["header"])
+        text = json.dumps(meta).replace("1e+400", "1" + "0" * 400)
+    else:
+        meta["layout"] = [[name, [-s for s in shape] if len(shape) == 2 else shape] for name, shape in meta["layout"]]
+        text = json.dumps(meta)
+    (tmp_path / "v.f32.json").write_text(text)
+    with pytest.raises(StepFileError, match=field):
+        load_version(tmp_path / "v.f32")

@@ -37,7 +37,7 @@ def test_the_streamed_loop_learns_beside_a_torch_free_frame(tmp_path):
     rep = learner["report"]
     assert learner["exit_code"] == 0 and rep["frames_lost"] == 0 and rep["episodes_trained"] >= 2, rep
     data = sorted((out / "control" / "learner" / "data").glob("episode-*.npz"))
-    assert len(data) == rep["episodes_trained"]  # one file an episode, each written once
+    assert len(data) == rep["episodes_kept"] >= rep["episodes_trained"]  # one file an episode, each written once
     ep = np.load(data[0])
     assert ep["obs"].shape[0] == 201 and ep["act"].shape[0] == 200
     # versions were published, taken at frame boundaries and offered; the policy drove some frames

@@ -543,3 +543,24 @@ def test_a_loop_the_integrator_is_bringing_back_is_not_lost():
     held = PowerWatch(cfg, stroke=1.0)
     lost_at = next(i for i in range(500) if held.update(3.0, 1.0, None) and held.lost)
     assert lost_at == cfg.lost_frames - 1  # its first frame starts the running mean at 3x: lost from there
+
+
+@pytest.mark.e2e
+def test_no_version_takes_over_a_loop_whose_command_was_just_late(tiny_env, tiny_gain):
+    """A served loop says when a command missed its boundary (``amend_applied``): the loop is in a transient, and a
+    version offered then waits ``ema_frames`` frames before its probation starts."""
+    sup_cfg = SupervisorConfig(reference_frames=100, probation_frames=50)
+    sup = Supervisor(_BadPolicy(tiny_gain, "drift", start=10**9), Integrator(tiny_gain), sup_cfg,
+                     tiny_env.model.stroke, tiny_env.model.leak)
+    obs = tiny_env.loop.reset(seed=5)
+    sup.reset(command=tiny_env.to_grid(tiny_env.loop.command))
+    _, obs = rollout(tiny_env.loop, sup, 250, obs)
+    assert sup.reference is not None and sup.driving == "fallback"
+    late = sup.frame
+    sup.amend_applied(np.zeros(tiny_env.model.grid.shape, np.float32))
+    sup.offer(1)
+    _, obs = rollout(tiny_env.loop, sup, sup_cfg.ema_frames, obs)
+    assert sup.driving == "fallback"  # held back while the late frame's transient lasts
+    _, obs = rollout(tiny_env.loop, sup, 5, obs)
+    starts = [f for f, e in sup.events if e.startswith("probation")]
+    assert sup.driving == "probation" and starts == [late + sup_cfg.ema_frames + 1], (starts, late)

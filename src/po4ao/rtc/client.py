@@ -74,15 +74,17 @@ class SharedMemoryLoop:
         """Called in :meth:`step` once the command is written, before the wait for the next frame
         (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.prepare`)."""
         self.on_applied: Callable[[np.ndarray], None] | None = None
-        """Called in :meth:`step`, before :attr:`after_send`, with the increment the mirror actually got in answer to
-        the previous frame, when it is not the one sent (a command that missed its boundary: the bench held the
-        older one, and applies this one with the next): read from the bench's ``applied`` stream.
+        """Called in :meth:`step`, before :attr:`after_send`, with the increment the mirror actually got between the
+        previous frame this side answered and this one, when it is not the one sent (a command that missed its
+        boundary: the bench held the older one, and applies this one with the next): read from the bench's
+        ``applied`` stream with the frame's signals.
         (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.amend_applied`.)"""
         self.amended = 0
         """Frames whose previous increment the mirror got otherwise than sent (told to :attr:`on_applied`)."""
         self._sent: np.ndarray | None = None
         self._seen: np.ndarray | None = None
         self._seen_on_time = True
+        self._amend: np.ndarray | None = None
 
     @property
     def command(self) -> np.ndarray:
@@ -104,6 +106,8 @@ class SharedMemoryLoop:
         if self._dm is None:
             self._dm = st.create(self.names.dm, self.model.n_actuators)
         self._command = np.asarray(self._applied.read(), dtype=np.float64)
+        self._sent, self._seen, self._seen_on_time, self._amend = self._command.astype(np.float32), None, True, None
+        self.amended = 0
         return self._next(after=0, since=None)
 
     def step(self, command: np.ndarray) -> np.ndarray:
@@ -113,29 +117,31 @@ class SharedMemoryLoop:
         self._dm.write(v, frame_id=max(self.frame, 0))
         self._command = v.astype(np.float64)
         if self.on_applied is not None:
-            self._check_applied()
+            if self._amend is not None:
+                self.amended += 1
+                self.on_applied(self._amend)
+                self._amend = None
             self._sent = v.copy()
         if self.after_send is not None:
             self.after_send()  # the next frame's work that needs no new signals, while they are on their way
         return self._next(after=self._count, since=self.frame)
 
-    def _check_applied(self) -> None:
-        """The bench's command from this frame's boundary on against the one sent in answer to the previous frame:
-        where either end of the previous increment was not on the mirror when it should have been, the increment
-        it actually got goes to :attr:`on_applied`."""
+    def _check_applied(self, frame: int) -> None:
+        """Frame ``frame``'s command on the mirror (the bench writes it just before the frame's signals) against the
+        one sent in answer to the previous frame this side answered: where either end of that increment was not on
+        the mirror when it should have been, the increment the mirror actually got is kept for :attr:`on_applied`
+        (told once this frame's command is sent, before :attr:`after_send`)."""
         try:
             pub = self._applied.read_publication()
         except RuntimeError:  # the bench died in the middle of a write: the next wait says so
             return
-        if int(pub.frame_id) != self.frame:  # not written yet (or a frame this side skipped): nothing to compare
+        if int(pub.frame_id) != frame:  # the bench has moved on already (this side is a frame late): unknown
             self._seen = None
             return
         applied = np.asarray(pub.payload, dtype=np.float32)
         on_time = self._sent is not None and np.array_equal(applied, self._sent)
-        if self._seen is not None and self._sent is not None and not (on_time and self._seen_on_time):
-            self.amended += 1
-            assert self.on_applied is not None
-            self.on_applied(applied.astype(np.float64) - self.model.leak * self._seen.astype(np.float64))
+        if self._seen is not None and not (on_time and self._seen_on_time):
+            self._amend = applied.astype(np.float64) - self.model.leak * self._seen.astype(np.float64)
         self._seen, self._seen_on_time = applied.copy(), on_time
 
     def _next(self, after: int, since: int | None) -> np.ndarray:
@@ -161,6 +167,8 @@ class SharedMemoryLoop:
         if since is not None and frame > since + 1:
             self.skipped += frame - since - 1
         self.frame = frame
+        if self.on_applied is not None:
+            self._check_applied(frame)
         return np.asarray(pub.payload, dtype=np.float64)
 
     def close(self) -> None:

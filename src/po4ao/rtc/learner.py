@@ -51,6 +51,8 @@ class _Copier:
         self.reader, self.cutter, self.grid, self.n, self.folder, self.poll_s = reader, cutter, grid, n, folder, poll_s
         self._lock = threading.Lock()
         self._episodes: list[tuple[int, np.ndarray, np.ndarray, bool]] = []
+        self.error: BaseException | None = None
+        """What ended the thread, if anything did (a disk error writing an episode): :meth:`take` raises it."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="po4ao-ring", daemon=True)
         self._thread.start()
@@ -59,30 +61,41 @@ class _Copier:
         """Copy what the ring holds and keep the episodes it completes; the rows copied."""
         first, rows = self.reader.read()
         n = self.n
+        done = []
         for k, ep in self.cutter.feed(first, rows) if len(rows) else ():
             obs = self.grid.to_image(ep[:, :n])
             act = self.grid.to_image(ep[:-1, n:2 * n])
             usable = not bool(np.any(ep[:-1, 2 * n + 1] > 0))
             save_npz(self.folder / f"episode-{k:05d}.npz", {"obs": obs, "act": act, "usable": np.array(usable)},
                      compressed=False)
+            done.append((k, obs, act, usable))
+        if done:  # one read's episodes together: a round does not split them
             with self._lock:
-                self._episodes.append((k, obs, act, usable))
+                self._episodes.extend(done)
         return len(rows)
 
     def _run(self) -> None:
-        while not self._stop.wait(self.poll_s):
-            self._cut()
+        try:
+            while not self._stop.wait(self.poll_s):
+                self._cut()
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread by take()
+            self.error = exc
 
     def take(self) -> list[tuple[int, np.ndarray, np.ndarray, bool]]:
         """The episodes completed since the last call: (number, observations, increments, whether it is data)."""
+        if self.error is not None:
+            raise self.error
         with self._lock:
             out, self._episodes = self._episodes, []
         return out
 
     def close(self) -> None:
+        """Stop the thread, then copy the last rows written (only once the thread is gone: the cutter and the
+        reader are not shared)."""
         self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._cut()  # the last rows written
+        self._thread.join(timeout=60.0)
+        if not self._thread.is_alive() and self.error is None:
+            self._cut()
 
 
 class EpisodeCutter:
@@ -148,6 +161,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
     t_start = time.monotonic()
 
     handed_over = False
+    trained = 0
 
     def keep(obs: np.ndarray, act: np.ndarray, usable: bool) -> None:
         """An episode (on disk already) into the data set, if it is data."""
@@ -158,17 +172,18 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
             learner.set_scale(obs)
         episodes += 1
 
-    def train(first: int, last: int) -> None:
-        """One round on the data set through episode ``last`` (``first..last`` came since the last round); the
+    def train(last: int, count: int) -> None:
+        """One round on the data set through episode ``last`` (``count`` episodes came since the last round); the
         hand-over round once the warm-up's last episode is in."""
-        nonlocal handed_over
+        nonlocal handed_over, trained
+        trained = episodes
         handover = not handed_over and last >= W - 1
         handed_over = handed_over or handover
         t0 = time.perf_counter()
         stats = learner.train_round(buffer, handover=handover)
         seconds = time.perf_counter() - t0
         check = stats.check
-        rounds.append({"episode": last, "episodes": last - first + 1, "handover": handover, "seconds": seconds,
+        rounds.append({"episode": last, "episodes": count, "handover": handover, "seconds": seconds,
                        "version": stats.version, "dynamics_loss": stats.dynamics_loss,
                        "policy_loss": stats.policy_loss, "check_ratio": None if check is None else check.ratio,
                        "passed": None if check is None else check.passed, "frame_when_done": reader.next})
@@ -183,7 +198,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
 
     def write_report(ended: str) -> dict[str, Any]:
         """The record so far (after every round: a learner killed in the next one leaves this one)."""
-        report = {"episodes_trained": episodes, "rounds_trained": len(rounds), "episodes_dropped": cutter.dropped,
+        report = {"episodes_kept": episodes, "episodes_trained": trained, "rounds_trained": len(rounds), "episodes_dropped": cutter.dropped,
                   "frames_lost": reader.lost, "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
                   "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
         atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
@@ -196,7 +211,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
             for _, obs, act, usable in done:
                 keep(obs, act, usable)
             if done and not stop.is_set():
-                train(done[0][0], done[-1][0])  # behind the loop: one round on everything that came meanwhile
+                train(done[-1][0], len(done))  # behind the loop: one round on everything that came meanwhile
             if not done:
                 if not reader.writer_alive():
                     ended = "the controller's process ended"
@@ -204,6 +219,9 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
                 time.sleep(0.01)
     finally:
         copier.close()
+        if copier.error is None:
+            for _, obs, act, usable in copier.take():  # on disk already: counted, and kept (no round trains them)
+                keep(obs, act, usable)
         reader.close()
     return write_report(ended)
 

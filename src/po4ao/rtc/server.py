@@ -264,13 +264,15 @@ def serve(loop: AOLoop, names: st.StreamNames, settings: ServeSettings,
                     current, answered_now = commands.newest, commands.newest_frame
                 rec.answered[t] = answered_now
                 signals = np.asarray(loop.step(current), dtype=np.float32)
-            # the signals first: what a frame's latency counts from; the bookkeeping below is in the controller's time
-            # stamped before the write: the reader it wakes may run at once on this core and delay this process
+            # the command on the mirror first (a few microseconds), so that a controller woken by frame t's signals
+            # finds frame t's applied command beside them; then the signals, what a frame's latency counts from; the
+            # bookkeeping below is in the controller's time. Stamped before the write: the reader it wakes may run at
+            # once on this core and delay this process
+            if t:
+                applied.write(current, frame_id=t)
             rec.published[t] = time.monotonic()
             wfs.write(signals, frame_id=t)
             commands.published = t
-            if t:
-                applied.write(current, frame_id=t)
             if truth is not None:
                 rec.residual_rms_nm[t] = float(truth.diagnostics().get("residual_rms_nm", np.nan))
             if rec.signals is not None and rec.commands is not None:

@@ -184,6 +184,9 @@ class Streamed:
 
     def stop(self, timeout_s: float = 60.0) -> int | None:
         """Stop the learner (SIGTERM: it finishes its round and writes its report), then the ring and the mailbox."""
+        flush = getattr(self.controller.law, "flush", None)
+        if callable(flush):
+            flush()  # the last two frames' rows
         if self.process.poll() is None:
             self.process.terminate()
             try:

@@ -103,7 +103,10 @@ def check_laid_out(header: dict[str, Any], weights: dict[str, np.ndarray], sourc
         index = np.asarray(header["index"], dtype=np.int64)
         scalars = {"scale": float(header["scale"]), "base_gain": float(header["base_gain"]),
                    "slope": float(header["leaky_slope"]), "complement": bool(header["complement"])}
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        whole = all(isinstance(header[key], int) and not isinstance(header[key], bool) for key in ("k", "m"))
+        if not whole or not isinstance(header["complement"], bool):
+            raise ValueError("k and m must be whole numbers, complement true or false")
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError) as exc:
         raise fail("header", f"incomplete or malformed ({str(exc)[:80]})") from None
     cells = grid_shape[0] * grid_shape[1]
     if not (k >= 1 and m >= 1 and 1 <= min(grid_shape) and max(grid_shape) <= MAX_GRID and index.ndim == 1

@@ -13,8 +13,8 @@ The learner (:mod:`po4ao.rtc.learner`, ``po4ao learn``, started beside it) copie
 episodes, keeps each in its data set and on disk once, trains a round after each, and publishes a version that
 passed its hand-over check as a numpy step file (``versions/vNNNN.npz``, then ``versions/latest.json``).
 :class:`VersionMailbox` watches that folder from a thread of the controller's process and reads the step there
-(its weights come laid out for the frame, :mod:`.versions`: the thread holds the interpreter's lock the frame needs
-for well under a millisecond), and the frame takes it at a boundary without waiting
+(its weights come laid out for the frame, :mod:`.versions`: 0.6-1.8 ms of work, most of it in numpy, where
+building the step from its ``.npz`` held the interpreter's lock the frame needs for 5-16 ms), and the frame takes it at a boundary without waiting
 (:meth:`Supervisor.offer`). A killed learner leaves the loop on its last version.
 """
 
@@ -82,6 +82,9 @@ class VersionMailbox:
             except (StepFileError, OSError) as exc:
                 self.errors.append(f"v{version}: {exc}")
                 continue
+            except Exception as exc:  # noqa: BLE001 - a version that breaks the reader must not end the watch
+                self.errors.append(f"v{version}: {type(exc).__name__}: {str(exc)[:200]}")
+                continue
             self.received.append({"version": version, "episode": int(meta.get("episode", -1)),
                                   "arrived_s": time.monotonic()})
             self._ready = StepVersion(step, version)
@@ -121,6 +124,7 @@ class StreamedPO4AO(SupervisedLaw):
         """Frame f's row is written at frame f + 2: by then the bench has said whether its increment was applied
         on time (:meth:`amend_applied`, after frame f + 1's command)."""
         self._interventions = 0
+        self._flushed = False
         self._begin_episode()
 
     def reset(self) -> None:
@@ -157,6 +161,14 @@ class StreamedPO4AO(SupervisedLaw):
             self._interventions = interventions
         self.frame += 1
         return action
+
+    def flush(self) -> None:
+        """Write the rows still held back (the last two frames'), as they stand: once, at the end of a run (a row
+        written after them would be numbered wrong)."""
+        if self.writer is not None and not self._flushed:
+            for frame in range(max(self.frame - 2, 0), self.frame):
+                self.writer.write(self._rows[frame % 2])
+            self._flushed = True
 
     def amend_applied(self, increment: np.ndarray) -> None:
         """The previous frame's increment as the mirror got it: into the step's history and its telemetry row."""

@@ -112,7 +112,8 @@ class NumpyPrimary:
         """The previous frame's increment (image) as the mirror got it (its command missed the boundary): it replaces
         the one in the action history. Call it after this frame's :meth:`commit` or :meth:`observe`."""
         if self.step is None:
-            self._history[1][-2] = increment
+            if self._history[1].shape[0] >= 2:  # (with one action kept, the previous one is not kept)
+                self._history[1][-2] = increment
             return
         self.step.amend_previous(self._vector(increment, self._a))
 

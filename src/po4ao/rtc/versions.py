@@ -5,7 +5,7 @@ The loop's process reads a version in a thread while the frame runs beside it, a
 lock. Building a step from its step file (``.npz``: a zip of the network's own weights, every field checked, the
 first layer laid out per ring position in Python loops) held that lock for 5-16 ms on this CPU, and the frames
 beside it came late, several in a row (measured at 1 kHz). From this form the thread does one read into one array,
-cuts views out of it and allocates the frame's buffers: under a millisecond, most of it outside the lock.
+cuts views out of it and allocates the frame's buffers: 0.6-1.8 ms here, most of it in numpy.
 
 ``vNNNN.f32``: the arrays one after another, float32, in the order of ``layout``; ``vNNNN.f32.json``: ``format``,
 ``header`` (:meth:`~po4ao.rtc.runtime.NumpyStep.header`) and ``layout`` (each array's name and shape). The learner
@@ -56,13 +56,18 @@ def load_version(path: str | Path) -> NumpyStep:
     layout: Any = meta.get("layout")
     try:
         shapes = [(str(name), tuple(int(d) for d in shape)) for name, shape in layout]
-        sizes = [math.prod(shape) for _, shape in shapes]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise StepFileError(f"{meta_path}: layout: must be a list of [name, shape]") from None
+    if any(len(shape) > 4 or any(d < 0 or d > MAX_VALUES for d in shape) for _, shape in shapes):
+        raise StepFileError(f"{meta_path}: layout: a shape out of range (at most 4 dimensions, none negative)")
+    sizes = [math.prod(shape) for _, shape in shapes]
     total = sum(sizes)
-    if any(s < 0 for s in sizes) or total > MAX_VALUES:
-        raise StepFileError(f"{meta_path}: layout: shapes out of range")
+    if total > MAX_VALUES:
+        raise StepFileError(f"{meta_path}: layout: {total} values, more than a version may hold")
     try:
+        size = path.stat().st_size
+        if size != 4 * total:
+            raise StepFileError(f"{path}: holds {size // 4} values, its layout {total}")
         flat = np.fromfile(path, dtype=np.float32)
     except OSError as exc:
         raise StepFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None

@@ -143,6 +143,8 @@ class Supervisor:
         self._look: np.ndarray | None = None
         self._primary_frame = -(10**9)
         """The last frame (since the reset) the primary drove."""
+        self._late_frame = -(10**9)
+        """The last frame (since the reset) the loop reported a late command at (:meth:`amend_applied`)."""
         self.modulation_request = False
         self._refs.clear()
         self._cmd_refs.clear()
@@ -201,6 +203,8 @@ class Supervisor:
     def _may_drive(self) -> bool:
         if self.reference is None or self._offered is None or self.recovering or self._window_left > 0:
             return False
+        if self._since_reset - self._late_frame <= self.cfg.ema_frames:
+            return False  # a command was late a moment ago: the loop is in a transient, not the policy's to judge
         if self._failed != self._offered:
             return True  # a version that has not failed yet
         return self.accepted_once and self.frame >= self._holdoff_until
@@ -226,10 +230,15 @@ class Supervisor:
     def amend_applied(self, increment: np.ndarray) -> None:
         """The previous frame's increment (image) as the mirror actually got it, where its command missed the
         boundary (:meth:`LoopController.amend_applied`): into the primary's action history, where it keeps one
-        (:meth:`NumpyPrimary.amend_applied`), so that the policy reads the loop it is in."""
+        (:meth:`NumpyPrimary.amend_applied`), so that the policy reads the loop it is in. For ``ema_frames`` frames
+        after, no version starts its probation: it would take over, and be judged on, a loop in the transient the
+        late frames made (measured at 1 kHz: versions offered during such bursts tripped within 4 frames)."""
         amend = getattr(self.primary, "amend_applied", None)
         if amend is not None:
             amend(increment)
+        self._late_frame = self._since_reset  # a disturbed loop: no version takes it over for ema_frames
+
+
 
     def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
         cfg = self.cfg

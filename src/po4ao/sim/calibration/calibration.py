@@ -16,6 +16,7 @@ import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from astropy.io import fits
@@ -184,7 +185,7 @@ def load_calibration(path: Path, expected_key: str, n_actuators: int, n_signals:
     try:
         with fits.open(path, memmap=False) as hdul:
             hdr = hdul[0].header
-            data = {h.name: np.array(h.data) for h in hdul[1:]}
+            data = {h.name: _native(h.data) for h in hdul[1:]}
     except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, VerifyError) as exc:  # a corrupt file
         raise CacheError(f"{path}: unreadable FITS ({exc})") from None
     if hdr.get("PO4AOKEY") != expected_key or hdr.get("PO4AOVER") != CACHE_VERSION:
@@ -238,7 +239,16 @@ def get_calibration(cfg: Config, bench: Bench, cache_dir: str | Path | None = No
     cal = build_calibration(cfg, bench, progress)
     if use_cache:
         save_calibration(cal, path)
+        # the run that measured it uses what every later run will read: the same arrays, to the last bit and the
+        # memory layout (a product's rounding can depend on it), so the same seed gives the same numbers either way
+        return load_calibration(path, key, bench.n_actuators, bench.wfs.n_signals, bench.active, cfg)
     return cal
+
+
+def _native(data: Any) -> np.ndarray:
+    """A FITS array (big-endian on disk) in this machine's byte order, C-contiguous."""
+    a = np.array(data)
+    return np.ascontiguousarray(a.astype(a.dtype.newbyteorder("="), copy=False))
 
 
 # -- the modulated bootstrap's reconstructor ----------------------------------------------------------------
