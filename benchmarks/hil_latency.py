@@ -40,7 +40,8 @@ def _quarters(path: Path) -> dict[str, list[float]] | None:
     missed, rms = rec["missed"][:-1], rec["residual_rms_nm"]
     q = [slice(i * len(missed) // 4, (i + 1) * len(missed) // 4) for i in range(4)]
     return {"missed_fraction": [float(np.mean(missed[s])) for s in q],
-            "residual_rms_nm": [float(np.nanmean(rms[s])) for s in q]}
+            "residual_rms_nm": [float(np.nanmean(rms[s])) for s in q],
+            "missed_in_first_10000": int(missed[:10000].sum())}
 
 
 def main() -> None:
@@ -88,6 +89,7 @@ def main() -> None:
                                   "achieved_rate_hz", "controller_compute_ms", "frames_skipped_by_controller",
                                   "residual_rms_nm", "residual_rms_nm_last_quarter", "events")}
         keep["emulated"] = emulated
+        keep["increments_amended"] = h["control"].get("increments_amended")
         keep["by_quarter"] = quarters
         keep["scheduling"] = h.get("scheduling")
         keep["torch_in_controller"] = h.get("torch_in_controller")
