@@ -83,4 +83,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"po4ao: error: {printable(path)}: not written ({printable(why)}); the rest of {target} is whole",
               file=sys.stderr)
     return 2 if report["not_written"] else 0
-

@@ -55,4 +55,3 @@ def warmup_fallback(episode: int, warmup_episodes: int, sigma0: float, gain: flo
     if sigma > 0:
         return NoisyIntegrator(gain, sigma, projection, grid, rng), False
     return Integrator(gain), True
-

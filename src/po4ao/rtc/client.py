@@ -81,8 +81,11 @@ class SharedMemoryLoop:
         (:func:`control` sets the controller's :meth:`~po4ao.control.controllers.LoopController.amend_applied`.)"""
         self.amended = 0
         """Frames whose previous increment the mirror got otherwise than sent (told to :attr:`on_applied`)."""
-        self._sent: np.ndarray | None = None
-        self._seen: np.ndarray | None = None
+        self._sent = np.zeros(model.n_actuators, np.float32)
+        """The command sent in answer to the previous frame this side answered."""
+        self._seen = np.zeros(model.n_actuators, np.float32)
+        """The mirror's command at that frame, as the bench's ``applied`` stream said (while :attr:`_have_seen`)."""
+        self._have_seen = False
         self._seen_on_time = True
         self._amend: np.ndarray | None = None
 
@@ -106,8 +109,8 @@ class SharedMemoryLoop:
         if self._dm is None:
             self._dm = st.create(self.names.dm, self.model.n_actuators)
         self._command = np.asarray(self._applied.read(), dtype=np.float64)
-        self._sent, self._seen, self._seen_on_time, self._amend = self._command.astype(np.float32), None, True, None
-        self.amended = 0
+        np.copyto(self._sent, self._command, casting="same_kind")
+        self._have_seen, self._seen_on_time, self._amend, self.amended = False, True, None, 0
         return self._next(after=0, since=None)
 
     def step(self, command: np.ndarray) -> np.ndarray:
@@ -121,7 +124,7 @@ class SharedMemoryLoop:
                 self.amended += 1
                 self.on_applied(self._amend)
                 self._amend = None
-            self._sent = v.copy()
+            np.copyto(self._sent, v)
         if self.after_send is not None:
             self.after_send()  # the next frame's work that needs no new signals, while they are on their way
         return self._next(after=self._count, since=self.frame)
@@ -136,13 +139,14 @@ class SharedMemoryLoop:
         except RuntimeError:  # the bench died in the middle of a write: the next wait says so
             return
         if int(pub.frame_id) != frame:  # the bench has moved on already (this side is a frame late): unknown
-            self._seen = None
+            self._have_seen = False
             return
         applied = np.asarray(pub.payload, dtype=np.float32)
-        on_time = self._sent is not None and np.array_equal(applied, self._sent)
-        if self._seen is not None and not (on_time and self._seen_on_time):
+        on_time = bool(np.array_equal(applied, self._sent))
+        if self._have_seen and not (on_time and self._seen_on_time):
             self._amend = applied.astype(np.float64) - self.model.leak * self._seen.astype(np.float64)
-        self._seen, self._seen_on_time = applied.copy(), on_time
+        np.copyto(self._seen, applied)
+        self._have_seen, self._seen_on_time = True, on_time
 
     def _next(self, after: int, since: int | None) -> np.ndarray:
         deadline = time.monotonic() + self.timeout_s

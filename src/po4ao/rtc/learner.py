@@ -7,8 +7,8 @@ count is reported); one in which the supervisor recovered the loop is not data f
 while the data set is empty), as in :class:`~po4ao.control.po4ao.algorithm.PO4AOTraining`.
 
 Each episode is written once, as it completes, by the copying thread (``data/episode-NNNNN.npz``: observations,
-increments, whether it is data): the data set on disk grows by one file an episode, never rewritten. Then a round trains (:meth:`PO4AOLearner.train_round`;
-the first one with the last warm-up episode in is the hand-over round). A learner slower than the loop (a round of
+increments, whether it is data): the data set on disk grows by one file an episode, never rewritten. Then a round
+trains (:meth:`PO4AOLearner.train_round`; the first one with the last warm-up episode in is the hand-over round). A learner slower than the loop (a round of
 seconds on a CPU, against an episode of half a second at 1 kHz) does not queue a round per episode, which would fall
 ever further behind: every episode that came while a round trained joins the data set, and one round trains on
 them all, so a version is never more than about two rounds behind the loop. A version that passes its
@@ -198,8 +198,9 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
 
     def write_report(ended: str) -> dict[str, Any]:
         """The record so far (after every round: a learner killed in the next one leaves this one)."""
-        report = {"episodes_kept": episodes, "episodes_trained": trained, "rounds_trained": len(rounds), "episodes_dropped": cutter.dropped,
-                  "frames_lost": reader.lost, "frames_read": reader.next, "rounds": rounds, "published": published, "ended": ended,
+        report = {"episodes_kept": episodes, "episodes_trained": trained, "rounds_trained": len(rounds),
+                  "episodes_dropped": cutter.dropped, "frames_lost": reader.lost, "frames_read": reader.next,
+                  "rounds": rounds, "published": published, "ended": ended,
                   "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
         atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
         return report

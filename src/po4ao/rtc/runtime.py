@@ -29,7 +29,15 @@ from typing import Any
 import numpy as np
 
 from po4ao.infra.filecheck import read_npz
-from po4ao.rtc.stepfile import FORMAT, MAX_STEP_BYTES, StepFileError, check_laid_out, checked_arrays, layers
+from po4ao.rtc.stepfile import (
+    FORMAT,
+    MAX_STEP_BYTES,
+    StepFileError,
+    check_laid_out,
+    checked_arrays,
+    layers,
+    middle_layers,
+)
 
 __all__ = ["FORMAT", "NumpyStep", "StepFileError"]
 
@@ -50,9 +58,7 @@ class NumpyStep:
         self.grid_shape = (int(a["grid_shape"][0]), int(a["grid_shape"][1]))
         self.index = a["index"].astype(np.int64)
         self.n_actuators = int(self.index.size)
-        self.reconstructor = a.get("reconstructor")
-        self.n_signals = None if self.reconstructor is None else int(self.reconstructor.shape[1])
-        self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
+        self._set_reconstructor(a.get("reconstructor"))
         self.scale, self.base_gain = float(a["scale"]), float(a["base_gain"])
         self.slope, self.complement = float(a["leaky_slope"]), bool(a["complement"])
         self._arrays: dict[str, np.ndarray] | None = a
@@ -64,6 +70,12 @@ class NumpyStep:
         self._structure()
         self._take_laid_out(self._lay_out(a))
         self._buffers()
+
+    def _set_reconstructor(self, rec: np.ndarray | None) -> None:
+        """The reconstructor (None: the step takes observations) and what the step's input is then."""
+        self.reconstructor = rec
+        self.n_signals = None if rec is None else int(rec.shape[1])
+        self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
 
     def _structure(self) -> None:
         """What the grid alone fixes: the padded, flattened image and the index maps into it."""
@@ -121,7 +133,7 @@ class NumpyStep:
 
     def _take_laid_out(self, w: dict[str, np.ndarray]) -> None:
         self._w_new, self._w_obs, self._w_act, self._b1 = w["w_new"], w["w_obs"], w["w_act"], w["b1"]
-        self._mid = [w[f"mid{i}"] for i in range(sum(1 for key in w if key.startswith("mid")))]
+        self._mid = [w[f"mid{i}"] for i in range(middle_layers(w))]
         self._w_last, self._b_last = w["w_last"], np.float32(w["b_last"])
         self._left, self._right = w["left"], w["right"]
         if "reconstructor" in w:
@@ -171,16 +183,13 @@ class NumpyStep:
     def from_laid_out(cls, header: dict[str, Any], weights: dict[str, np.ndarray], source: str) -> NumpyStep:
         """A step from :meth:`header` and :meth:`laid_out` (a learner's version), every shape checked; it has no
         step file's fields (:meth:`arrays` and :meth:`save` refuse)."""
-
         self = cls.__new__(cls)
         h = check_laid_out(header, weights, source)
         self.k, self.m, self.grid_shape, self.index = h["k"], h["m"], h["grid_shape"], h["index"]
-        self.scale, self.base_gain, self.slope, self.complement = h["scale"], h["base_gain"], h["slope"], h["complement"]
+        self.scale, self.base_gain = h["scale"], h["base_gain"]
+        self.slope, self.complement = h["slope"], h["complement"]
         self.n_actuators = int(self.index.size)
-        rec = weights.get("reconstructor")
-        self.reconstructor = rec
-        self.n_signals = None if rec is None else int(rec.shape[1])
-        self._x_shape = (self.n_actuators if self.n_signals is None else self.n_signals,)
+        self._set_reconstructor(weights.get("reconstructor"))
         self._arrays = None
         self._structure()
         self._take_laid_out(weights)

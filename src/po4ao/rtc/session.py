@@ -125,7 +125,8 @@ def run_control(model_path: Path, prefix: str, name: str, cfg: Any, gain: float,
                 step: Path | None = None, numpy_frame: bool = False, cache_dir: str | None = None,
                 scheduling: str = "ordinary scheduling") -> dict[str, Any]:
     """Close the loop served behind ``prefix`` with controller ``name`` until the bench finishes or is lost; write
-    ``out/control_report.json``, ``out/control_frames.npz`` (and PO4AO's checkpoint) and return the report (``bench_lost`` says how it ended).
+    ``out/control_report.json``, ``out/control_frames.npz`` (and PO4AO's checkpoint) and return the report
+    (``bench_lost`` says how it ended).
     ``numpy_frame``: PO4AO's frame in numpy here, its learner in a process of its own (:func:`start_streamed`)."""
     from po4ao.loop import LoopModel
     from po4ao.rtc.client import SharedMemoryLoop, control

@@ -29,6 +29,11 @@ def layers(a: dict[str, np.ndarray]) -> int:
     return n
 
 
+def middle_layers(weights: dict[str, np.ndarray]) -> int:
+    """The middle layers among laid-out weights (``mid0``, ``mid1``, ...)."""
+    return sum(1 for key in weights if key.startswith("mid"))
+
+
 def checked_arrays(arrays: dict[str, Any], source: str) -> dict[str, np.ndarray]:
     """The arrays as numpy, every shape checked against the others; :class:`StepFileError` names the field."""
 
@@ -121,7 +126,7 @@ def check_laid_out(header: dict[str, Any], weights: dict[str, np.ndarray], sourc
     want: dict[str, tuple[int, ...]] = {"w_new": (f1, 9), "w_obs": (k, f1, 9 * k), "w_act": (m, f1, 9 * m),
                                         "b1": (f1, 1), "b_last": ()}
     width = f1
-    for i in range(sum(1 for key in weights if key.startswith("mid"))):
+    for i in range(middle_layers(weights)):
         wt = weights.get(f"mid{i}")
         if wt is None or wt.ndim != 2 or wt.shape[1] != 9 * width + 1:
             raise fail(f"mid{i}", f"expected (F, {9 * width + 1}), got {None if wt is None else wt.shape}")

@@ -14,8 +14,8 @@ episodes, keeps each in its data set and on disk once, trains a round after each
 passed its hand-over check as a numpy step file (``versions/vNNNN.npz``, then ``versions/latest.json``).
 :class:`VersionMailbox` watches that folder from a thread of the controller's process and reads the step there
 (its weights come laid out for the frame, :mod:`.versions`: 0.6-1.8 ms of work, most of it in numpy, where
-building the step from its ``.npz`` held the interpreter's lock the frame needs for 5-16 ms), and the frame takes it at a boundary without waiting
-(:meth:`Supervisor.offer`). A killed learner leaves the loop on its last version.
+building the step from its ``.npz`` held the interpreter's lock the frame needs for 5-16 ms), and the frame takes it
+at a boundary without waiting (:meth:`Supervisor.offer`). A killed learner leaves the loop on its last version.
 """
 
 from __future__ import annotations

@@ -238,8 +238,6 @@ class Supervisor:
             amend(increment)
         self._late_frame = self._since_reset  # a disturbed loop: no version takes it over for ema_frames
 
-
-
     def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
         cfg = self.cfg
         if not np.all(np.isfinite(action)):

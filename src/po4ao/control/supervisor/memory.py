@@ -176,9 +176,8 @@ class CommandMemory:
                 if lag <= self._max_lag:
                     pairs = self._moves.get(lag)
                     if pairs is None:
-                        pairs = self._moves[lag] = (deque(), MeanWindow(self.cfg.reference_frames))
-                    if len(pairs[0]) == self.cfg.reference_frames:
-                        pairs[0].popleft()
+                        window = self.cfg.reference_frames  # both drop their oldest together
+                        pairs = self._moves[lag] = (deque(maxlen=window), MeanWindow(window))
                     pairs[0].append(count)
                     pairs[1].append(moved[row])
         # the oldest of a full window gives its row to the newest
