@@ -132,9 +132,9 @@ def test_a_late_command_misses_its_frame_and_the_mirror_holds(tmp_path):
     sent: dict[int, np.ndarray] = {}
 
     class Recording(po4ao.IntegratorController):
-        def step_observation(self, observation):
+        def step_observation(self, observation, out=None):
             before = self.command
-            command = super().step_observation(observation)
+            command = super().step_observation(observation, out)
             sent[loop.frame] = command - model.leak * before
             return command
 

@@ -151,3 +151,66 @@ def test_the_supervised_frame_runs_without_torch(trained, closed, tmp_path):
             "print('torch' in sys.modules, supervisor_of(c).frame)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert proc.stdout.split() == ["False", "50"], proc.stderr
+
+
+class _Replay:
+    """A loop that hands back prepared signals (float64, as a served bench's are read) and, like the served loop, lets
+    the controller prepare its next frame once the command is sent: it allocates nothing itself."""
+
+    def __init__(self, signals, controller):
+        self.signals, self.controller, self.t = signals, controller, 0
+
+    def step(self, command):
+        self.controller.prepare()
+        self.t += 1
+        return self.signals[self.t % len(self.signals)]
+
+
+@pytest.mark.parametrize("policy_drives", [True, False])
+def test_the_supervised_frame_allocates_no_array(policy_drives):
+    """The served controller's frame (:func:`run_frames` as :func:`po4ao.rtc.client.control` runs it: signals in,
+    the supervisor, the numpy step, the command stage, the next frame prepared) allocates no array once running:
+    the most memory a frame holds beyond what it started with stays below one actuator vector (float32) of a
+    1,800-actuator loop, where the frame handles a dozen of them. Before the frame worked in its own buffers it
+    held 30-67 kB (``small``: the power, the command checks, the memory of the mirror, the images)."""
+    import tracemalloc
+
+    from test_runtime import _disc, _random_step
+
+    from po4ao.config import SupervisorConfig
+    from po4ao.loop import LoopModel
+    from po4ao.run.frames import run_frames
+
+    mask = _disc(48, 48)
+    torch_step, _, fake = _random_step(mask, 3, 3, 3, False, n_signals=64)
+    from po4ao.rtc.export import ExportedStep, numpy_arrays
+
+    step = NumpyStep(numpy_arrays(ExportedStep(torch_step.policy, 1.7, fake, "observation")))
+    n = fake.n_actuators
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(n, n)) / np.sqrt(n)
+    model = LoopModel(grid=mask, reconstructor=fake.reconstructor, modal_basis=np.eye(n),
+                      n_controlled=n - 2, inner_product=w @ w.T + np.eye(n))
+    wide = {"trip_ratio": 1e5, "spike_ratio": 1e6, "action_ratio": 1e6, "command_ratio": 1e6,
+            "probation_ratio": 1e6, "reference_frames": 50, "probation_frames": 20}
+    cfg = SupervisorConfig(**wide) if policy_drives else SupervisorConfig(reference_frames=50)
+    ctl = supervised_step(step, model, cfg, 0.5, version=1, handed_over=policy_drives, level=1.0)
+    sup = supervisor_of(ctl)
+    signals = rng.normal(size=(500, 64)) * 0.1
+    peaks = []
+
+    def sending(command, compute_s):
+        if loop.t >= 400:  # running: the policy accepted, or the integrator's level measured
+            peaks.append(tracemalloc.get_traced_memory()[1] - start[0])
+        start[0] = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+
+    start = [0]
+    loop = _Replay(signals, ctl)
+    tracemalloc.start()
+    try:
+        run_frames(loop, ctl, 600, signals[0], sending=sending)
+    finally:
+        tracemalloc.stop()
+    assert sup.mode == ("accepted" if policy_drives else "fallback") and not sup.trips, sup.events[:3]
+    assert len(peaks) == 200 and max(peaks) < 4 * n, (max(peaks), 4 * n)

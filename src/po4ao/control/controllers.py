@@ -22,6 +22,7 @@ from po4ao.control.modal import ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator
 from po4ao.errors import UserError
 from po4ao.loop import CommandStage, LoopModel
+from po4ao.loop.command import all_finite, writable_index
 
 
 class SignalError(UserError, ValueError):
@@ -56,6 +57,13 @@ class LoopController:
         """The law's last increment ``a_t`` (grid image, command units), before the command stage."""
         self._recapture = False
         self._told = getattr(law, "commanded", None)
+        n = model.n_actuators
+        self._signals32: np.ndarray | None = None
+        self._image = np.zeros(model.grid.shape, dtype=np.float32)
+        """The law's input (the observation's image, zero off the actuators), the frame's: valid until the next."""
+        self._taken: dict[np.dtype, np.ndarray] = {}
+        self._increment = np.zeros(n)
+        self._index = writable_index(model.grid)
 
     @property
     def command(self) -> np.ndarray:
@@ -109,9 +117,22 @@ class LoopController:
         if amend is not None:
             amend(self.model.grid.to_image(np.asarray(increment, dtype=np.float64)).astype(np.float32))
 
-    def observe_signals(self, signals: np.ndarray) -> np.ndarray:
+    def _increment_of(self, action: np.ndarray) -> np.ndarray:
+        """The law's increment image at the actuators, float64, in this controller's buffer."""
+        grid = self.model.grid
+        if action.shape != grid.shape:
+            return grid.to_vector(np.asarray(action, dtype=np.float64))  # (to_vector says what is wrong)
+        taken = self._taken.get(action.dtype)
+        if taken is None:
+            taken = self._taken[action.dtype] = np.zeros(grid.n_active, action.dtype)
+        np.take(action.reshape(-1), self._index, out=taken, mode="wrap")
+        np.copyto(self._increment, taken)
+        return self._increment
+
+    def observe_signals(self, signals: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
-        reconstructor while the controller has asked for the recapture mode."""
+        reconstructor while the controller has asked for the recapture mode. ``out``: a float32 array ``(n_act,)``
+        to write it into (a real-time computer's loop: nothing is allocated)."""
         s = np.asarray(signals)
         expected = self.model.n_signals
         rec = self.model.recapture_reconstructor
@@ -119,30 +140,40 @@ class LoopController:
             expected = rec.shape[1]
         if s.shape != (expected,):
             raise SignalError(f"signals: expected {expected} values, got shape {s.shape}")
-        if not np.all(np.isfinite(s)):
+        if not all_finite(s):
             raise SignalError("signals: hold NaN or infinite values (the sensor, or its read-out?); nothing sent")
-        return self.model.observe(s, recapture=self._recapture and rec is not None)
+        if out is not None and s.dtype != np.float32:  # the reconstructor is float32: the signals are read as such
+            if self._signals32 is None or self._signals32.shape != s.shape:
+                self._signals32 = np.zeros(s.shape, np.float32)
+            np.copyto(self._signals32, s, casting="same_kind")
+            s = self._signals32
+        return self.model.observe(s, recapture=self._recapture and rec is not None, out=out)
 
     def step(self, signals: np.ndarray) -> np.ndarray:
-        """One frame: the sensor's ``signals`` -> the absolute command to send now."""
+        """One frame: the sensor's ``signals`` -> the absolute command to send now (a new array)."""
         return self.step_observation(self.observe_signals(signals))
 
-    def step_observation(self, observation: np.ndarray) -> np.ndarray:
-        """One frame from the observation ``o_t`` ((n_act,), command units) instead of the signals."""
+    def step_observation(self, observation: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """One frame from the observation ``o_t`` ((n_act,), command units) instead of the signals. ``out``: a float64
+        array ``(n_act,)`` for the command (else a new one is returned).
+
+        The law is handed the observation's image in a buffer of this controller's, and :attr:`action` is the law's
+        own array: both are the frame's, valid until the next (a law that keeps its input copies it)."""
         o = np.asarray(observation, dtype=np.float32)
         if o.shape != (self.model.n_actuators,):
             raise SignalError(f"observation: expected {self.model.n_actuators} values, got shape {o.shape}")
-        if not np.all(np.isfinite(o)):
+        if not all_finite(o):
             raise SignalError("observation: holds NaN or infinite values (the signals, or the reconstructor?); "
                               "nothing sent")
         self.observation = o
         grid = self.model.grid
-        self.action = action = self.law.act(grid.to_image(o))
-        increment = grid.to_vector(np.asarray(action, dtype=np.float64))
-        if not np.all(np.isfinite(increment)):
+        np.put(self._image, self._index, o)  # (the image's other pixels stay zero)
+        self.action = action = self.law.act(self._image)
+        increment = self._increment_of(np.asarray(action))
+        if not all_finite(increment):
             raise DivergedLaw(f"{self.name}: its increment holds NaN or infinite values (a diverged law?); nothing "
                               "sent, the command stays")
-        command = self.stage.apply(increment)
+        command = self.stage.apply(increment, out)
         if self._told is not None:  # a law that follows the mirror (the EOF's command track) hears what was sent
             self._told(grid.to_image(command))
         self._recapture = self.modulation_request

@@ -20,5 +20,9 @@ class Integrator:
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         pass
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return (self.gain * np.asarray(obs)).astype(np.float32)
+    def act(self, obs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``g o_t`` (float32), written into ``out`` (a float32 array of the observation's shape) if given: a frame
+        of a real-time computer then allocates nothing."""
+        if out is None:
+            return (self.gain * np.asarray(obs)).astype(np.float32)
+        return np.multiply(np.asarray(obs), self.gain, out=out, casting="same_kind")

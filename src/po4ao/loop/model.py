@@ -209,9 +209,10 @@ class LoopModel:
         return ProjectionFactors.from_basis(self.modal_basis, self.n_controlled, self.inner_product, self.piston)
 
     # -- per frame ----------------------------------------------------------------------------------------
-    def observe(self, signals: np.ndarray, recapture: bool = False) -> np.ndarray:
+    def observe(self, signals: np.ndarray, recapture: bool = False, out: np.ndarray | None = None) -> np.ndarray:
         """The observation (command units, float32) of one frame's sensor ``signals``; ``recapture``: they come
-        from the sensor's recapture mode (:attr:`recapture_reconstructor`)."""
+        from the sensor's recapture mode (:attr:`recapture_reconstructor`). ``out``: a float32 array ``(n_act,)`` to
+        write it into (then, for float32 signals, nothing is allocated)."""
         rec = self.reconstructor
         if recapture:
             if self.recapture_reconstructor is None:
@@ -220,7 +221,9 @@ class LoopModel:
         s = np.asarray(signals, dtype=np.float32)
         if s.shape != (rec.shape[1],):
             raise ValueError(f"signals: expected {rec.shape[1]} values, got shape {s.shape}")
-        return rec @ s
+        if out is None:
+            return rec @ s
+        return np.matmul(rec, s, out=out)
 
     @cached_property
     def power_operator(self) -> Any:

@@ -94,7 +94,7 @@ class NumpyStep:
         self._gather = where[rows[None, :] + shifts[:, None]]  # (9, L): a vector's nine shifted images
         self._shifts = shifts
         cols = rows % w
-        self._junk = np.flatnonzero((cols == 0) | (cols == w - 1))
+        self._junk = np.flatnonzero((cols == 0) | (cols == w - 1)).astype(np.intp)
         self._last_gather = (np.arange(9)[:, None] * self._P + self._pos[None, :] + shifts[:, None])
 
     def _lay_out(self, a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -148,7 +148,10 @@ class NumpyStep:
         self._images = [np.zeros((c, P), f) for c in widths]  # each hidden layer's padded output
         self._cols = [np.ones((9 * c + 1, L), f) for c in widths[:-1]]  # im2col of the middle layers' inputs
         self._partial = np.zeros((widths[0], L), f)
+        self._b1_wide = np.ascontiguousarray(np.broadcast_to(self._b1, (widths[0], L)), dtype=f)
+        """The first layer's bias on every column: a broadcast ufunc would allocate numpy's iteration buffers."""
         self._tmp = [np.zeros((c, L), f) for c in widths]
+        self._pre = [np.zeros((c, L), f) for c in widths]  # each hidden layer's pre-activation, contiguous
         self._new = np.zeros((9, L), f)
         self._vec = np.zeros(n + 1, f)  # the newest observation, a zero after it
         self._inc = np.zeros(n + 1, f)  # the newest action, a zero after it
@@ -211,7 +214,7 @@ class NumpyStep:
         if self._pending:
             self._obs_ring[self._p::self.k] = self._new
             self._q = (self._q + 1) % self.m
-            np.take(self._inc, self._gather, out=self._new)
+            np.take(self._inc, self._gather, out=self._new, mode="wrap")
             self._act_ring[self._q::self.m] = self._new
             self._pending = False
 
@@ -222,7 +225,7 @@ class NumpyStep:
         np.matmul(self._w_obs[p_next], self._obs_ring, out=self._partial)
         np.matmul(self._w_act[self._q], self._act_ring, out=self._tmp[0])
         self._partial += self._tmp[0]
-        self._partial += self._b1
+        self._partial += self._b1_wide
         self._prepared = True
 
     def finish(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -234,18 +237,18 @@ class NumpyStep:
         img = self._images[0]
         y = img[:, q0:q0 + L]
         np.matmul(self._w_new, self._new, out=self._tmp[0])
-        np.add(self._partial, self._tmp[0], out=y)
-        self._activate(y, self._tmp[0])
+        np.add(self._partial, self._tmp[0], out=self._pre[0])
+        self._activate(self._pre[0], self._tmp[0], y)
         for i, weights in enumerate(self._mid):
             cols, c = self._cols[i], img.shape[0]
             for j, s in enumerate(self._shifts):
                 cols[j * c:(j + 1) * c] = img[:, q0 + s:q0 + s + L]
             img = self._images[i + 1]
             y = img[:, q0:q0 + L]
-            np.matmul(weights, cols, out=y)
-            self._activate(y, self._tmp[i + 1])
+            np.matmul(weights, cols, out=self._pre[i + 1])
+            self._activate(self._pre[i + 1], self._tmp[i + 1], y)
         np.matmul(self._w_last, img, out=self._last)
-        np.take(self._last, self._last_gather, out=self._taps)
+        np.take(self._last, self._last_gather, out=self._taps, mode="wrap")
         np.add.reduce(self._taps, axis=0, out=self._v)
         self._v += self._b_last
         np.multiply(o, self.base_gain, out=self._gv)
@@ -277,7 +280,7 @@ class NumpyStep:
         if not self._pending:
             raise RuntimeError("amend_previous: call it after a frame is finished and before the next is prepared")
         self._amend[:-1] = self._checked_vector(applied, "applied")
-        np.take(self._amend, self._gather, out=self._amended)
+        np.take(self._amend, self._gather, out=self._amended, mode="wrap")
         self._act_ring[self._q::self.m] = self._amended
 
     def observe(self, x: np.ndarray, applied: np.ndarray) -> None:
@@ -310,7 +313,7 @@ class NumpyStep:
             np.matmul(self.reconstructor, x, out=o)
         else:
             o[:] = x
-        np.take(self._vec, self._gather, out=self._new)
+        np.take(self._vec, self._gather, out=self._new, mode="wrap")
         return o
 
     def _checked_vector(self, v: np.ndarray, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -320,10 +323,14 @@ class NumpyStep:
             raise ValueError(f"{name}: expected shape {want}, got {v.shape}")
         return v
 
-    def _activate(self, y: np.ndarray, tmp: np.ndarray) -> None:
-        np.multiply(y, self.slope, out=tmp)
-        np.maximum(y, tmp, out=y)
-        y[:, self._junk] = 0  # pad columns: the next layer reads them as the image's border
+    def _activate(self, x: np.ndarray, tmp: np.ndarray, y: np.ndarray) -> None:
+        """The leaky ReLU of the pre-activation ``x`` into the layer's block ``y`` of its padded image. ``x`` and
+        ``tmp`` are contiguous: a ufunc on the image's strided block would allocate numpy's iteration buffers each
+        frame, a copy into it does not."""
+        np.multiply(x, self.slope, out=tmp)
+        np.maximum(x, tmp, out=x)
+        x[:, self._junk] = 0  # pad columns: the next layer reads them as the image's border
+        np.copyto(y, x)
 
     def step(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """:meth:`prepare` (if not done yet) and :meth:`finish`."""

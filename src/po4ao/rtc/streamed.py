@@ -33,6 +33,7 @@ from po4ao.config import PO4AOConfig, SupervisorConfig
 from po4ao.control.supervisor import SupervisedLaw, supervise
 from po4ao.control.warmup import warmup_fallback
 from po4ao.loop import LoopModel
+from po4ao.loop.command import writable_index
 from po4ao.rtc.ring import TelemetryWriter
 from po4ao.rtc.runtime import NumpyStep, StepFileError
 from po4ao.rtc.supervised import NumpyPrimary, StepVersion
@@ -123,6 +124,7 @@ class StreamedPO4AO(SupervisedLaw):
         self._rows = np.zeros((2, row_width(model)), np.float32)
         """Frame f's row is written at frame f + 2: by then the bench has said whether its increment was applied
         on time (:meth:`amend_applied`, after frame f + 1's command)."""
+        self._index = writable_index(model.grid)
         self._interventions = 0
         self._flushed = False
         self._begin_episode()
@@ -149,13 +151,13 @@ class StreamedPO4AO(SupervisedLaw):
         driving = -1 if sup.fallback_frames[-1] else int(self.primary.version)
         self.frame_versions.append(driving)
         if self.writer is not None:
-            n, grid = self.model.n_actuators, self.model.grid
+            n = self.model.n_actuators
             row = self._rows[self.frame % 2]
             if self.frame >= 2:
                 self.writer.write(row)  # frame - 2's, amended where its command was late
             interventions = sup.recaptures + sup.recoveries
-            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), grid.index, out=row[:n])
-            np.take(np.asarray(action, dtype=np.float32).reshape(-1), grid.index, out=row[n:2 * n])
+            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), self._index, out=row[:n], mode="wrap")
+            np.take(np.asarray(action, dtype=np.float32).reshape(-1), self._index, out=row[n:2 * n], mode="wrap")
             row[2 * n] = driving
             row[2 * n + 1] = float(interventions != self._interventions or sup.recovering)
             self._interventions = interventions
@@ -175,8 +177,8 @@ class StreamedPO4AO(SupervisedLaw):
         super().amend_applied(increment)
         if self.writer is not None and self.frame >= 2:
             n = self.model.n_actuators
-            np.take(np.asarray(increment, dtype=np.float32).reshape(-1), self.model.grid.index,
-                    out=self._rows[self.frame % 2][n:2 * n])
+            np.take(np.asarray(increment, dtype=np.float32).reshape(-1), self._index,
+                    out=self._rows[self.frame % 2][n:2 * n], mode="wrap")
 
     def summary(self) -> dict[str, Any]:
         """The supervisor's record, the versions offered, and what each drove."""

@@ -14,8 +14,8 @@ frame sees the loop as it is.
   its weights laid out) where it arrived, and the frame only swaps it in (:meth:`Supervisor.offer`), the histories
   carried over by a copy.
 
-Nothing here imports torch. Per frame the step itself allocates nothing; the supervisor's checks make a few small
-arrays (the power of the observation and of the action, the next command).
+Nothing here imports torch, and a frame allocates no array (the step, the supervisor, the command stage: each
+works in its own buffers; ``tests/test_supervised_step.py`` measures it).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from po4ao.config.loader import section_from_dict
 from po4ao.control.controllers import LoopController
 from po4ao.control.supervisor import Supervisor, supervise
 from po4ao.loop import ActuatorGrid, LoopModel
+from po4ao.loop.command import writable_index
 from po4ao.rtc.runtime import NumpyStep, StepFileError
 
 SIDECAR_SUPERVISOR = "supervisor"
@@ -64,6 +65,9 @@ class NumpyPrimary:
         n = grid.n_active
         self._x = np.zeros(n, np.float32)
         self._a = np.zeros(n, np.float32)
+        self._proposal = np.zeros(grid.shape, np.float32)
+        self._index = writable_index(grid)
+        """The proposal's image (zero off the actuators): the frame's, valid until the next."""
         self._history = (np.zeros((max(k, 1), *grid.shape), np.float32), np.zeros((max(m, 1), *grid.shape), np.float32))
         """Without a step: the last ``k`` observations and ``m`` actions, oldest first."""
 
@@ -83,7 +87,7 @@ class NumpyPrimary:
             h[:] = 0
 
     def _vector(self, image: np.ndarray, out: np.ndarray) -> np.ndarray:
-        np.take(np.asarray(image, dtype=np.float32).reshape(-1), self.grid.index, out=out)
+        np.take(np.asarray(image, dtype=np.float32).reshape(-1), self._index, out=out, mode="wrap")
         return out
 
     @staticmethod
@@ -95,7 +99,8 @@ class NumpyPrimary:
         if self.step is None:
             raise RuntimeError("propose: no policy version loaded yet")
         self.step.finish(self._vector(obs, self._x), out=self._a)
-        return self.grid.to_image(self._a).astype(np.float32, copy=False)
+        np.put(self._proposal, self._index, self._a)  # (the image's other pixels stay zero)
+        return self._proposal
 
     def commit(self, action: np.ndarray) -> None:
         if self.step is not None:

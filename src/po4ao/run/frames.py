@@ -87,14 +87,18 @@ def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: n
     truthful = loop if truth is not None and isinstance(loop, Diagnostics) else None  # asked once, not every frame
     framed = hook is not None or stop is not None  # the served controller's loop builds no Frame, computes no power
     clock = time.perf_counter
+    # the served controller's loop reads and commands in two observation buffers and a command buffer (nothing
+    # allocated a frame); a framed one keeps each frame's arrays in its Frame
+    n = controller.model.n_actuators
+    buffers = None if framed else (np.zeros(n, np.float32), np.zeros(n, np.float32), np.zeros(n))
     t0 = clock()
-    o = controller.observe_signals(signals)
+    o = controller.observe_signals(signals, out=None if buffers is None else buffers[0])
     reading = clock() - t0
     model = controller.model
     for t in tqdm(range(1, frames + 1), desc=desc or controller.name, disable=not progress, leave=False,
                   mininterval=0.5):
         t0 = clock()
-        command = controller.step_observation(o)
+        command = controller.step_observation(o, out=None if buffers is None else buffers[2])
         compute = reading + clock() - t0
         if sending is not None:
             sending(command, compute)
@@ -102,10 +106,10 @@ def run_frames(loop: AOLoop, controller: LoopController, frames: int, signals: n
             switch.set_modulated(controller.modulation_request)
         signals = loop.step(command)
         t0 = clock()
-        nxt = controller.observe_signals(signals)
+        nxt = controller.observe_signals(signals, out=None if buffers is None else buffers[t % 2])
         reading = clock() - t0
         if framed:
-            frame = Frame(t, o, controller.action, command, signals, nxt, float(model.power(nxt)), compute,
+            frame = Frame(t, o, np.array(controller.action), command, signals, nxt, float(model.power(nxt)), compute,
                           truth.of(truthful, t) if truth is not None and truthful is not None else None)
             if hook is not None:
                 hook(frame)

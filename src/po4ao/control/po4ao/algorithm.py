@@ -118,11 +118,11 @@ class PO4AOTraining(SupervisedLaw):
         if len(self._act) == self.cfg.episode_frames:
             self.finish(obs)
         self._collect()
-        self._obs.append(np.asarray(obs, dtype=np.float32))
+        self._obs.append(np.array(obs, dtype=np.float32))  # (a copy: the image is its frame's)
         sup = self.supervisor
         action = sup.act(obs)
         self.frame_versions.append(-1 if sup.fallback_frames[-1] else int(sup.primary.version))
-        self._act.append(np.asarray(action, dtype=np.float32))
+        self._act.append(np.array(action, dtype=np.float32))
         return action
 
     def _collect(self) -> None:
@@ -146,7 +146,7 @@ class PO4AOTraining(SupervisedLaw):
         set takes it, the round trains, the callbacks run, the next episode begins. None if it had not."""
         if len(self._act) < self.cfg.episode_frames:
             return None
-        self._obs.append(np.asarray(obs, dtype=np.float32))
+        self._obs.append(np.array(obs, dtype=np.float32))  # (a copy: the image is its frame's)
         return self._end_episode()
 
     # -- episodes ---------------------------------------------------------------------------------------

@@ -13,16 +13,46 @@ from po4ao.control.integrator import Integrator
 from po4ao.control.supervisor.core import Supervisable, Supervisor
 from po4ao.control.supervisor.watch import command_coefficients
 from po4ao.loop import LoopModel
+from po4ao.loop.command import writable_index
+
+
+class ImagePower:
+    """An observation image -> its power in the model's metric: the number :meth:`LoopModel.power` gives for the
+    image's actuators, computed in preallocated buffers (a frame allocates nothing; a large sparse metric, as on
+    the ELT, takes :meth:`LoopModel.power` itself)."""
+
+    def __init__(self, model: LoopModel) -> None:
+        self.model, self.grid = model, model.grid
+        self._index = writable_index(model.grid)
+        w = model.power_operator
+        self._w = w if w is None or isinstance(w, np.ndarray) else None
+        self._sparse = w is not None and self._w is None
+        n = model.n_actuators
+        self._taken: dict[np.dtype, np.ndarray] = {}
+        self._o = np.zeros((n, 1))
+        self._wo = np.zeros((n, 1))
+        self._product = np.zeros(n)
+
+    def __call__(self, img: np.ndarray) -> float:
+        img = np.asarray(img)
+        if self._sparse or img.shape != self.grid.shape:
+            return float(self.model.power(self.grid.to_vector(img)))
+        taken = self._taken.get(img.dtype)
+        if taken is None:
+            taken = self._taken[img.dtype] = np.zeros(self.model.n_actuators, img.dtype)
+        np.take(img.reshape(-1), self._index, out=taken, mode="wrap")
+        o = self._o[:, 0]
+        np.copyto(o, taken)
+        if self._w is None:
+            return float(np.sum(np.multiply(o, o, out=self._product)))
+        np.matmul(self._w, self._o, out=self._wo)
+        return float(np.sum(np.multiply(self._wo[:, 0], o, out=self._product)))
 
 
 def image_power(model: LoopModel) -> Callable[[np.ndarray], float]:
-    """An observation image -> its power in the model's metric (:meth:`LoopModel.power`)."""
-    grid = model.grid
-
-    def power(img: np.ndarray) -> float:
-        return float(model.power(grid.to_vector(img)))
-
-    return power
+    """An observation image -> its power in the model's metric (:meth:`LoopModel.power`), allocating nothing
+    (:class:`ImagePower`)."""
+    return ImagePower(model)
 
 
 def supervise(primary: Supervisable, model: LoopModel, cfg: SupervisorConfig, gain: float,

@@ -11,8 +11,10 @@ import numpy as np
 
 from po4ao.config import SupervisorConfig
 from po4ao.control.base import Controller
+from po4ao.control.integrator import Integrator
 from po4ao.control.supervisor.memory import CommandMemory, MeanWindow
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch
+from po4ao.loop.command import all_finite, square_sum
 
 
 class Supervisable(Protocol):
@@ -120,6 +122,9 @@ class Supervisor:
         """An integrator level (unit^2) measured earlier, used until this run has measured its own."""
         self.initial_command: np.ndarray | None = None
         """The command image at a reset without one (None: unknown, and the command checks are off)."""
+        self._scratch: np.ndarray = np.zeros(0)
+        self._leaked: np.ndarray = np.zeros(0)
+        self._fallback_out: np.ndarray = np.zeros(0, np.float32)
         self.reset()
 
     # -- set-up -------------------------------------------------------------------------------------
@@ -240,7 +245,7 @@ class Supervisor:
 
     def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
         cfg = self.cfg
-        if not np.all(np.isfinite(action)):
+        if not all_finite(action):
             return "non-finite action"
         if not cfg.enabled:
             return None
@@ -252,12 +257,30 @@ class Supervisor:
             return "action size"
         command = self.memory.command
         if command is not None:
-            nxt = self.leak * command + action
-            if float(np.max(np.abs(nxt))) > cfg.stroke_fraction * self.stroke:
+            nxt = self._scratch_for(command)
+            np.copyto(nxt, action)  # (float64 first: a ufunc on mixed types would allocate a buffer to cast in)
+            nxt += np.multiply(command, self.leak, out=self._leaked)
+
+            if max(float(nxt.max()), -float(nxt.min())) > cfg.stroke_fraction * self.stroke:
                 return "stroke"
-            if self._cmd_refs and float(np.sum(np.square(nxt))) > cfg.command_ratio**2 * self._cmd_refs.mean():
+            if self._cmd_refs and square_sum(nxt, nxt) > cfg.command_ratio**2 * self._cmd_refs.mean():
                 return "command size"
         return None
+
+    def _fallback_act(self, obs: np.ndarray) -> np.ndarray:
+        """The fallback's increment; the plain integrator's into the supervisor's own image (the returned increment
+        is valid until the next frame: whoever keeps it copies it)."""
+        if type(self.fallback) is not Integrator:
+            return self.fallback.act(obs)
+        if self._fallback_out.shape != obs.shape:
+            self._fallback_out = np.zeros(obs.shape, np.float32)
+        return self.fallback.act(obs, out=self._fallback_out)
+
+    def _scratch_for(self, like: np.ndarray) -> np.ndarray:
+        """A float64 image of ``like``'s shape for the frame's sums (kept: a frame allocates none)."""
+        if self._scratch.shape != like.shape:
+            self._scratch, self._leaked = np.zeros(like.shape), np.zeros(like.shape)
+        return self._scratch
 
     def _closed(self) -> bool:
         """The loop has been closed long enough after a reset for its command to be the integrator's usual one."""
@@ -296,7 +319,7 @@ class Supervisor:
             reason = self._check(p, proposal, ref)
             if reason is not None:
                 self._trip(reason)
-                fb = self.fallback.act(obs)
+                fb = self._fallback_act(obs)
                 target = mem.restore_target(self._since_reset)
                 if target is not None and mem.command is not None:
                     self.restores += 1
@@ -321,7 +344,7 @@ class Supervisor:
             self.primary.observe(obs, action)
             restored = True
         if action is None:
-            action = self.fallback.act(obs)
+            action = self._fallback_act(obs)
             why = self._judge(p, action)
             if why is not None:
                 action, lost = self._start_recovery(why), True
@@ -338,7 +361,7 @@ class Supervisor:
         if mem.command is not None and by_fallback and not lost:
             usual = self.looks.run == 0 and self.power_watch.run == 0 and not self.recovering
             if self.fallback_clean and usual and self._since_reset >= self.cfg.reference_frames:
-                self._cmd_refs.append(float(np.sum(np.square(mem.command))))
+                self._cmd_refs.append(square_sum(mem.command, self._scratch_for(mem.command)))
             # this frame's look at the command (the clip aside, the same), once the loop has closed after a reset,
             # and not in the first lost_frames after the primary drove: the loop it left may be lost already
             settled = self._since_reset - self._primary_frame > self.cfg.lost_frames

@@ -58,18 +58,27 @@ class MeanWindow(deque[float]):
 class CommandMemory:
     """Commands sent since a reset (as frame-indexed images), the good-command chain and the integrator's motion.
 
-    ``index`` counts frames since the reset (-1: the reset's own command). Commands are never changed in place.
+    ``index`` counts frames since the reset (-1: the reset's own command). The commands live in a ring of
+    ``delay + 1`` preallocated images and the good one in an image of its own: a frame allocates none.
+    :attr:`command` is the ring's newest image (read it, do not keep it past the next :meth:`advance`).
     """
 
     def __init__(self, cfg: SupervisorConfig, leak: float, stroke: float, delay: int) -> None:
         self.cfg, self.leak, self.stroke, self.delay = cfg, float(leak), float(stroke), int(delay)
+        self._ring: np.ndarray | None = None
+        self._good: np.ndarray = np.zeros(0)
+        self._scratch: np.ndarray = np.zeros(0)
+        self._action: np.ndarray = np.zeros(0)
         self.reset(None)
 
     def reset(self, command: np.ndarray | None) -> None:
-        self.command = None if command is None else np.asarray(command, dtype=np.float64).copy()
+        self.command: np.ndarray | None = None
         """The command the mirror holds now (None: unknown, and the command checks are off)."""
-        self._sent: deque[tuple[int, np.ndarray]] = deque([] if self.command is None else [(-1, self.command)],
-                                                          maxlen=self.delay)
+        self._slot = 0
+        self._sent: deque[tuple[int, np.ndarray]] = deque(maxlen=self.delay)
+        """The last ``delay`` commands sent: (frame sent, its image in the ring), oldest first."""
+        if command is not None:
+            self._push(-1, command)
         self.good: tuple[int, int, np.ndarray] | None = None
         """(frame of the vouching measurement, frame the command was sent, the command)."""
         self._max_lag = self.cfg.restore_frames + self.delay - 1
@@ -82,26 +91,58 @@ class CommandMemory:
         """Per lag: the counts of the pairs' later commands, and their moves (a running mean)."""
         self._remembered = 0
 
+    def _next_image(self, like: np.ndarray) -> np.ndarray:
+        """The ring's image the next command goes into (the ring is made, or made anew, for ``like``'s shape)."""
+        if self._ring is None or self._ring.shape[1:] != like.shape:
+            self._ring = np.zeros((self.delay + 1, *like.shape))
+            self._good = np.zeros(like.shape)
+            self._scratch = np.zeros(like.shape)
+            self._action = np.zeros(like.shape)
+            self._sent.clear()
+            self.good = None
+            self._slot = 0
+        else:
+            self._slot = (self._slot + 1) % self._ring.shape[0]
+        return self._ring[self._slot]
+
+    def _push(self, index: int, command: np.ndarray) -> None:
+        """``command`` (sent at frame ``index``) is the mirror's now."""
+        image = self._next_image(np.asarray(command))
+        np.copyto(image, command)
+        self.command = image
+        self._sent.append((index, image))
+
     @property
     def known(self) -> bool:
         return self.command is not None
 
     def sync(self, command: np.ndarray, index: int) -> None:
         """The command was changed outside the loop: track it from now on; no earlier one is vouched for."""
-        self.command = np.asarray(command, dtype=np.float64).copy()
-        self._sent.append((index, self.command))
+        self._push(index, np.asarray(command, dtype=np.float64))
         self.good = None
 
-    def next_command(self, action: np.ndarray) -> np.ndarray:
-        """The command ``action`` would make (leak, then the stroke's clip, as the command stage applies them)."""
+    def next_command(self, action: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The command ``action`` would make (leak, then the stroke's clip, as the command stage applies them), in
+        ``out`` if given (else in a scratch image of this memory's, valid until the next call)."""
         assert self.command is not None
-        return next_command(self.command, action, self.leak, self.stroke)
+        return next_command(self.command, self._float64(action), self.leak, self.stroke,
+                            out=self._scratch if out is None else out)
+
+    def _float64(self, action: np.ndarray) -> np.ndarray:
+        """``action`` as float64 (its own buffer: a ufunc on mixed types would allocate a buffer to cast in)."""
+        if action.shape != self._action.shape:
+            return np.asarray(action, dtype=np.float64)
+        np.copyto(self._action, action)
+        return self._action
 
     def advance(self, action: np.ndarray, index: int) -> None:
         """The command the mirror now holds after ``action`` was sent at frame ``index``."""
         if self.command is not None:
-            self.command = self.next_command(action)
-            self._sent.append((index, self.command))
+            previous = self.command
+            image = self._next_image(previous)
+            next_command(previous, self._float64(action), self.leak, self.stroke, out=image)
+            self.command = image
+            self._sent.append((index, image))
 
     def vouch(self, power: float, reference: float | None, now: int) -> None:
         """A measurement of ``power`` at frame ``now``: at most ``trip_ratio`` times the integrator's level, it
@@ -111,7 +152,8 @@ class CommandMemory:
         index, command = self._sent[0]
         if self.fresh(now) and self.walked_off(index, command) is not None:
             return
-        self.good = (now, index, command)
+        np.copyto(self._good, command)
+        self.good = (now, index, self._good)
 
     def fresh(self, now: int) -> bool:
         """Whether the last good command is at most ``restore_frames`` old."""
@@ -123,13 +165,16 @@ class CommandMemory:
         assert self.good is not None
         _, good_index, good = self.good
         usual = self._integrator_motion(index - good_index)
-        walked = float(np.sum(np.square(command - good)))
-        if usual is None or walked <= self.cfg.restore_ratio**2 * usual:
+        if usual is None:
+            return None
+        d = np.subtract(command, good, out=self._scratch)
+        walked = float(np.sum(np.square(d, out=d)))
+        if walked <= self.cfg.restore_ratio**2 * usual:
             return None
         return float(np.sqrt(walked / usual))
 
     def restore_target(self, now: int) -> tuple[np.ndarray, str] | None:
-        """The last good command and the event's text, if it is fresh and the mirror has walked off from it."""
+        """The last good command (a copy) and the event's text, if it is fresh and the mirror has walked off from it."""
         if self.command is None or not self.fresh(now):
             return None
         assert self.good is not None
@@ -137,8 +182,8 @@ class CommandMemory:
         moved = self.walked_off(now - 1, self.command)
         if moved is None:
             return None
-        return self.good[2], (f"mirror restored to the command of {lag} frames ago "
-                              f"(it had moved {moved:.1f}x the integrator's usual)")
+        return self.good[2].copy(), (f"mirror restored to the command of {lag} frames ago "
+                                     f"(it had moved {moved:.1f}x the integrator's usual)")
 
     def _integrator_motion(self, lag: int) -> float | None:
         """Mean ``||v_{i+lag} - v_i||^2`` over the pairs among the last ``reference_frames`` commands the plain
@@ -169,7 +214,8 @@ class CommandMemory:
         n = len(self._recent)
         if n:  # the earlier command of a pair up to _max_lag apart is among these: one product for all, in place
             diff, moved = self._diff[:n], self._moved[:n]
-            np.subtract(self._recent_commands[:n], flat, out=diff)
+            np.copyto(diff, flat)  # (a broadcast ufunc would allocate numpy's iteration buffers; a copy does not)
+            np.subtract(self._recent_commands[:n], diff, out=diff)
             np.einsum("ij,ij->i", diff, diff, out=moved)
             for count, i, row in self._recent:
                 lag = index - i

@@ -49,7 +49,8 @@ class PowerWatch:
         cfg = self.cfg
         capped = min(power, cfg.spike_ratio * reference)
         self.ema = capped if self.ema is None else self.ema + (capped - self.ema) / cfg.ema_frames
-        at_stroke = command is not None and float(np.max(np.abs(command))) >= cfg.stroke_fraction * self.stroke
+        at_stroke = command is not None and max(float(command.max()), -float(command.min())) \
+            >= cfg.stroke_fraction * self.stroke
         bound = cfg.trip_ratio * reference
         bad = (self.ema > bound and capped > bound) or at_stroke
         self.run = self.run + 1 if bad else 0
