@@ -291,7 +291,7 @@ def test_bad_weights_are_refused_at_load(checkpoint, tmp_path, case):
 
 def _buffer_edit(kind):
     def edit(z):
-        key = next(k for k in z if k.startswith("obs_"))
+        key = "obs"
         if kind == "nan":
             z[key] = z[key].copy()
             z[key][3, 1, 1] = np.nan
@@ -300,7 +300,7 @@ def _buffer_edit(kind):
         elif kind == "missing":
             z.pop(key)
         elif kind == "index":
-            b = next(k for k in z if k.startswith("boot_"))
+            b = "boot_0"
             z[b] = z[b].copy()
             z[b][0, 1] = 10**6
     return edit
@@ -309,15 +309,19 @@ def _buffer_edit(kind):
 @pytest.mark.parametrize("kind, needle", [("nan", "NaN"), ("shape", "shape"), ("missing", "lacks"),
                                           ("index", "boot_")])
 def test_bad_data_set_is_refused_at_load(checkpoint, tmp_path, kind, needle):
+    """An episode file of the data set edited (a NaN, a shape, an array gone, an index out of range): refused in one
+    line naming the data set and the array."""
     ck = tmp_path / "checkpoint"
     shutil.copytree(checkpoint, ck)
-    with np.load(ck / "buffer.npz") as z:
+    episode = min((ck / "data").glob("episode-*.npz"))
+    with np.load(episode) as z:
         arrays = {k: z[k] for k in z.files}
     _buffer_edit(kind)(arrays)
-    np.savez(ck / "buffer.npz", **arrays)
+    episode.unlink()  # (a hard link to the one of the training's checkpoint: written anew, not through it)
+    np.savez(episode, **arrays)
     code, err = _run_cli(["evaluate", "--checkpoint", str(ck), "--frames", "10", "--out", str(tmp_path / "e"),
                           "--quiet"])
-    assert code == 2 and len(err) == 1 and "buffer.npz" in err[0] and needle in err[0], err
+    assert code == 2 and len(err) == 1 and "data/" in err[0] and needle in err[0], err
 
 
 # --- calibration caches with the right key -------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """PO4AO components: shapes and masks, projection, batched ensemble, frozen model, data windows, warm-up,
 history, checkpoints."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -206,6 +208,14 @@ def test_crafted_pickle_checkpoint_is_refused(tmp_path):
     np.savez(ck / "buffer.npz", evil=np.array([_Payload(marker)], dtype=object))
     torch.save({"policy": {}}, ck / "weights.pt")
     with pytest.raises(CheckpointError, match="buffer.npz"):
+        load_checkpoint(ck)
+    assert not marker.exists()
+    (ck / "buffer.npz").unlink()  # the same in an episode file of a data set folder
+    (ck / "data").mkdir()
+    np.savez(ck / "data" / "episode-000000.npz", obs=np.array([_Payload(marker)], dtype=object))
+    (ck / "meta.json").write_text(json.dumps({"format_version": 5, "x": 1,
+                                              "dataset": {"episode_ids": [0], "next_id": 1}}))
+    with pytest.raises(CheckpointError, match="episode-000000.npz"):
         load_checkpoint(ck)
     assert not marker.exists()
 
@@ -431,3 +441,40 @@ def test_the_policy_objective_and_the_supervisor_measure_one_power():
     got = power(torch.tensor(model.grid.to_image(o)))
     want = model.power(o) * (n * n / np.trace(w)) / (n * n)
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-4)
+
+
+class _Episodes:
+    """A data set as a checkpoint writes it (:class:`po4ao.control.po4ao.files.Episodes`), counting the episodes
+    it is asked to serialise."""
+
+    def __init__(self, uid, episodes):
+        self.uid, self.ids, self._episodes, self.asked = uid, list(episodes), episodes, []
+
+    def episode_arrays(self, eid):
+        self.asked.append(eid)
+        v = self._episodes[eid]
+        return {"obs": np.full((4, 2, 2), v, np.float32), "act": np.full((3, 2, 2), v, np.float32),
+                "val": np.zeros(0, np.int64), "boot_0": np.zeros((0, 2), np.int64)}
+
+
+def test_a_checkpoint_writes_each_episode_once_and_only_into_its_own_data_set(tmp_path):
+    """Saved after every episode, a training writes each episode's file once: the next checkpoint links the earlier
+    files (the same inode) and serialises only the new episode. Another data set saved to the same folder (another
+    training) links nothing of it."""
+    ck = tmp_path / "ck"
+
+    def save(episodes):
+        meta = {"dataset": {"episode_ids": episodes.ids, "next_id": max(episodes.ids) + 1, "uid": episodes.uid,
+                            "episodes": len(episodes.ids)}}
+        save_checkpoint(ck, {"policy": {}}, meta, episodes=episodes)
+        return episodes.asked
+
+    first = ck / "data" / "episode-000000.npz"
+    assert save(_Episodes("a", {0: 1.0})) == [0]
+    inode = first.stat().st_ino
+    assert save(_Episodes("a", {0: 1.0, 1: 2.0})) == [1]
+    assert first.stat().st_ino == inode
+    assert save(_Episodes("a", {1: 2.0, 2: 3.0})) == [2] and not first.exists()  # an evicted episode goes
+    assert save(_Episodes("b", {1: 5.0, 2: 6.0})) == [1, 2]  # another data set: nothing linked
+    data = load_checkpoint(ck)[2]
+    assert data["ids"].tolist() == [1, 2] and data["obs_1"][0, 0, 0] == 5.0 and data["act_2"][0, 0, 0] == 6.0

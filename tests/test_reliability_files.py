@@ -16,7 +16,6 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from test_hostile_input import _run_cli as _cli  # (exit code, stderr lines) of one CLI call
@@ -184,10 +183,10 @@ def test_old_checkpoint_without_the_binding_is_accepted_with_a_warning(checkpoin
 
 def test_resume_without_the_data_set_is_refused_unless_asked(checkpoint, tmp_path):
     run = _copy(checkpoint, tmp_path)
-    (run / "checkpoint" / "buffer.npz").unlink()
+    shutil.rmtree(run / "checkpoint" / "data")
     before = (run / "checkpoint" / "meta.json").read_bytes()
     code, err = _cli(["train", "--resume", str(run), *RESUME])
-    assert code == 2 and len(err) == 1 and "buffer.npz" in err[0] and "--empty-data-set" in err[0], err
+    assert code == 2 and len(err) == 1 and "data/" in err[0] and "--empty-data-set" in err[0], err
     assert "2 episodes" in err[0], err
     assert (run / "checkpoint" / "meta.json").read_bytes() == before
     code, err = _cli(["train", *FAST, "--frames", "80", "--empty-data-set", "--out", str(tmp_path / "new")])
@@ -199,17 +198,21 @@ def test_resume_without_the_data_set_is_refused_unless_asked(checkpoint, tmp_pat
 
 def test_a_data_set_that_is_not_the_recorded_one_is_refused(checkpoint, tmp_path):
     run = _copy(checkpoint, tmp_path)
-    path = run / "checkpoint" / "buffer.npz"
-    with np.load(path) as z:
-        data = {k: z[k] for k in z.files}
-    first = int(data["ids"][0])
-    data = {k: v for k, v in data.items() if k.split("_")[1:2] != [str(first)]}
-    data["ids"] = data["ids"][1:]
-    np.savez(path, **data)
+    path = run / "checkpoint" / "meta.json"  # meta.json names one episode fewer than the data set it came with
+    meta = json.loads(path.read_text())
+    ids = meta["dataset"]["episode_ids"]
+    meta["dataset"]["episode_ids"] = ids[1:]
+    path.write_text(json.dumps(meta))
     for argv in (["train", "--resume", str(run), *RESUME],
                  ["evaluate", "--checkpoint", str(run), "--frames", "10", "--quiet"]):
         code, err = _cli(argv)
-        assert code == 2 and len(err) == 1 and "buffer.npz" in err[0] and "records" in err[0], err
+        assert code == 2 and len(err) == 1 and "episode_ids" in err[0] and "records" in err[0], err
+    meta["dataset"]["episode_ids"] = ids  # as it was, but an episode file lost
+    path.write_text(json.dumps(meta))
+    lost = min((run / "checkpoint" / "data").glob("episode-*.npz"))
+    lost.unlink()
+    code, err = _cli(["evaluate", "--checkpoint", str(run), "--frames", "10", "--quiet"])
+    assert code == 2 and len(err) == 1 and lost.name in err[0] and "missing" in err[0], err
 
 
 _HOLDER = ("import sys, time\nfrom pathlib import Path\nfrom po4ao.infra.io import claim\n"
@@ -278,7 +281,8 @@ def _enospc(*args, **kwargs):
 @pytest.mark.parametrize("where", ["weights", "meta"])
 def test_full_disk_during_a_checkpoint_keeps_the_previous_one(checkpoint, tmp_path, monkeypatch, where):
     run = _copy(checkpoint, tmp_path)
-    before = {p.name: p.read_bytes() for p in (run / "checkpoint").iterdir()}
+    files = lambda: {str(p.relative_to(run)): p.read_bytes() for p in (run / "checkpoint").rglob("*") if p.is_file()}
+    before = files()
     if where == "weights":
         monkeypatch.setattr("po4ao.control.po4ao.files.torch.save", _enospc)
     else:
@@ -287,7 +291,7 @@ def test_full_disk_during_a_checkpoint_keeps_the_previous_one(checkpoint, tmp_pa
     name = "weights.pt" if where == "weights" else "meta.json"
     assert code == 2 and len(err) == 1, err
     assert err[0] == f"po4ao: error: {run / 'checkpoint' / name}: cannot be written (No space left on device)", err
-    assert {p.name: p.read_bytes() for p in (run / "checkpoint").iterdir()} == before
+    assert files() == before
     assert _temporaries(tmp_path) == []
     monkeypatch.undo()
     assert read_training(run).meta["episodes_done"] == 2

@@ -34,7 +34,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", default=None)
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the training saved in DIR")
     p.add_argument("--empty-data-set", action="store_true",
-                   help="with --resume: go on although the checkpoint's data set (buffer.npz) is missing, starting "
+                   help="with --resume: go on although the checkpoint's data set (data/) is missing, starting "
                         "the data set empty (refused otherwise)")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--concurrent", action="store_true",

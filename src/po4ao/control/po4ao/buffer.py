@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import uuid
 from typing import NamedTuple
 
 import numpy as np
@@ -88,6 +89,8 @@ class EpisodeBuffer:
         self.rng = np.random.default_rng(seed)
         self._obs, self._act = _Frames(self.device), _Frames(self.device)
         self.ids: list[int] = []
+        self.uid = uuid.uuid4().hex
+        """Names this data set: a checkpoint links the files of an earlier checkpoint of the same one only."""
         self._lengths: list[int] = []
         """Per episode: its number of actions T."""
         self._start = np.zeros((0, 3), dtype=np.int64)
@@ -103,6 +106,11 @@ class EpisodeBuffer:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @property
+    def next_id(self) -> int:
+        """The id the next episode will get."""
+        return self._next_id
 
     @property
     def n_windows(self) -> int:
@@ -228,6 +236,17 @@ class EpisodeBuffer:
         """Initial states for policy optimisation, uniformly over all windows: (B, k+m, n, n)."""
         pairs = self.all_pairs()
         return self.windows(pairs[self.rng.integers(0, len(pairs), batch_size)]).state
+
+    def episode_arrays(self, eid: int) -> dict[str, np.ndarray]:
+        """Episode ``eid``'s arrays (copies), named as in :meth:`to_arrays` without the id: ``obs``, ``act``, ``val``
+        and ``boot_<member>``. What a checkpoint writes once per episode."""
+        i = self.ids.index(eid)
+        t = self._lengths[i]
+        out = {"obs": self._obs.rows(int(self._start[eid, 0]), t + 1), "act": self._act.rows(int(self._start[eid, 1]), t),
+               "val": self._val[i]}
+        for e in range(self.members):
+            out[f"boot_{e}"] = self._boot[e][i]
+        return out
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Plain arrays for saving (no pickles)."""

@@ -7,7 +7,8 @@ to its loop: the actuator grid, the controlled modes' span, the delay and the le
 a loop model that differs is refused in one line naming the field. The weights are bound to their ``meta.json``:
 ``weights.pt`` carries its own copy of the config, the loop signature and the scale they were trained with
 (``trained_on``), and a ``meta.json`` that says otherwise (edited, or another checkpoint's) is refused naming the
-field. The data set ``buffer.npz`` must hold the episodes ``meta.json`` records (:func:`check_dataset`).
+field. The data set (``data/``, one file per episode; ``buffer.npz`` before format 5) must hold the episodes
+``meta.json`` records (:func:`check_dataset`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import torch
 
 from po4ao.config import Config, ConfigError, config_from_dict
 from po4ao.control.po4ao import CheckpointError, PO4AOAgent, PolicySnapshot, load_checkpoint, save_checkpoint
-from po4ao.control.po4ao.files import find_tensor
+from po4ao.control.po4ao.files import data_name, find_tensor
 from po4ao.control.po4ao.state import PER_EPISODE, TrainingLog, TrainingState, Verified, build_learner
 from po4ao.infra.io import plain_name, printable
 from po4ao.loop import LoopModel
@@ -85,9 +86,10 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
                                                 "segment": v.segment},
             "loop_model": loop_signature(model), "generator_device": state.learner.generator.device.type,
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
-                        "episode_ids": list(state.buffer.ids)}}
+                        "episode_ids": list(state.buffer.ids), "next_id": state.buffer.next_id,
+                        "uid": state.buffer.uid}}
     tensors["trained_on"] = trained_on(meta)
-    save_checkpoint(path, tensors, meta, state.buffer.to_arrays())
+    save_checkpoint(path, tensors, meta, episodes=state.buffer)  # each episode written once (files.py)
 
 
 BOUND = ("config", "loop_model", "scale_nm", "gain", "seed", "episodes_done")
@@ -156,7 +158,7 @@ def check_dataset(saved: SavedTraining, empty: bool = False) -> None:
     if recorded is None:  # older checkpoints: every episode done was kept (up to the capacity)
         recorded = saved.meta.get("episodes_done", 0)
     if saved.data is None and recorded and not empty:
-        raise CheckpointError(f"{Path(saved.where).parent / 'buffer.npz'}: missing, and meta.json records a data set "
+        raise CheckpointError(f"{data_name(Path(saved.where).parent)}: missing, and meta.json records a data set "
                               f"of {recorded} episodes; put it back, or resume with --empty-data-set "
                               "(PO4AOController.load: empty_data_set=True) to go on with an empty one")
 
@@ -340,15 +342,20 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = No
                                   f"({str(exc).splitlines()[0][:160]})") from None
         verified = Verified(snap, int(ver["episode"]), float(ver["score"]), int(ver["segment"]))
     if saved.data is not None:
+        name = data_name(Path(saved.where).parent)
         try:
             buffer.load_arrays(saved.data, model.grid.shape)
         except KeyError as exc:
-            raise CheckpointError(f"buffer.npz lacks {exc}") from None
+            raise CheckpointError(f"{name} lacks {exc}") from None
         except ValueError as exc:
-            raise CheckpointError(f"buffer.npz: {exc}") from None
-        recorded = meta.get("dataset", {}).get("episode_ids") if isinstance(meta.get("dataset"), dict) else None
+            raise CheckpointError(f"{name}: {exc}") from None
+        found = meta.get("dataset")
+        dataset: dict[str, Any] = found if isinstance(found, dict) else {}
+        if isinstance(dataset.get("uid"), str):
+            buffer.uid = dataset["uid"]  # the same data set: the next checkpoint links these episodes' files
+        recorded = dataset.get("episode_ids")
         if recorded is not None and recorded != list(buffer.ids):
-            raise CheckpointError(f"buffer.npz: holds {len(buffer)} episodes ({str(list(buffer.ids))[:40]}), "
+            raise CheckpointError(f"{name}: holds {len(buffer)} episodes ({str(list(buffer.ids))[:40]}), "
                                   f"{saved.where} records {str(recorded)[:40]}: not this checkpoint's data set")
     done = int(meta["episodes_done"])
     log = TrainingLog.from_dict(meta["log"], done)

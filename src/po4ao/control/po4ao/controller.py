@@ -254,7 +254,7 @@ class PO4AOController(LoopController):
         """Resume a training saved by :meth:`save` on ``model`` (refused, naming the field, if the checkpoint was
         trained on another grid, another set of controlled modes or another delay). ``settings`` may replace the
         checkpoint's ``config`` (:class:`PO4AOConfig`) and ``supervisor`` sections. A checkpoint whose data set
-        (``buffer.npz``) is missing is refused unless ``empty_data_set`` (the data set then starts empty)."""
+        (``data/``) is missing is refused unless ``empty_data_set`` (the data set then starts empty)."""
         unknown = set(settings) - {"config", "supervisor"}
         if unknown:
             raise TypeError(f"load: unknown setting {min(unknown)!r}; only 'config' and 'supervisor' replace "

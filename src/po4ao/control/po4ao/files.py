@@ -1,5 +1,11 @@
 """Checkpoints: weights and optimiser states (tensors only), metadata as JSON, the data set as plain arrays.
 
+The data set is a folder, ``data/``, of one file per episode (``episode-NNNNNN.npz``: its observations, actions,
+held-out windows and each member's bootstrap sample). An episode never changes once taken, so it is written once:
+the next checkpoint of the same data set links the previous one's files (a hard link; a copy where the file system
+has none) and writes only the episodes that came since. Saved after every episode, a training writes each frame
+once rather than the whole data set again each time (format 4's ``buffer.npz``, which still loads).
+
 Written to a temporary folder and renamed into place, so a crash leaves the previous checkpoint whole, and so does
 a write that fails (a full disk): it is a :class:`~po4ao.infra.io.WriteError` naming the file.
 Loading uses ``torch.load(weights_only=True)`` and ``np.load(allow_pickle=False)``: a file carrying a
@@ -11,11 +17,12 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import shutil
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -24,17 +31,18 @@ from po4ao.errors import UserError
 from po4ao.infra.filecheck import read_npz
 from po4ao.infra.io import atomic_write_text, make_temp_dir, save_npz, write_error
 
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 """2: the policy carries its integrator base gain; the data set its held-out windows. 3: the integrator
 baseline is logged with each episode (a checkpoint's record always lines up) and a segment counts from
 its start. 4: the loop model's signature is stored, the integrator level is in the loop model's metric, the record
-has the level and the lost frames per episode, and the learner's generator is saved."""
-SUPPORTED_VERSIONS = (2, 3, 4)
+has the level and the lost frames per episode, and the learner's generator is saved. 5: the data set is a folder
+of one file per episode, each written once (``meta.json``'s ``dataset`` records its ``next_id`` and ``uid``)."""
+SUPPORTED_VERSIONS = (2, 3, 4, 5)
 """Version 2 loads too: an interrupted one's record is trimmed to line up on resume."""
 MAX_META_BYTES = 64 << 20
 MAX_DATA_BYTES = 16 << 30
 """The most a data set file may hold once read (the machine's memory is the real bound; a claim above it is a lie)."""
-WEIGHTS, META, DATA = "weights.pt", "meta.json", "buffer.npz"
+WEIGHTS, META, DATA, DATA_DIR = "weights.pt", "meta.json", "buffer.npz", "data"
 _REAL_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8, torch.int16,
                 torch.int32, torch.int64, torch.bool)
 
@@ -43,8 +51,83 @@ class CheckpointError(UserError, ValueError):
     """A checkpoint is missing, corrupt or carries something other than tensors."""
 
 
+class Episodes(Protocol):
+    """A data set as a checkpoint writes it: its episodes' ids (oldest first), each episode's arrays, and a ``uid``
+    that names this data set (the files of a checkpoint of another one are never linked)."""
+
+    uid: str
+    ids: list[int]
+
+    def episode_arrays(self, eid: int) -> dict[str, np.ndarray]: ...
+
+
+def episode_file(eid: int) -> str:
+    return f"episode-{eid:06d}.npz"
+
+
+_EPISODE_ARRAYS = re.compile(r"(obs|act|val|boot_(\d+))")
+
+
+def _write_episodes(folder: Path, previous: Path, episodes: Episodes) -> None:
+    """Each episode of ``episodes`` into ``folder``: linked from the checkpoint at ``previous`` where it holds it
+    already (the same data set), else written."""
+    folder.mkdir()
+    reuse = None
+    try:
+        old = json.loads((previous / META).read_text()).get("dataset")
+        if isinstance(old, dict) and old.get("uid") == episodes.uid and (previous / DATA_DIR).is_dir():
+            reuse = previous / DATA_DIR
+    except (OSError, ValueError, AttributeError):
+        pass  # no previous checkpoint (or one that cannot be read): every episode is written
+    for eid in episodes.ids:
+        name = episode_file(eid)
+        if reuse is not None and (reuse / name).is_file():
+            try:
+                os.link(reuse / name, folder / name)
+                continue
+            except OSError:  # a file system without hard links
+                shutil.copyfile(reuse / name, folder / name)
+                continue
+        save_npz(folder / name, episodes.episode_arrays(eid), compressed=False)
+
+
+def _read_episodes(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The data set folder of the checkpoint at ``path`` as one mapping (what ``EpisodeBuffer.load_arrays`` takes):
+    the episodes ``meta.json`` records, each file checked before it is read."""
+    where = path / META
+    dataset = meta.get("dataset")
+    ids = dataset.get("episode_ids") if isinstance(dataset, dict) else None
+    next_id = dataset.get("next_id") if isinstance(dataset, dict) else None
+    if not (isinstance(ids, list) and all(type(i) is int and 0 <= i < 10**9 for i in ids)):
+        raise CheckpointError(f"{where}: dataset.episode_ids: must be a list of episode numbers")
+    if type(next_id) is not int or not 0 <= next_id <= 10**9:
+        raise CheckpointError(f"{where}: dataset.next_id: must be an integer in [0, 1e9]")
+    count = dataset.get("episodes") if isinstance(dataset, dict) else None
+    if count is not None and count != len(ids):
+        raise CheckpointError(f"{where}: dataset.episode_ids: lists {len(ids)} episodes, dataset.episodes records "
+                              f"{str(count)[:20]}")
+    data: dict[str, np.ndarray] = {"ids": np.asarray(ids, dtype=np.int64), "next_id": np.asarray(next_id)}
+    left = MAX_DATA_BYTES
+    for eid in ids:
+        f = path / DATA_DIR / episode_file(eid)
+        if not f.is_file():
+            raise CheckpointError(f"{f}: missing (meta.json records episode {eid} in the data set)")
+        arrays = read_npz(f, CheckpointError, max_bytes=left, what="data set episode")
+        for key, value in arrays.items():
+            match = _EPISODE_ARRAYS.fullmatch(key)
+            if match is None:
+                raise CheckpointError(f"{f}: {key}: not an array of an episode (obs, act, val, boot_N)")
+            member = match.group(2)
+            data[f"boot_{eid}_{member}" if member is not None else f"{key}_{eid}"] = value
+            left -= value.nbytes
+    return data
+
+
 def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, Any],
-                    data: dict[str, np.ndarray] | None = None) -> Path:
+                    data: dict[str, np.ndarray] | None = None, episodes: Episodes | None = None) -> Path:
+    """Write a checkpoint to ``path`` (a folder, replaced whole): ``tensors`` in ``weights.pt``, ``meta`` in
+    ``meta.json``, and the data set: ``episodes`` into ``data/`` (each episode once, see the module), or ``data``
+    (plain arrays) into ``buffer.npz``."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -57,7 +140,10 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
     try:
         with open(tmp / WEIGHTS, "wb") as f:  # a file object: a failed write is an OSError (torch's own writer
             torch.save(tensors, f)  # raises a RuntimeError without the reason)
-        if data is not None:
+        if episodes is not None:
+            name = DATA_DIR
+            _write_episodes(tmp / DATA_DIR, path, episodes)
+        elif data is not None:
             name = DATA
             save_npz(tmp / DATA, data, compressed=False)
         # meta.json last: a folder with it is complete (recover_checkpoint relies on that)
@@ -159,9 +245,17 @@ def load_checkpoint(path: str | Path, with_data: bool = True) -> tuple[dict[str,
     if odd:
         raise CheckpointError(f"{path / WEIGHTS}: {odd}")
     data = None
-    if with_data and (path / DATA).is_file():
+    if with_data and (path / DATA_DIR).is_dir():
+        data = _read_episodes(path, meta)
+    elif with_data and (path / DATA).is_file():
         data = read_npz(path / DATA, CheckpointError, max_bytes=MAX_DATA_BYTES, what="data set")
     return tensors, meta, data
+
+
+def data_name(folder: str | Path) -> str:
+    """What the data set of the checkpoint ``folder`` is called in a message: its folder, or the older file."""
+    folder = Path(folder)
+    return f"{folder / DATA_DIR}/" if (folder / DATA_DIR).is_dir() or not (folder / DATA).is_file() else str(folder / DATA)
 
 
 def _odd_tensor(obj: Any) -> str | None:
