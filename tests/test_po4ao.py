@@ -447,8 +447,9 @@ class _Episodes:
     """A data set as a checkpoint writes it (:class:`po4ao.control.po4ao.files.Episodes`), counting the episodes
     it is asked to serialise."""
 
-    def __init__(self, uid, episodes):
-        self.uid, self.ids, self._episodes, self.asked = uid, list(episodes), episodes, []
+    def __init__(self, episodes, saved_files=None):
+        self.ids, self._episodes, self.asked = list(episodes), episodes, []
+        self.saved_files = {} if saved_files is None else saved_files
 
     def episode_arrays(self, eid):
         self.asked.append(eid)
@@ -457,24 +458,36 @@ class _Episodes:
                 "val": np.zeros(0, np.int64), "boot_0": np.zeros((0, 2), np.int64)}
 
 
-def test_a_checkpoint_writes_each_episode_once_and_only_into_its_own_data_set(tmp_path):
-    """Saved after every episode, a training writes each episode's file once: the next checkpoint links the earlier
-    files (the same inode) and serialises only the new episode. Another data set saved to the same folder (another
-    training) links nothing of it."""
+def test_a_checkpoint_writes_each_episode_once_and_only_its_own_files(tmp_path):
+    """Saved after every episode, a training writes each episode's file once: the next checkpoint links the files its
+    last one wrote (the same inode) and serialises only the new episode. Another data set saved to the same folder
+    (another run) links nothing; a file changed on disk since it was written is written again from memory."""
     ck = tmp_path / "ck"
 
     def save(episodes):
-        meta = {"dataset": {"episode_ids": episodes.ids, "next_id": max(episodes.ids) + 1, "uid": episodes.uid,
+        meta = {"dataset": {"episode_ids": episodes.ids, "next_id": max(episodes.ids) + 1,
                             "episodes": len(episodes.ids)}}
         save_checkpoint(ck, {"policy": {}}, meta, episodes=episodes)
         return episodes.asked
 
+    def grow(episodes, more):  # the same data set, an episode later (its record of the files goes on)
+        return _Episodes({**{e: episodes._episodes[e] for e in episodes.ids}, **more}, episodes.saved_files)
+
     first = ck / "data" / "episode-000000.npz"
-    assert save(_Episodes("a", {0: 1.0})) == [0]
+    a = _Episodes({0: 1.0})
+    assert save(a) == [0]
     inode = first.stat().st_ino
-    assert save(_Episodes("a", {0: 1.0, 1: 2.0})) == [1]
-    assert first.stat().st_ino == inode
-    assert save(_Episodes("a", {1: 2.0, 2: 3.0})) == [2] and not first.exists()  # an evicted episode goes
-    assert save(_Episodes("b", {1: 5.0, 2: 6.0})) == [1, 2]  # another data set: nothing linked
+    a = grow(a, {1: 2.0})
+    assert save(a) == [1] and first.stat().st_ino == inode
+    a = _Episodes({1: 2.0, 2: 3.0}, a.saved_files)  # the oldest evicted
+    assert save(a) == [2] and not first.exists()
+    assert save(_Episodes({1: 5.0, 2: 6.0})) == [1, 2]  # another run's data set: nothing linked
     data = load_checkpoint(ck)[2]
     assert data["ids"].tolist() == [1, 2] and data["obs_1"][0, 0, 0] == 5.0 and data["act_2"][0, 0, 0] == 6.0
+    b = _Episodes({1: 5.0, 2: 6.0, 3: 7.0}, a.saved_files)  # a's record: its files were replaced since
+    assert save(b) == [1, 2, 3]
+    c = grow(b, {4: 8.0})
+    damaged = ck / "data" / "episode-000001.npz"
+    damaged.write_bytes(b"not an npz")  # damaged on disk after its save: written again from memory
+    assert save(c) == [1, 4]
+    assert load_checkpoint(ck)[2]["obs_1"][0, 0, 0] == 5.0

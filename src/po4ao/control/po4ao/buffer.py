@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import uuid
 from typing import NamedTuple
 
 import numpy as np
@@ -89,8 +88,10 @@ class EpisodeBuffer:
         self.rng = np.random.default_rng(seed)
         self._obs, self._act = _Frames(self.device), _Frames(self.device)
         self.ids: list[int] = []
-        self.uid = uuid.uuid4().hex
-        """Names this data set: a checkpoint links the files of an earlier checkpoint of the same one only."""
+        self.saved_files: dict[int, tuple[int, int, int]] = {}
+        """The episode files this data set's last checkpoint wrote (episode id -> inode, size, modification time): the
+        next checkpoint links those, unchanged, and writes the rest (:func:`po4ao.control.po4ao.files.save_checkpoint`).
+        In memory only: a data set read back from a checkpoint writes each of its episodes once more at its first."""
         self._lengths: list[int] = []
         """Per episode: its number of actions T."""
         self._start = np.zeros((0, 3), dtype=np.int64)
@@ -269,6 +270,9 @@ class EpisodeBuffer:
         next_id = np.asarray(data["next_id"])
         if next_id.shape != () or next_id.dtype.kind not in "iu" or (len(ids) and int(next_id) <= ids.max()):
             raise ValueError("next_id: must be an integer above every id")
+        if int(next_id) > (int(ids.max()) + 1 if len(ids) else 0) + 10**6:
+            raise ValueError(f"next_id: {int(next_id)} is far beyond the last episode's id (an index of that size would "
+                             "be allocated)")
         obs_l, act_l, val_l = [], [], []
         boot_l: list[list[np.ndarray]] = [[] for _ in range(self.members)]
         for eid in ids.tolist():

@@ -86,8 +86,7 @@ def write_checkpoint(state: TrainingState, path: Path, model: LoopModel, config:
                                                 "segment": v.segment},
             "loop_model": loop_signature(model), "generator_device": state.learner.generator.device.type,
             "dataset": {"episodes": len(state.buffer), "windows": state.buffer.n_windows,
-                        "episode_ids": list(state.buffer.ids), "next_id": state.buffer.next_id,
-                        "uid": state.buffer.uid}}
+                        "episode_ids": list(state.buffer.ids), "next_id": state.buffer.next_id}}
     tensors["trained_on"] = trained_on(meta)
     save_checkpoint(path, tensors, meta, episodes=state.buffer)  # each episode written once (files.py)
 
@@ -351,8 +350,6 @@ def resume_state(saved: SavedTraining, model: LoopModel, device: str | None = No
             raise CheckpointError(f"{name}: {exc}") from None
         found = meta.get("dataset")
         dataset: dict[str, Any] = found if isinstance(found, dict) else {}
-        if isinstance(dataset.get("uid"), str):
-            buffer.uid = dataset["uid"]  # the same data set: the next checkpoint links these episodes' files
         recorded = dataset.get("episode_ids")
         if recorded is not None and recorded != list(buffer.ids):
             raise CheckpointError(f"{name}: holds {len(buffer)} episodes ({str(list(buffer.ids))[:40]}), "

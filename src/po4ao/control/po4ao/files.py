@@ -2,8 +2,8 @@
 
 The data set is a folder, ``data/``, of one file per episode (``episode-NNNNNN.npz``: its observations, actions,
 held-out windows and each member's bootstrap sample). An episode never changes once taken, so it is written once:
-the next checkpoint of the same data set links the previous one's files (a hard link; a copy where the file system
-has none) and writes only the episodes that came since. Saved after every episode, a training writes each frame
+the next checkpoint of the same data set links the files its last one wrote (a hard link; a copy where the file
+system has none), where they are unchanged, and writes only the episodes that came since. Saved after every episode, a training writes each frame
 once rather than the whole data set again each time (format 4's ``buffer.npz``, which still loads).
 
 Written to a temporary folder and renamed into place, so a crash leaves the previous checkpoint whole, and so does
@@ -36,7 +36,7 @@ FORMAT_VERSION = 5
 baseline is logged with each episode (a checkpoint's record always lines up) and a segment counts from
 its start. 4: the loop model's signature is stored, the integrator level is in the loop model's metric, the record
 has the level and the lost frames per episode, and the learner's generator is saved. 5: the data set is a folder
-of one file per episode, each written once (``meta.json``'s ``dataset`` records its ``next_id`` and ``uid``)."""
+of one file per episode, each written once (``meta.json``'s ``dataset`` records its ``next_id``)."""
 SUPPORTED_VERSIONS = (2, 3, 4, 5)
 """Version 2 loads too: an interrupted one's record is trimmed to line up on resume."""
 MAX_META_BYTES = 64 << 20
@@ -52,11 +52,12 @@ class CheckpointError(UserError, ValueError):
 
 
 class Episodes(Protocol):
-    """A data set as a checkpoint writes it: its episodes' ids (oldest first), each episode's arrays, and a ``uid``
-    that names this data set (the files of a checkpoint of another one are never linked)."""
+    """A data set as a checkpoint writes it: its episodes' ids (oldest first), each episode's arrays, and the files
+    this data set's own last checkpoint wrote (``saved_files``: episode id -> the file's inode, size and modification
+    time; kept in memory, and updated by each save)."""
 
-    uid: str
     ids: list[int]
+    saved_files: dict[int, tuple[int, int, int]]
 
     def episode_arrays(self, eid: int) -> dict[str, np.ndarray]: ...
 
@@ -68,27 +69,37 @@ def episode_file(eid: int) -> str:
 _EPISODE_ARRAYS = re.compile(r"(obs|act|val|boot_(\d+))")
 
 
-def _write_episodes(folder: Path, previous: Path, episodes: Episodes) -> None:
-    """Each episode of ``episodes`` into ``folder``: linked from the checkpoint at ``previous`` where it holds it
-    already (the same data set), else written."""
-    folder.mkdir()
-    reuse = None
+def _stamp(path: Path) -> tuple[int, int, int] | None:
     try:
-        old = json.loads((previous / META).read_text()).get("dataset")
-        if isinstance(old, dict) and old.get("uid") == episodes.uid and (previous / DATA_DIR).is_dir():
-            reuse = previous / DATA_DIR
-    except (OSError, ValueError, AttributeError):
-        pass  # no previous checkpoint (or one that cannot be read): every episode is written
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _write_episodes(folder: Path, previous: Path, episodes: Episodes, at: list[str]) -> dict[int, tuple[int, int, int]]:
+    """Each episode of ``episodes`` into ``folder``: linked from the checkpoint at ``previous`` where that holds the
+    very file this data set's last save wrote (the same inode, size and modification time: not another run's file
+    at the same path, nor one changed since), else written from memory. Returns the new files' stamps; ``at[0]``
+    names the file in hand (for a write error's message)."""
+    folder.mkdir()
+    stamps: dict[int, tuple[int, int, int]] = {}
     for eid in episodes.ids:
         name = episode_file(eid)
-        if reuse is not None and (reuse / name).is_file():
+        at[0] = f"{DATA_DIR}/{name}"
+        old = previous / DATA_DIR / name
+        known = episodes.saved_files.get(eid)
+        if known is not None and _stamp(old) == known:
             try:
-                os.link(reuse / name, folder / name)
-                continue
+                os.link(old, folder / name)
             except OSError:  # a file system without hard links
-                shutil.copyfile(reuse / name, folder / name)
-                continue
-        save_npz(folder / name, episodes.episode_arrays(eid), compressed=False)
+                shutil.copy2(old, folder / name)
+        else:
+            save_npz(folder / name, episodes.episode_arrays(eid), compressed=False)
+        stamp = _stamp(folder / name)
+        if stamp is not None:
+            stamps[eid] = stamp
+    return stamps
 
 
 def _read_episodes(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -98,10 +109,10 @@ def _read_episodes(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
     dataset = meta.get("dataset")
     ids = dataset.get("episode_ids") if isinstance(dataset, dict) else None
     next_id = dataset.get("next_id") if isinstance(dataset, dict) else None
-    if not (isinstance(ids, list) and all(type(i) is int and 0 <= i < 10**9 for i in ids)):
-        raise CheckpointError(f"{where}: dataset.episode_ids: must be a list of episode numbers")
-    if type(next_id) is not int or not 0 <= next_id <= 10**9:
-        raise CheckpointError(f"{where}: dataset.next_id: must be an integer in [0, 1e9]")
+    if not (isinstance(ids, list) and all(type(i) is int and 0 <= i < 10**7 for i in ids)):
+        raise CheckpointError(f"{where}: dataset.episode_ids: must be a list of episode numbers (below 1e7)")
+    if type(next_id) is not int or not 0 <= next_id <= 10**7:
+        raise CheckpointError(f"{where}: dataset.next_id: must be an integer in [0, 1e7]")
     count = dataset.get("episodes") if isinstance(dataset, dict) else None
     if count is not None and count != len(ids):
         raise CheckpointError(f"{where}: dataset.episode_ids: lists {len(ids)} episodes, dataset.episodes records "
@@ -140,9 +151,14 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
     try:
         with open(tmp / WEIGHTS, "wb") as f:  # a file object: a failed write is an OSError (torch's own writer
             torch.save(tensors, f)  # raises a RuntimeError without the reason)
+        stamps = None
         if episodes is not None:
+            at = [DATA_DIR]
             name = DATA_DIR
-            _write_episodes(tmp / DATA_DIR, path, episodes)
+            try:
+                stamps = _write_episodes(tmp / DATA_DIR, path, episodes, at)
+            finally:
+                name = at[0]
         elif data is not None:
             name = DATA
             save_npz(tmp / DATA, data, compressed=False)
@@ -157,6 +173,8 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Any], meta: dict[str, A
             os.replace(path, old)
         fault("checkpoint-swap")  # between the two renames: only the hidden folders hold a checkpoint
         os.replace(tmp, path)
+        if stamps is not None and episodes is not None:
+            episodes.saved_files = stamps  # the files now in place, which the next save may link
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException as exc:
