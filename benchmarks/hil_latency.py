@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--gain", nargs="*", default=["small=0.897"], metavar="PRESET=G")
     ap.add_argument("--out", default="hil_latency.json")
     ap.add_argument("--realtime", action="store_true", help="every case with `hil --realtime` (pinned, SCHED_FIFO)")
+    ap.add_argument("--realtime-cpus", default=None, metavar="BENCH,CONTROLLER",
+                    help="with --realtime: `hil --realtime-cpus` (e.g. 0,0 with --set runtime.learner_cpus=[1])")
     ap.add_argument("--emulation-frames", type=int, default=None,
                     help="emulated cases: the turbulence series' length (a longer run plays it back and forth)")
     ap.add_argument("--step", default=None, help="the npz step of the po4ao-step cases (benchmarks/emulated_validation.py --export-step)")
@@ -62,7 +64,8 @@ def main() -> None:
         preset, controller, rate, *rest = case.split(":")
         frames = int(rest[0]) if rest and rest[0] else args.frames
         emulated = "emulated" in rest[1:]
-        extra = (["--emulated"] if emulated else []) + (["--realtime"] if args.realtime else [])
+        extra = (["--emulated"] if emulated else []) + (["--realtime"] if args.realtime else []) \
+            + (["--realtime-cpus", args.realtime_cpus] if args.realtime_cpus else [])
         if emulated and args.emulation_frames:
             extra += ["--emulation-frames", str(args.emulation_frames)]
         if controller == "po4ao-step":  # the exported npz step under its supervisor: no torch in the controller

@@ -97,6 +97,19 @@ def test_cpu_without_realtime_is_one_line(capsys):
     assert "--cpu: only with --realtime" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, needle", [(["--realtime-cpus", "0"], "--realtime-cpus: two CPU numbers"),
+                                          (["--realtime-cpus", "0,4096"], "--realtime-cpus: two CPU numbers"),
+                                          (["--set", "runtime.learner_cpus=[1,1]"], "runtime.learner_cpus: must be")])
+def test_the_cores_of_the_loop_and_of_its_learner_are_checked_by_name(capsys, argv, needle):
+    """``hil --realtime-cpus BENCH,CONTROLLER`` and ``runtime.learner_cpus``: a wrong one is one line naming it,
+    before anything starts."""
+    from po4ao.cli import main
+
+    assert main(["hil", "--preset", "tiny", "--realtime", "--frames", "10", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+
+
 def test_a_learner_behind_the_loop_trains_one_round_on_every_episode_that_came(prefix, tiny_cfg, tiny_env, tmp_path):
     """Four episodes are in the ring before the learner's first look (a round takes seconds on a CPU, an episode
     half a second at 1 kHz): it keeps each (one file each), then trains one round on them all, the hand-over round,

@@ -30,12 +30,13 @@ def test_the_streamed_loop_learns_beside_a_torch_free_frame(tmp_path):
 
     out = tmp_path / "hil"
     assert main(["hil", "--preset", "tiny", "--quiet", "--controller", "po4ao", "--numpy-frame", "--frames", "4000",
-                 "--out", str(out), "--timeout", "600", *SHORT]) == 0
+                 "--out", str(out), "--timeout", "600", *SHORT, "--set", "runtime.learner_cpus=[0]"]) == 0
     r = json.loads((out / "hil.json").read_text())
     assert r["torch_in_controller"] is False
     learner = r["learner"]
     rep = learner["report"]
     assert learner["exit_code"] == 0 and rep["frames_lost"] == 0 and rep["episodes_trained"] >= 2, rep
+    assert rep["cpus"] == [0], rep["cpus"]  # runtime.learner_cpus: on the cores the loop leaves it
     data = sorted((out / "control" / "learner" / "data").glob("episode-*.npz"))
     assert len(data) == rep["episodes_kept"] >= rep["episodes_trained"]  # one file an episode, each written once
     ep = np.load(data[0])

@@ -211,6 +211,10 @@ def add_realtime(p: argparse.ArgumentParser, hil: bool = False) -> None:
                          "report, and ignored)"))
     if not hil:
         p.add_argument("--cpu", type=int, default=None, help="with --realtime: pin this process to this CPU")
+    else:
+        p.add_argument("--realtime-cpus", default="0,1", metavar="BENCH,CONTROLLER",
+                       help=("with --realtime: the CPUs the bench and the controller are pinned to (default 0,1; the "
+                             "same one for both leaves the other cores to a learner: runtime.learner_cpus)"))
 
 
 def scheduling(args: argparse.Namespace) -> str:

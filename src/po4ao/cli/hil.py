@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -45,11 +46,22 @@ def add_parser(sub: Any) -> None:
                                                "runs/{preset}__hil-{controller}__{seed}__{time})")
 
 
+def realtime_cpus(text: str) -> tuple[int, int]:
+    """``--realtime-cpus BENCH,CONTROLLER`` as two CPU numbers (one message naming the option if not)."""
+    parts = text.split(",")
+    n = os.cpu_count() or 1
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) < n for p in parts):
+        raise CLIError(f"--realtime-cpus: two CPU numbers below {n} (this machine's), as BENCH,CONTROLLER; got "
+                       f"{text[:40]!r}")
+    return int(parts[0]), int(parts[1])
+
+
 def run(args: argparse.Namespace) -> int:
     from po4ao.rtc.session import run_hil
 
     cfg = load_cfg(args, torch=False)  # it only starts the two processes
     gain = check_rate_and_gain(args, cfg)
+    cpus = realtime_cpus(args.realtime_cpus)
     preflight(cfg, args.cache_dir)
     if args.telemetry:
         need_aotpy()
@@ -67,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                          Path(args.checkpoint).resolve() if args.checkpoint else None, args.timeout,
                          log=say(args.quiet), telemetry=args.telemetry, emulated=args.emulated,
                          step=Path(args.step).resolve() if args.step else None, numpy_frame=args.numpy_frame,
-                         emulation_frames=args.emulation_frames, realtime=args.realtime)
+                         emulation_frames=args.emulation_frames, realtime=args.realtime, realtime_cpus=cpus)
     print_timing(report)
     c = report["controller_compute_ms"]
     if c:

@@ -34,6 +34,12 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_on_sigterm()
     ordinary()  # started by a real-time controller: not its scheduler, nor its CPU
     cfg = load_cfg(args, torch=False)
+    if cfg.runtime.learner_cpus:
+        try:
+            os.sched_setaffinity(0, set(cfg.runtime.learner_cpus))  # the cores the loop leaves it
+        except (OSError, AttributeError, ValueError) as exc:
+            raise CLIError(f"runtime.learner_cpus: {list(cfg.runtime.learner_cpus)} cannot be used here ({exc})") \
+                from None
     os.nice(cfg.runtime.learner_nice)  # the bench and the controller first, on the cores it shares with them
     import torch
 

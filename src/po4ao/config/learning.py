@@ -123,6 +123,9 @@ class RuntimeConfig:
     learner_nice: int = bounded(19, low=0, high=19)
     """The niceness of the streamed loop's learner process (``po4ao control --numpy-frame``): 19, the lowest
     priority, lets the bench and the controller run first on cores the learner shares with them."""
+    learner_cpus: tuple[int, ...] = ()
+    """The CPUs the streamed loop's learner process may run on (empty: every CPU). Give it cores the loop does not
+    use (``po4ao hil --realtime-cpus``), so that its training never shares a core with the frame."""
     time_scale: float = bounded(1.0, low=0.01, high=1e4)
     """A simulated loop only (``concurrent``): its clock runs this many times slower than the loop's frame rate
     while charging the learner's time (2: a second of training costs half ``loop.frame_rate_hz`` frames)."""
@@ -135,6 +138,8 @@ class RuntimeConfig:
             _check(isinstance(value, str) and re.fullmatch(r"auto|cpu|cuda(:\d{1,2})?" + extra, value) is not None,
                    f"runtime.{name}", f"must be auto, cpu, cuda or cuda:N{', same' if extra else ''}; got {value!r:.40}")
         _check(isinstance(self.concurrent, bool), "runtime.concurrent", "must be true or false")
+        _check(all(type(c) is int and 0 <= c < 4096 for c in self.learner_cpus) and len(set(self.learner_cpus))
+               == len(self.learner_cpus), "runtime.learner_cpus", "must be distinct CPU numbers in [0, 4096)")
 
 
 @dataclass(frozen=True)

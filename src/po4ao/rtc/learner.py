@@ -201,6 +201,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
         report = {"episodes_kept": episodes, "episodes_trained": trained, "rounds_trained": len(rounds),
                   "episodes_dropped": cutter.dropped, "frames_lost": reader.lost, "frames_read": reader.next,
                   "rounds": rounds, "published": published, "ended": ended,
+                  "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
                   "round_seconds_median": float(np.median([r["seconds"] for r in rounds])) if rounds else None}
         atomic_write_text(out / "learner_report.json", json.dumps(report, indent=1, default=float) + "\n")
         return report

@@ -295,7 +295,8 @@ def die_with_parent() -> None:
 def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float, seed: int, gain: float, out: Path,
             checkpoint: Path | None = None, timeout_s: float = 600.0, log: Callable[[str], None] = print,
             telemetry: bool = False, emulated: bool = False, step: Path | None = None,
-            numpy_frame: bool = False, emulation_frames: int | None = None, realtime: bool = False) -> dict[str, Any]:
+            numpy_frame: bool = False, emulation_frames: int | None = None, realtime: bool = False,
+            realtime_cpus: tuple[int, int] = (0, 1)) -> dict[str, Any]:
     """Start ``po4ao serve-bench`` and ``po4ao control`` as two processes (one BLAS and one torch thread each) on
     the streams of a fresh prefix, wait for both, and write ``out/hil.json`` from their reports. ``common``: the
     configuration arguments both get (``--preset``, ``--set``, ...)."""
@@ -311,7 +312,7 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
                                   *(["--telemetry", str(bench_dir / "telemetry_aot.fits")] if telemetry else []),
                                   *(["--emulated"] if emulated else []),
                                   *(["--emulation-frames", str(emulation_frames)] if emulation_frames else []),
-                                  *(["--realtime", "--cpu", "0"] if realtime else [])],
+                                  *(["--realtime", "--cpu", str(realtime_cpus[0])] if realtime else [])],
                                  stdout=blog, stderr=subprocess.STDOUT, env=env)
         ctl: subprocess.Popen[bytes] | None = None
         try:
@@ -329,7 +330,8 @@ def run_hil(common: Sequence[str], controller: str, frames: int, rate_hz: float,
                                     *(["--checkpoint", str(checkpoint)] if checkpoint else []),
                                     *(["--step", str(step)] if step else []),
                                     *(["--numpy-frame"] if numpy_frame else []),
-                                    *(["--realtime", "--cpu", str(1 % (os.cpu_count() or 1))] if realtime else [])],
+                                    *(["--realtime", "--cpu", str(realtime_cpus[1] % (os.cpu_count() or 1))]
+                                      if realtime else [])],
                                    stdout=clog, stderr=subprocess.STDOUT, env=env)
             # both polled (so a dead one is reaped at once, and the other sees it gone); a failed controller stops
             # the bench
