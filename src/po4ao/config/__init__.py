@@ -28,6 +28,7 @@ from po4ao.config.schema import (
     SupervisorConfig,
     TelescopeConfig,
     ThreadsConfig,
+    VibrationConfig,
     WFSConfig,
 )
 
@@ -49,6 +50,7 @@ __all__ = [
     "SupervisorConfig",
     "TelescopeConfig",
     "ThreadsConfig",
+    "VibrationConfig",
     "WFSConfig",
     "changed_config",
     "config_from_dict",

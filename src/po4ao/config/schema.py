@@ -20,6 +20,7 @@ from po4ao.config.bench import (
     MisregistrationConfig,
     ScienceConfig,
     TelescopeConfig,
+    VibrationConfig,
     WFSConfig,
 )
 from po4ao.config.bounds import (
@@ -41,7 +42,7 @@ from po4ao.config.peers import EOFConfig, EvalConfig, ModalIntegratorConfig, Thr
 __all__ = ["MAX_LAYERS", "MIN_GAIN", "MIN_RATE", "MIN_SHARE", "NON_MODULATED_SEPARATION", "AtmosphereConfig", "Bounds",
            "Config", "ConfigError", "DMConfig", "EOFConfig", "EvalConfig", "LoopConfig", "MisregistrationConfig",
            "ModalIntegratorConfig", "PO4AOConfig", "RuntimeConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig",
-           "ThreadsConfig", "WFSConfig", "_check", "_finite", "_within", "bounded", "check_memory",
+           "ThreadsConfig", "VibrationConfig", "WFSConfig", "_check", "_finite", "_within", "bounded", "check_memory",
            "estimated_memory_bytes"]
 
 
@@ -56,6 +57,7 @@ class Config:
     preset: str = "small"
     telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
     atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    vibrations: VibrationConfig = field(default_factory=VibrationConfig)
     dm: DMConfig = field(default_factory=DMConfig)
     wfs: WFSConfig = field(default_factory=WFSConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
@@ -73,6 +75,10 @@ class Config:
         _check(isinstance(self.preset, str) and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", self.preset) is not None
                and ".." not in self.preset, "preset",
                f"must be a plain name (letters, digits, '_', '-', '.'; 64 at most), got {ascii(self.preset)[:70]}")
+        nyquist = self.loop.frame_rate_hz / 2
+        _check(all(f < nyquist for f in self.vibrations.frequencies_hz), "vibrations.frequencies_hz",
+               f"must be below half the frame rate ({nyquist:g} Hz: loop.frame_rate_hz / 2), got "
+               f"{self.vibrations.frequencies_hz}")
         # Cross-section checks: the DM grid must cover the pupil.
         dm_extent = (self.dm.actuators_across - 1) * self.dm.pitch_m
         _check(self.po4ao.dynamics_input != "pol" or self.loop.delay_frames <= self.po4ao.history_act,

@@ -322,7 +322,10 @@ PHYSICS = ("telescope", "atmosphere", "dm", "wfs", "loop")
 
 def physics(cfg: Any) -> dict[str, Any]:
     """The sections of ``cfg`` that make the bench and its turbulence (the emulation's cache key)."""
-    return {k: v for k, v in cfg.to_dict().items() if k in PHYSICS}
+    parts = {k: v for k, v in cfg.to_dict().items() if k in PHYSICS}
+    if cfg.vibrations.modes:  # (only then: an emulation recorded without vibrations keeps its key)
+        parts["vibrations"] = cfg.to_dict()["vibrations"]
+    return parts
 
 
 def _key(parts: dict[str, Any]) -> str:

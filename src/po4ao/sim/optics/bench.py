@@ -17,6 +17,7 @@ from po4ao.sim.optics.atmosphere import Atmosphere
 from po4ao.sim.optics.dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
 from po4ao.sim.optics.pupil import make_pupil
 from po4ao.sim.optics.science import ScienceCamera, ScienceFrame
+from po4ao.sim.optics.vibrations import Vibrations
 from po4ao.sim.optics.wfs import WavefrontSensor, make_sensor
 
 
@@ -41,6 +42,8 @@ class Bench:
         self.wfs: WavefrontSensor = make_sensor(cfg.wfs, self.pupil, lambda: self.fit)
         self._bootstrap_wfs: WavefrontSensor | None = None
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
+        self.vibrations = (Vibrations(cfg.vibrations, self.pupil, cfg.telescope.diameter_m, cfg.loop.frame_rate_hz, seed)
+                           if cfg.vibrations.modes else None)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
         self._mask = self.pupil.mask
@@ -60,16 +63,23 @@ class Bench:
 
     def reset(self, seed: int) -> None:
         self.atmosphere.reset(seed)
+        if self.vibrations is not None:
+            self.vibrations.reset(seed)
 
     def evolve_until(self, t: float) -> None:
         self.atmosphere.evolve_until(t)
+        if self.vibrations is not None:
+            self.vibrations.evolve_until(t)
 
     def turbulence_opd(self) -> np.ndarray:
         """The disturbance's optical path on the pupil grid (m): the phase screens themselves, or with
         ``atmosphere.injection = dm`` their least-squares fit played as a shape of the operating mirror, less
         its piston command (a bench plays piston-free screens; the mirror's piston is not a flat path, so
-        left in, it would add a shape no controller is meant to correct)."""
+        left in, it would add a shape no controller is meant to correct). The telescope's vibrations
+        (``vibrations``) are part of it."""
         opd = self.atmosphere.opd()
+        if self.vibrations is not None:
+            opd = opd + self.vibrations.opd()
         if self.cfg.atmosphere.injection == "dm":
             if self._piston is None:
                 p = self.fit(np.ones(self.pupil.grid.size)).astype(np.float64)
