@@ -64,6 +64,18 @@ def _learner_pid(prefix: str, timeout: float = 120) -> int:
     raise AssertionError("no learner process")
 
 
+def _published(where):
+    """Whether the learner's record (written after each round, once its version is out) lists a version: killed
+    after it, the learner leaves that record (killed between the version and the record, it would leave none)."""
+    for report in where.glob(".ctl.tmp-*/learner/learner_report.json"):
+        try:
+            if json.loads(report.read_text()).get("published"):
+                return True
+        except (OSError, ValueError):  # (written atomically; a read as it is replaced may fail: look again)
+            pass
+    return False
+
+
 def test_a_killed_learner_leaves_the_loop_on_its_last_version(tmp_path):
     prefix = f"po4ao-test-{uuid.uuid4().hex[:10]}"
     bench = subprocess.Popen([sys.executable, "-m", "po4ao", "serve-bench", "--preset", "tiny", "--quiet", "--streams",
@@ -80,7 +92,7 @@ def test_a_killed_learner_leaves_the_loop_on_its_last_version(tmp_path):
     try:
         pid = _learner_pid(prefix)
         deadline = time.monotonic() + 300
-        while not list(tmp_path.glob(".ctl.tmp-*/learner/versions/latest.json")):  # its first version is out
+        while not _published(tmp_path):  # its first version is out, and its record says so
             assert ctl.poll() is None and time.monotonic() < deadline, ctl.stdout.read()
             time.sleep(0.05)
         os.kill(pid, signal.SIGKILL)
