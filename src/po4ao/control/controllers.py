@@ -22,7 +22,8 @@ from po4ao.control.modal import ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator
 from po4ao.errors import UserError
 from po4ao.loop import CommandStage, LoopModel
-from po4ao.loop.command import all_finite, writable_index
+from po4ao.loop.command import all_finite
+from po4ao.loop.grid import Gather
 
 
 class SignalError(UserError, ValueError):
@@ -61,9 +62,8 @@ class LoopController:
         self._signals32: np.ndarray | None = None
         self._image = np.zeros(model.grid.shape, dtype=np.float32)
         """The law's input (the observation's image, zero off the actuators), the frame's: valid until the next."""
-        self._taken: dict[np.dtype, np.ndarray] = {}
         self._increment = np.zeros(n)
-        self._index = writable_index(model.grid)
+        self._gather = Gather(model.grid)
 
     @property
     def command(self) -> np.ndarray:
@@ -122,12 +122,7 @@ class LoopController:
         grid = self.model.grid
         if action.shape != grid.shape:
             return grid.to_vector(np.asarray(action, dtype=np.float64))  # (to_vector says what is wrong)
-        taken = self._taken.get(action.dtype)
-        if taken is None:
-            taken = self._taken[action.dtype] = np.zeros(grid.n_active, action.dtype)
-        np.take(action.reshape(-1), self._index, out=taken, mode="wrap")
-        np.copyto(self._increment, taken)
-        return self._increment
+        return self._gather.vector(action, self._increment)
 
     def observe_signals(self, signals: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The observation (n_act,) of one frame's ``signals``, checked (length, finite), read with the recapture
@@ -167,7 +162,7 @@ class LoopController:
                               "nothing sent")
         self.observation = o
         grid = self.model.grid
-        np.put(self._image, self._index, o)  # (the image's other pixels stay zero)
+        self._gather.image(o, self._image)  # (the image's other pixels stay zero)
         self.action = action = self.law.act(self._image)
         increment = self._increment_of(np.asarray(action))
         if not all_finite(increment):

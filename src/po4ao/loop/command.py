@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 
-from po4ao.loop.grid import ActuatorGrid
 from po4ao.loop.model import LoopModel
 
 
@@ -27,12 +26,6 @@ def square_sum(a: np.ndarray, scratch: np.ndarray | None = None) -> float:
     if scratch is None:
         return float(np.sum(np.square(a)))
     return float(np.sum(np.square(a, out=scratch)))
-
-
-def writable_index(grid: ActuatorGrid) -> np.ndarray:
-    """The grid's actuator index as a writable ``intp`` array: ``np.take``/``np.put`` copy a read-only index (the
-    grid's own) every call; a frame that gathers with this one allocates nothing."""
-    return np.array(grid.index, dtype=np.intp)
 
 
 def next_command(previous: np.ndarray, increment: np.ndarray, leak: float, stroke: float,

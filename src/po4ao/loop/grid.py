@@ -141,6 +141,44 @@ class ActuatorGrid:
         return f"ActuatorGrid({self.n_active} actuators on {self.shape[0]}x{self.shape[1]})"
 
 
+class Gather:
+    """:meth:`ActuatorGrid.to_vector` and :meth:`~ActuatorGrid.to_image` of single frames into arrays the caller
+    keeps, allocating nothing (what a real-time frame needs; the grid's own methods return new arrays).
+
+    It gathers and scatters with a writable ``intp`` copy of the grid's index (``np.take`` and ``np.put`` copy a
+    read-only one, as the grid's is, at every call) and in ``np.take``'s ``wrap`` mode (its default ``raise`` mode
+    buffers the output; the indices are valid, so the two agree). An image of another dtype than the vector it is
+    gathered into is gathered at its own precision into a scratch vector kept for that dtype, then cast: the same
+    numbers as ``to_vector`` and a cast."""
+
+    def __init__(self, grid: ActuatorGrid) -> None:
+        self.grid = grid
+        self._index = np.array(grid.index, dtype=np.intp)
+        self._scratch: dict[np.dtype, np.ndarray] = {}
+
+    def vector(self, image: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``image`` (``grid.shape``)'s values at the actuators, into ``out`` (``(n_act,)``, any float dtype)."""
+        image = np.asarray(image)
+        if image.shape != self.grid.shape:  # (to_vector says what is wrong; a wrapped gather would not)
+            np.copyto(out, self.grid.to_vector(image), casting="unsafe")
+            return out
+        flat = image.reshape(-1)
+        if flat.dtype == out.dtype:
+            return np.take(flat, self._index, out=out, mode="wrap")
+        scratch = self._scratch.get(flat.dtype)
+        if scratch is None:
+            scratch = self._scratch[flat.dtype] = np.zeros(self.grid.n_active, flat.dtype)
+        np.take(flat, self._index, out=scratch, mode="wrap")
+        np.copyto(out, scratch, casting="unsafe")
+        return out
+
+    def image(self, vector: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``vector`` (``(n_act,)``) into the image ``out`` (``grid.shape``) at the actuators; its other cells are
+        left as they are (zero, for an image only this writes into)."""
+        np.put(out, self._index, vector)
+        return out
+
+
 def _nearest_neighbour_pitch(pos: np.ndarray) -> float:
     if pos.shape[0] < 2:
         return 1.0

@@ -33,7 +33,7 @@ from po4ao.config import PO4AOConfig, SupervisorConfig
 from po4ao.control.supervisor import SupervisedLaw, supervise
 from po4ao.control.warmup import warmup_fallback
 from po4ao.loop import LoopModel
-from po4ao.loop.command import writable_index
+from po4ao.loop.grid import Gather
 from po4ao.rtc.ring import TelemetryWriter
 from po4ao.rtc.runtime import NumpyStep, StepFileError
 from po4ao.rtc.supervised import NumpyPrimary, StepVersion
@@ -124,7 +124,7 @@ class StreamedPO4AO(SupervisedLaw):
         self._rows = np.zeros((2, row_width(model)), np.float32)
         """Frame f's row is written at frame f + 2: by then the bench has said whether its increment was applied
         on time (:meth:`amend_applied`, after frame f + 1's command)."""
-        self._index = writable_index(model.grid)
+        self._gather = Gather(model.grid)
         self._interventions = 0
         self._flushed = False
         self._begin_episode()
@@ -156,8 +156,8 @@ class StreamedPO4AO(SupervisedLaw):
             if self.frame >= 2:
                 self.writer.write(row)  # frame - 2's, amended where its command was late
             interventions = sup.recaptures + sup.recoveries
-            np.take(np.asarray(obs, dtype=np.float32).reshape(-1), self._index, out=row[:n], mode="wrap")
-            np.take(np.asarray(action, dtype=np.float32).reshape(-1), self._index, out=row[n:2 * n], mode="wrap")
+            self._gather.vector(obs, row[:n])
+            self._gather.vector(action, row[n:2 * n])
             row[2 * n] = driving
             row[2 * n + 1] = float(interventions != self._interventions or sup.recovering)
             self._interventions = interventions
@@ -177,8 +177,7 @@ class StreamedPO4AO(SupervisedLaw):
         super().amend_applied(increment)
         if self.writer is not None and self.frame >= 2:
             n = self.model.n_actuators
-            np.take(np.asarray(increment, dtype=np.float32).reshape(-1), self._index,
-                    out=self._rows[self.frame % 2][n:2 * n], mode="wrap")
+            self._gather.vector(increment, self._rows[self.frame % 2][n:2 * n])
 
     def summary(self) -> dict[str, Any]:
         """The supervisor's record, the versions offered, and what each drove."""

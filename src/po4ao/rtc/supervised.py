@@ -32,7 +32,7 @@ from po4ao.config.loader import section_from_dict
 from po4ao.control.controllers import LoopController
 from po4ao.control.supervisor import Supervisor, supervise
 from po4ao.loop import ActuatorGrid, LoopModel
-from po4ao.loop.command import writable_index
+from po4ao.loop.grid import Gather
 from po4ao.rtc.runtime import NumpyStep, StepFileError
 
 SIDECAR_SUPERVISOR = "supervisor"
@@ -66,7 +66,7 @@ class NumpyPrimary:
         self._x = np.zeros(n, np.float32)
         self._a = np.zeros(n, np.float32)
         self._proposal = np.zeros(grid.shape, np.float32)
-        self._index = writable_index(grid)
+        self._gather = Gather(grid)
         """The proposal's image (zero off the actuators): the frame's, valid until the next."""
         self._history = (np.zeros((max(k, 1), *grid.shape), np.float32), np.zeros((max(m, 1), *grid.shape), np.float32))
         """Without a step: the last ``k`` observations and ``m`` actions, oldest first."""
@@ -87,8 +87,7 @@ class NumpyPrimary:
             h[:] = 0
 
     def _vector(self, image: np.ndarray, out: np.ndarray) -> np.ndarray:
-        np.take(np.asarray(image, dtype=np.float32).reshape(-1), self._index, out=out, mode="wrap")
-        return out
+        return self._gather.vector(image, out)
 
     @staticmethod
     def _push(history: np.ndarray, image: np.ndarray) -> None:
@@ -99,7 +98,7 @@ class NumpyPrimary:
         if self.step is None:
             raise RuntimeError("propose: no policy version loaded yet")
         self.step.finish(self._vector(obs, self._x), out=self._a)
-        np.put(self._proposal, self._index, self._a)  # (the image's other pixels stay zero)
+        self._gather.image(self._a, self._proposal)  # (the image's other pixels stay zero)
         return self._proposal
 
     def commit(self, action: np.ndarray) -> None:

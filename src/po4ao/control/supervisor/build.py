@@ -13,7 +13,7 @@ from po4ao.control.integrator import Integrator
 from po4ao.control.supervisor.core import Supervisable, Supervisor
 from po4ao.control.supervisor.watch import command_coefficients
 from po4ao.loop import LoopModel
-from po4ao.loop.command import writable_index
+from po4ao.loop.grid import Gather
 
 
 class ImagePower:
@@ -23,12 +23,11 @@ class ImagePower:
 
     def __init__(self, model: LoopModel) -> None:
         self.model, self.grid = model, model.grid
-        self._index = writable_index(model.grid)
+        self._gather = Gather(model.grid)
         w = model.power_operator
         self._w = w if w is None or isinstance(w, np.ndarray) else None
         self._sparse = w is not None and self._w is None
         n = model.n_actuators
-        self._taken: dict[np.dtype, np.ndarray] = {}
         self._o = np.zeros((n, 1))
         self._wo = np.zeros((n, 1))
         self._product = np.zeros(n)
@@ -37,12 +36,7 @@ class ImagePower:
         img = np.asarray(img)
         if self._sparse or img.shape != self.grid.shape:
             return float(self.model.power(self.grid.to_vector(img)))
-        taken = self._taken.get(img.dtype)
-        if taken is None:
-            taken = self._taken[img.dtype] = np.zeros(self.model.n_actuators, img.dtype)
-        np.take(img.reshape(-1), self._index, out=taken, mode="wrap")
-        o = self._o[:, 0]
-        np.copyto(o, taken)
+        o = self._gather.vector(img, self._o[:, 0])
         if self._w is None:
             return float(np.sum(np.multiply(o, o, out=self._product)))
         np.matmul(self._w, self._o, out=self._wo)

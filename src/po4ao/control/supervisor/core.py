@@ -260,7 +260,6 @@ class Supervisor:
             nxt = self._scratch_for(command)
             np.copyto(nxt, action)  # (float64 first: a ufunc on mixed types would allocate a buffer to cast in)
             nxt += np.multiply(command, self.leak, out=self._leaked)
-
             if max(float(nxt.max()), -float(nxt.min())) > cfg.stroke_fraction * self.stroke:
                 return "stroke"
             if self._cmd_refs and square_sum(nxt, nxt) > cfg.command_ratio**2 * self._cmd_refs.mean():

@@ -109,6 +109,10 @@ class CommandMemory:
         """``command`` (sent at frame ``index``) is the mirror's now."""
         image = self._next_image(np.asarray(command))
         np.copyto(image, command)
+        self._holds(index, image)
+
+    def _holds(self, index: int, image: np.ndarray) -> None:
+        """The ring's ``image``, sent at frame ``index``, is the mirror's command now."""
         self.command = image
         self._sent.append((index, image))
 
@@ -141,8 +145,7 @@ class CommandMemory:
             previous = self.command
             image = self._next_image(previous)
             next_command(previous, self._float64(action), self.leak, self.stroke, out=image)
-            self.command = image
-            self._sent.append((index, image))
+            self._holds(index, image)
 
     def vouch(self, power: float, reference: float | None, now: int) -> None:
         """A measurement of ``power`` at frame ``now``: at most ``trip_ratio`` times the integrator's level, it
