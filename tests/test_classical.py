@@ -8,6 +8,7 @@ import pytest
 from po4ao.cli import main
 from po4ao.control import Integrator
 from po4ao.control.eof import EOFLaw, regressors, search_predictor
+from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.modal import ModalBasis, radial_orders
 from po4ao.control.modal_integrator import ModalIntegrator, optimal_group_gains, replay_residual_power
 from po4ao.experiments.registry import Setup, build
@@ -127,8 +128,9 @@ def test_eof_beats_the_integrator_on_tiny(tiny_env, tiny_tuning):
     integ = summarise(_evaluate(tiny_env, Integrator(gain), gain), tiny_env.loop)
     setup = Setup(gain, tiny_env, tiny_env.cfg, 0, record=pol)
     eof = build("eof", setup)
-    assert isinstance(eof, EOFLaw)
+    assert isinstance(eof, SupervisedEOF)  # under the supervisor PO4AO runs under
     result = summarise(_evaluate(tiny_env, eof, gain), tiny_env.loop)
+    assert eof.supervisor.accepted_once and not eof.supervisor.trips  # the filter drove, and was never handed back
     assert result["residual_rms_nm"] < 0.9 * integ["residual_rms_nm"]  # measured 40 nm against 54 nm
     assert setup.tuning["held_out_prediction_power"] < setup.tuning["held_out_integrator_power"]
     assert setup.tuning["history_frames"] in tiny_env.cfg.eof.history_candidates

@@ -161,5 +161,18 @@ def test_the_classical_controllers_take_the_same_shape(foreign):
     assert true_power(loop, modal, EVAL_SEED).mean() == pytest.approx(integrator, rel=1e-3)
     pol = record_pol(loop, None, search.gain, 2000)
     predictor, _ = search_predictor(steady(pol), model.delay_frames, (1, 2, 3), (1e-4, 1e-3, 1e-2), 0.2)
-    eof = po4ao.EOFController(model, predictor, search.gain, refit_every_frames=0)
+    eof = po4ao.EOFController(model, predictor, search.gain, refit_every_frames=0, supervisor=None)  # the bare filter
     assert true_power(loop, eof, EVAL_SEED).mean() < 0.9 * integrator
+
+
+def test_the_eof_is_tuned_on_a_foreign_loop_through_the_public_api(foreign):
+    """``po4ao.tune_eof`` on the loop alone (observations and commands; no config of ours): history and regulariser
+    searched on a recorded integrator loop, the predictive gain by trials on the loop, under the supervisor.
+    Measured: 0.13x the integrator's true residual power over 2,000 frames (frozen flow, a light noise)."""
+    loop, model, search, _ = foreign
+    integrator = true_power(loop, po4ao.IntegratorController(model, search.gain), EVAL_SEED).mean()
+    law, info = po4ao.tune_eof(loop, search.gain, po4ao.EOFConfig(history_candidates=(1, 2, 3), bootstrap_frames=100),
+                               record_frames=2000, trial_frames=200)
+    assert info["chosen"] != "integrator" and info["supervised"]
+    assert info["held_out_prediction_power"] < info["held_out_integrator_power"]
+    assert true_power(loop, po4ao.LoopController(model, law), EVAL_SEED).mean() < 0.5 * integrator

@@ -8,8 +8,9 @@ The public API (what users write against; everything else may move):
   optional capabilities :class:`Modulation` and :class:`Diagnostics`.
 * :class:`PO4AOController`: Algorithm 1 with its supervisor, ``command = ctl.step(signals)`` once a frame.
 * :class:`IntegratorController`, :class:`ModalIntegratorController`, :class:`EOFController`,
-  :class:`LoopController`: the classical controllers in the same shape; :func:`gain_search` tunes the integrator on observations; :func:`run_loop` drives
-  any loop with any of them.
+  :class:`LoopController`: the classical controllers in the same shape; :func:`gain_search` tunes the integrator and
+  :func:`tune_eof` the EOF predictor (settings :class:`EOFConfig`) on observations; :func:`run_loop` drives any loop
+  with any of them.
 
 Names are imported on first use, so ``import po4ao`` stays light.
 """
@@ -29,17 +30,18 @@ _EXPORTS = {
     "ModalIntegratorController": "po4ao.control.controllers", "SignalError": "po4ao.control.controllers",
     "EOFController": "po4ao.control.controllers",
     "PO4AOController": "po4ao.control.po4ao.controller", "LoopEnv": "po4ao.run.gym", "gain_search": "po4ao.tuning",
+    "tune_eof": "po4ao.tuning", "EOFConfig": "po4ao.config",
     "run_loop": "po4ao.run.frames", "LoopRecord": "po4ao.run.frames",
     "PO4AOConfig": "po4ao.config", "RuntimeConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
-__all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFController", "GridError", "IntegratorController", "LoopController",
+__all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFConfig", "EOFController", "GridError", "IntegratorController", "LoopController",
            "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
            "PO4AOConfig", "PO4AOController", "ProjectionFactors", "RuntimeConfig", "SignalError", "SupervisorConfig", "gain_search",
-           "run_loop"]
+           "run_loop", "tune_eof"]
 
 if TYPE_CHECKING:
-    from po4ao.config import PO4AOConfig, RuntimeConfig, SupervisorConfig
+    from po4ao.config import EOFConfig, PO4AOConfig, RuntimeConfig, SupervisorConfig
     from po4ao.control.controllers import (
         EOFController,
         IntegratorController,
@@ -61,7 +63,7 @@ if TYPE_CHECKING:
     )
     from po4ao.run.frames import LoopRecord, run_loop
     from po4ao.run.gym import LoopEnv
-    from po4ao.tuning import gain_search
+    from po4ao.tuning import gain_search, tune_eof
 
 
 def __getattr__(name: str) -> Any:

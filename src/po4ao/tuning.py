@@ -22,10 +22,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from po4ao.config import Config, ModalIntegratorConfig
+from po4ao.config import Config, EOFConfig, ModalIntegratorConfig, SupervisorConfig
 from po4ao.control.base import Controller
-from po4ao.control.controllers import DivergedLaw, LoopController
+from po4ao.control.controllers import DEFAULT_SUPERVISOR, DivergedLaw, LoopController
 from po4ao.control.eof import EOFLaw, search_predictor
+from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
@@ -261,44 +262,57 @@ def tune_modal_integrator(loop: AOLoop, cfg: Config, seed: int | None, gain: flo
     return ctrl, info
 
 
-def tune_eof(loop: AOLoop, cfg: Config, seed: int | None, gain: float, pol: np.ndarray | None = None,
+def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, seed: int | None = None,
+             record_frames: int = 5000, trial_frames: int = 300, pol: np.ndarray | None = None,
+             supervisor: SupervisorConfig | None = DEFAULT_SUPERVISOR,
              progress: bool = False) -> tuple[Controller, dict[str, Any]]:
-    """History and regulariser by the held-out prediction error on the record; the filter is then fitted on
-    all of it, and the rolling buffer starts with its last ``eof.buffer_frames`` frames. The predictive gain is
-    chosen by trials on the loop among ``eof.gain_candidates`` and the plain integrator (if the integrator wins, it
-    is what this returns, and the summary says so)."""
-    ec = cfg.eof
+    """The EOF predictor tuned on ``loop`` from observations alone: any :class:`~po4ao.loop.AOLoop`, ours or yours.
+
+    An integrator of ``gain`` is recorded for ``record_frames`` frames (or ``pol``, such a record, is given:
+    :func:`record_pol`); the history and the regulariser of ``settings`` (:class:`~po4ao.config.EOFConfig`) are
+    chosen by the held-out prediction error on the record, and the filter is fitted on all of it, the rolling buffer
+    starting with its last ``settings.buffer_frames`` frames. The predictive gain is then chosen by trials of
+    ``settings.bootstrap_frames + trial_frames`` frames on the loop among ``settings.gain_candidates`` and the plain
+    integrator (from ``seed``'s realisation on a replayable loop, one after the other on a live one).
+
+    Returns the law (for :class:`~po4ao.LoopController`) and what was tried: under ``supervisor`` (default on, the
+    checks PO4AO runs under: :class:`~po4ao.control.eof_supervised.SupervisedEOF`, primed with the integrator trial's
+    level), the bare :class:`~po4ao.control.eof.EOFLaw` with ``supervisor=None``, or the integrator itself if it
+    scored best (the information says so)."""
+    ec = settings if settings is not None else EOFConfig()
+    loop = loop_of(loop)
     delay, leak = loop.model.delay_frames, loop.model.leak
     if pol is None:
-        pol = record_pol(loop, seed, gain, warmup_frames(cfg), progress)
+        pol = record_pol(loop, seed, gain, record_frames, progress)
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
                                          ec.validation_fraction, ec.neighbours)
     basis = ModalBasis.of(loop.model)
-
-    def make(g: float) -> EOFLaw:
-        ctrl = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames, ec.buffer_frames, ec.neighbours,
-                      predictive_gain=g, bootstrap_frames=ec.bootstrap_frames)
-        ctrl.buffer.extend(pol[-ec.buffer_frames:])
-        return ctrl
-
-    # each candidate from the loop's start: its bootstrap, then the search's frames, scored after their first third
-    frames = ec.bootstrap_frames + cfg.eval.gain_search_frames
-    skip = ec.bootstrap_frames + cfg.eval.gain_search_frames // 3
+    frames = ec.bootstrap_frames + trial_frames
+    skip = ec.bootstrap_frames + trial_frames // 3
     trials = Trials(loop, seed)
     observed: dict[str, float] = {"integrator": trials.run(Integrator(gain), frames, skip).score}
+    level = observed["integrator"] if math.isfinite(observed["integrator"]) else None
+
+    def make(g: float, refit: bool = True) -> EOFLaw | SupervisedEOF:
+        law = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
+                     ec.neighbours, predictive_gain=g, bootstrap_frames=ec.bootstrap_frames)
+        law.buffer.extend(pol[-ec.buffer_frames:])
+        if supervisor is None:
+            return law
+        law.check_refits = True
+        return SupervisedEOF(law, loop.model, supervisor, level)
+
     for g in tqdm(ec.gain_candidates, desc="EOF gain on the loop", disable=not progress, leave=False):
         # scored with refits off: each candidate starts from the same filter and the same buffer
-        trial = make(g)
-        trial.refit_every = 0
-        observed[f"{g:g}"] = trials.run(trial, frames, skip).score
+        observed[f"{g:g}"] = trials.run(make(g, refit=False), frames, skip).score
     best = min(observed, key=lambda k: observed[k])
     split = round(pol.shape[0] * (1 - ec.validation_fraction))
     # the integrator's residual over the same held-out frames under the same linear-sensor model
     integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
     info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
                             "held_out_prediction_power": min(scores.values()), "observed_scores": observed,
-                            "chosen": best}
+                            "chosen": best, "supervised": supervisor is not None, "integrator_level": level}
     if best == "integrator":
         return Integrator(gain), info
     ctrl = make(float(best))

@@ -1,5 +1,5 @@
-"""The simulated bench's sections: telescope, atmosphere, vibrations, mirror (and its misregistration), sensor, loop,
-science camera."""
+"""The simulated bench's sections: telescope, atmosphere, mirror (and its misregistration), sensor, loop, science
+camera. The disturbances beyond frozen-flow turbulence are in :mod:`po4ao.config.disturbances`."""
 
 from __future__ import annotations
 
@@ -77,37 +77,6 @@ class AtmosphereConfig:
                "must be in [0, 500] m/s")
         _check(all(-360 <= d <= 720 for d in self.wind_directions_deg), "atmosphere.wind_directions_deg",
                "must be in [-360, 720] degrees")
-
-
-@dataclass(frozen=True)
-class VibrationConfig:
-    """Telescope vibrations: narrow lines on chosen low-order modes, added to the turbulence's optical path frame by
-    frame (the tip-tilt lines of 10-100 Hz that wind shake, cryocoolers and fans put on a telescope's low orders).
-    One value per line in each field; no line by default. Each line's series is drawn from the run's seed."""
-
-    modes: tuple[int, ...] = ()
-    """Each line's Zernike mode over the pupil, by its Noll index (2: tip, 3: tilt, 4: focus, ... up to 66)."""
-    frequencies_hz: tuple[float, ...] = ()
-    """Each line's frequency (Hz; below half the loop's frame rate)."""
-    amplitudes_nm: tuple[float, ...] = ()
-    """Each line's RMS optical path over the pupil and in time (nm)."""
-    damping: tuple[float, ...] = ()
-    """Each line's damping ratio: 0, a sinusoid of random phase; in (0, 1), a resonance driven by white noise (a
-    damped oscillator sampled at the frame rate): its line is about ``2 damping frequency`` wide at half power, and
-    its phase wanders on a time of ``1 / (2 pi damping frequency)``."""
-
-    def __post_init__(self) -> None:
-        _finite(self, "vibrations")
-        n = len(self.modes)
-        _check(n <= 32, "vibrations.modes", f"at most 32 lines, got {n}")
-        for name in ("frequencies_hz", "amplitudes_nm", "damping"):
-            _check(len(getattr(self, name)) == n, f"vibrations.{name}",
-                   f"needs one value per line ({n}, as vibrations.modes), got {len(getattr(self, name))}")
-        _check(all(type(j) is int and 2 <= j <= 66 for j in self.modes), "vibrations.modes",
-               f"must be Noll indices in [2, 66] (2: tip, 3: tilt), got {self.modes}")
-        _check(all(f > 0 for f in self.frequencies_hz), "vibrations.frequencies_hz", "must be > 0 Hz")
-        _check(all(0 <= a <= 1e5 for a in self.amplitudes_nm), "vibrations.amplitudes_nm", "must be in [0, 1e5] nm")
-        _check(all(0 <= z < 1 for z in self.damping), "vibrations.damping", "must be in [0, 1)")
 
 
 @dataclass(frozen=True)

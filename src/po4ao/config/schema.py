@@ -20,7 +20,6 @@ from po4ao.config.bench import (
     MisregistrationConfig,
     ScienceConfig,
     TelescopeConfig,
-    VibrationConfig,
     WFSConfig,
 )
 from po4ao.config.bounds import (
@@ -36,6 +35,7 @@ from po4ao.config.bounds import (
     _within,
     bounded,
 )
+from po4ao.config.disturbances import EvolutionConfig, VibrationConfig
 from po4ao.config.learning import PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.config.peers import EOFConfig, EvalConfig, ModalIntegratorConfig, ThreadsConfig
 
@@ -58,6 +58,7 @@ class Config:
     telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
     atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
     vibrations: VibrationConfig = field(default_factory=VibrationConfig)
+    evolution: EvolutionConfig = field(default_factory=EvolutionConfig)
     dm: DMConfig = field(default_factory=DMConfig)
     wfs: WFSConfig = field(default_factory=WFSConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from po4ao.config import SupervisorConfig
 from po4ao.control.base import Controller
 from po4ao.control.eof import EOFLaw, LinearPredictor
+from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator
@@ -24,6 +26,8 @@ from po4ao.errors import UserError
 from po4ao.loop import CommandStage, LoopModel
 from po4ao.loop.command import all_finite
 from po4ao.loop.grid import Gather
+
+DEFAULT_SUPERVISOR = SupervisorConfig()
 
 
 class SignalError(UserError, ValueError):
@@ -195,13 +199,27 @@ class EOFController(LoopController):
     ``history`` pseudo-open-loop coefficient vectors predicts them ``delay`` frames ahead, refitted from a rolling
     buffer. ``predictor``: a fitted :class:`~po4ao.control.eof.LinearPredictor` (``fit_predictor`` or
     ``search_predictor`` on a recorded integrator loop, :func:`po4ao.tuning.record_pol`; or
-    :func:`po4ao.tuning.tune_eof`, which also picks the predictive gain on the loop), or None to start as the
-    integrator and fit from the buffer."""
+    :func:`po4ao.tuning.tune_eof`, which searches the history and the regulariser and picks the predictive gain on
+    the loop), or None to start as the integrator and fit from the buffer.
+
+    ``supervisor``: the predictor runs under the supervisor PO4AO runs under (:class:`~po4ao.SupervisorConfig`): it
+    never sends a non-finite or divergent command; on a trip the integrator of ``gain`` drives, and every refit is
+    a new version that goes on probation against the integrator. Its refits are scored first: one that does not
+    predict better on held-out frames than the integrator corrects is refused. ``level``: the integrator's mean
+    observed power measured before (unit^2), so a tuned filter may drive from the start; without it the integrator
+    drives until the supervisor has measured it (``2 reference_frames``, 600 frames by default), then the filter goes
+    on probation. ``supervisor=None``: the bare filter, unwatched (refits unchecked too)."""
 
     def __init__(self, model: LoopModel, predictor: LinearPredictor | None, gain: float, predictive_gain: float = 1.0,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0, history: int = 2,
-                 bootstrap_frames: int = 0, command: np.ndarray | None = None) -> None:
+                 bootstrap_frames: int = 0, command: np.ndarray | None = None, regularization: float = 1e-2,
+                 supervisor: SupervisorConfig | None = DEFAULT_SUPERVISOR, level: float | None = None) -> None:
         law = EOFLaw(ModalBasis.of(model), predictor, gain, model.delay_frames, model.leak, refit_every_frames,
-                     buffer_frames, neighbours, history=history, predictive_gain=predictive_gain,
-                     bootstrap_frames=bootstrap_frames)
-        super().__init__(model, law, command)
+                     buffer_frames, neighbours, history=history, regularization=regularization,
+                     predictive_gain=predictive_gain, bootstrap_frames=bootstrap_frames)
+        self.eof = law
+        if supervisor is None:
+            super().__init__(model, law, command)
+            return
+        law.check_refits = True
+        super().__init__(model, SupervisedEOF(law, model, supervisor, level), command)

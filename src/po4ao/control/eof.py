@@ -24,6 +24,7 @@ import numpy as np
 
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
+from po4ao.control.modal_integrator import replay_residual_power
 
 
 @dataclass
@@ -105,6 +106,21 @@ def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], re
     return fit_predictor(pol, best[1], delay, best[2], neighbours), scores
 
 
+def held_out_ratio(pol: np.ndarray, history: int, delay: int, regularization: float, neighbours: int, gain: float,
+                   leak: float, validation_fraction: float = 0.2) -> float:
+    """A filter's prediction error on the last ``validation_fraction`` of a POL record, fitted on the rest, over the
+    residual the integrator of ``gain`` leaves on the same frames (replayed, a linear sensor): below 1, the filter
+    predicts better than the integrator corrects; inf when it is not finite."""
+    pol = np.asarray(pol, dtype=np.float64)
+    split = round(pol.shape[0] * (1 - validation_fraction))
+    predictor = fit_predictor(pol[:split], history, delay, regularization, neighbours)
+    Xv, Yv = regressors(pol[split - history + 1:], history, delay)
+    err = float(np.mean(np.sum((Yv - Xv @ predictor.weights.T) ** 2, axis=1)))
+    integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+    ratio = err / max(integ, 1e-300)
+    return ratio if np.isfinite(ratio) else float("inf")
+
+
 class EOFLaw:
     """POL linear predictive control with a rolling buffer and periodic refits.
 
@@ -136,7 +152,16 @@ class EOFLaw:
         self.track = CommandTrack(delay, leak, basis.n_modes)
         self.buffer: deque[np.ndarray] = deque(maxlen=int(buffer_frames))
         self.refits = 0
+        """Filters fitted online (each one a new version of the predictor)."""
+        self.check_refits = False
+        """Score each refit against the integrator on held-out frames before it replaces the filter (:meth:`refit`)."""
+        self.refused = 0
+        """Refits refused by that check."""
+        self.last_check: float | None = None
+        """The last refit's held-out prediction error over the integrator's replayed residual."""
         self.name = "eof"
+        self._proposed = np.zeros(basis.n_modes)
+        self._proposal: np.ndarray | None = None
         self.reset()
 
     @property
@@ -174,26 +199,56 @@ class EOFLaw:
         return c
 
     def refit(self) -> None:
-        """Refit the filter on the rolling buffer (history and regulariser kept)."""
-        self.predictor = fit_predictor(np.asarray(self.buffer), self.history, self.delay, self.regularization,
-                                       self.neighbours)
-        self.refits += 1
+        """Refit the filter on the rolling buffer (history and regulariser kept). With :attr:`check_refits`, a refit
+        is first scored as the tuning scores a filter: fitted on the buffer's first 80 %, its prediction error on the
+        last 20 % against the integrator's residual replayed on the same frames (:func:`held_out_ratio`); a filter
+        that does not predict better than the integrator corrects is refused, and the one before it stays."""
         self._since_fit = 0
+        pol = np.asarray(self.buffer)
+        if self.check_refits:
+            self.last_check = held_out_ratio(pol, self.history, self.delay, self.regularization, self.neighbours,
+                                             self.gain, self.track.leak)
+            if not self.last_check < 1:
+                self.refused += 1
+                return
+        self.predictor = fit_predictor(pol, self.history, self.delay, self.regularization, self.neighbours)
+        self.refits += 1
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         self._record(obs)
         self.track.push(self.basis.coefficients(action))
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    @property
+    def ready(self) -> bool:
+        """Whether the next :meth:`propose` is the filter's (fitted, history full, bootstrap over), not the
+        integrator's."""
+        return (self.predictor is not None and len(self.recent) + 1 >= self.history
+                and self._since_reset >= self.bootstrap_frames)
+
+    def propose(self, obs: np.ndarray) -> np.ndarray:
+        """The increment image for ``o_t`` (recorded); the command track hears the increment applied from
+        :meth:`commit`. While no filter is fitted, the history is short or the bootstrap lasts: the integrator's."""
         c = self._record(obs)
         if self.predictor is None or len(self.recent) < self.history or self._since_reset <= self.bootstrap_frames:
-            self.track.push(self.gain * c)
-            return self._integrator.act(obs)
+            np.multiply(c, self.gain, out=self._proposed)
+            self._proposal = self._integrator.act(obs)
+            return self._proposal
         latest = self.track.latest
         target = latest + self.predictive_gain * (self.predictor.predict(np.concatenate(self.recent)) - latest)
-        delta = target - self.track.leak * latest
-        self.track.push(delta)
-        return self.basis.image(delta)
+        np.subtract(target, self.track.leak * latest, out=self._proposed)
+        self._proposal = self.basis.image(self._proposed)
+        return self._proposal
+
+    def commit(self, action: np.ndarray) -> None:
+        """The increment applied after :meth:`propose`: the proposal (its modes exactly) or another's (a
+        supervisor's fallback, in its modes)."""
+        self.track.push(self._proposed if action is self._proposal else self.basis.coefficients(action))
+        self._proposal = None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        action = self.propose(obs)
+        self.commit(action)
+        return action
 
     def commanded(self, command: np.ndarray) -> None:
         """The command the stage sent after :meth:`act` (grid image): the track follows it (with the stroke's clip)."""
@@ -202,5 +257,5 @@ class EOFLaw:
     def describe(self) -> dict:
         return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
                 "predictive_gain": self.predictive_gain, "bootstrap_frames": self.bootstrap_frames,
-                "refit_every_frames": self.refit_every,
-                "refits": self.refits}
+                "refit_every_frames": self.refit_every, "refits": self.refits, "refused_refits": self.refused,
+                "last_refit_held_out_ratio": self.last_check}

@@ -42,8 +42,15 @@ def _tuned(kind: str) -> Callable[[Setup], Controller]:
 
         if setup.loop is None or setup.cfg is None:
             raise ValueError(f"controller {kind!r} is tuned on a loop: give the loop and the config")
-        tune = tuning.tune_eof if kind == "eof" else tuning.tune_modal_integrator
-        ctrl, info = tune(setup.loop, setup.cfg, setup.seed, setup.gain, setup.record, setup.progress)
+        cfg = setup.cfg
+        if kind == "eof":
+            ctrl, info = tuning.tune_eof(setup.loop, setup.gain, cfg.eof, seed=setup.seed,
+                                         record_frames=tuning.warmup_frames(cfg),
+                                         trial_frames=cfg.eval.gain_search_frames, pol=setup.record,
+                                         supervisor=cfg.supervisor, progress=setup.progress)
+        else:
+            ctrl, info = tuning.tune_modal_integrator(setup.loop, cfg, setup.seed, setup.gain, setup.record,
+                                                      setup.progress)
         setup.tuning.update(info)
         return ctrl
 

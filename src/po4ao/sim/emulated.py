@@ -323,8 +323,11 @@ PHYSICS = ("telescope", "atmosphere", "dm", "wfs", "loop")
 def physics(cfg: Any) -> dict[str, Any]:
     """The sections of ``cfg`` that make the bench and its turbulence (the emulation's cache key)."""
     parts = {k: v for k, v in cfg.to_dict().items() if k in PHYSICS}
-    if cfg.vibrations.modes:  # (only then: an emulation recorded without vibrations keeps its key)
+    # the disturbances only when they are on: an emulation recorded without them keeps its key
+    if cfg.vibrations.modes:
         parts["vibrations"] = cfg.to_dict()["vibrations"]
+    if cfg.evolution.active:
+        parts["evolution"] = cfg.to_dict()["evolution"]
     return parts
 
 

@@ -85,6 +85,10 @@ class SupervisedLaw:
     @initial_command.setter
     def initial_command(self, image: np.ndarray | None) -> None:
         self.supervisor.initial_command = image
+        self._starts_from(image)
+
+    def _starts_from(self, image: np.ndarray | None) -> None:
+        """What else starts from the loop's command at a reset (nothing here; the EOF's POL track)."""
 
     def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
         self.supervisor.observe(obs, action)

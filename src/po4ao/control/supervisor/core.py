@@ -37,6 +37,8 @@ class Supervisable(Protocol):
     def load(self, snapshot: Any) -> None:
         """Load a new policy version."""
 
+    # optional: ``ready`` (bool), False while the primary cannot drive yet after a reset (no probation starts)
+
 
 @dataclass(frozen=True)
 class Trip:
@@ -208,6 +210,8 @@ class Supervisor:
     def _may_drive(self) -> bool:
         if self.reference is None or self._offered is None or self.recovering or self._window_left > 0:
             return False
+        if not getattr(self.primary, "ready", True):
+            return False  # a primary that is not ready to drive after a reset (the EOF's history, its bootstrap)
         if self._since_reset - self._late_frame <= self.cfg.ema_frames:
             return False  # a command was late a moment ago: the loop is in a transient, not the policy's to judge
         if self._failed != self._offered:

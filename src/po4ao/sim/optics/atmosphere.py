@@ -29,21 +29,23 @@ class Atmosphere:
         if seed == self.seed:
             for layer in self.layers:
                 layer.reset()
+            self.set_wind(np.asarray(self.cfg.wind_speeds_mps), np.asarray(self.cfg.wind_directions_deg))
             return
         cn2_total = hcipy.Cn_squared_from_fried_parameter(self.cfg.r0_m, self.cfg.r0_wavelength_m)
         children = np.random.SeedSequence(seed).spawn(len(self.cfg.heights_m))
         self.layers = []
+        velocities = wind_velocities(self.cfg.wind_speeds_mps, self.cfg.wind_directions_deg)
         for i, h in enumerate(self.cfg.heights_m):
-            theta = np.deg2rad(self.cfg.wind_directions_deg[i])  # where the wind blows from
-            v = self.cfg.wind_speeds_mps[i]
-            # hcipy moves a layer's screen against its ``velocity``: a velocity along theta makes the
-            # turbulence travel towards theta + 180 degrees, i.e. a wind blowing from theta.
             layer = hcipy.InfiniteAtmosphericLayer(
                 self.pupil.grid, self.cfg.cn2_fractions[i] * cn2_total, self.cfg.L0_m,
-                velocity=np.array([v * np.cos(theta), v * np.sin(theta)]), height=h,
-                use_interpolation=True, seed=np.random.default_rng(children[i]))
+                velocity=velocities[i], height=h, use_interpolation=True, seed=np.random.default_rng(children[i]))
             self.layers.append(layer)
         self.seed = seed
+
+    def set_wind(self, speeds_mps: np.ndarray, directions_deg: np.ndarray) -> None:
+        """Each layer's wind from now on (an evolving atmosphere: frozen flow at the new velocity)."""
+        for layer, v in zip(self.layers, wind_velocities(speeds_mps, directions_deg)):
+            layer.velocity = v
 
     def evolve_until(self, t: float) -> None:
         """Advance every layer to time ``t`` (s)."""
@@ -56,6 +58,16 @@ class Atmosphere:
         for layer in self.layers:
             total += np.asarray(layer.phase_for(1.0))
         return total / (2 * np.pi)
+
+
+def wind_velocities(speeds_mps: np.ndarray | tuple[float, ...],
+                    directions_deg: np.ndarray | tuple[float, ...]) -> list[np.ndarray]:
+    """hcipy's ``velocity`` of each layer (m/s, x and y) for winds blowing *from* ``directions_deg``: hcipy moves a
+    layer's screen against its ``velocity``, so a velocity along theta makes the turbulence travel towards theta +
+    180 degrees, i.e. a wind blowing from theta."""
+    theta = np.deg2rad(np.asarray(directions_deg, dtype=float))
+    v = np.asarray(speeds_mps, dtype=float)
+    return [np.array([s * np.cos(a), s * np.sin(a)]) for s, a in zip(v, theta)]
 
 
 def von_karman_phase_covariance(r: np.ndarray, r0: float, L0: float) -> np.ndarray:

@@ -15,6 +15,7 @@ import numpy as np
 from po4ao.config import Config
 from po4ao.sim.optics.atmosphere import Atmosphere
 from po4ao.sim.optics.dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
+from po4ao.sim.optics.evolution import Evolution
 from po4ao.sim.optics.pupil import make_pupil
 from po4ao.sim.optics.science import ScienceCamera, ScienceFrame
 from po4ao.sim.optics.vibrations import Vibrations
@@ -44,6 +45,8 @@ class Bench:
         self.atmosphere = Atmosphere(cfg.atmosphere, self.pupil, seed)
         self.vibrations = (Vibrations(cfg.vibrations, self.pupil, cfg.telescope.diameter_m, cfg.loop.frame_rate_hz, seed)
                            if cfg.vibrations.modes else None)
+        self.evolution = (Evolution(cfg.evolution, cfg.atmosphere, cfg.loop.frame_rate_hz, seed)
+                          if cfg.evolution.active else None)
         self.control_radius_lambda_over_d = cfg.telescope.diameter_m / cfg.dm.pitch_m / 2
         self.science = ScienceCamera(cfg.science, self.pupil, self.control_radius_lambda_over_d) if with_science else None
         self._mask = self.pupil.mask
@@ -65,9 +68,17 @@ class Bench:
         self.atmosphere.reset(seed)
         if self.vibrations is not None:
             self.vibrations.reset(seed)
+        if self.evolution is not None:
+            self.evolution.reset(seed)
 
     def evolve_until(self, t: float) -> None:
+        """Advance the disturbance to time ``t`` (s). An evolving atmosphere's layers move at the winds of the
+        frame the step starts from (frozen flow over the step), then the conditions advance to ``t``."""
+        if self.evolution is not None:
+            self.atmosphere.set_wind(self.evolution.wind_speeds_mps(), self.evolution.wind_directions_deg())
         self.atmosphere.evolve_until(t)
+        if self.evolution is not None:
+            self.evolution.evolve_until(t)
         if self.vibrations is not None:
             self.vibrations.evolve_until(t)
 
@@ -76,8 +87,10 @@ class Bench:
         ``atmosphere.injection = dm`` their least-squares fit played as a shape of the operating mirror, less
         its piston command (a bench plays piston-free screens; the mirror's piston is not a flat path, so
         left in, it would add a shape no controller is meant to correct). The telescope's vibrations
-        (``vibrations``) are part of it."""
+        (``vibrations``) are part of it, and an evolving r0 (``evolution``) scales the screens."""
         opd = self.atmosphere.opd()
+        if self.evolution is not None:
+            opd *= self.evolution.opd_scale()
         if self.vibrations is not None:
             opd = opd + self.vibrations.opd()
         if self.cfg.atmosphere.injection == "dm":
