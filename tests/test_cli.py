@@ -98,9 +98,33 @@ def test_po4ao_beats_integrator_on_same_realisation(trained):
     assert m["train/trips"] == s["supervisor"]["trips"] and "train/validation_loss" in m
     members = [m[f"train/validation_loss_member/{e}"] for e in range(3)]  # tiny: 3 members, each its own loss
     assert np.mean(members) == pytest.approx(m["train/validation_loss"]) and len(set(members)) == 3
+    # what of the observed gain the truth sees, from the two evaluations' own numbers
+    seen, po, it = s["true_vs_observed"], s["evaluation"]["po4ao"], s["evaluation"]["integrator"]
+    assert seen["observed"] == pytest.approx(s["reward_ratio"])
+    assert seen["true"] == pytest.approx(it["residual_power_nm2"] / po["residual_power_nm2"])
+    assert seen["true_controlled"] == pytest.approx(it["residual_controlled_power_nm2"] / po["residual_controlled_power_nm2"])
+    assert seen["share_true"] == pytest.approx(np.log(seen["true"]) / np.log(seen["observed"]))
     assert z["train_validation_loss_members"].shape == (12, 3)
     # the supervised PO4AO was evaluated: its supervisor's record is there
     assert "trips" in s["evaluation"]["po4ao"]["supervisor"]
+
+
+def test_the_observed_gain_is_split_by_what_the_truth_sees():
+    """Observed 2x, a noiseless sensor 1.8x, the controlled modes 1.5x, the whole residual 1.2x: in logarithms, 15 %
+    of the observed gain is the noise, 26 % the sensor (aliasing, optical gain), 26 % what the science camera sees."""
+    from po4ao.run.metrics import true_vs_observed
+
+    base = {"reward_mean": -2.0, "reward_mean_noiseless": -1.8, "residual_controlled_power_nm2": 1.5,
+            "residual_power_nm2": 1.2}
+    cand = {"reward_mean": -1.0, "reward_mean_noiseless": -1.0, "residual_controlled_power_nm2": 1.0,
+            "residual_power_nm2": 1.0}
+    seen = true_vs_observed(base, cand)
+    assert seen["observed"] == pytest.approx(2.0) and seen["true"] == pytest.approx(1.2)
+    assert seen["share_noise"] == pytest.approx(np.log(2 / 1.8) / np.log(2))
+    assert seen["share_sensor"] == pytest.approx(np.log(1.8 / 1.5) / np.log(2))
+    assert seen["share_true"] == pytest.approx(np.log(1.2) / np.log(2))
+    assert "share_true" not in true_vs_observed(base, {**base, "reward_mean": -2.001})  # no gain to split
+    assert true_vs_observed({}, cand) is None
 
 
 @pytest.mark.e2e

@@ -213,6 +213,35 @@ def test_cost_estimate_counts_the_protocol(tiny_cfg):
 
 
 @pytest.mark.e2e
+def test_disturbance_point_on_tiny(tmp_path):
+    """One point of the disturbance grid (the change of conditions with the walks and the lines: ``combined``): the
+    four controllers on the same disturbance, PO4AO's true power against the EOF's from their residuals, what of the
+    observed gain the truth sees, the frames to settle read from the evaluation's time course, the target."""
+    from po4ao.experiments.disturbances import settle_frames
+
+    out = tmp_path / "dist"
+    # the change after every tuning trial (the gain search's 90 frames, the EOF's 50 + 90), as on `small` (frame 600)
+    argv = ["experiment", "disturbances", "--preset", "tiny", "--seeds", "0", *QUICK, "--set", "eval.settle_frames=150",
+            "--conditions", "combined", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    (run,) = json.loads((out / "results.json").read_text())["runs"]
+    assert run["aborted"] is None and run["hard"] is True
+    p = {n: run[f"residual_power_nm2_{n}"] for n in ("integrator", "eof", "po4ao", "ideal")}
+    assert all(v is not None and v > 0 for v in p.values()) and p["ideal"] < p["integrator"]
+    assert run["power_ratio_eof_over_po4ao"] == pytest.approx(p["eof"] / p["po4ao"])
+    assert run["target_met"] == (run["power_ratio_eof_over_po4ao"] >= 1.3)
+    seen = run["true_vs_observed_po4ao"]
+    assert seen["true"] == pytest.approx(p["integrator"] / p["po4ao"])
+    assert run["change_at_eval_frame"] == 40 and set(run["settle_frames"]) == {"integrator", "eof", "po4ao", "ideal"}
+    assert "| combined | 0 |" in (out / "report.md").read_text()
+    # the settling, on a made-up time course: a jump at block 5, within 10 % of the level from block 8 on (the three
+    # blocks from block 7 average 1.22)
+    blocks = [1.0] * 5 + [4.0, 3.0, 1.6, 1.05, 1.0, 1.0] + [1.0] * 10
+    assert settle_frames(blocks, 5 * 20) == 3 * 20
+    assert settle_frames(blocks[:12], 5 * 20) is None  # too short to say
+
+
+@pytest.mark.e2e
 def test_geometry_point_on_tiny(tmp_path):
     """One point of the geometry grid: the integrator, the tuned EOF, PO4AO and the reference on the same turbulence,
     the excess each removes computed from their residuals, the wind's shift per frame in pitches, and a re-run that

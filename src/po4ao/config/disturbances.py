@@ -1,6 +1,6 @@
-"""The disturbances beyond frozen-flow turbulence: telescope vibrations (:class:`VibrationConfig`) and turbulence
-whose strength and winds change during a run (:class:`EvolutionConfig`). Each is off by default, so a preset
-without them is the bench it always was."""
+"""The disturbances beyond frozen-flow turbulence: telescope vibrations (:class:`VibrationConfig`), turbulence whose
+strength and winds change during a run (:class:`EvolutionConfig`) and a mirror whose registration drifts
+(:class:`DriftConfig`). Each is off by default, so a preset without them is the bench it always was."""
 
 from __future__ import annotations
 
@@ -102,3 +102,28 @@ class EvolutionConfig:
     def active(self) -> bool:
         """Whether anything evolves (else the bench is frozen flow at the atmosphere's values)."""
         return self.time_scale_s > 0 or bool(self.series_times_s)
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    """The mirror's registration on the pupil and the sensor drifting during a run (flexure, thermal drift): its
+    shift and rotation move at constant rates from ``dm.misregistration`` at the run's start, while the loop's
+    calibration (``dm.calibration_misregistration``) stays where it was measured. Off by default."""
+
+    shift_x_pitch_per_s: float = bounded(0.0, low=-10.0, high=10.0, unit=" pitches/s")
+    """Rate of the shift along x (actuator pitches per second)."""
+    shift_y_pitch_per_s: float = bounded(0.0, low=-10.0, high=10.0, unit=" pitches/s")
+    """Rate of the shift along y (actuator pitches per second)."""
+    rotation_deg_per_s: float = bounded(0.0, low=-360.0, high=360.0, unit=" degrees/s")
+    """Rate of the rotation about the pupil centre (degrees per second)."""
+    update_frames: int = bounded(10, low=1, high=10**6)
+    """The mirror's influence functions are moved every this many frames (held in between): at 1 kHz and 0.1 pitch
+    per second, 10 frames move them by 1/1000 of a pitch."""
+
+    def __post_init__(self) -> None:
+        _finite(self, "drift")
+        _bounds(self, "drift")
+
+    @property
+    def active(self) -> bool:
+        return bool(self.shift_x_pitch_per_s or self.shift_y_pitch_per_s or self.rotation_deg_per_s)

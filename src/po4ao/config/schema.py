@@ -35,12 +35,13 @@ from po4ao.config.bounds import (
     _within,
     bounded,
 )
-from po4ao.config.disturbances import EvolutionConfig, VibrationConfig
+from po4ao.config.disturbances import DriftConfig, EvolutionConfig, VibrationConfig
 from po4ao.config.learning import PO4AOConfig, RuntimeConfig, SupervisorConfig
 from po4ao.config.peers import EOFConfig, EvalConfig, ModalIntegratorConfig, ThreadsConfig
 
 __all__ = ["MAX_LAYERS", "MIN_GAIN", "MIN_RATE", "MIN_SHARE", "NON_MODULATED_SEPARATION", "AtmosphereConfig", "Bounds",
-           "Config", "ConfigError", "DMConfig", "EOFConfig", "EvalConfig", "LoopConfig", "MisregistrationConfig",
+           "Config", "ConfigError", "DMConfig", "DriftConfig", "EOFConfig", "EvalConfig", "EvolutionConfig", "LoopConfig",
+           "MisregistrationConfig",
            "ModalIntegratorConfig", "PO4AOConfig", "RuntimeConfig", "ScienceConfig", "SupervisorConfig", "TelescopeConfig",
            "ThreadsConfig", "VibrationConfig", "WFSConfig", "_check", "_finite", "_within", "bounded", "check_memory",
            "estimated_memory_bytes"]
@@ -59,6 +60,7 @@ class Config:
     atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
     vibrations: VibrationConfig = field(default_factory=VibrationConfig)
     evolution: EvolutionConfig = field(default_factory=EvolutionConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
     dm: DMConfig = field(default_factory=DMConfig)
     wfs: WFSConfig = field(default_factory=WFSConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)

@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from po4ao.experiments.cnn_table import DESCRIPTION as CNN_TABLE
+from po4ao.experiments.disturbances import DESCRIPTION as DISTURBANCES
+from po4ao.experiments.disturbances import POLICY_EPISODES as DISTURBANCE_POLICY_EPISODES
 from po4ao.experiments.elt_scale import DESCRIPTION as ELT_SCALE
 from po4ao.experiments.elt_scale import POLICY_EPISODES as ELT_POLICY_EPISODES
 from po4ao.experiments.elt_scale import SHORT as ELT_SHORT
@@ -25,20 +27,22 @@ EXPERIMENTS = {
     "cnn-table": CNN_TABLE,
     "elt-scale": ELT_SCALE,
     "geometry": GEOMETRY,
+    "disturbances": DISTURBANCES,
 }
 
-GRIDS = ("robustness", "cnn-table", "geometry", *PAPER)
+GRIDS = ("robustness", "cnn-table", "geometry", "disturbances", *PAPER)
 """The experiments that are a grid of conditions: they take ``--conditions`` and run ``--workers`` in parallel.
 The others (``data-mismatch``, ``optical-gain``, ``elt-scale``) follow one protocol per seed, in sequence."""
 
 DEFAULT_PRESETS = {"robustness": "small", "data-mismatch": "small", "optical-gain": "small", "cnn-table": "small",
-                   "geometry": "small",
+                   "geometry": "small", "disturbances": "small",
                    "elt-scale": "elt", **{name: exp.preset for name, exp in PAPER.items()}}
 
 PROTOCOL_OVERRIDES = {"elt-scale": ELT_SHORT}
 """Overrides an experiment's protocol puts before the user's ``--set`` (so that the user's win)."""
 
-POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES, "geometry": GEOMETRY_POLICY_EPISODES}
+POLICY_EPISODES = {"elt-scale": ELT_POLICY_EPISODES, "geometry": GEOMETRY_POLICY_EPISODES,
+                   "disturbances": DISTURBANCE_POLICY_EPISODES}
 """Episodes after the warm-up when ``--frames`` is not given (5 for the others)."""
 
 
@@ -49,14 +53,16 @@ def grid_conditions(name: str, preset: str, config_file: str | None = None,
     that ``--conditions`` is checked before a folder is made."""
     if name not in GRIDS:
         raise ValueError(f"{name}: not a grid experiment")
-    if name in ("robustness", "geometry"):
+    if name in ("robustness", "geometry", "disturbances"):
         from po4ao.config import load_config
 
         cfg = load_config(preset, config_file, base_overrides)
         if name == "robustness":
             from po4ao.experiments.robustness import conditions
-        else:
+        elif name == "geometry":
             from po4ao.experiments.geometry import conditions
+        else:
+            from po4ao.experiments.disturbances import conditions
         return conditions(cfg)
     if name == "cnn-table":
         from po4ao.experiments.cnn_table import DESIGNS
@@ -80,6 +86,10 @@ def run_experiment(name: str, preset: str, seeds: list[int], episodes: int, out:
         from po4ao.experiments.geometry import run_geometry
 
         return run_geometry(preset, seeds, episodes, out, **kw)
+    if name == "disturbances":
+        from po4ao.experiments.disturbances import run_disturbances
+
+        return run_disturbances(preset, seeds, episodes, out, **kw)
     if name == "cnn-table":
         from po4ao.experiments.cnn_table import run_cnn_table
 

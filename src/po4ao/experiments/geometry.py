@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,9 +79,14 @@ def shift_per_frame(cfg: Config) -> dict[str, float]:
     return {"min": float(s.min()), "weighted": float(np.dot(a.cn2_fractions, s)), "max": float(s.max())}
 
 
+Measure = Callable[[dict[str, Any], Config], dict[str, Any]]
+"""A grid's per-point numbers from a compare seed's ``results.json`` and the point's config."""
+
+
 def _point(preset: str, config_file: str | None, base: tuple[str, ...], cond: Condition, seed: int, episodes: int,
-           out: str, cache_dir: str | None) -> dict[str, Any]:
-    """One point in a worker process; never raises (an error is the result)."""
+           out: str, cache_dir: str | None, measure: Measure | None = None) -> dict[str, Any]:
+    """One point in a worker process; never raises (an error is the result). ``measure``: the grid's numbers
+    (default :func:`metrics`)."""
     from po4ao.experiments.compare import compare_seed
 
     t0 = time.perf_counter()
@@ -90,7 +96,7 @@ def _point(preset: str, config_file: str | None, base: tuple[str, ...], cond: Co
         apply_threads(cfg.threads)
         done = _finished(folder)
         result = done if done is not None else compare_seed(cfg, seed, CONTROLLERS, episodes, folder, cache_dir)
-        return {"condition": cond.name, "seed": seed, "folder": str(folder), **metrics(result, cfg),
+        return {"condition": cond.name, "seed": seed, "folder": str(folder), **(measure or metrics)(result, cfg),
                 "wall_seconds": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001 - a failed point is recorded, not fatal to the grid
         last = traceback.format_exception_only(type(exc), exc)[-1].strip()
@@ -137,28 +143,46 @@ def metrics(result: dict[str, Any], cfg: Config) -> dict[str, Any]:
     return out
 
 
-def run_geometry(preset: str, seeds: list[int], episodes: int, out: Path, workers: int = 1,
-                 only: list[str] | None = None, base_overrides: tuple[str, ...] = (), cache_dir: str | None = None,
-                 progress: bool = True, config_file: str | None = None, engine: str = "processes",
-                 address: str | None = None) -> dict[str, Any]:
+def grid_runner(experiment: str, conditions: Callable[[Config], list[Condition]], measure: Measure,
+                report: Callable[[dict[str, Any]], str]) -> Callable[..., dict[str, Any]]:
+    """The ``run_<experiment>(preset, seeds, episodes, out, workers=1, only=None, base_overrides=(), cache_dir=None,
+    progress=True, config_file=None, engine="processes", address=None)`` of a grid of compare seeds."""
+
+    def run(preset: str, seeds: list[int], episodes: int, out: Path, workers: int = 1, only: list[str] | None = None,
+            base_overrides: tuple[str, ...] = (), cache_dir: str | None = None, progress: bool = True,
+            config_file: str | None = None, engine: str = "processes", address: str | None = None) -> dict[str, Any]:
+        cfg = load_config(preset, config_file, base_overrides)
+        return run_compare_grid(experiment, select(conditions(cfg), only), measure, report, preset, seeds, episodes,
+                                out, workers, base_overrides, cache_dir, progress, config_file, engine, address)
+
+    return run
+
+
+def run_compare_grid(experiment: str, grid: list[Condition], measure: Measure, report: Callable[[dict[str, Any]], str],
+                     preset: str, seeds: list[int], episodes: int, out: Path, workers: int = 1,
+                     base_overrides: tuple[str, ...] = (), cache_dir: str | None = None, progress: bool = True,
+                     config_file: str | None = None, engine: str = "processes",
+                     address: str | None = None) -> dict[str, Any]:
+    """A grid of ``po4ao compare`` seeds (integrator, EOF, PO4AO, reference) over ``grid``'s conditions, measured per
+    point by ``measure``, written with ``report`` after every point (a killed grid resumes point by point)."""
     cfg = load_config(preset, config_file, base_overrides)
-    grid = select(conditions(cfg), only)
     for cond in grid:  # every point's config is valid before any work
         point_config(preset, config_file, base_overrides, cond)
     runner = Engine(engine, workers, address, cpus_per_task(cfg.threads), thread_environment(cfg.threads))
     out.mkdir(parents=True, exist_ok=True)
-    header = {"experiment": "geometry", "preset": preset, "seeds": seeds, "episodes": episodes,
+    header = {"experiment": experiment, "preset": preset, "seeds": seeds, "episodes": episodes,
               "controllers": list(CONTROLLERS), "conditions_run": [c.name for c in grid],
-              "command": command_line("geometry", preset, seeds, episodes, cfg.po4ao.episode_frames, base_overrides,
+              "command": command_line(experiment, preset, seeds, episodes, cfg.po4ao.episode_frames, base_overrides,
                                       config_file, [c.name for c in grid])}
-    tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir) for c in grid for s in seeds]
+    tasks = [(preset, config_file, base_overrides, c, s, episodes, str(out), cache_dir, measure)
+             for c in grid for s in seeds]
 
     def lost(task: tuple[Any, ...], exc: BaseException) -> dict[str, Any]:
         return {"condition": task[3].name, "seed": task[4], "aborted": f"the worker was lost: {exc!s:.300}"}
 
     rows: list[dict[str, Any]] = []
     if progress:
-        print(f"geometry on {preset}: {len(grid)} points x {len(seeds)} seeds on {runner.describe()}", flush=True)
+        print(f"{experiment} on {preset}: {len(grid)} points x {len(seeds)} seeds on {runner.describe()}", flush=True)
     for r in run_tasks(runner, _point, tasks, lost):
         rows.append(r)
         if progress:
@@ -170,11 +194,16 @@ def run_geometry(preset: str, seeds: list[int], episodes: int, out: Path, worker
     return result if rows else write_results(out, {**header, "runs": []}, report)
 
 
+def report_head(res: dict[str, Any], title: str) -> list[str]:
+    """A compare grid's report: its title and what every point is."""
+    return [f"# {title}, around `{res['preset']}`", "",
+            (f"Per point: one `po4ao compare` seed with {', '.join(res['controllers'])} on the same turbulence and "
+             f"noise; PO4AO trained {res['episodes']} episodes. {res['date']}, {res['machine']}. Command: "
+             f"`{res['command']}`."), ""]
+
+
 def report(res: dict[str, Any]) -> str:
-    lines = [f"# Learning across geometries, around `{res['preset']}`", "",
-             (f"Per point: one `po4ao compare` seed with {', '.join(res['controllers'])} on the same turbulence and "
-              f"noise; PO4AO trained {res['episodes']} episodes. {res['date']}, {res['machine']}. Command: "
-              f"`{res['command']}`."), "",
+    lines = [*report_head(res, "Learning across geometries"),
              ("Excess removed: the share of the integrator's excess residual power over the delay-free noiseless "
               "reference that a controller removes, `(int^2 - ctrl^2) / (int^2 - ref^2)`, on the true residual (all "
               "of it, and in the controlled modes). Target, where the integrator is at least 10 % above the "
@@ -199,3 +228,6 @@ def report(res: dict[str, Any]) -> str:
                      f"{fmt(r['excess_removed_controlled_eof'])} / {fmt(r['excess_removed_controlled_po4ao'])} | "
                      f"{fmt(r['contrast_gain_2_6_eof'])} / {fmt(r['contrast_gain_2_6_po4ao'])} | {target} |")
     return "\n".join(lines) + "\n"
+
+
+run_geometry = grid_runner("geometry", conditions, metrics, report)

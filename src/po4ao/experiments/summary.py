@@ -17,7 +17,7 @@ from po4ao.config import Config, dump_config
 from po4ao.control.po4ao.state import TrainingLog, TrainingState
 from po4ao.infra.io import atomic_write_text, save_npz
 from po4ao.loop import AOLoop
-from po4ao.run.metrics import contrast_gains, flat_metrics
+from po4ao.run.metrics import contrast_gains, flat_metrics, true_vs_observed
 from po4ao.run.rollout import bench_facts
 
 
@@ -100,6 +100,8 @@ def build_summary(state: TrainingState, cfg: Config, loop: AOLoop, evaluation: d
             "reward_ratio_noiseless": (it["reward_mean_noiseless"] / po["reward_mean_noiseless"]
                                        if it.get("reward_mean_noiseless") and po.get("reward_mean_noiseless")
                                        else None),
+            # what of the observed gain the science camera would see (truth, on a simulator)
+            "true_vs_observed": true_vs_observed(it, po),
             "contrast_gain": gains.medians(), "contrast_gain_range": gains.band_range(),
             "strehl_integrator": it["strehl"], "strehl_po4ao": po["strehl"], "strehl_ideal": ideal["strehl"],
             "residual_rms_nm_integrator": it["residual_rms_nm"], "residual_rms_nm_ideal": ideal["residual_rms_nm"],

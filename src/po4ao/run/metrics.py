@@ -122,3 +122,33 @@ def flat_metrics(summary: dict, prefix: str = "") -> dict[str, float]:
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             out[name] = float(value)
     return out
+
+
+def true_vs_observed(base: dict, candidate: dict) -> dict | None:
+    """A controller's gain over ``base`` (the integrator) as the sensor saw it and as the truth has it, from two
+    evaluation summaries of a simulator (:func:`po4ao.run.rollout.summarise`; None without the truth).
+
+    The ratios (base over candidate, > 1: the candidate better): ``observed`` (the observed power), ``noiseless``
+    (the observation a noiseless sensor would have given), ``true_controlled`` (the true residual in the controlled
+    modes), ``true`` (all of it: what the science camera sees). The shares split the observed gain in logarithms
+    (dB): ``share_noise``, the part that is the sensor's noise (a controller that only stopped amplifying noise, or
+    fitted it); ``share_sensor``, the part the noiseless sensor saw but the controlled modes do not hold (aliasing,
+    optical gain); ``share_true``, the part the science camera sees. They add up to 1 with the out-of-band part
+    (``1 - share_noise - share_sensor - share_true``: the controlled modes' gain that the whole residual does not
+    show). None where the observed gain is within 1 % of 1 (no gain to split)."""
+    def ratio(key: str) -> float | None:
+        a, b = base.get(key), candidate.get(key)
+        return float(a / b) if isinstance(a, (int, float)) and isinstance(b, (int, float)) and a and b else None
+
+    out: dict = {"observed": ratio("reward_mean"), "noiseless": ratio("reward_mean_noiseless"),
+                 "true_controlled": ratio("residual_controlled_power_nm2"), "true": ratio("residual_power_nm2")}
+    obs = out["observed"]
+    if obs is None or out["true"] is None or abs(np.log(obs)) < np.log(1.01):
+        return out if obs is not None else None
+    lo = float(np.log(obs))
+    clean = out["noiseless"] if out["noiseless"] is not None else obs
+    inband = out["true_controlled"] if out["true_controlled"] is not None else clean
+    out.update({"share_noise": (lo - float(np.log(clean))) / lo,
+                "share_sensor": (float(np.log(clean)) - float(np.log(inband))) / lo,
+                "share_true": float(np.log(out["true"])) / lo})
+    return out

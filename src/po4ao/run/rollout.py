@@ -141,6 +141,10 @@ def evaluate(loop: AOLoop, controller: Driven, seed: int, frames: int, settle_fr
     return tel
 
 
+BLOCK = 20
+"""Frames per block of the true residual's time course in a summary (what a change of conditions is read from)."""
+
+
 def summarise(tel: Telemetry, loop: AOLoop, window: slice | None = None) -> dict:
     """Scalar summary and the contrast profile of a telemetry record."""
     from po4ao.run.metrics import radial_profile
@@ -159,6 +163,12 @@ def summarise(tel: Telemetry, loop: AOLoop, window: slice | None = None) -> dict
         "reward_mean": float(np.mean(rew)),
         "power_mean": float(np.mean(np.asarray(tel.power)[window])),
         "reward_mean_noiseless": float(np.nanmean(clean)) if np.isfinite(clean).any() else None,
+        # the true residual's mean power (nm^2), all of it and in the controlled modes, and its time course
+        "residual_power_nm2": float(np.mean(rms**2)) if rms.size and np.isfinite(rms).all() else None,
+        "residual_controlled_power_nm2": float(np.nanmean(inband**2)) if np.isfinite(inband).any() else None,
+        f"residual_power_nm2_by_{BLOCK}_frames": ([float(np.mean(rms[i:i + BLOCK] ** 2)) for i in
+                                                  range(0, rms.size - BLOCK + 1, BLOCK)]
+                                                 if rms.size and np.isfinite(rms).all() else None),
     }
     contrast, variance = tel.raw_contrast, tel.speckle_variance
     sci = science_camera(loop)

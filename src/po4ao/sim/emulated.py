@@ -326,8 +326,9 @@ def physics(cfg: Any) -> dict[str, Any]:
     # the disturbances only when they are on: an emulation recorded without them keeps its key
     if cfg.vibrations.modes:
         parts["vibrations"] = cfg.to_dict()["vibrations"]
-    if cfg.evolution.active:
-        parts["evolution"] = cfg.to_dict()["evolution"]
+    for name in ("evolution", "drift"):
+        if getattr(cfg, name).active:
+            parts[name] = cfg.to_dict()[name]
     return parts
 
 
@@ -350,6 +351,9 @@ def get_emulation(loop: SimulatedLoop, frames: int, seed: int, cache_dir: str | 
     """:func:`record_emulation`, cached beside the calibration in two files: the turbulence
     (``emulation-turbulence-<preset>-<key>.npz``, by the configuration, ``frames`` and ``seed``) and the sensor's
     response, gains and noise (``emulation-response-<preset>-<key>.npz``)."""
+    if loop.cfg.drift.active:  # the response is measured once, on one registration: a drifting mirror has none
+        raise EmulationError("drift: a mirror whose registration drifts cannot be emulated (the emulation's sensor "
+                             "response is the interaction matrix of one registration); run the full bench")
     d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     config, preset = physics(loop.cfg), loop.cfg.preset
     tkey = _key({"config": config, "frames": frames, "seed": seed, "format": TURBULENCE})

@@ -14,7 +14,13 @@ import numpy as np
 
 from po4ao.config import Config
 from po4ao.sim.optics.atmosphere import Atmosphere
-from po4ao.sim.optics.dm import DeformableMirror, LeastSquaresFit, active_actuators, actuator_grid_positions
+from po4ao.sim.optics.dm import (
+    DeformableMirror,
+    DriftingMirror,
+    LeastSquaresFit,
+    active_actuators,
+    actuator_grid_positions,
+)
 from po4ao.sim.optics.evolution import Evolution
 from po4ao.sim.optics.pupil import make_pupil
 from po4ao.sim.optics.science import ScienceCamera, ScienceFrame
@@ -32,9 +38,11 @@ class Bench:
         n = cfg.dm.actuators_across
         self.grid_shape = (n, n)
         self.actuator_positions = actuator_grid_positions(n, cfg.dm.pitch_m)[self.active]
-        self.dm = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.misregistration)
-        if cfg.dm.calibration_misregistration == cfg.dm.misregistration:
-            self.dm_calibration = self.dm
+        self.dm: DeformableMirror | DriftingMirror = (
+            DriftingMirror(cfg.dm, self.pupil, self.active, cfg.dm.misregistration, cfg.drift, cfg.loop.frame_rate_hz)
+            if cfg.drift.active else DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.misregistration))
+        if cfg.dm.calibration_misregistration == cfg.dm.misregistration and not cfg.drift.active:
+            self.dm_calibration: DeformableMirror | DriftingMirror = self.dm
         else:
             self.dm_calibration = DeformableMirror(cfg.dm, self.pupil, self.active, cfg.dm.calibration_misregistration)
         self._fit: LeastSquaresFit | None = None
@@ -70,6 +78,8 @@ class Bench:
             self.vibrations.reset(seed)
         if self.evolution is not None:
             self.evolution.reset(seed)
+        if isinstance(self.dm, DriftingMirror):
+            self.dm.reset()
 
     def evolve_until(self, t: float) -> None:
         """Advance the disturbance to time ``t`` (s). An evolving atmosphere's layers move at the winds of the
@@ -79,6 +89,8 @@ class Bench:
         self.atmosphere.evolve_until(t)
         if self.evolution is not None:
             self.evolution.evolve_until(t)
+        if isinstance(self.dm, DriftingMirror):
+            self.dm.evolve_until(t)
         if self.vibrations is not None:
             self.vibrations.evolve_until(t)
 

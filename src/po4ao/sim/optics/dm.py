@@ -6,11 +6,13 @@ Commands are optical path (m) contributed by the mirror to the reflected wavefro
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import hcipy
 import numpy as np
 import scipy.sparse as sp
 
-from po4ao.config import DMConfig, MisregistrationConfig
+from po4ao.config import DMConfig, DriftConfig, MisregistrationConfig
 from po4ao.sim.optics.pupil import Pupil
 
 
@@ -87,6 +89,57 @@ class DeformableMirror:
 
     def fit(self) -> LeastSquaresFit:
         return LeastSquaresFit(self._influence_csr, self.pupil.aperture)
+
+
+class DriftingMirror:
+    """The operating mirror whose registration drifts (``drift``): at time ``t`` its actuators sit where
+    ``misregister`` puts them for ``start`` plus the drift's rates times ``t``, moved every ``drift.update_frames``
+    frames (held in between). ``opd`` is its influence functions times the command, as :class:`DeformableMirror`'s;
+    ``fit`` projects onto the mirror at the run's start (what a report's ideal sensor and its modal split read)."""
+
+    def __init__(self, cfg: DMConfig, pupil: Pupil, active: np.ndarray, start: MisregistrationConfig,
+                 drift: DriftConfig, rate_hz: float) -> None:
+        self.cfg, self.pupil, self.active, self.start, self.drift = cfg, pupil, active, start, drift
+        self.rate_hz = float(rate_hz)
+        self._nominal = actuator_grid_positions(cfg.actuators_across, cfg.pitch_m)
+        self._start = DeformableMirror(cfg, pupil, active, start)
+        self.reset()
+
+    @property
+    def n_actuators(self) -> int:
+        return int(self.active.sum())
+
+    def misregistration_at(self, t: float) -> MisregistrationConfig:
+        """The registration at ``t`` seconds from the run's start."""
+        d, s = self.drift, self.start
+        return replace(s, shift_x_pitch=s.shift_x_pitch + d.shift_x_pitch_per_s * t,
+                       shift_y_pitch=s.shift_y_pitch + d.shift_y_pitch_per_s * t,
+                       rotation_deg=s.rotation_deg + d.rotation_deg_per_s * t)
+
+    def _move_to(self, frame: int) -> None:
+        self.frame = frame
+        mis = self.misregistration_at(frame / self.rate_hz)
+        pos = misregister(self._nominal, self.cfg.pitch_m, mis)[self.active]
+        self.influence = gaussian_influence_matrix(self.pupil.grid, pos, self.cfg.pitch_m, self.cfg.coupling).tocsr()
+
+    def reset(self) -> None:
+        """A new run: back at the start's registration."""
+        self._move_to(0)
+
+    def evolve_until(self, t: float) -> None:
+        """The registration of the last update at or before time ``t`` (s)."""
+        frame = round(t * self.rate_hz)
+        frame -= frame % self.drift.update_frames
+        if frame != self.frame:
+            self._move_to(frame)
+
+    def opd(self, command: np.ndarray) -> np.ndarray:
+        """Optical path (m) on the pupil grid for a command over the active actuators (m): ``influence @ command``
+        (twice the surface, which holds half the command)."""
+        return np.asarray(self.influence @ np.asarray(command, dtype=float))
+
+    def fit(self) -> LeastSquaresFit:
+        return self._start.fit()
 
 
 class LeastSquaresFit:
