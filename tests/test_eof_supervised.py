@@ -80,3 +80,59 @@ def test_a_refit_worse_than_the_integrator_is_refused(tiny):
     law.buffer.extend(walk)
     law.refit()
     assert law.predictor is None and law.refused == 1 and law.last_check > 1
+
+
+def _foreign(real: int, declared: int):
+    """The foreign loop (a linear slope sensor, commands in microns) with a delay of ``real`` frames, its model
+    declaring ``declared``."""
+    from foreign_loop import ForeignLoop
+
+    import po4ao
+
+    loop = ForeignLoop(wind=(0.8, 0.32), noise=0.005, r0_px=3.0, delay=real)
+    cal = loop.calibrate()
+    loop.model = po4ao.LoopModel(grid=po4ao.ActuatorGrid.from_positions(loop.positions),
+                                 reconstructor=cal["reconstructor"], modal_basis=cal["modal_basis"],
+                                 n_controlled=cal["n_controlled"], delay_frames=declared, unit="um",
+                                 inner_product=cal["inner_product"])
+    return loop
+
+
+def test_the_loops_delay_is_measured(tiny):
+    """A dithered integrator's response by lag: 0 before the delay (causally), the sensor's optical gain at it (1 for
+    a linear sensor, below 1 for the pyramid), whatever the model declares."""
+    from po4ao.tuning import delay_check
+
+    check = delay_check(_foreign(3, 2), 0.4, 1000)
+    assert check.measured == 3 and check.declared == 2 and not check.agrees
+    assert check.response[3] == pytest.approx(1.0, abs=0.05)  # measured 1.009
+    assert abs(check.response[1]) < 0.05 and abs(check.response[2]) < 0.05
+    loop, _ = tiny
+    check = delay_check(loop, GAIN, 1000, seed=SEED)
+    assert check.agrees and 0.5 < check.response[2] < 1.0  # the modulated pyramid's optical gain (measured 0.93)
+    assert abs(check.response[1]) < 0.05
+
+
+def test_a_wrong_delay_is_refused_by_the_tuner_and_held_by_the_supervisor():
+    """Declared 2 where the loop has 3: ``tune_eof`` refuses it naming the field; the online EOF fitted on that pseudo-
+    open loop loses the loop bare, and under the supervisor stays at the integrator's (measured 1.00x, 4 trips)."""
+    from test_foreign_loop import true_power
+
+    import po4ao
+    from po4ao.loop import LoopModelError
+
+    loop = _foreign(3, 2)
+    with pytest.raises(LoopModelError, match="loop_model.delay_frames: the model says 2, but the loop answers a "
+                                             "command 3 frames after"):
+        po4ao.tune_eof(loop, 0.2, record_frames=500)
+    gain = 0.2
+    integ = true_power(loop, po4ao.IntegratorController(loop.model, gain), 123, frames=2500, settle=1000).mean()
+    try:
+        bare = true_power(loop, po4ao.EOFController(loop.model, None, gain, supervisor=None), 123, frames=2500,
+                          settle=1000).mean()
+    except DivergedLaw:
+        bare = np.inf
+    assert not bare < 10 * integ
+    watched = po4ao.EOFController(loop.model, None, gain)
+    held = true_power(loop, watched, 123, frames=2500, settle=1000).mean()
+    assert held < 1.1 * integ and watched.law.supervisor.trips

@@ -24,7 +24,7 @@ def _model(**kw):
 
 def test_the_contract_is_at_the_top_level(tiny_env):
     for name in ("ActuatorGrid", "LoopModel", "AOLoop", "PO4AOController", "IntegratorController", "LoopController",
-                 "gain_search", "tune_eof", "EOFConfig", "EOFController", "run_loop", "Modulation", "Diagnostics"):
+                 "gain_search", "tune_eof", "delay_check", "EOFConfig", "EOFController", "run_loop", "Modulation", "Diagnostics"):
         assert name in po4ao.__all__ and getattr(po4ao, name) is not None
     sim = tiny_env.loop  # our bench is one loop among others, with its capabilities stated
     assert isinstance(sim, po4ao.AOLoop) and isinstance(sim, po4ao.Diagnostics) and isinstance(sim, po4ao.Modulation)

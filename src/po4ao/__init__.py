@@ -9,8 +9,8 @@ The public API (what users write against; everything else may move):
 * :class:`PO4AOController`: Algorithm 1 with its supervisor, ``command = ctl.step(signals)`` once a frame.
 * :class:`IntegratorController`, :class:`ModalIntegratorController`, :class:`EOFController`,
   :class:`LoopController`: the classical controllers in the same shape; :func:`gain_search` tunes the integrator and
-  :func:`tune_eof` the EOF predictor (settings :class:`EOFConfig`) on observations; :func:`run_loop` drives any loop
-  with any of them.
+  :func:`tune_eof` the EOF predictor (settings :class:`EOFConfig`) on observations, :func:`delay_check` measures
+  the loop's delay; :func:`run_loop` drives any loop with any of them.
 
 Names are imported on first use, so ``import po4ao`` stays light.
 """
@@ -30,15 +30,15 @@ _EXPORTS = {
     "ModalIntegratorController": "po4ao.control.controllers", "SignalError": "po4ao.control.controllers",
     "EOFController": "po4ao.control.controllers",
     "PO4AOController": "po4ao.control.po4ao.controller", "LoopEnv": "po4ao.run.gym", "gain_search": "po4ao.tuning",
-    "tune_eof": "po4ao.tuning", "EOFConfig": "po4ao.config",
+    "tune_eof": "po4ao.tuning", "delay_check": "po4ao.tuning", "EOFConfig": "po4ao.config",
     "run_loop": "po4ao.run.frames", "LoopRecord": "po4ao.run.frames",
     "PO4AOConfig": "po4ao.config", "RuntimeConfig": "po4ao.config", "SupervisorConfig": "po4ao.config", "CheckpointError": "po4ao.control.po4ao",
 }
 
 __all__ = ["AOLoop", "ActuatorGrid", "CheckpointError", "Diagnostics", "EOFConfig", "EOFController", "GridError", "IntegratorController", "LoopController",
            "LoopEnv", "LoopModel", "LoopModelError", "LoopRecord", "ModalIntegratorController", "Modulation",
-           "PO4AOConfig", "PO4AOController", "ProjectionFactors", "RuntimeConfig", "SignalError", "SupervisorConfig", "gain_search",
-           "run_loop", "tune_eof"]
+           "PO4AOConfig", "PO4AOController", "ProjectionFactors", "RuntimeConfig", "SignalError", "SupervisorConfig", "delay_check",
+           "gain_search", "run_loop", "tune_eof"]
 
 if TYPE_CHECKING:
     from po4ao.config import EOFConfig, PO4AOConfig, RuntimeConfig, SupervisorConfig
@@ -63,7 +63,7 @@ if TYPE_CHECKING:
     )
     from po4ao.run.frames import LoopRecord, run_loop
     from po4ao.run.gym import LoopEnv
-    from po4ao.tuning import gain_search, tune_eof
+    from po4ao.tuning import delay_check, gain_search, tune_eof
 
 
 def __getattr__(name: str) -> Any:

@@ -113,11 +113,12 @@ def held_out_ratio(pol: np.ndarray, history: int, delay: int, regularization: fl
     predicts better than the integrator corrects; inf when it is not finite."""
     pol = np.asarray(pol, dtype=np.float64)
     split = round(pol.shape[0] * (1 - validation_fraction))
-    predictor = fit_predictor(pol[:split], history, delay, regularization, neighbours)
-    Xv, Yv = regressors(pol[split - history + 1:], history, delay)
-    err = float(np.mean(np.sum((Yv - Xv @ predictor.weights.T) ** 2, axis=1)))
-    integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
-    ratio = err / max(integ, 1e-300)
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverged record scores inf, and is refused
+        predictor = fit_predictor(pol[:split], history, delay, regularization, neighbours)
+        Xv, Yv = regressors(pol[split - history + 1:], history, delay)
+        err = float(np.mean(np.sum((Yv - Xv @ predictor.weights.T) ** 2, axis=1)))
+        integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+        ratio = err / max(integ, 1e-300)
     return ratio if np.isfinite(ratio) else float("inf")
 
 
