@@ -15,6 +15,13 @@ def _python_blocks(page: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", (DOCS / page).read_text(), flags=re.DOTALL)
 
 
+def _block(page: str, holding: str) -> str:
+    """The one Python block of ``page`` that holds ``holding`` (found by what it does, not by its place)."""
+    found = [b for b in _python_blocks(page) if holding in b]
+    assert len(found) == 1, f"{page}: {len(found)} Python blocks hold {holding!r}"
+    return found[0]
+
+
 class _Bench:
     """A user's hardware interface, as the example assumes one: read a frame's signals, send a command."""
 
@@ -57,7 +64,7 @@ def test_the_your_loop_example_runs_and_learns(tmp_path, capsys):
     agent.load(snap)
     grid = ctl.model.grid
     want = grid.to_vector(agent.act(grid.to_image(ctl.model.observe(first))))
-    exec(compile(_python_blocks("your-loop.md")[2], "docs/your-loop.md", "exec"), namespace)  # noqa: S102
+    exec(compile(_block("your-loop.md", "ctl.export("), "docs/your-loop.md", "exec"), namespace)  # noqa: S102
     assert (tmp_path / "step.npz").is_file() and (tmp_path / "step.npz.json").is_file()
     from po4ao.rtc.runtime import NumpyStep
 
@@ -90,10 +97,28 @@ def test_the_concurrent_example_starts_and_stops_its_learner():
             return next(frames, None) is not None
 
     namespace["running"] = Running()
-    block = _python_blocks("your-loop.md")[1]
+    block = _block("your-loop.md", "RuntimeConfig(concurrent=True")
     exec(compile(block, "docs/your-loop.md", "exec"), namespace)  # noqa: S102 - the project's own documentation
     ctl = namespace["ctl"]
     assert ctl.concurrent and len(ctl.frame_versions) == 5 and ctl.training.learning.process is None  # stopped
+
+
+@pytest.mark.e2e
+def test_the_eof_example_tunes_on_a_foreign_loop():
+    """The EOF block: ``po4ao.tune_eof`` on the loop alone, its delay measured, the filter under the supervisor."""
+    import po4ao
+
+    loop = ForeignLoop(r0_px=3.0, noise=0.005, wind=(0.8, 0.32))
+    cal = loop.calibrate()
+    model = po4ao.LoopModel(grid=po4ao.ActuatorGrid.from_positions(loop.positions), reconstructor=cal["reconstructor"],
+                            modal_basis=cal["modal_basis"], n_controlled=cal["n_controlled"], delay_frames=2, unit="um",
+                            inner_product=cal["inner_product"])
+    loop.model = model
+    namespace = {"po4ao": po4ao, "model": model, "loop": loop, "gain": 0.6}
+    exec(compile(_block("your-loop.md", "po4ao.tune_eof("), "docs/your-loop.md", "exec"), namespace)  # noqa: S102
+    info = namespace["info"]
+    assert info["chosen"] != "integrator" and info["delay_check"]["agrees"]
+    assert isinstance(namespace["eof"], po4ao.LoopController)
 
 
 ROOT = DOCS.parent
