@@ -151,9 +151,8 @@ def run(tmp_path_factory):
             _offer(loop, loop.ask(lambda ctl: _variant(ctl, 1.0, 50)))
         start = loop.ask(lambda ctl: ctl.supervisor.frame)
         r["policy"] = probe.window()
-        r["policy_frames"], r["policy_trips"] = loop.ask(
-            lambda ctl: (int(np.sum(ctl.frame_versions[start:] >= 0)), [t for t in ctl.supervisor.trips
-                                                                        if t.frame >= start]))
+        r["policy_frames"], r["policy_span"], r["policy_trips"] = loop.ask(
+            lambda ctl: (*_drove(ctl.frame_versions[start:]), [t for t in ctl.supervisor.trips if t.frame >= start]))
         r["driving"] = loop.ask(lambda ctl: ctl.supervisor.driving)
         for how, factor, bump in (("nan", torch.nan, 100), ("diverging", -40.0, 200)):
             at = _offer(loop, loop.ask(lambda ctl, f=factor, b=bump: _variant(ctl, f, b)))
@@ -200,12 +199,22 @@ def test_the_loop_closes_under_po4ao(run):
     assert closed["truth_nm"] < 0.8 * open_["truth_nm"], (open_, closed)
 
 
+def _drove(versions: np.ndarray) -> tuple[int, int]:
+    """Frames a policy drove among ``versions`` (a frame's version, -1 for the fallback's), and the frames from the
+    first it drove to the last: its start may wait on the supervisor (a late command holds a probation back for
+    ``ema_frames``: a soft RTC on a loaded machine sends some), not what it does once it drives."""
+    drove = np.flatnonzero(versions >= 0)
+    return int(drove.size), int(versions.size - drove[0]) if drove.size else 0
+
+
 def test_the_supervisor_is_armed_and_the_policy_drives(run):
     armed = run["armed"]
     assert armed["enabled"] and armed["reference"] is not None and armed["reference"] > 0
-    # the policy drove after the hand-over: the whole window, or until the supervisor handed the loop back
+    # the policy drove after the hand-over: from its first frame to the window's end, or until the supervisor
+    # handed the loop back
     assert run["policy_frames"] >= SUPERVISOR["probation_frames"] // 2, run["policy_frames"]
-    assert run["policy_frames"] >= WINDOW - 5 or run["policy_trips"], (run["policy_frames"], run["policy_trips"])
+    assert run["policy_frames"] >= run["policy_span"] - 5 or run["policy_trips"], (
+        run["policy_frames"], run["policy_span"], run["policy_trips"])
     assert run["policy"]["power"] < 0.4 * run["open"]["power"], (run["open"], run["policy"])
 
 
