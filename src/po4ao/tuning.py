@@ -25,11 +25,11 @@ from tqdm import tqdm
 from po4ao.config import Config, EOFConfig, ModalIntegratorConfig, SupervisorConfig
 from po4ao.control.base import Controller
 from po4ao.control.controllers import DEFAULT_SUPERVISOR, DivergedLaw, LoopController
-from po4ao.control.eof import EOFLaw, search_predictor
+from po4ao.control.eof import EOFLaw, held_out_integrator_power, search_predictor
 from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
-from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains, replay_residual_power
+from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains
 from po4ao.loop import AOLoop, LoopModelError
 from po4ao.run.frames import Frame, loop_of, run_frames
 
@@ -405,9 +405,8 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
         # scored with refits off: each candidate starts from the same filter and the same buffer
         observed[f"{g:g}"] = trials.run(make(g, refit=False), frames, skip).score
     best = min(observed, key=lambda k: observed[k])
-    split = round(pol.shape[0] * (1 - ec.validation_fraction))
     # the integrator's residual over the same held-out frames under the same linear-sensor model
-    integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+    integ = held_out_integrator_power(pol, gain, delay, leak, ec.validation_fraction)
     info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
                             "held_out_prediction_power": min(scores.values()), "observed_scores": observed,
                             "chosen": best, "supervised": supervisor is not None, "integrator_level": level,

@@ -89,7 +89,7 @@ def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], re
     (the mean power of ``p_{t+d} - p_hat_{t+d}``: with a linear sensor, the residual power the loop would see),
     then refit on the whole record. Returns the predictor and the held-out error of every candidate."""
     pol = np.asarray(pol, dtype=np.float64)
-    split = round(pol.shape[0] * (1 - validation_fraction))
+    split = held_out_split(pol.shape[0], validation_fraction)
     scores: dict[str, float] = {}
     best: tuple[float, int, float] | None = None
     for h in histories:
@@ -106,18 +106,31 @@ def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], re
     return fit_predictor(pol, best[1], delay, best[2], neighbours), scores
 
 
+def held_out_split(frames: int, validation_fraction: float) -> int:
+    """The first held-out frame of a record of ``frames`` whose last ``validation_fraction`` is held out."""
+    return round(frames * (1 - validation_fraction))
+
+
+def held_out_integrator_power(pol: np.ndarray, gain: float, delay: int, leak: float,
+                              validation_fraction: float) -> float:
+    """The residual power the integrator of ``gain`` leaves on the held-out frames of a POL record (replayed, a
+    linear sensor): what a filter's held-out prediction error is set against."""
+    split = held_out_split(pol.shape[0], validation_fraction)
+    return float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+
+
 def held_out_ratio(pol: np.ndarray, history: int, delay: int, regularization: float, neighbours: int, gain: float,
                    leak: float, validation_fraction: float = 0.2) -> float:
     """A filter's prediction error on the last ``validation_fraction`` of a POL record, fitted on the rest, over the
     residual the integrator of ``gain`` leaves on the same frames (replayed, a linear sensor): below 1, the filter
     predicts better than the integrator corrects; inf when it is not finite."""
     pol = np.asarray(pol, dtype=np.float64)
-    split = round(pol.shape[0] * (1 - validation_fraction))
+    split = held_out_split(pol.shape[0], validation_fraction)
     with np.errstate(over="ignore", invalid="ignore"):  # a diverged record scores inf, and is refused
         predictor = fit_predictor(pol[:split], history, delay, regularization, neighbours)
         Xv, Yv = regressors(pol[split - history + 1:], history, delay)
         err = float(np.mean(np.sum((Yv - Xv @ predictor.weights.T) ** 2, axis=1)))
-        integ = float(replay_residual_power(pol, np.array([gain]), delay, leak, skip=split).sum())
+        integ = held_out_integrator_power(pol, gain, delay, leak, validation_fraction)
         ratio = err / max(integ, 1e-300)
     return ratio if np.isfinite(ratio) else float("inf")
 

@@ -44,8 +44,10 @@ class Evolution:
         self.cfg, self.atmosphere, self.rate_hz = cfg, atmosphere, float(rate_hz)
         self.n_layers = len(atmosphere.heights_m)
         self._a = ou_coefficient(1.0 / self.rate_hz, cfg.time_scale_s) if cfg.time_scale_s > 0 else 0.0
-        self._spreads = np.concatenate([[cfg.r0_log_spread], np.full(self.n_layers, cfg.wind_speed_log_spread),
-                                        np.full(self.n_layers, cfg.wind_direction_spread_deg)])
+        spreads = np.concatenate([[cfg.r0_log_spread], np.full(self.n_layers, cfg.wind_speed_log_spread),
+                                  np.full(self.n_layers, cfg.wind_direction_spread_deg)])
+        self._drive = spreads * np.sqrt(1 - self._a * self._a)
+        """Each walk's step: its stationary spread times ``sqrt(1 - a^2)``."""
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
@@ -59,8 +61,7 @@ class Evolution:
         """The next frame's walks."""
         self.frame += 1
         if self.cfg.time_scale_s > 0:
-            drive = self._spreads * np.sqrt(1 - self._a * self._a)
-            self.state = self._a * self.state + drive * self._rng.standard_normal(self.state.size)
+            self.state = self._a * self.state + self._drive * self._rng.standard_normal(self.state.size)
 
     def evolve_until(self, t: float) -> None:
         """Advance to the frame of time ``t`` (s)."""
