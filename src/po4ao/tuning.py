@@ -25,7 +25,7 @@ from tqdm import tqdm
 from po4ao.config import Config, EOFConfig, ModalIntegratorConfig, SupervisorConfig
 from po4ao.control.base import Controller
 from po4ao.control.controllers import DEFAULT_SUPERVISOR, DivergedLaw, LoopController
-from po4ao.control.eof import EOFLaw, held_out_integrator_power, search_predictor
+from po4ao.control.eof import EOFLaw, held_out_integrator_power, held_out_vibration, search_predictor
 from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
@@ -360,7 +360,10 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     chosen by the held-out prediction error on the record, and the filter is fitted on all of it, the rolling buffer
     starting with its last ``settings.buffer_frames`` frames. The predictive gain is then chosen by trials of
     ``settings.bootstrap_frames + trial_frames`` frames on the loop among ``settings.gain_candidates`` and the plain
-    integrator (from ``seed``'s realisation on a replayable loop, one after the other on a live one).
+    integrator (from ``seed``'s realisation on a replayable loop, one after the other on a live one). With
+    ``settings.vibration_modes`` (default 2: tip and tilt), lines in those modes' record are identified and a
+    vibration-aware Kalman filter predicts them (:mod:`po4ao.control.vibration`), if it predicts them better than the
+    filter on the held-out frames.
 
     Returns the law (for :class:`~po4ao.LoopController`) and what was tried: under ``supervisor`` (default on, the
     checks PO4AO runs under: :class:`~po4ao.control.eof_supervised.SupervisedEOF`, primed with the integrator trial's
@@ -385,6 +388,14 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
                                          ec.validation_fraction, ec.neighbours)
+    vibration, vibration_info, buffer = None, None, pol
+    if ec.vibration_modes > 0:
+        vibration, line_free, vibration_info = held_out_vibration(
+            pol, min(scores.values()), delay, ec.history_candidates, ec.regularization_candidates,
+            ec.validation_fraction, ec.neighbours, ec.vibration_modes, loop.model.frame_rate_hz,
+            ec.vibration_max_lines, ec.vibration_threshold)
+        if vibration is not None and line_free is not None:
+            predictor, buffer = line_free, vibration.clean(pol)
     basis = ModalBasis.of(loop.model)
     frames = ec.bootstrap_frames + trial_frames
     skip = ec.bootstrap_frames + trial_frames // 3
@@ -394,8 +405,8 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
 
     def make(g: float, refit: bool = True) -> EOFLaw | SupervisedEOF:
         law = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
-                     ec.neighbours, predictive_gain=g, bootstrap_frames=ec.bootstrap_frames)
-        law.buffer.extend(pol[-ec.buffer_frames:])
+                     ec.neighbours, predictive_gain=g, bootstrap_frames=ec.bootstrap_frames, vibration=vibration)
+        law.buffer.extend(buffer[-ec.buffer_frames:])
         if supervisor is None:
             return law
         law.check_refits = True
@@ -410,7 +421,8 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
                             "held_out_prediction_power": min(scores.values()), "observed_scores": observed,
                             "chosen": best, "supervised": supervisor is not None, "integrator_level": level,
-                            "delay_check": checked.describe() if checked is not None else None}
+                            "delay_check": checked.describe() if checked is not None else None,
+                            "vibration_selection": vibration_info}
     if best == "integrator":
         return Integrator(gain), info
     ctrl = make(float(best))

@@ -89,6 +89,16 @@ class EOFConfig:
     """Frames of pseudo-open-loop coefficients the rolling buffer keeps."""
     validation_fraction: float = bounded(0.2, low=MIN_SHARE, high=0.5, high_open=True)
     """Last share of the tuning record held out to score the history / regularisation candidates."""
+    vibration_modes: int = bounded(2, low=0, high=64)
+    """The first controlled KL modes (2: tip and tilt) whose lines a vibration-aware Kalman filter predicts
+    (:mod:`po4ao.control.vibration`, the LQG of SPHERE's tip-tilt loop): identified on the tuning record, mode by
+    mode, and used only if the record shows a line and the filter predicts those modes better than the EOF's own
+    filter on the held-out frames; 0: never."""
+    vibration_max_lines: int = bounded(4, low=1, high=16)
+    """At most this many lines per mode."""
+    vibration_threshold: float = bounded(6.0, low=2.0, high=1e6)
+    """A peak of the record's spectrum is a line when it stands this many times above its baseline (the running
+    median of the periodogram; 6: 7.8 dB, which noise alone, averaged over the record's windows, does not reach)."""
 
     def __post_init__(self) -> None:
         _finite(self, "eof")

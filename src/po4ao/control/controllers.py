@@ -22,6 +22,7 @@ from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator
+from po4ao.control.vibration import VibrationPredictor
 from po4ao.errors import UserError
 from po4ao.loop import CommandStage, LoopModel
 from po4ao.loop.command import all_finite
@@ -208,15 +209,18 @@ class EOFController(LoopController):
     predict better on held-out frames than the integrator corrects is refused. ``level``: the integrator's mean
     observed power measured before (unit^2), so a tuned filter may drive from the start; without it the integrator
     drives until the supervisor has measured it (``2 reference_frames``, 600 frames by default), then the filter goes
-    on probation. ``supervisor=None``: the bare filter, unwatched (refits unchecked too)."""
+    on probation. ``supervisor=None``: the bare filter, unwatched (refits unchecked too). ``vibration``: a
+    vibration-aware Kalman predictor of the first modes (:class:`~po4ao.control.vibration.VibrationPredictor`,
+    ``VibrationPredictor.identified`` on a POL record), whose prediction replaces the filter's on tip and tilt."""
 
     def __init__(self, model: LoopModel, predictor: LinearPredictor | None, gain: float, predictive_gain: float = 1.0,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0, history: int = 2,
                  bootstrap_frames: int = 0, command: np.ndarray | None = None, regularization: float = 1e-2,
-                 supervisor: SupervisorConfig | None = DEFAULT_SUPERVISOR, level: float | None = None) -> None:
+                 supervisor: SupervisorConfig | None = DEFAULT_SUPERVISOR, level: float | None = None,
+                 vibration: VibrationPredictor | None = None) -> None:
         law = EOFLaw(ModalBasis.of(model), predictor, gain, model.delay_frames, model.leak, refit_every_frames,
                      buffer_frames, neighbours, history=history, regularization=regularization,
-                     predictive_gain=predictive_gain, bootstrap_frames=bootstrap_frames)
+                     predictive_gain=predictive_gain, bootstrap_frames=bootstrap_frames, vibration=vibration)
         self.eof = law
         if supervisor is None:
             super().__init__(model, law, command)

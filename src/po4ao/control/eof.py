@@ -25,6 +25,7 @@ import numpy as np
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
 from po4ao.control.modal_integrator import replay_residual_power
+from po4ao.control.vibration import VibrationPredictor
 
 
 @dataclass
@@ -89,21 +90,36 @@ def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], re
     (the mean power of ``p_{t+d} - p_hat_{t+d}``: with a linear sensor, the residual power the loop would see),
     then refit on the whole record. Returns the predictor and the held-out error of every candidate."""
     pol = np.asarray(pol, dtype=np.float64)
-    split = held_out_split(pol.shape[0], validation_fraction)
+    scores, (h, alpha) = held_out_search(pol, pol, None, delay, histories, regularizations, validation_fraction,
+                                         neighbours)
+    return fit_predictor(pol, h, delay, alpha, neighbours), scores
+
+
+def held_out_search(inputs: np.ndarray, targets: np.ndarray, offset: np.ndarray | None, delay: int,
+                    histories: tuple[int, ...], regularizations: tuple[float, ...], validation_fraction: float,
+                    neighbours: int) -> tuple[dict[str, float], tuple[int, float]]:
+    """Every history and regulariser fitted on the first part of ``inputs`` (T, n) to predict it ``delay`` frames
+    ahead, scored on the held-out part against ``targets`` (T, n), the prediction made at frame t plus ``offset[t]``
+    (None: 0). Returns the held-out error of each and the best ``(history, regularization)``."""
+    split = held_out_split(inputs.shape[0], validation_fraction)
+    rows = inputs.shape[0] - split - delay
+    truth = targets[split + delay:]
+    if offset is not None:
+        truth = truth - offset[split:split + rows]
     scores: dict[str, float] = {}
     best: tuple[float, int, float] | None = None
     for h in histories:
-        Xa, Ya = regressors(pol[:split], h, delay)
-        Xv, Yv = regressors(pol[split - h + 1:], h, delay)
+        Xa, Ya = regressors(inputs[:split], h, delay)
+        Xv, _ = regressors(inputs[split - h + 1:], h, delay)
         xtx, xty = Xa.T @ Xa, Xa.T @ Ya
         for alpha in regularizations:
-            w = fit_from_moments(xtx, xty, pol.shape[1], h, alpha, neighbours)
-            err = float(np.mean(np.sum((Yv - Xv @ w.T) ** 2, axis=1)))
+            w = fit_from_moments(xtx, xty, inputs.shape[1], h, alpha, neighbours)
+            err = float(np.mean(np.sum((truth - Xv @ w.T) ** 2, axis=1)))
             scores[f"history={h},regularization={alpha:g}"] = err
             if best is None or err < best[0]:
                 best = (err, h, alpha)
     assert best is not None
-    return fit_predictor(pol, best[1], delay, best[2], neighbours), scores
+    return scores, (best[1], best[2])
 
 
 def held_out_split(frames: int, validation_fraction: float) -> int:
@@ -135,6 +151,38 @@ def held_out_ratio(pol: np.ndarray, history: int, delay: int, regularization: fl
     return ratio if np.isfinite(ratio) else float("inf")
 
 
+def held_out_vibration(pol: np.ndarray, raw_error: float, delay: int, histories: tuple[int, ...],
+                       regularizations: tuple[float, ...], validation_fraction: float, neighbours: int, n_modes: int,
+                       frame_rate_hz: float, max_lines: int, threshold: float,
+                       ) -> tuple[VibrationPredictor | None, LinearPredictor | None, dict]:
+    """The EOF with the vibration-aware Kalman filter of the first ``n_modes`` modes, if the record shows lines there
+    and, on the held-out frames, the filter fitted on the record without its lines plus the lines predicted
+    predicts the record better than ``raw_error`` (the plain filter's best held-out error, :func:`search_predictor`).
+    Then both are identified and fitted again on the whole record. Returns the line predictor and the filter of the
+    line-free record (or None, None) and what was measured."""
+    pol = np.asarray(pol, dtype=np.float64)
+    n_modes = min(int(n_modes), pol.shape[1])
+    split = held_out_split(pol.shape[0], validation_fraction)
+    try:
+        trial = VibrationPredictor.identified(pol[:split], n_modes, frame_rate_hz, delay, max_lines, threshold)
+    except ValueError as exc:  # a record too short to resolve a line
+        return None, None, {"used": False, "why": str(exc)}
+    info: dict = {"lines_found": trial.n_lines, "used": False}
+    if trial.n_lines == 0:
+        return None, None, info
+    ahead = np.zeros_like(pol)
+    ahead[:, :n_modes] = trial.replay(pol)[1]
+    scores, (h, alpha) = held_out_search(trial.clean(pol), pol, ahead, delay, histories, regularizations,
+                                         validation_fraction, neighbours)
+    error = min(scores.values())
+    info.update({"held_out_error_without": raw_error, "held_out_error_with": error, "used": error < raw_error})
+    if not error < raw_error:
+        return None, None, info
+    chosen = VibrationPredictor.identified(pol, n_modes, frame_rate_hz, delay, max_lines, threshold)
+    info.update({"history_frames": h, "regularization": alpha, **chosen.describe()})
+    return chosen, fit_predictor(chosen.clean(pol), h, delay, alpha, neighbours), info
+
+
 class EOFLaw:
     """POL linear predictive control with a rolling buffer and periodic refits.
 
@@ -147,12 +195,18 @@ class EOFLaw:
     delay, leak : the loop's (``loop.delay_frames``, ``loop.leak``).
     refit_every_frames, buffer_frames, neighbours, bootstrap_frames : as :class:`~po4ao.config.EOFConfig`
         (frames another controller drove, :meth:`observe`, count towards the bootstrap).
+    vibration : a vibration-aware Kalman predictor (:class:`~po4ao.control.vibration.VibrationPredictor`) of the
+        first modes (tip and tilt): it hears every frame's POL coefficients; the filter sees (and refits on) them
+        without their filtered lines, and the lines predicted ``delay`` frames ahead are added to its prediction.
+        Identified once (by the tuning, :func:`po4ao.tuning.tune_eof`, with ``predictor`` fitted on the line-free
+        record); the refits leave it as it is.
     """
 
     def __init__(self, basis: ModalBasis, predictor: LinearPredictor | None, gain: float, delay: int, leak: float,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0,
                  history: int | None = None, regularization: float | None = None,
-                 predictive_gain: float = 1.0, bootstrap_frames: int = 0) -> None:
+                 predictive_gain: float = 1.0, bootstrap_frames: int = 0,
+                 vibration: VibrationPredictor | None = None) -> None:
         if not 0 < predictive_gain <= 1:
             raise ValueError(f"predictive_gain: must be in (0, 1], got {predictive_gain}")
         self.basis, self.predictor, self.gain = basis, predictor, float(gain)
@@ -174,6 +228,9 @@ class EOFLaw:
         self.last_check: float | None = None
         """The last refit's held-out prediction error over the integrator's replayed residual."""
         self.name = "eof"
+        if vibration is not None and not 0 < vibration.n_modes <= basis.n_modes:
+            raise ValueError(f"vibration: predicts {vibration.n_modes} modes of {basis.n_modes}")
+        self.vibration = vibration
         self._proposed = np.zeros(basis.n_modes)
         self._proposal: np.ndarray | None = None
         self.reset()
@@ -197,6 +254,8 @@ class EOFLaw:
         """Forget the history and the command track (a new run); the fitted filter and the buffer (data of the
         same conditions) stay."""
         self.track.reset()
+        if self.vibration is not None:
+            self.vibration.reset()
         self.recent: deque[np.ndarray] = deque(maxlen=self.history)
         self._since_fit = 0
         self._since_reset = 0
@@ -204,6 +263,9 @@ class EOFLaw:
     def _record(self, obs: np.ndarray) -> np.ndarray:
         c = self.basis.coefficients(obs)
         p = self.track.pol(c)
+        if self.vibration is not None:  # the filter sees and learns the POL coefficients without their lines
+            self.vibration.update(p)
+            p[:self.vibration.n_modes] -= self.vibration.lines_now
         self.recent.appendleft(p)
         self.buffer.append(p)
         self._since_fit += 1
@@ -248,7 +310,10 @@ class EOFLaw:
             self._proposal = self._integrator.act(obs)
             return self._proposal
         latest = self.track.latest
-        target = latest + self.predictive_gain * (self.predictor.predict(np.concatenate(self.recent)) - latest)
+        prediction = self.predictor.predict(np.concatenate(self.recent))
+        if self.vibration is not None:
+            prediction[:self.vibration.n_modes] += self.vibration.lines_ahead
+        target = latest + self.predictive_gain * (prediction - latest)
         np.subtract(target, self.track.leak * latest, out=self._proposed)
         self._proposal = self.basis.image(self._proposed)
         return self._proposal
@@ -272,4 +337,5 @@ class EOFLaw:
         return {"history_frames": self.history, "regularization": self.regularization, "neighbours": self.neighbours,
                 "predictive_gain": self.predictive_gain, "bootstrap_frames": self.bootstrap_frames,
                 "refit_every_frames": self.refit_every, "refits": self.refits, "refused_refits": self.refused,
-                "last_refit_held_out_ratio": self.last_check}
+                "last_refit_held_out_ratio": self.last_check,
+                "vibration": self.vibration.describe() if self.vibration is not None else None}

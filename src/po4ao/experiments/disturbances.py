@@ -2,7 +2,8 @@
 conditions, each alone and combined, on ``small`` and on the coarse 8 m geometry.
 
 Each point is one ``po4ao compare`` seed (:func:`po4ao.experiments.compare.compare_seed`): the integrator gain searched
-on observations, PO4AO trained, the EOF tuned on the loop (under the supervisor, refitted online), and the delay-free
+on observations, PO4AO trained, the EOF tuned on the loop (under the supervisor, refitted online, with its
+vibration-aware Kalman filter on tip and tilt where the record shows lines), and the delay-free
 noiseless reference, every controller evaluated on the same turbulence and noise. Reported per point: each one's
 true residual power (total and in the controlled modes), PO4AO's power against the EOF's, the contrast gain, what of
 the observed gain the science camera sees (:func:`po4ao.run.metrics.true_vs_observed`), and, where the conditions
@@ -117,6 +118,10 @@ def measure(result: dict[str, Any], cfg: Config) -> dict[str, Any]:
     out["change_at_eval_frame"] = at if changes else None
     out["settle_frames"] = ({name: settle_frames(res.get(name, {}).get(f"residual_power_nm2_by_{BLOCK}_frames"), at)
                              for name in CONTROLLERS} if changes else None)
+    eof = res.get("eof", {})
+    chosen = (eof.get("tuning") or {}).get("vibration_selection") or {}
+    out["eof_vibration_lines"] = chosen.get("lines") if chosen.get("used") else 0
+    out["eof_trips"] = len(((eof.get("after_evaluation") or {}).get("supervisor") or {}).get("trips") or [])
     hard = bool(cfg.vibrations.modes) or cfg.evolution.active
     out["hard"] = hard
     ratio = out["power_ratio_eof_over_po4ao"]
@@ -150,6 +155,10 @@ def report(res: dict[str, Any]) -> str:
         target = {None: "n/a", True: "met", False: "NOT met"}[r.get("target_met")]
         if r.get("eof_kept_integrator"):
             target += " (the EOF tuner kept the integrator)"
+        if r.get("eof_vibration_lines"):
+            target += f" (the EOF's Kalman filter on {r['eof_vibration_lines']} lines)"
+        if r.get("eof_trips"):
+            target += f" (the EOF tripped {r['eof_trips']}x)"
         lines.append(f"| {r['condition']} | {r['seed']} | {total} | {inband} | {ratios} | "
                      f"{fmt(r['contrast_gain_2_6_eof'])} / {fmt(r['contrast_gain_2_6_po4ao'])} | {seen} | {settled} | "
                      f"{target} |")
