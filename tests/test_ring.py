@@ -125,7 +125,8 @@ def test_a_learner_behind_the_loop_trains_one_round_on_every_episode_that_came(p
     T, episodes = 30, 4
     cfg = replace(tiny_cfg, po4ao=replace(tiny_cfg.po4ao, episode_frames=T, warmup_episodes=2,
                                           dynamics_iterations=3, policy_iterations=2,
-                                          handover_dynamics_iterations=3, handover_policy_iterations=2))
+                                          handover_dynamics_iterations=3, handover_policy_iterations=2,
+                                          capacity_episodes=3))
     loop, model = tiny_env.loop, tiny_env.model
     ctl = IntegratorController(model, 0.5, command=loop.command)
     s = loop.reset(seed=1)
@@ -152,6 +153,19 @@ def test_a_learner_behind_the_loop_trains_one_round_on_every_episode_that_came(p
         w.close()
     rounds = result["rounds"]
     assert result["episodes_trained"] == result["episodes_kept"] == episodes
+    assert result["capacity_episodes"] == 3 and result["episodes_held"] == 3  # the newest 3 of the 4
     assert len(list((out / "data").glob("episode-*.npz"))) == episodes
     assert len(rounds) == 1 and rounds[0]["episodes"] == episodes and rounds[0]["episode"] == episodes - 1
     assert rounds[0]["handover"] is True
+
+
+def test_the_learner_never_keeps_everything(tiny_cfg):
+    """A learner fed by telemetry runs without end: where the config keeps every episode (0, a bench training's
+    default), its data set holds the newest ``LEARNER_CAPACITY_EPISODES``; a bound given is kept."""
+    from dataclasses import replace
+
+    from po4ao.rtc.learner import LEARNER_CAPACITY_EPISODES, learner_capacity
+
+    assert tiny_cfg.po4ao.capacity_episodes == 0
+    assert learner_capacity(tiny_cfg.po4ao) == LEARNER_CAPACITY_EPISODES
+    assert learner_capacity(replace(tiny_cfg.po4ao, capacity_episodes=7)) == 7

@@ -65,7 +65,10 @@ class PO4AOConfig:
     action_penalty: float = bounded(0.0, low=0, high=1e6)
     """Weight of ||a||^2 in the policy loss (0 = off, as in the paper)."""
     capacity_episodes: int = bounded(0, low=0, high=10**6)
-    """Keep only this many newest episodes in the data set (0 = keep everything)."""
+    """Keep only this many newest episodes in the data set (0 = keep everything, the paper's ever-growing data set, for a
+    training on a bench; the learner fed by telemetry, ``po4ao learn``, which runs without end, then keeps its newest
+    20). After a change of conditions a bounded data set recovers sooner: measured on ``small`` after a change of
+    winds, 5 episodes got back in 2,500 frames, everything (15 episodes of the old winds) in 3,000."""
     policy_base: str = bounded("integrator", choices=("integrator", "none"))
     """``integrator``: the policy is the tuned integrator plus a learned, KL-projected correction,
     ``pi(s) = P(g o_t + F(s))`` with ``F`` starting at zero, so an untrained policy is the integrator;

@@ -26,12 +26,13 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from po4ao.config import Config
+from po4ao.config import Config, PO4AOConfig
 from po4ao.control.po4ao.algorithm import may_offer
 from po4ao.control.po4ao.state import build_learner
 from po4ao.infra.io import atomic_write, atomic_write_text, save_npz
@@ -130,6 +131,19 @@ class EpisodeCutter:
         return done
 
 
+LEARNER_CAPACITY_EPISODES = 20
+"""The learner's data set holds at most this many newest episodes where ``po4ao.capacity_episodes`` is 0 (a bench
+training's "keep everything"): a learner fed by telemetry runs without end, and an ever-growing data set would hold
+conditions long gone (measured on ``small`` after a change of winds: a data set of 5 episodes got back to its ratio
+in 2,500 frames, one that kept the 15 episodes of the old winds in 3,000, and was 10 % behind after 8 episodes) and
+grow the memory without bound."""
+
+
+def learner_capacity(po4ao: PO4AOConfig) -> int:
+    """The learner's data set size: ``po4ao.capacity_episodes``, or :data:`LEARNER_CAPACITY_EPISODES` where it is 0."""
+    return int(po4ao.capacity_episodes) or LEARNER_CAPACITY_EPISODES
+
+
 def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: int, out: Path,
                 log: Callable[[str], None] = print, connect_timeout_s: float = 60.0,
                 stop: threading.Event | None = None) -> dict[str, Any]:
@@ -141,7 +155,8 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
     out.mkdir(parents=True, exist_ok=True)
     (out / "data").mkdir(exist_ok=True)
     (out / "versions").mkdir(exist_ok=True)
-    learner, buffer = build_learner(model, cfg.po4ao, seed, gain, 1, cfg.runtime.device)
+    bounded = replace(cfg.po4ao, capacity_episodes=learner_capacity(cfg.po4ao))
+    learner, buffer = build_learner(model, bounded, seed, gain, 1, cfg.runtime.device)
     deadline = time.monotonic() + connect_timeout_s
     while True:
         try:
@@ -199,6 +214,7 @@ def run_learner(prefix: str, model: LoopModel, cfg: Config, gain: float, seed: i
     def write_report(ended: str) -> dict[str, Any]:
         """The record so far (after every round: a learner killed in the next one leaves this one)."""
         report = {"episodes_kept": episodes, "episodes_trained": trained, "rounds_trained": len(rounds),
+                  "capacity_episodes": bounded.capacity_episodes, "episodes_held": len(buffer),
                   "episodes_dropped": cutter.dropped, "frames_lost": reader.lost, "frames_read": reader.next,
                   "rounds": rounds, "published": published, "ended": ended,
                   "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
