@@ -77,6 +77,23 @@ def test_no_line_is_found_where_there_is_none():
         assert identify(realise(plain, 5000, 10 + seed)[1], RATE).lines == ()
 
 
+@pytest.mark.parametrize("corner_hz, noise_rms, damping", [(2.0, 25.0, 1e-3), (0.05, 0.3, 1e-4), (0.05, 1e-3, 1e-4)])
+def test_the_riccati_solution_is_scipys_and_solves_the_equation(corner_hz, noise_rms, damping):
+    """The doubling algorithm's covariance satisfies the Riccati equation and is scipy's solution, down to a turbulence
+    corner of 0.05 Hz and lines of damping 1e-4 (poles within 3e-4 of the unit circle)."""
+    from scipy.linalg import solve_discrete_are
+
+    from po4ao.control.vibration import riccati
+
+    model = turbulence(1000.0, corner_hz, noise_rms, (Line(18.0, damping, 20.0), Line(95.0, damping, 12.0)))
+    A, Q, C, R = model.state_space()
+    P = riccati(A, C, Q, R)
+    residual = P - (A @ P @ A.T - np.outer(A @ P @ C, C @ P @ A.T) / (C @ P @ C + R) + Q)
+    assert np.linalg.norm(residual) < 1e-9 * np.linalg.norm(P)
+    reference = solve_discrete_are(A.T, C[:, None], Q, np.array([[R]]))
+    assert np.linalg.norm(P - reference) < 1e-8 * np.linalg.norm(P)
+
+
 def test_the_filters_prediction_error_is_the_riccati_solutions():
     """On the model's own realisation, the steady-state filter's error ``delay`` frames ahead has the variance the
     Riccati solution gives."""

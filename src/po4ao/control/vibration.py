@@ -19,7 +19,7 @@ Here, per mode (the first ``n`` controlled KL modes: tip and tilt), from a POL r
   frequency f and damping z with ``a1 = 2 exp(-z w T) cos(w T sqrt(1 - z^2))``, ``a2 = -exp(-2 z w T)``, its
   innovation variance the one that gives the line's variance; the measurement the sum of the components plus noise;
 * **prediction** (:class:`ModePredictor`): the steady-state Kalman filter (the discrete algebraic Riccati equation's
-  solution), updated with each frame's POL coefficient, then ``C A^delay`` of the filtered state.
+  solution, :func:`riccati`), updated with each frame's POL coefficient, then ``C A^delay`` of the filtered state.
 
 The turbulence's own model here is crude (one slow process per mode); the EOF's spatio-temporal filter predicts
 the turbulence of tip and tilt better from every mode's history. So the EOF uses the filter for the lines alone
@@ -35,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 HANN_HALF_POWER_BINS = 1.44
 """The half-power width of a Hann window's main lobe, in bins: a pure sinusoid's peak is this wide."""
@@ -107,6 +106,24 @@ class ModeModel:
                 "noise_rms": float(np.sqrt(self.noise_variance)), "lines": [ln.describe() for ln in self.lines]}
 
 
+def riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: float, max_iterations: int = 200) -> np.ndarray:
+    """The steady-state prior covariance ``P = A P A' - A P C' (C P C' + R)^-1 C P A' + Q`` of the filter of
+    ``s_{t+1} = A s_t + q_t``, ``y_t = C s_t + n_t``, by the structured doubling algorithm (it converges quadratically,
+    and stays well behaved with poles next to the unit circle: narrow lines, a slow turbulence)."""
+    n = A.shape[0]
+    Ak, G, H, eye = A.T.copy(), np.outer(C, C) / R, Q.copy(), np.eye(n)
+    for _ in range(max_iterations):
+        W = np.linalg.solve(eye + G @ H, eye)
+        A_next = Ak @ W @ Ak
+        G_next = G + Ak @ W @ G @ Ak.T
+        H_next = H + Ak.T @ H @ W @ Ak
+        converged = np.linalg.norm(H_next - H) <= 1e-13 * np.linalg.norm(H_next)
+        Ak, G, H = A_next, 0.5 * (G_next + G_next.T), 0.5 * (H_next + H_next.T)
+        if converged:
+            return H
+    raise ValueError("the Kalman filter's Riccati equation did not converge (an unstable model?)")
+
+
 def periodogram(x: np.ndarray, segment: int) -> np.ndarray:
     """Averaged periodogram of ``x`` (Hann windows of ``segment`` frames, half overlapping, means removed), bins
     0..segment/2, normalised so that ``(P_0 + 2 sum P_k + P_{N/2}) / N`` is the variance."""
@@ -160,6 +177,9 @@ def identify(series: np.ndarray, frame_rate_hz: float, max_lines: int = 4, thres
     freq = np.arange(p.size) * df
     baseline = np.maximum(running_median(p, 15), 1e-300)
     pole, innovation, noise = _fit_turbulence(freq[1:], baseline[1:], frame_rate_hz)
+    # a noise floor fitted at 0 would make the filter trust every frame blindly (and its Riccati equation singular):
+    # the sensor's noise is at least a hundredth of the spectrum's lowest baseline
+    noise = max(noise, 1e-2 * float(baseline[1:].min()))
     excess = p - baseline
     lines: list[Line] = []
     candidates = [k for k in range(3, p.size - 1)
@@ -197,7 +217,7 @@ class ModePredictor:
     def __init__(self, model: ModeModel, delay: int) -> None:
         self.model = model
         A, Q, C, R = model.state_space()
-        P = solve_discrete_are(A.T, C[:, None], Q, np.array([[R]]))
+        P = riccati(A, C, Q, R)
         """The prior (one-step predicted) state covariance."""
         self.A, self.C = A, C
         self.gain = P @ C / float(C @ P @ C + R)
