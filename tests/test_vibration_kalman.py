@@ -169,7 +169,8 @@ def _true_power(loop, law, frames: int, seed: int) -> float:
 @pytest.mark.e2e
 def test_the_tuner_engages_the_filter_on_lines_and_it_lowers_the_true_residual():
     """On ``tiny`` with two resonances: the tuner finds them in the integrator's record (within a bin of the
-    periodogram), the EOF with the filter predicts the held-out frames better than without, and what the lines add to
+    periodogram), the EOF with the filter predicts the held-out frames better than without and scores better on the
+    loop (both are tried there), and what the lines add to
     the EOF's true residual (over the EOF on ``tiny`` without them, same turbulence) falls by a fifth at least (same
     record, same seeds). Without lines the tuner finds none, and the EOF is the one without the filter."""
     from po4ao.config import EOFConfig, load_config
@@ -191,6 +192,7 @@ def test_the_tuner_engages_the_filter_on_lines_and_it_lowers_the_true_residual()
             assert power["calm"][0] == power["calm"][1]
             continue
         assert chosen["used"] and chosen["held_out_error_with"] < chosen["held_out_error_without"]
+        assert {"1", "1+vibration"} <= set(info["observed_scores"]) and info["chosen"] == "1+vibration"
         found = np.asarray([ln["frequency_hz"] for m in chosen["models"] for ln in m["lines"]])
         for f in (60.0, 85.0):
             assert np.min(np.abs(found - f)) < 1.0, found

@@ -25,11 +25,12 @@ from tqdm import tqdm
 from po4ao.config import Config, EOFConfig, ModalIntegratorConfig, SupervisorConfig
 from po4ao.control.base import Controller
 from po4ao.control.controllers import DEFAULT_SUPERVISOR, DivergedLaw, LoopController
-from po4ao.control.eof import EOFLaw, held_out_integrator_power, held_out_vibration, search_predictor
+from po4ao.control.eof import EOFLaw, LinearPredictor, held_out_integrator_power, held_out_vibration, search_predictor
 from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains
+from po4ao.control.vibration import VibrationPredictor
 from po4ao.loop import AOLoop, LoopModelError
 from po4ao.run.frames import Frame, loop_of, run_frames
 
@@ -362,8 +363,9 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     ``settings.bootstrap_frames + trial_frames`` frames on the loop among ``settings.gain_candidates`` and the plain
     integrator (from ``seed``'s realisation on a replayable loop, one after the other on a live one). With
     ``settings.vibration_modes`` (default 2: tip and tilt), lines in those modes' record are identified and a
-    vibration-aware Kalman filter predicts them (:mod:`po4ao.control.vibration`), if it predicts them better than the
-    filter on the held-out frames.
+    vibration-aware Kalman filter predicts them (:mod:`po4ao.control.vibration`), if with it the EOF predicts the
+    held-out frames better; then every predictive gain is tried with and without it on the loop (``chosen``:
+    ``"1+vibration"``, for one), and the loop decides.
 
     Returns the law (for :class:`~po4ao.LoopController`) and what was tried: under ``supervisor`` (default on, the
     checks PO4AO runs under: :class:`~po4ao.control.eof_supervised.SupervisedEOF`, primed with the integrator trial's
@@ -388,14 +390,17 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
                                          ec.validation_fraction, ec.neighbours)
-    vibration, vibration_info, buffer = None, None, pol
+    # each variant: (filter, its buffer, the vibration filter or None); "+vibration" where the record shows lines and
+    # the EOF with the filter predicted the held-out frames better: then both go on trial on the loop
+    variants: dict[str, tuple[LinearPredictor, np.ndarray, VibrationPredictor | None]] = {"": (predictor, pol, None)}
+    vibration_info = None
     if ec.vibration_modes > 0:
         vibration, line_free, vibration_info = held_out_vibration(
             pol, min(scores.values()), delay, ec.history_candidates, ec.regularization_candidates,
             ec.validation_fraction, ec.neighbours, ec.vibration_modes, loop.model.frame_rate_hz,
             ec.vibration_max_lines, ec.vibration_threshold)
         if vibration is not None and line_free is not None:
-            predictor, buffer = line_free, vibration.clean(pol)
+            variants["+vibration"] = (line_free, vibration.clean(pol), vibration)
     basis = ModalBasis.of(loop.model)
     frames = ec.bootstrap_frames + trial_frames
     skip = ec.bootstrap_frames + trial_frames // 3
@@ -403,19 +408,26 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     observed: dict[str, float] = {"integrator": trials.run(Integrator(gain), frames, skip).score}
     level = observed["integrator"] if math.isfinite(observed["integrator"]) else None
 
-    def make(g: float, refit: bool = True) -> EOFLaw | SupervisedEOF:
-        law = EOFLaw(basis, predictor, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
-                     ec.neighbours, predictive_gain=g, bootstrap_frames=ec.bootstrap_frames, vibration=vibration)
+    def make(key: str, refit: bool = True) -> EOFLaw | SupervisedEOF:
+        g, variant = key.split("+", 1)[0], key[len(key.split("+", 1)[0]):]
+        filt, buffer, vib = variants[variant]
+        law = EOFLaw(basis, filt, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
+                     ec.neighbours, predictive_gain=float(g), bootstrap_frames=ec.bootstrap_frames, vibration=vib)
         law.buffer.extend(buffer[-ec.buffer_frames:])
         if supervisor is None:
             return law
         law.check_refits = True
         return SupervisedEOF(law, loop.model, supervisor, level)
 
-    for g in tqdm(ec.gain_candidates, desc="EOF gain on the loop", disable=not progress, leave=False):
+    keys = [f"{g:g}{variant}" for variant in variants for g in ec.gain_candidates]
+    for key in tqdm(keys, desc="EOF gain on the loop", disable=not progress, leave=False):
         # scored with refits off: each candidate starts from the same filter and the same buffer
-        observed[f"{g:g}"] = trials.run(make(g, refit=False), frames, skip).score
+        observed[key] = trials.run(make(key, refit=False), frames, skip).score
     best = min(observed, key=lambda k: observed[k])
+    if vibration_info is not None and vibration_info.get("used"):
+        # the held-out frames preferred the filter; the loop has the last word
+        vibration_info["used"] = best.endswith("+vibration")
+        vibration_info["held_out_better"] = True
     # the integrator's residual over the same held-out frames under the same linear-sensor model
     integ = held_out_integrator_power(pol, gain, delay, leak, ec.validation_fraction)
     info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
@@ -425,6 +437,6 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
                             "vibration_selection": vibration_info}
     if best == "integrator":
         return Integrator(gain), info
-    ctrl = make(float(best))
+    ctrl = make(best)
     info.update(ctrl.describe())
     return ctrl, info

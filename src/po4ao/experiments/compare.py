@@ -195,7 +195,8 @@ def _choices(seed_result: dict[str, Any]) -> dict[str, Any]:
         if name == "eof" and "chosen" in t:
             out["EOF"] = (t["chosen"] if t["chosen"] == "integrator" else
                           f"history {t['history_frames']}, regularisation {t['regularization']:g}, "
-                          f"predictive gain {t['predictive_gain']:g}")
+                          f"predictive gain {t['predictive_gain']:g}"
+                          + (f", vibration filter on {t['vibration']['lines']} lines" if t.get("vibration") else ""))
     return out
 
 
