@@ -1,4 +1,4 @@
-"""Tuning on observations: the integrator gain, the modal gains and the EOF predictor, on any loop.
+"""Trials on observations: the integrator gain, a pseudo-open-loop record, the modal gains, on any loop.
 
 Every score here is what a real-time computer can measure: the mean observed residual power over the last two
 thirds of a trial (the first third is the transient), in the loop model's inner product (``o^T W o``: for our bench
@@ -22,16 +22,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from po4ao.config import Config, EOFConfig, ModalIntegratorConfig, SupervisorConfig
+from po4ao.config import Config, ModalIntegratorConfig
 from po4ao.control.base import Controller
-from po4ao.control.controllers import DEFAULT_SUPERVISOR, DivergedLaw, LoopController
-from po4ao.control.eof import EOFLaw, LinearPredictor, held_out_integrator_power, held_out_vibration, search_predictor
-from po4ao.control.eof_supervised import SupervisedEOF
+from po4ao.control.controllers import DivergedLaw, LoopController
 from po4ao.control.integrator import Integrator
 from po4ao.control.modal import CommandTrack, ModalBasis
 from po4ao.control.modal_integrator import ModalIntegrator, mode_groups, optimal_group_gains
-from po4ao.control.vibration import VibrationPredictor
-from po4ao.loop import AOLoop, LoopModelError
+from po4ao.loop import AOLoop
 from po4ao.run.frames import Frame, loop_of, run_frames
 
 GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -227,93 +224,6 @@ def record_pol(loop: AOLoop, seed: int | None, gain: float, frames: int, progres
     return pol
 
 
-@dataclass
-class DelayCheck:
-    """What :func:`delay_check` measured: the loop's declared delay and the one its response says."""
-
-    declared: int
-    measured: int
-    response: dict[int, float]
-    """For each lag k (frames): the observation's response to a command dither sent k frames before (the mean over
-    the controlled modes of ``-<c(o_t) - c(o_{t-1}), w_{t-k}> / <w^2>``: the mode's optical gain at the loop's delay,
-    0 before it, causally)."""
-
-    @property
-    def agrees(self) -> bool:
-        return self.measured == self.declared
-
-    def describe(self) -> dict[str, Any]:
-        return {"declared": self.declared, "measured": self.measured, "agrees": self.agrees,
-                "response": {str(k): v for k, v in self.response.items()}}
-
-
-class _Dithered:
-    """The integrator plus a white dither of ``amplitude`` (command units, each controlled mode, +-1 draws) on its
-    increments; ``dither`` records what was sent."""
-
-    name = "dithered integrator"
-
-    def __init__(self, basis: ModalBasis, gain: float, amplitude: float, frames: int, seed: int) -> None:
-        self.basis, self.integrator = basis, Integrator(gain)
-        self.dither = amplitude * np.random.default_rng(seed).choice([-1.0, 1.0], size=(frames, basis.n_modes))
-        self.t = 0
-
-    def reset(self) -> None:
-        self.integrator.reset()
-        self.t = 0
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        w = self.dither[min(self.t, len(self.dither) - 1)]
-        self.t += 1
-        return np.asarray(self.integrator.act(obs), dtype=np.float32) + self.basis.image(w)
-
-    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
-        pass
-
-
-def delay_check(loop: AOLoop, gain: float, frames: int = 1000, *, amplitude: float | None = None,
-                seed: int | None = None, max_lag: int = 6) -> DelayCheck:
-    """The loop's delay, measured: the integrator of ``gain`` drives ``frames`` frames with a small white dither on
-    its increments (``amplitude`` in command units on every controlled mode; default a fifth of the observed RMS per
-    mode over the first 100 frames), and the observation's change is correlated with the dither sent k frames
-    before. A command acts first ``delay_frames`` frames after the measurement it answers, so the response is 0
-    below the delay (causally), the mode's optical gain at it, and the integrator's correction of it after: the
-    measured delay is the lag of the largest response.
-
-    The pseudo-open-loop reconstruction of the EOF needs the loop's real delay: measured on the foreign loop, the
-    online EOF diverged with the delay declared one frame off either way, where the integrator held."""
-    loop = loop_of(loop)
-    model = loop.model
-    basis = ModalBasis.of(model)
-    if not 200 <= int(frames) <= 10**6:
-        raise ValueError(f"frames: must be in [200, 1e6], got {frames}")
-    if not 1 <= int(max_lag) <= 64:
-        raise ValueError(f"max_lag: must be in [1, 64], got {max_lag}")
-    obs = np.empty((frames, basis.n_modes))
-
-    def record(f: Frame) -> None:
-        obs[f.index - 1] = basis.coefficients(model.grid.to_image(f.observation))
-
-    signals = loop.reset(seed=seed)
-    if amplitude is None:
-        signals = run_frames(loop, LoopController(model, Integrator(gain), loop.command), 100, signals, hook=record)
-        amplitude = 0.2 * float(np.sqrt(np.mean(obs[50:100] ** 2)))
-    if not (math.isfinite(amplitude) and amplitude > 0):
-        raise ValueError(f"amplitude: must be a positive number of command units, got {amplitude}")
-    law = _Dithered(basis, gain, amplitude, frames, 0 if seed is None else int(seed))
-    run_frames(loop, LoopController(model, law, loop.command), frames, signals, hook=record)
-    change = np.diff(obs, axis=0)  # change[t - 1] = c_t - c_{t-1}
-    w = law.dither
-    skip = frames // 10
-    response = {}
-    for k in range(1, max_lag + 1):
-        # frame t's change against the dither of frame t - k (the increment sent after o_{t-k})
-        t = np.arange(max(skip, k), frames)
-        response[k] = float(-np.mean(np.sum(change[t - 1] * w[t - k], axis=1)) / (amplitude**2 * basis.n_modes))
-    measured = max(response, key=lambda k: response[k])
-    return DelayCheck(model.delay_frames, measured, response)
-
-
 def steady(pol: np.ndarray) -> np.ndarray:
     """A record without its first tenth: the loop closing from open loop, where the pyramid's optical gain is
     far below its closed-loop value and the POL coefficients are wrong."""
@@ -347,96 +257,4 @@ def tune_modal_integrator(loop: AOLoop, cfg: Config, seed: int | None, gain: flo
     ctrl = ModalIntegrator(basis, candidates[best], groups)
     info = {"replayed_group_gains": [float(replayed[groups == k][0]) for k in range(int(groups.max()) + 1)],
             "observed_scores": scores, "chosen": best, **ctrl.describe()}
-    return ctrl, info
-
-
-def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, seed: int | None = None,
-             record_frames: int = 5000, trial_frames: int = 300, pol: np.ndarray | None = None,
-             supervisor: SupervisorConfig | None = DEFAULT_SUPERVISOR, check_delay: bool = True,
-             progress: bool = False) -> tuple[Controller, dict[str, Any]]:
-    """The EOF predictor tuned on ``loop`` from observations alone: any :class:`~po4ao.loop.AOLoop`, ours or yours.
-
-    An integrator of ``gain`` is recorded for ``record_frames`` frames (or ``pol``, such a record, is given:
-    :func:`record_pol`); the history and the regulariser of ``settings`` (:class:`~po4ao.config.EOFConfig`) are
-    chosen by the held-out prediction error on the record, and the filter is fitted on all of it, the rolling buffer
-    starting with its last ``settings.buffer_frames`` frames. The predictive gain is then chosen by trials of
-    ``settings.bootstrap_frames + trial_frames`` frames on the loop among ``settings.gain_candidates`` and the plain
-    integrator (from ``seed``'s realisation on a replayable loop, one after the other on a live one). With
-    ``settings.vibration_modes`` (default 2: tip and tilt), lines in those modes' record are identified and a
-    vibration-aware Kalman filter predicts them (:mod:`po4ao.control.vibration`), if with it the EOF predicts the
-    held-out frames better; then every predictive gain is tried with and without it on the loop (``chosen``:
-    ``"1+vibration"``, for one), and the loop decides.
-
-    Returns the law (for :class:`~po4ao.LoopController`) and what was tried: under ``supervisor`` (default on, the
-    checks PO4AO runs under: :class:`~po4ao.control.eof_supervised.SupervisedEOF`, primed with the integrator trial's
-    level), the bare :class:`~po4ao.control.eof.EOFLaw` with ``supervisor=None``, or the integrator itself if it
-    scored best (the information says so).
-
-    ``check_delay`` (default): first the loop's delay is measured (:func:`delay_check`); a loop whose delay is not
-    the model's ``delay_frames`` is refused (:class:`~po4ao.loop.LoopModelError`), since a predictor fitted on the
-    pseudo-open loop of a wrong delay diverges."""
-    ec = settings if settings is not None else EOFConfig()
-    loop = loop_of(loop)
-    delay, leak = loop.model.delay_frames, loop.model.leak
-    checked = delay_check(loop, gain, seed=seed) if check_delay else None
-    if checked is not None and not checked.agrees:
-        raise LoopModelError(
-            f"loop_model.delay_frames: the model says {delay}, but the loop answers a command {checked.measured} "
-            f"frames after the measurement it was computed from (a dithered integrator's response by lag: "
-            + ", ".join(f"{k}: {v:.2f}" for k, v in checked.response.items())
-            + "); the EOF's pseudo-open loop needs the loop's real delay: fix the model's delay_frames")
-    if pol is None:
-        pol = record_pol(loop, seed, gain, record_frames, progress)
-    pol = steady(pol)
-    predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
-                                         ec.validation_fraction, ec.neighbours)
-    # each variant: (filter, its buffer, the vibration filter or None); "+vibration" where the record shows lines and
-    # the EOF with the filter predicted the held-out frames better: then both go on trial on the loop
-    variants: dict[str, tuple[LinearPredictor, np.ndarray, VibrationPredictor | None]] = {"": (predictor, pol, None)}
-    vibration_info = None
-    if ec.vibration_modes > 0:
-        vibration, line_free, vibration_info = held_out_vibration(
-            pol, min(scores.values()), delay, ec.history_candidates, ec.regularization_candidates,
-            ec.validation_fraction, ec.neighbours, ec.vibration_modes, loop.model.frame_rate_hz,
-            ec.vibration_max_lines, ec.vibration_threshold)
-        if vibration is not None and line_free is not None:
-            variants["+vibration"] = (line_free, vibration.clean(pol), vibration)
-    basis = ModalBasis.of(loop.model)
-    frames = ec.bootstrap_frames + trial_frames
-    skip = ec.bootstrap_frames + trial_frames // 3
-    trials = Trials(loop, seed)
-    observed: dict[str, float] = {"integrator": trials.run(Integrator(gain), frames, skip).score}
-    level = observed["integrator"] if math.isfinite(observed["integrator"]) else None
-
-    def make(key: str, refit: bool = True) -> EOFLaw | SupervisedEOF:
-        g, variant = key.split("+", 1)[0], key[len(key.split("+", 1)[0]):]
-        filt, buffer, vib = variants[variant]
-        law = EOFLaw(basis, filt, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
-                     ec.neighbours, predictive_gain=float(g), bootstrap_frames=ec.bootstrap_frames, vibration=vib)
-        law.buffer.extend(buffer[-ec.buffer_frames:])
-        if supervisor is None:
-            return law
-        law.check_refits = True
-        return SupervisedEOF(law, loop.model, supervisor, level)
-
-    keys = [f"{g:g}{variant}" for variant in variants for g in ec.gain_candidates]
-    for key in tqdm(keys, desc="EOF gain on the loop", disable=not progress, leave=False):
-        # scored with refits off: each candidate starts from the same filter and the same buffer
-        observed[key] = trials.run(make(key, refit=False), frames, skip).score
-    best = min(observed, key=lambda k: observed[k])
-    if vibration_info is not None and vibration_info.get("used"):
-        # the held-out frames preferred the filter; the loop has the last word
-        vibration_info["used"] = best.endswith("+vibration")
-        vibration_info["held_out_better"] = True
-    # the integrator's residual over the same held-out frames under the same linear-sensor model
-    integ = held_out_integrator_power(pol, gain, delay, leak, ec.validation_fraction)
-    info: dict[str, Any] = {"held_out_error": scores, "held_out_integrator_power": integ,
-                            "held_out_prediction_power": min(scores.values()), "observed_scores": observed,
-                            "chosen": best, "supervised": supervisor is not None, "integrator_level": level,
-                            "delay_check": checked.describe() if checked is not None else None,
-                            "vibration_selection": vibration_info}
-    if best == "integrator":
-        return Integrator(gain), info
-    ctrl = make(best)
-    info.update(ctrl.describe())
     return ctrl, info
