@@ -72,10 +72,11 @@ class EOFConfig:
     """0: each mode is predicted from the history of all controlled modes (a full spatio-temporal filter).
     k > 0: from the history of the modes within k of it in the KL order (modes of similar spatial frequency),
     solved mode by mode; for large benches, where the full filter's size grows as (modes x history)^2."""
-    gain_candidates: tuple[float, ...] = (0.5, 0.7, 1.0)
+    gain_candidates: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 1.0)
     """Gains g of the predictive update ``v <- (1 - g) v + g p_hat`` tried on the bench (g = 1: the command is the
     prediction). Below 1 it damps the POL loop where the pyramid's optical gain is far from 1, which biases the
-    POL coefficients (``p = OG r + v``) and can make a pure predictor unstable. Each candidate is scored over
+    POL coefficients (``p = OG r + v``) and can make a pure predictor unstable. (With the vibration filter on
+    ``small_vibrations`` seed 2, g = 1 diverged and 0.9 was the best of all: 0.8 and 0.9 are candidates for that.) Each candidate is scored over
     ``eval.gain_search_frames`` on the tuning seed; the plain integrator is a candidate too, so the result is
     never worse on that seed."""
     bootstrap_frames: int = bounded(200, low=0, high=10**6)
