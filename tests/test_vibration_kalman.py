@@ -111,7 +111,7 @@ def test_identified_lines_are_predicted_better_than_by_least_squares():
     _, train = realise(SHAKEN, 5000, 4)
     x, y = realise(SHAKEN, 20_000, 5)
     ident = VibrationPredictor.identified(train[:, None], 1, RATE, DELAY)
-    kalman = np.var(x[DELAY + 500:] - ident.replay(y[:, None])[0][500:-DELAY, 0])
+    kalman = np.var(x[DELAY + 500:] - ident.replay(y[:, None]).whole[500:-DELAY, 0])
     best_ls = np.inf
     for h in (1, 2, 3, 5, 10, 20):
         lp = fit_predictor(train[:, None], h, DELAY, 1e-6)
@@ -124,7 +124,7 @@ def test_identified_lines_are_predicted_better_than_by_least_squares():
 
 def test_the_law_learns_the_record_without_its_lines_and_adds_them_predicted(tiny_env):
     """Online, :class:`~po4ao.control.eof.EOFLaw` keeps in its buffer the POL coefficients without their filtered
-    lines, as the tuner cleans its record (:meth:`VibrationPredictor.clean`), so its refits fit what the tuner
+    lines, as the tuner cleans its record (:meth:`VibrationPredictor.replay`), so its refits fit what the tuner
     fitted; and its prediction is the filter's plus the lines predicted ``delay`` frames ahead."""
     from po4ao.control.eof import EOFLaw, LinearPredictor
     from po4ao.control.modal import ModalBasis
@@ -137,7 +137,8 @@ def test_the_law_learns_the_record_without_its_lines_and_adds_them_predicted(tin
     seen = np.array([basis.coefficients(basis.image(p)) for p in pol])  # the float32 image, as the loop hands it
     vib = VibrationPredictor.identified(seen, 2, RATE, DELAY)
     assert vib.n_lines >= 2
-    expected, ahead = vib.clean(seen), vib.replay(seen)[1][-1]  # (each from reset, and resets it)
+    replayed = vib.replay(seen)  # (from reset, and resets it)
+    expected, ahead = replayed.line_free, replayed.lines_ahead[-1]
     for i, mode in enumerate(vib.modes):  # the stacked step is each mode's filter
         for p in seen[:, i]:
             mode.update(float(p))

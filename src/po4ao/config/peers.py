@@ -76,8 +76,8 @@ class EOFConfig:
     """Gains g of the predictive update ``v <- (1 - g) v + g p_hat`` tried on the bench (g = 1: the command is the
     prediction). Below 1 it damps the POL loop where the pyramid's optical gain is far from 1, which biases the
     POL coefficients (``p = OG r + v``) and can make a pure predictor unstable. (With the vibration filter on
-    ``small_vibrations`` seed 2, g = 1 diverged and 0.9 was the best of all: 0.8 and 0.9 are candidates for that.) Each candidate is scored over
-    ``eval.gain_search_frames`` on the tuning seed; the plain integrator is a candidate too, so the result is
+    ``small_vibrations`` seed 2, g = 1 diverged and 0.9 was the best of all: 0.8 and 0.9 are candidates for that.)
+    Each candidate is scored over ``eval.gain_search_frames`` on the tuning seed; the plain integrator is a candidate too, so the result is
     never worse on that seed."""
     bootstrap_frames: int = bounded(200, low=0, high=10**6)
     """After a reset, the integrator drives this many frames (the EOF only records) before the prediction takes
@@ -93,8 +93,8 @@ class EOFConfig:
     vibration_modes: int = bounded(2, low=0, high=64)
     """The first controlled KL modes (2: tip and tilt) whose lines a vibration-aware Kalman filter predicts
     (:mod:`po4ao.control.vibration`, the LQG of SPHERE's tip-tilt loop): identified on the tuning record, mode by
-    mode, and used only if the record shows a line and the filter predicts those modes better than the EOF's own
-    filter on the held-out frames; 0: never."""
+    mode; tried only if the record shows a line and the EOF with it predicts the held-out frames better than without,
+    and then kept only if it scores better on the loop's trials; 0: never."""
     vibration_max_lines: int = bounded(4, low=1, high=16)
     """At most this many lines per mode."""
     vibration_threshold: float = bounded(6.0, low=2.0, high=1e6)

@@ -211,7 +211,8 @@ class EOFController(LoopController):
     drives until the supervisor has measured it (``2 reference_frames``, 600 frames by default), then the filter goes
     on probation. ``supervisor=None``: the bare filter, unwatched (refits unchecked too). ``vibration``: a
     vibration-aware Kalman predictor of the first modes (:class:`~po4ao.control.vibration.VibrationPredictor`,
-    ``VibrationPredictor.identified`` on a POL record), whose prediction replaces the filter's on tip and tilt."""
+    ``VibrationPredictor.identified`` on a POL record): the filter sees tip and tilt without their lines, and the
+    lines predicted are added to its prediction."""
 
     def __init__(self, model: LoopModel, predictor: LinearPredictor | None, gain: float, predictive_gain: float = 1.0,
                  refit_every_frames: int = 500, buffer_frames: int = 5000, neighbours: int = 0, history: int = 2,

@@ -151,36 +151,49 @@ def held_out_ratio(pol: np.ndarray, history: int, delay: int, regularization: fl
     return ratio if np.isfinite(ratio) else float("inf")
 
 
+@dataclass(frozen=True)
+class VibrationChoice:
+    """The EOF with its vibration filter, as :func:`held_out_vibration` fitted it on a whole record."""
+
+    vibration: VibrationPredictor
+    predictor: LinearPredictor
+    """The EOF's filter, fitted on the record without its lines."""
+    line_free: np.ndarray
+    """The record without its lines: the rolling buffer starts with it."""
+
+
 def held_out_vibration(pol: np.ndarray, raw_error: float, delay: int, histories: tuple[int, ...],
                        regularizations: tuple[float, ...], validation_fraction: float, neighbours: int, n_modes: int,
                        frame_rate_hz: float, max_lines: int, threshold: float,
-                       ) -> tuple[VibrationPredictor | None, LinearPredictor | None, dict]:
+                       ) -> tuple[VibrationChoice | None, dict]:
     """The EOF with the vibration-aware Kalman filter of the first ``n_modes`` modes, if the record shows lines there
     and, on the held-out frames, the filter fitted on the record without its lines plus the lines predicted
     predicts the record better than ``raw_error`` (the plain filter's best held-out error, :func:`search_predictor`).
-    Then both are identified and fitted again on the whole record. Returns the line predictor and the filter of the
-    line-free record (or None, None) and what was measured."""
+    Then both are identified and fitted again on the whole record. Returns that choice (or None) and what was
+    measured."""
     pol = np.asarray(pol, dtype=np.float64)
     n_modes = min(int(n_modes), pol.shape[1])
     split = held_out_split(pol.shape[0], validation_fraction)
     try:
         trial = VibrationPredictor.identified(pol[:split], n_modes, frame_rate_hz, delay, max_lines, threshold)
     except ValueError as exc:  # a record too short to resolve a line
-        return None, None, {"used": False, "why": str(exc)}
+        return None, {"used": False, "why": str(exc)}
     info: dict = {"lines_found": trial.n_lines, "used": False}
     if trial.n_lines == 0:
-        return None, None, info
+        return None, info
+    replayed = trial.replay(pol)
     ahead = np.zeros_like(pol)
-    ahead[:, :n_modes] = trial.replay(pol)[1]
-    scores, (h, alpha) = held_out_search(trial.clean(pol), pol, ahead, delay, histories, regularizations,
+    ahead[:, :n_modes] = replayed.lines_ahead
+    scores, (h, alpha) = held_out_search(replayed.line_free, pol, ahead, delay, histories, regularizations,
                                          validation_fraction, neighbours)
     error = min(scores.values())
     info.update({"held_out_error_without": raw_error, "held_out_error_with": error, "used": error < raw_error})
     if not error < raw_error:
-        return None, None, info
+        return None, info
     chosen = VibrationPredictor.identified(pol, n_modes, frame_rate_hz, delay, max_lines, threshold)
     info.update({"history_frames": h, "regularization": alpha, **chosen.describe()})
-    return chosen, fit_predictor(chosen.clean(pol), h, delay, alpha, neighbours), info
+    line_free = chosen.replay(pol).line_free
+    return VibrationChoice(chosen, fit_predictor(line_free, h, delay, alpha, neighbours), line_free), info
 
 
 class EOFLaw:

@@ -262,6 +262,18 @@ class ModePredictor:
         return float(C @ S @ C)
 
 
+@dataclass(frozen=True)
+class Replayed:
+    """A :class:`VibrationPredictor` run over a POL record (T frames)."""
+
+    whole: np.ndarray
+    """(T, n_modes): row t the prediction of the whole coefficients (the model's) for frame t + delay."""
+    lines_ahead: np.ndarray
+    """(T, n_modes): row t the prediction of their lines for frame t + delay."""
+    line_free: np.ndarray
+    """(T, modes): the record without its lines (each frame's filtered lines taken out of the first n_modes)."""
+
+
 class VibrationPredictor:
     """One :class:`ModePredictor` per mode for the first ``len(models)`` controlled modes, stepped together (their
     states stacked, their matrices block-diagonal: a frame is five small products). Beside a linear predictor of the
@@ -278,12 +290,15 @@ class VibrationPredictor:
         self._A = np.zeros((n, n))
         self._C, self._gain = np.zeros((self.n_modes, n)), np.zeros((n, self.n_modes))
         self._now, self._ahead = np.zeros((self.n_modes, n)), np.zeros((self.n_modes, n))
+        self._whole = np.zeros((self.n_modes, n))
         for i, m in enumerate(self.modes):
             block = slice(int(starts[i]), int(starts[i + 1]))
             self._A[block, block] = m.A
             self._C[i, block], self._gain[block, i] = m.C, m.gain
             self._now[i, block], self._ahead[i, block] = m.lines_now_row, m.lines_ahead_row
+            self._whole[i, block] = m.ahead
         self._prior = np.zeros(n)
+        self._post = np.zeros(n)
         self.lines_now = np.zeros(self.n_modes)
         """The lines' part of the last frame's POL coefficients, filtered (this predictor's buffer)."""
         self.lines_ahead = np.zeros(self.n_modes)
@@ -301,41 +316,30 @@ class VibrationPredictor:
 
     def reset(self) -> None:
         self._prior[:] = 0.0
+        self._post[:] = 0.0
         self.lines_now[:] = 0.0
         self.lines_ahead[:] = 0.0
 
     def update(self, pol: np.ndarray) -> None:
         """The frame's POL coefficients (of at least ``n_modes`` modes) in: :attr:`lines_now` and
         :attr:`lines_ahead` follow."""
-        post = self._prior + self._gain @ (pol[:self.n_modes] - self._C @ self._prior)
-        np.matmul(self._A, post, out=self._prior)
-        np.matmul(self._now, post, out=self.lines_now)
-        np.matmul(self._ahead, post, out=self.lines_ahead)
+        np.add(self._prior, self._gain @ (pol[:self.n_modes] - self._C @ self._prior), out=self._post)
+        np.matmul(self._A, self._post, out=self._prior)
+        np.matmul(self._now, self._post, out=self.lines_now)
+        np.matmul(self._ahead, self._post, out=self.lines_ahead)
 
-    def clean(self, pol: np.ndarray) -> np.ndarray:
-        """A (T, modes) POL record without its lines (each frame's filtered lines taken out), from reset; the
-        predictor is reset after."""
+    def replay(self, pol: np.ndarray) -> Replayed:
+        """The filter run over a (T, modes) POL record from reset (and reset after): its predictions and the record
+        without its lines (:class:`Replayed`)."""
         self.reset()
-        out = np.array(pol, dtype=np.float64, copy=True)
-        for row in out:
+        line_free = np.array(pol, dtype=np.float64, copy=True)
+        whole, lines = np.empty((len(pol), self.n_modes)), np.empty((len(pol), self.n_modes))
+        for t, row in enumerate(line_free):
             self.update(row)
+            whole[t], lines[t] = self._whole @ self._post, self.lines_ahead
             row[:self.n_modes] -= self.lines_now
         self.reset()
-        return out
-
-    def replay(self, pol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(whole, lines)``: (T, n_modes) predictions made on a POL record from reset, row t the prediction for
-        frame t + delay, of the whole coefficients (the model's) and of their lines."""
-        whole = np.array([[m.update(float(row[i])) for i, m in enumerate(self.modes)] for row in pol])
-        for m in self.modes:
-            m.reset()
-        self.reset()
-        lines = np.empty((len(pol), self.n_modes))
-        for t, row in enumerate(pol):
-            self.update(row)
-            lines[t] = self.lines_ahead
-        self.reset()
-        return whole, lines
+        return Replayed(whole, lines, line_free)
 
     def describe(self) -> dict:
         return {"modes": self.n_modes, "lines": self.n_lines, "models": [m.describe() for m in self.models]}

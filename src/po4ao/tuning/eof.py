@@ -64,17 +64,17 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     pol = steady(pol)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
                                          ec.validation_fraction, ec.neighbours)
-    # each variant: (filter, its buffer, the vibration filter or None); "+vibration" where the record shows lines and
+    # each variant: (filter, its buffer, the vibration filter or None); "vibration" where the record shows lines and
     # the EOF with the filter predicted the held-out frames better: then both go on trial on the loop
     variants: dict[str, tuple[LinearPredictor, np.ndarray, VibrationPredictor | None]] = {"": (predictor, pol, None)}
     vibration_info = None
     if ec.vibration_modes > 0:
-        vibration, line_free, vibration_info = held_out_vibration(
+        choice, vibration_info = held_out_vibration(
             pol, min(scores.values()), delay, ec.history_candidates, ec.regularization_candidates,
             ec.validation_fraction, ec.neighbours, ec.vibration_modes, loop.model.frame_rate_hz,
             ec.vibration_max_lines, ec.vibration_threshold)
-        if vibration is not None and line_free is not None:
-            variants["+vibration"] = (line_free, vibration.clean(pol), vibration)
+        if choice is not None:
+            variants["vibration"] = (choice.predictor, choice.line_free, choice.vibration)
     basis = ModalBasis.of(loop.model)
     frames = ec.bootstrap_frames + trial_frames
     skip = ec.bootstrap_frames + trial_frames // 3
@@ -83,7 +83,7 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     level = observed["integrator"] if math.isfinite(observed["integrator"]) else None
 
     def make(key: str, refit: bool = True) -> EOFLaw | SupervisedEOF:
-        g, variant = key.split("+", 1)[0], key[len(key.split("+", 1)[0]):]
+        g, _, variant = key.partition("+")
         filt, buffer, vib = variants[variant]
         law = EOFLaw(basis, filt, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
                      ec.neighbours, predictive_gain=float(g), bootstrap_frames=ec.bootstrap_frames, vibration=vib)
@@ -93,7 +93,7 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
         law.check_refits = True
         return SupervisedEOF(law, loop.model, supervisor, level)
 
-    keys = [f"{g:g}{variant}" for variant in variants for g in ec.gain_candidates]
+    keys = [f"{g:g}" + (f"+{variant}" if variant else "") for variant in variants for g in ec.gain_candidates]
     for key in tqdm(keys, desc="EOF gain on the loop", disable=not progress, leave=False):
         # scored with refits off: each candidate starts from the same filter and the same buffer
         observed[key] = trials.run(make(key, refit=False), frames, skip).score
