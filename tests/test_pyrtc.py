@@ -91,6 +91,16 @@ class Probe:
         return {"power": float(np.mean(power)), "truth_nm": float(np.mean(truth))}
 
 
+def _seed_turbulence(context) -> None:
+    """The same turbulence every run: pyRTC seeds numpy's global generator before it builds its layer, and hcipy
+    0.7's layer draws from a generator of its own, unseeded. Without this the open loop's window saw 103 to 327 nm
+    RMS from run to run (a 2 m pupil, L0 25 m: one window is 1.6 m of flow), and a closed loop at its floor (65 to
+    105 nm) fell short of a fixed fraction of a low one."""
+    with context.lock:
+        context.layer.rng = np.random.default_rng(int(context.param["seed"]))
+        context.layer.reset(make_independent_realization=True)
+
+
 def _until(loop: PO4AOLoop, done, timeout: float) -> None:
     end = time.monotonic() + timeout
     while not loop.ask(done, timeout=60.0):
@@ -125,6 +135,7 @@ def run(tmp_path_factory):
     try:
         manager.build()
         hcipy, wfs, slopes = (manager.get_component(n) for n in ("hcipy", "wfs", "slopes"))
+        _seed_turbulence(hcipy.context)
         loop: PO4AOLoop = manager.get_component("po4ao")
         r["loop"], r["context"] = loop, hcipy.context
         for name in ("hcipy", "wfc", "wfs", "slopes"):
