@@ -38,9 +38,10 @@ lint: $(STAMP)
 check: lint
 	$(PYTEST) -n 2 -m "not e2e"
 
-# both tiers on the two cores (one worker each), then the docs site in strict mode
+# both tiers on the two cores (one worker each), the soft real-time loops alone, then the docs site in strict mode
 test: lint
-	$(PYTEST) -n 2 --dist loadfile
+	$(PYTEST) -n 2 --dist loadfile -m "not solo"
+	$(PYTEST) -m solo
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir .site-check
 	rm -rf .site-check
 

@@ -29,7 +29,8 @@ import po4ao
 from po4ao.config import ConfigError
 from po4ao.rtc.pyrtc import PO4AOLoop, PyRTCSettings, loop_model_from_pyrtc
 
-pytestmark = pytest.mark.e2e  # every test reads one soft-RTC pyRTC run with PO4AO
+# every test reads one soft-RTC pyRTC run with PO4AO: its threads keep an 80 Hz loop, alone on the cores
+pytestmark = [pytest.mark.e2e, pytest.mark.solo]
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "pyrtc" / "po4ao_hcipy.yaml"
 WINDOW = 80
@@ -101,6 +102,16 @@ def _seed_turbulence(context) -> None:
         context.layer.reset(make_independent_realization=True)
 
 
+def _calibration(loop: PO4AOLoop) -> dict[str, float]:
+    """What the measured interaction matrix looks like (said when a test fails): its columns' norms against their
+    median, and its condition number (here every run measured the same matrix: 0.22 and 1.94 of the median)."""
+    im = np.asarray(loop.im, dtype=np.float64)
+    norms = np.linalg.norm(im, axis=0)
+    s = np.linalg.svd(im, compute_uv=False)
+    return {"column_min": float(norms.min() / np.median(norms)), "column_max": float(norms.max() / np.median(norms)),
+            "condition": float(s[0] / s[-1])}
+
+
 def _until(loop: PO4AOLoop, done, timeout: float) -> None:
     end = time.monotonic() + timeout
     while not loop.ask(done, timeout=60.0):
@@ -145,6 +156,7 @@ def run(tmp_path_factory):
         slopes.take_ref_slopes()
         loop.compute_im()
         wfs.rate_hz = rate
+        r["calibration"] = _calibration(loop)
         r["calibrated_s"] = time.perf_counter() - r["t0"]
         probe = Probe(slopes.output_stream_name("signal"), hcipy.context)
         hcipy.add_atmosphere()
@@ -206,8 +218,8 @@ def run(tmp_path_factory):
 def test_the_loop_closes_under_po4ao(run):
     """The warm-up's integrator (PO4AO's fallback) takes the open loop's slope power and true residual well down."""
     open_, closed = run["open"], run["closed"]
-    assert closed["power"] < 0.4 * open_["power"], (open_, closed)
-    assert closed["truth_nm"] < 0.8 * open_["truth_nm"], (open_, closed)
+    assert closed["power"] < 0.4 * open_["power"], (open_, closed, run["armed"], run["calibration"])
+    assert closed["truth_nm"] < 0.8 * open_["truth_nm"], (open_, closed, run["armed"], run["calibration"])
 
 
 def _drove(versions: np.ndarray) -> tuple[int, int]:
