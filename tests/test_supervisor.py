@@ -500,10 +500,10 @@ def test_an_integrator_window_measures_the_level_anew_and_gives_the_loop_back(ti
 
 
 @pytest.mark.e2e
-def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
+def test_a_stale_level_is_measured_anew_and_the_mirror_left_alone(tiny_env, tiny_gain):
     """The level carried from training (``primed_level``) can be stale: here a third of the loop's real one, as if
-    the seeing had worsened. The healthy loop looks lost against it once; when the recovered loop looks lost again,
-    the supervisor measures the level anew instead of flattening the mirror over and over."""
+    the seeing had worsened. The healthy loop is above it for ``lost_frames``, but the integrator holds it (its power
+    steady, its command of the usual size): the supervisor measures the level anew and does not flatten the mirror."""
     sup_cfg = SupervisorConfig(reference_frames=100)
     sup = Supervisor(_BadPolicy(tiny_gain, "nan"), Integrator(tiny_gain), sup_cfg, tiny_env.model.stroke,
                      tiny_env.model.leak, power=lambda img: float(tiny_env.model.power(tiny_env.from_grid(img))))
@@ -515,8 +515,8 @@ def test_a_stale_level_costs_at_most_one_recovery(tiny_env, tiny_gain):
     sup.primed_level = level / 3
     sup._refs.clear()  # as at the start of an evaluation: only the primed level is known
     tel, _ = rollout(tiny_env.loop, sup, 1200, obs)
-    assert sup.recoveries <= 1
-    assert any("measured anew" in e for _, e in sup.events)
+    assert sup.recoveries == 0, sup.events
+    assert any("holds the loop steady" in e and "measured anew" in e for _, e in sup.events), sup.events
     assert sup.primed_level is None and sup.reference > level / 2  # the stale level is gone, the loop's measured
     assert np.mean(tel.residual_rms_nm[-200:]) < 1.2 * np.mean(tel.residual_rms_nm[:100])
 
@@ -543,6 +543,36 @@ def test_a_loop_the_integrator_is_bringing_back_is_not_lost():
     held = PowerWatch(cfg, stroke=1.0)
     lost_at = next(i for i in range(500) if held.update(3.0, 1.0, None) and held.lost)
     assert lost_at == cfg.lost_frames - 1  # its first frame starts the running mean at 3x: lost from there
+
+
+def test_a_loop_held_above_the_level_is_told_from_one_that_walks_off():
+    """:meth:`PowerWatch.steady`: a run of ``lost_frames`` frames at 3x the level is steady; one that doubles over
+    them (the coarse 8 m walk-off grew 1.4x in 20 frames) is not, nor one at 12x the level, nor one with an actuator
+    at the stroke in any of its frames, nor a run not yet judged."""
+    from po4ao.control.supervisor.watch import PowerWatch
+
+    cfg = SupervisorConfig()
+    n = cfg.lost_frames
+    rng = np.random.default_rng(0)
+    held = PowerWatch(cfg, stroke=1.0)
+    for _ in range(n - 1):
+        held.update(3.0 * (1 + 0.1 * rng.standard_normal()), 1.0, None)
+    assert not held.steady(1.0)  # not judged yet
+    held.update(3.0, 1.0, None)
+    assert held.lost and held.steady(1.0)
+    for _ in range(3 * n):  # the ring keeps the last n frames: still steady
+        held.update(3.0 * (1 + 0.1 * rng.standard_normal()), 1.0, None)
+    assert held.steady(1.0) and not held.steady(0.25)  # 12x a level of 0.25
+    growing = PowerWatch(cfg, stroke=1.0)
+    for i in range(n):
+        growing.update(3.0 * 2.0 ** (i / n), 1.0, None)
+    assert growing.lost and not growing.steady(1.0)
+    at_stroke = PowerWatch(cfg, stroke=1.0)
+    for i in range(n):
+        at_stroke.update(3.0, 1.0, np.full(4, 0.95 if i == n // 2 else 0.1))
+    assert at_stroke.lost and not at_stroke.steady(1.0)
+    at_stroke.update(1.0, 1.0, None)  # back under the bound: a new run, the stroke forgotten
+    assert at_stroke.run == 0 and not at_stroke.stroke_in_run
 
 
 @pytest.mark.e2e

@@ -15,7 +15,9 @@ sent; never simulation truth):
 * the loop itself while the fallback drives (:mod:`.watch`): a loop that stays above the integrator's level, or
   with the mirror at its stroke, or (a non-modulated pyramid) with the command's modes beyond their usual range, is
   *lost*: the integrator cannot bring it back, so the supervisor flattens the mirror and closes the loop again (with
-  the sensor's recapture mode where the loop has one), then measures the integrator's level anew.
+  the sensor's recapture mode where the loop has one), then measures the integrator's level anew. A loop the
+  integrator holds steady above its level, the command of its usual size and no actuator at the stroke, is not lost:
+  the conditions changed, and only the level is measured anew.
 
 The integrator's level is the mean ``||o_t||^2`` over the last frames the *plain* integrator drove (no exploration
 noise); it is ready once the loop has been closed for a while after a reset.

@@ -394,18 +394,33 @@ class Supervisor:
             if self.power_watch.lost:
                 if self._after_recovery:
                     # lost again before the recovered loop ever held at the level: the level is what is wrong (the
-                    # conditions changed since it was measured), not the loop; measure it anew instead
-                    self.primed_level = None
-                    self._refs.clear()
-                    self._after_recovery = False
-                    self.power_watch.reset()
-                    text = ("the loop stays above the integrator's level after a recovery: the level is measured "
-                            "anew (the conditions changed?)")
-                    self.events.append((self.frame, text))
+                    # conditions changed since it was measured), not the loop
+                    self._level_anew("the loop stays above the integrator's level after a recovery")
+                    return None
+                if self._held(mem.command, ref):
+                    self._level_anew("the integrator holds the loop steady above its level, the command of its usual "
+                                     "size")
                     return None
                 return (f"above {self.cfg.trip_ratio:g}x the integrator's level or at the stroke for "
                         f"{self.cfg.lost_frames} frames under the integrator")
         return None
+
+    def _held(self, command: np.ndarray, ref: float) -> bool:
+        """The loop above the level ``ref`` is one the integrator holds, not a lost one (:mod:`.watch`): its power
+        steady and within ``HELD_RATIO`` of the level, no actuator at the stroke, the command at most
+        ``command_ratio`` times its usual RMS."""
+        if not self._cmd_refs or not self.power_watch.steady(ref):
+            return False
+        return square_sum(command, self._scratch_for(command)) <= self.cfg.command_ratio**2 * self._cmd_refs.mean()
+
+    def _level_anew(self, why: str) -> None:
+        """The level is what is wrong (the conditions changed since it was measured), not the loop: measure it anew
+        on the frames to come, and leave the mirror where it is."""
+        self.primed_level = None
+        self._refs.clear()
+        self._after_recovery = False
+        self.power_watch.reset()
+        self.events.append((self.frame, f"{why}: the level is measured anew (the conditions changed?)"))
 
     def _start_recovery(self, why: str) -> np.ndarray:
         """Flatten the mirror and close the loop again: hold for the measurements of the commands the flattening

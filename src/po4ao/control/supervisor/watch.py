@@ -13,6 +13,15 @@ frames). Two signs, both of them things a real-time computer has:
   the running mean still remembers the spike (measured at 1 kHz: seven frames late in a row gave a spike of 3.7x
   the level in RMS; the running mean stayed above twice the level for 50 frames, and the mirror was flattened,
   20 times in 300,000 frames, each a worse transient than the one it answered);
+* but a loop the integrator *holds* above its level is not lost: the conditions changed (the seeing worsened, the
+  wind rose) and the level with them. Held: over the ``lost_frames`` judged, the power did not grow (the second
+  half's mean at most ``STEADY_GROWTH`` times the first's, and at most ``HELD_RATIO`` times the level), no
+  actuator reached the stroke, and the command is of its usual size (at most ``command_ratio`` times its RMS under
+  the plain integrator). Then the level is measured
+  anew and the mirror is left alone. Flattening it there costs more than it saves: on the coarse 8 m bench at 8 mag,
+  after a step from r0 0.15 m to 0.094 m and 1.5x the winds, the integrator held the loop at 29,000 nm^2; judged
+  lost against the level before the step, the flattened mirror walked off for 400 frames to 327,000 nm^2, until the
+  stroke. The walk-offs measured above sat at the stroke (1.1 um) or grew (to 4.4 um with a 20 um stroke);
 * for a non-modulated pyramid, whose saturated signal reads a residual of the usual size, the command itself:
   its controlled-mode coefficients, squared and each in units of its mean square while the plain integrator held
   the loop, averaging beyond ``lost_ratio`` (:class:`CommandLooks`).
@@ -30,6 +39,13 @@ from po4ao.loop import LoopModel
 
 LOOK_EVERY = 10
 """Frames between two looks at the command's modes for a lost loop (the statistic is one dense product)."""
+HELD_RATIO = 10.0
+"""A loop held above the level is at most this multiple of it: worse seeing raises a level a few times (r0 halved:
+about 3.2x the fitting and servo errors), a walk-off far more (the leaky walk-off above: 740 nm against 108)."""
+STEADY_GROWTH = 1.25
+"""A loop above the level holds steady while the mean power of the last half of the frames judged is at most this
+multiple of the first half's. The walk-off above grew 1.4x from one 25 frames to the next; the mean of 25 frames of a
+held loop's power varies by a few percent."""
 
 
 class PowerWatch:
@@ -37,11 +53,15 @@ class PowerWatch:
 
     def __init__(self, cfg: SupervisorConfig, stroke: float) -> None:
         self.cfg, self.stroke = cfg, float(stroke)
+        self._powers = np.zeros(cfg.lost_frames)
+        """The run's last ``lost_frames`` capped powers (a ring, by ``run``)."""
         self.reset()
 
     def reset(self) -> None:
         self.ema: float | None = None
         self.run = 0
+        self.stroke_in_run = False
+        """An actuator was at the stroke in one of the run's frames."""
 
     def update(self, power: float, reference: float, command: np.ndarray | None) -> bool:
         """One fallback frame of observed ``power``; whether this frame is a lost one (it and the running mean above
@@ -53,12 +73,29 @@ class PowerWatch:
             >= cfg.stroke_fraction * self.stroke
         bound = cfg.trip_ratio * reference
         bad = (self.ema > bound and capped > bound) or at_stroke
-        self.run = self.run + 1 if bad else 0
+        if bad:
+            self.stroke_in_run = self.stroke_in_run or at_stroke
+            self._powers[self.run % cfg.lost_frames] = capped
+            self.run += 1
+        else:
+            self.run, self.stroke_in_run = 0, False
         return bad
 
     @property
     def lost(self) -> bool:
         return self.run >= self.cfg.lost_frames
+
+    def steady(self, reference: float) -> bool:
+        """Over the last ``lost_frames`` frames of the run the power did not grow and ended within ``HELD_RATIO`` times
+        ``reference`` (the last half's mean), and no actuator was at the stroke: the loop is held, at a level of its
+        own."""
+        n = self.cfg.lost_frames
+        if self.run < n or self.stroke_in_run or n < 2:
+            return False
+        last = np.roll(self._powers, -(self.run % n))  # oldest first
+        half = n // 2
+        first, second = float(last[:half].mean()), float(last[half:].mean())
+        return second <= STEADY_GROWTH * first and second <= HELD_RATIO * reference  # (the first half may hold a spike)
 
 
 class CommandLooks:
