@@ -169,6 +169,24 @@ def test_eof_refits_from_its_rolling_buffer(tiny_env, tiny_tuning):
 
 
 @pytest.mark.e2e
+def test_eof_forgets_its_buffer_when_the_conditions_change(tiny_env, tiny_tuning):
+    """``forget`` (the supervisor found the loop held above the integrator's level): the rolling buffer empties and
+    the filter in use stays; the next refit comes ``refit_every_frames`` later, on the frames since only."""
+    gain, pol = tiny_tuning
+    from po4ao.control.eof import fit_predictor
+
+    ctrl = EOFLaw(ModalBasis.of(tiny_env.model), fit_predictor(pol, 2, 2, 1e-4), gain, 2, 1.0,
+                  refit_every_frames=100, buffer_frames=400)
+    ctrl.buffer.extend(pol[-400:])
+    kept = ctrl.predictor
+    ctrl.forget()
+    assert len(ctrl.buffer) == 0 and ctrl.predictor is kept
+    _evaluate(tiny_env, ctrl, gain)
+    assert ctrl.refits >= 1 and ctrl.predictor is not kept
+    assert len(ctrl.buffer) <= 400 and not any(np.array_equal(row, pol[-1]) for row in ctrl.buffer)
+
+
+@pytest.mark.e2e
 def test_run_cli_tunes_and_records(tmp_path, capsys):
     out = tmp_path / "eof"
     assert main(["run", "--preset", "tiny", "--controller", "eof", "--frames", "300", "--out", str(out),

@@ -505,7 +505,9 @@ def test_a_stale_level_is_measured_anew_and_the_mirror_left_alone(tiny_env, tiny
     the seeing had worsened. The healthy loop is above it for ``lost_frames``, but the integrator holds it (its power
     steady, its command of the usual size): the supervisor measures the level anew and does not flatten the mirror."""
     sup_cfg = SupervisorConfig(reference_frames=100)
-    sup = Supervisor(_BadPolicy(tiny_gain, "nan"), Integrator(tiny_gain), sup_cfg, tiny_env.model.stroke,
+    primary, told = _BadPolicy(tiny_gain, "nan"), []
+    primary.conditions_changed = lambda: told.append(sup.frame)  # the primary hears it (the EOF forgets its data)
+    sup = Supervisor(primary, Integrator(tiny_gain), sup_cfg, tiny_env.model.stroke,
                      tiny_env.model.leak, power=lambda img: float(tiny_env.model.power(tiny_env.from_grid(img))))
     obs = tiny_env.loop.reset(seed=5)
     sup.reset(command=tiny_env.to_grid(tiny_env.loop.command))
@@ -517,6 +519,7 @@ def test_a_stale_level_is_measured_anew_and_the_mirror_left_alone(tiny_env, tiny
     tel, _ = rollout(tiny_env.loop, sup, 1200, obs)
     assert sup.recoveries == 0, sup.events
     assert any("holds the loop steady" in e and "measured anew" in e for _, e in sup.events), sup.events
+    assert told == [f for f, e in sup.events if "measured anew" in e]
     assert sup.primed_level is None and sup.reference > level / 2  # the stale level is gone, the loop's measured
     assert np.mean(tel.residual_rms_nm[-200:]) < 1.2 * np.mean(tel.residual_rms_nm[:100])
 

@@ -287,6 +287,14 @@ class EOFLaw:
             self.refit()
         return c
 
+    def forget(self) -> None:
+        """The conditions changed: empty the rolling buffer, so the next refit (``refit_every_frames`` from now, on
+        at least :attr:`min_fit_frames`) is fitted on the new conditions alone. The filter in use stays until then.
+        On coarse8m_step the refit after the change, from a buffer straddling it, walked the mirror to the stroke
+        within 55 frames of driving."""
+        self.buffer.clear()
+        self._since_fit = 0
+
     def refit(self) -> None:
         """Refit the filter on the rolling buffer (history and regulariser kept). With :attr:`check_refits`, a refit
         is first scored as the tuning scores a filter: fitted on the buffer's first 80 %, its prediction error on the

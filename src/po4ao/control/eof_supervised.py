@@ -53,6 +53,11 @@ class EOFPrimary:
         """A new filter: the law holds it already; ``snapshot`` is its version number."""
         self.version = int(snapshot)
 
+    def conditions_changed(self) -> None:
+        """The supervisor found the loop held above the integrator's level: the law's next filter is fitted on the
+        frames from now on only (:meth:`~po4ao.control.eof.EOFLaw.forget`)."""
+        self.law.forget()
+
 
 class SupervisedEOF(SupervisedLaw):
     """``law`` under a supervisor of ``cfg`` on ``model``'s loop, the integrator of the law's gain its fallback.

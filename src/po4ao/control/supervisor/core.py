@@ -37,7 +37,9 @@ class Supervisable(Protocol):
     def load(self, snapshot: Any) -> None:
         """Load a new policy version."""
 
-    # optional: ``ready`` (bool), False while the primary cannot drive yet after a reset (no probation starts)
+    # optional: ``ready`` (bool), False while the primary cannot drive yet after a reset (no probation starts);
+    # ``conditions_changed()``, called when the supervisor measures the integrator's level anew because the loop
+    # holds above it (the data of the conditions before are stale: the EOF forgets its rolling buffer)
 
 
 @dataclass(frozen=True)
@@ -421,6 +423,9 @@ class Supervisor:
         self._after_recovery = False
         self.power_watch.reset()
         self.events.append((self.frame, f"{why}: the level is measured anew (the conditions changed?)"))
+        changed = getattr(self.primary, "conditions_changed", None)
+        if changed is not None:
+            changed()
 
     def _start_recovery(self, why: str) -> np.ndarray:
         """Flatten the mirror and close the loop again: hold for the measurements of the commands the flattening
