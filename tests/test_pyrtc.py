@@ -156,8 +156,8 @@ def run(tmp_path_factory):
         slopes.take_ref_slopes()
         loop.compute_im()
         wfs.rate_hz = rate
-        r["calibration"] = _calibration(loop)
         r["calibrated_s"] = time.perf_counter() - r["t0"]
+        r["calibration"] = _calibration(loop)
         probe = Probe(slopes.output_stream_name("signal"), hcipy.context)
         hcipy.add_atmosphere()
         r["open"] = probe.window()

@@ -17,8 +17,8 @@ frames). Two signs, both of them things a real-time computer has:
   wind rose) and the level with them. Held: over the ``lost_frames`` judged, the power did not grow (the second
   half's mean at most ``STEADY_GROWTH`` times the first's, and at most ``HELD_RATIO`` times the level), no
   actuator reached the stroke, and the command is of its usual size (at most ``command_ratio`` times its RMS under
-  the plain integrator). Then the level is measured
-  anew and the mirror is left alone. Flattening it there costs more than it saves: on the coarse 8 m bench at 8 mag,
+  the plain integrator). Then the level is measured anew and the mirror is left alone. Flattening it there costs
+  more than it saves: on the coarse 8 m bench at 8 mag,
   after a step from r0 0.15 m to 0.094 m and 1.5x the winds, the integrator held the loop at 29,000 nm^2; judged
   lost against the level before the step, the flattened mirror walked off for 400 frames to 327,000 nm^2, until the
   stroke. The walk-offs measured above sat at the stroke (1.1 um) or grew (to 4.4 um with a 20 um stroke);
