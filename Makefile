@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml $(LOCK) | cksum | cut -d
 THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 PYTEST  := $(THREADS) $(VENV)/bin/python -m pytest
 
-.PHONY: demo test check lint docs setup lock bench clean
+.PHONY: demo test check lint docs setup lock bench clean oopao-venv
 
 # The environment is the lock, exactly: a new .venv whenever the lock or pyproject.toml changes, every locked
 # package installed without resolving (--no-deps), pip and setuptools at their locked versions, po4ao itself
@@ -67,5 +67,15 @@ bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/training_time.py
 	$(VENV)/bin/python benchmarks/paired_threads.py
 
+# benchmarks/oopao_loop.py's own environment: the lock, then OOPAO and its own dependencies, pinned, without resolving
+oopao-venv:
+	rm -rf .venv-oopao
+	$(PYTHON) -m venv .venv-oopao
+	.venv-oopao/bin/python -m pip install --quiet --no-deps $$(grep -E '^(pip|setuptools)==' $(LOCK))
+	.venv-oopao/bin/python -m pip install --quiet --no-deps $$(grep -E '^torch==' $(LOCK))
+	.venv-oopao/bin/python -m pip install --quiet --no-deps -r $(LOCK) -r benchmarks/oopao-requirements.txt
+	.venv-oopao/bin/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	.venv-oopao/bin/python -m pip check
+
 clean:
-	rm -rf $(VENV) .venv-lock runs .pytest_cache site .site-check
+	rm -rf $(VENV) .venv-lock .venv-oopao runs .pytest_cache site .site-check

@@ -12,6 +12,7 @@ from po4ao.control.eof_supervised import SupervisedEOF
 from po4ao.control.modal import ModalBasis, radial_orders
 from po4ao.control.modal_integrator import ModalIntegrator, optimal_group_gains, replay_residual_power
 from po4ao.experiments.registry import Setup, build
+from po4ao.loop import ActuatorGrid
 from po4ao.run.rollout import evaluate, summarise
 from po4ao.tuning import gain_search, record_pol, warmup_frames
 
@@ -57,6 +58,41 @@ def test_neighbour_predictor_is_banded_and_still_predicts():
     persistence = np.mean(np.sum((p[1602:] - p[1600:-2]) ** 2, axis=1))
     for pred in (full, banded):
         assert np.mean(np.sum((Y - X @ pred.weights.T) ** 2, axis=1)) < persistence
+
+
+def many_modes_few_frames(frames: int = 900, n: int = 120, seed: int = 3) -> np.ndarray:
+    """(frames, n) POL-like record of a large loop: each mode a damped oscillator (AR(2)) of variance falling with
+    its index, the first three also a slow random walk of large variance (a big telescope's low orders)."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((frames + 200, n))
+    e = rng.standard_normal((frames + 200, n))
+    for t in range(2, frames + 200):
+        x[t] = 1.9 * x[t - 1] - 0.905 * x[t - 2] + e[t]
+    x = x[200:] * (1.0 + np.arange(n)) ** -1.5
+    x[:, :3] += np.cumsum(rng.standard_normal((frames, 3)), axis=0) * 3.0
+    return x + 0.01 * rng.standard_normal(x.shape) * x.std(0)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_search_takes_a_band_where_the_full_filter_overfits(seed):
+    """With 360 regressors and 720 training frames the full filter fits the slow modes' wander into every other
+    mode; the band k = 1 (9 regressors a mode) predicts the held-out frames better, and the search takes it (as
+    on OOPAO's 8 m loop, ``EOFConfig.neighbour_candidates``)."""
+    p = many_modes_few_frames(seed=seed)
+    pred, scores = search_predictor(p, 2, (1, 2, 3), (1e-6, 1e-4, 1e-2), 0.2, (0, 1))
+    full = min(v for k, v in scores.items() if "neighbours" not in k)
+    band = min(v for k, v in scores.items() if k.endswith(",neighbours=1"))
+    assert len(scores) == 18 and pred.neighbours == 1
+    assert band < 0.95 * full  # measured 0.77 (seed 3) and 0.85 (seed 4)
+    # the law refits with the band it was given, not the constructor's default (0: the full filter)
+    n = p.shape[1]
+    basis = ModalBasis(np.eye(n), np.eye(n), ActuatorGrid(np.ones((1, n), dtype=bool)))
+    law = EOFLaw(basis, pred, 0.5, 2, 1.0, refit_every_frames=0, buffer_frames=len(p))
+    law.buffer.extend(p)
+    law.refit()
+    w = law.predictor.weights.reshape(n, pred.history, n)
+    i, j = np.indices((n, n))
+    assert law.predictor.neighbours == 1 and np.all(w.transpose(0, 2, 1)[np.abs(i - j) > 1] == 0)
 
 
 def test_replayed_integrator_on_white_noise_matches_theory():

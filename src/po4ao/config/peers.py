@@ -72,6 +72,12 @@ class EOFConfig:
     """0: each mode is predicted from the history of all controlled modes (a full spatio-temporal filter).
     k > 0: from the history of the modes within k of it in the KL order (modes of similar spatial frequency),
     solved mode by mode; for large benches, where the full filter's size grows as (modes x history)^2."""
+    neighbour_candidates: tuple[int, ...] = (1,)
+    """Bands the search (:func:`po4ao.tune_eof`) tries besides ``neighbours``, kept where they predict the held-out
+    frames better. On a loop of many modes and a short record the full filter overfits the slow low-order modes:
+    on OOPAO's 8 m loop (300 modes, 2.5x the tutorial's winds, 2,700 frames) its held-out error was 10x that of
+    persistence, the band k = 1 at 5 frames of history 0.19x (``benchmarks/oopao_loop.py``). Empty: ``neighbours``
+    only."""
     gain_candidates: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 1.0)
     """Gains g of the predictive update ``v <- (1 - g) v + g p_hat`` tried on the bench (g = 1: the command is the
     prediction). Below 1 it damps the POL loop where the pyramid's optical gain is far from 1, which biases the
@@ -110,6 +116,9 @@ class EOFConfig:
         _check(1 <= len(self.regularization_candidates) <= 16
                and all(1e-12 <= a <= 1e6 for a in self.regularization_candidates),  # 1e-12: above float64 rounding
                "eof.regularization_candidates", "must be a list of 1 to 16 values in [1e-12, 1e6]")
+        _check(len(self.neighbour_candidates) <= 16 and all(isinstance(k, int) and 0 <= k <= 10**4
+                                                             for k in self.neighbour_candidates),
+               "eof.neighbour_candidates", "must be a list of at most 16 integers in [0, 10000]")
         _check(1 <= len(self.gain_candidates) <= 16 and all(MIN_GAIN <= g <= 1 for g in self.gain_candidates),
                "eof.gain_candidates", f"must be a list of 1 to 16 gains in [{MIN_GAIN:g}, 1]")
 

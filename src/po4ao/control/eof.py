@@ -37,6 +37,8 @@ class LinearPredictor:
     history: int
     delay: int
     regularization: float
+    neighbours: int = 0
+    """0: the full filter; k > 0: each mode from the modes within k of it (:func:`fit_from_moments`)."""
 
     def predict(self, stacked: np.ndarray) -> np.ndarray:
         return self.weights @ stacked
@@ -81,45 +83,51 @@ def fit_predictor(pol: np.ndarray, history: int, delay: int, regularization: flo
     """Fit the filter on a (T, n_modes) POL record."""
     X, Y = regressors(np.asarray(pol, dtype=np.float64), history, delay)
     w = fit_from_moments(X.T @ X, X.T @ Y, pol.shape[1], history, regularization, neighbours)
-    return LinearPredictor(w, history, delay, regularization)
+    return LinearPredictor(w, history, delay, regularization, int(neighbours))
 
 
 def search_predictor(pol: np.ndarray, delay: int, histories: tuple[int, ...], regularizations: tuple[float, ...],
-                     validation_fraction: float, neighbours: int = 0) -> tuple[LinearPredictor, dict[str, float]]:
-    """Choose history and regulariser by the prediction error on the last ``validation_fraction`` of the record
-    (the mean power of ``p_{t+d} - p_hat_{t+d}``: with a linear sensor, the residual power the loop would see),
-    then refit on the whole record. Returns the predictor and the held-out error of every candidate."""
+                     validation_fraction: float, neighbours: int | tuple[int, ...] = 0,
+                     ) -> tuple[LinearPredictor, dict[str, float]]:
+    """Choose history, regulariser and (given several) the band ``neighbours`` by the prediction error on the last
+    ``validation_fraction`` of the record (the mean power of ``p_{t+d} - p_hat_{t+d}``: with a linear sensor, the
+    residual power the loop would see), then refit on the whole record. Returns the predictor and the held-out
+    error of every candidate."""
     pol = np.asarray(pol, dtype=np.float64)
-    scores, (h, alpha) = held_out_search(pol, pol, None, delay, histories, regularizations, validation_fraction,
-                                         neighbours)
-    return fit_predictor(pol, h, delay, alpha, neighbours), scores
+    scores, (h, alpha, k) = held_out_search(pol, pol, None, delay, histories, regularizations, validation_fraction,
+                                            neighbours)
+    return fit_predictor(pol, h, delay, alpha, k), scores
 
 
 def held_out_search(inputs: np.ndarray, targets: np.ndarray, offset: np.ndarray | None, delay: int,
                     histories: tuple[int, ...], regularizations: tuple[float, ...], validation_fraction: float,
-                    neighbours: int) -> tuple[dict[str, float], tuple[int, float]]:
-    """Every history and regulariser fitted on the first part of ``inputs`` (T, n) to predict it ``delay`` frames
-    ahead, scored on the held-out part against ``targets`` (T, n), the prediction made at frame t plus ``offset[t]``
-    (None: 0). Returns the held-out error of each and the best ``(history, regularization)``."""
+                    neighbours: int | tuple[int, ...]) -> tuple[dict[str, float], tuple[int, float, int]]:
+    """Every history, regulariser and band (``neighbours``: one or several; 0 the full filter) fitted on the first
+    part of ``inputs`` (T, n) to predict it ``delay`` frames ahead, scored on the held-out part against ``targets``
+    (T, n), the prediction made at frame t plus ``offset[t]`` (None: 0). Returns the held-out error of each (keyed
+    ``history=h,regularization=a``, with ``,neighbours=k`` for a band) and the best ``(history, regularization,
+    neighbours)``."""
+    bands = sorted({int(k) for k in ((neighbours,) if isinstance(neighbours, int) else neighbours)})
     split = held_out_split(inputs.shape[0], validation_fraction)
     rows = inputs.shape[0] - split - delay
     truth = targets[split + delay:]
     if offset is not None:
         truth = truth - offset[split:split + rows]
     scores: dict[str, float] = {}
-    best: tuple[float, int, float] | None = None
+    best: tuple[float, int, float, int] | None = None
     for h in histories:
         Xa, Ya = regressors(inputs[:split], h, delay)
         Xv, _ = regressors(inputs[split - h + 1:], h, delay)
         xtx, xty = Xa.T @ Xa, Xa.T @ Ya
-        for alpha in regularizations:
-            w = fit_from_moments(xtx, xty, inputs.shape[1], h, alpha, neighbours)
-            err = float(np.mean(np.sum((truth - Xv @ w.T) ** 2, axis=1)))
-            scores[f"history={h},regularization={alpha:g}"] = err
-            if best is None or err < best[0]:
-                best = (err, h, alpha)
+        for k in bands:
+            for alpha in regularizations:
+                w = fit_from_moments(xtx, xty, inputs.shape[1], h, alpha, k)
+                err = float(np.mean(np.sum((truth - Xv @ w.T) ** 2, axis=1)))
+                scores[f"history={h},regularization={alpha:g}" + (f",neighbours={k}" if k else "")] = err
+                if best is None or err < best[0]:
+                    best = (err, h, alpha, k)
     assert best is not None
-    return scores, (best[1], best[2])
+    return scores, (best[1], best[2], best[3])
 
 
 def held_out_split(frames: int, validation_fraction: float) -> int:
@@ -163,7 +171,8 @@ class VibrationChoice:
 
 
 def held_out_vibration(pol: np.ndarray, raw_error: float, delay: int, histories: tuple[int, ...],
-                       regularizations: tuple[float, ...], validation_fraction: float, neighbours: int, n_modes: int,
+                       regularizations: tuple[float, ...], validation_fraction: float,
+                       neighbours: int | tuple[int, ...], n_modes: int,
                        frame_rate_hz: float, max_lines: int, threshold: float,
                        ) -> tuple[VibrationChoice | None, dict]:
     """The EOF with the vibration-aware Kalman filter of the first ``n_modes`` modes, if the record shows lines there
@@ -184,16 +193,16 @@ def held_out_vibration(pol: np.ndarray, raw_error: float, delay: int, histories:
     replayed = trial.replay(pol)
     ahead = np.zeros_like(pol)
     ahead[:, :n_modes] = replayed.lines_ahead
-    scores, (h, alpha) = held_out_search(replayed.line_free, pol, ahead, delay, histories, regularizations,
-                                         validation_fraction, neighbours)
+    scores, (h, alpha, k) = held_out_search(replayed.line_free, pol, ahead, delay, histories, regularizations,
+                                            validation_fraction, neighbours)
     error = min(scores.values())
     info.update({"held_out_error_without": raw_error, "held_out_error_with": error, "used": error < raw_error})
     if not error < raw_error:
         return None, info
     chosen = VibrationPredictor.identified(pol, n_modes, frame_rate_hz, delay, max_lines, threshold)
-    info.update({"history_frames": h, "regularization": alpha, **chosen.describe()})
+    info.update({"history_frames": h, "regularization": alpha, "neighbours": k, **chosen.describe()})
     line_free = chosen.replay(pol).line_free
-    return VibrationChoice(chosen, fit_predictor(line_free, h, delay, alpha, neighbours), line_free), info
+    return VibrationChoice(chosen, fit_predictor(line_free, h, delay, alpha, k), line_free), info
 
 
 class EOFLaw:
@@ -207,7 +216,8 @@ class EOFLaw:
     predictive_gain : g of the predictive update (1: the command is the prediction).
     delay, leak : the loop's (``loop.delay_frames``, ``loop.leak``).
     refit_every_frames, buffer_frames, neighbours, bootstrap_frames : as :class:`~po4ao.config.EOFConfig`
-        (frames another controller drove, :meth:`observe`, count towards the bootstrap).
+        (frames another controller drove, :meth:`observe`, count towards the bootstrap); a fitted ``predictor``
+        brings its own history and regulariser, and a banded one its band, which the refits keep.
     vibration : a vibration-aware Kalman predictor (:class:`~po4ao.control.vibration.VibrationPredictor`) of the
         first modes (tip and tilt): it hears every frame's POL coefficients; the filter sees (and refits on) them
         without their filtered lines, and the lines predicted ``delay`` frames ahead are added to its prediction.
@@ -229,7 +239,8 @@ class EOFLaw:
         self.delay = int(delay)
         self.history = predictor.history if predictor is not None else int(history or 1)
         self.regularization = predictor.regularization if predictor is not None else float(regularization or 1e-2)
-        self.refit_every, self.neighbours = int(refit_every_frames), int(neighbours)
+        self.refit_every = int(refit_every_frames)
+        self.neighbours = predictor.neighbours if predictor is not None and predictor.neighbours else int(neighbours)
         self.track = CommandTrack(delay, leak, basis.n_modes)
         self.buffer: deque[np.ndarray] = deque(maxlen=int(buffer_frames))
         self.refits = 0

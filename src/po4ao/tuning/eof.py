@@ -62,8 +62,9 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     if pol is None:
         pol = record_pol(loop, seed, gain, record_frames, progress)
     pol = steady(pol)
+    bands = (ec.neighbours, *ec.neighbour_candidates)
     predictor, scores = search_predictor(pol, delay, ec.history_candidates, ec.regularization_candidates,
-                                         ec.validation_fraction, ec.neighbours)
+                                         ec.validation_fraction, bands)
     # each variant: (filter, its buffer, the vibration filter or None); "vibration" where the record shows lines and
     # the EOF with the filter predicted the held-out frames better: then both go on trial on the loop
     variants: dict[str, tuple[LinearPredictor, np.ndarray, VibrationPredictor | None]] = {"": (predictor, pol, None)}
@@ -71,7 +72,7 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
     if ec.vibration_modes > 0:
         choice, vibration_info = held_out_vibration(
             pol, min(scores.values()), delay, ec.history_candidates, ec.regularization_candidates,
-            ec.validation_fraction, ec.neighbours, ec.vibration_modes, loop.model.frame_rate_hz,
+            ec.validation_fraction, bands, ec.vibration_modes, loop.model.frame_rate_hz,
             ec.vibration_max_lines, ec.vibration_threshold)
         if choice is not None:
             variants["vibration"] = (choice.predictor, choice.line_free, choice.vibration)
@@ -86,7 +87,7 @@ def tune_eof(loop: AOLoop, gain: float, settings: EOFConfig | None = None, *, se
         g, _, variant = key.partition("+")
         filt, buffer, vib = variants[variant]
         law = EOFLaw(basis, filt, gain, delay, leak, ec.refit_every_frames if refit else 0, ec.buffer_frames,
-                     ec.neighbours, predictive_gain=float(g), bootstrap_frames=ec.bootstrap_frames, vibration=vib)
+                     filt.neighbours, predictive_gain=float(g), bootstrap_frames=ec.bootstrap_frames, vibration=vib)
         law.buffer.extend(buffer[-ec.buffer_frames:])
         if supervisor is None:
             return law
