@@ -75,9 +75,9 @@ class EOFConfig:
     neighbour_candidates: tuple[int, ...] = (1,)
     """Bands the search (:func:`po4ao.tune_eof`) tries besides ``neighbours``, kept where they predict the held-out
     frames better. On a loop of many modes and a short record the full filter overfits the slow low-order modes:
-    on OOPAO's 8 m loop (300 modes, 2.5x the tutorial's winds, 2,700 frames) its held-out error was 10x that of
-    persistence, the band k = 1 at 5 frames of history 0.19x (``benchmarks/oopao_loop.py``). Empty: ``neighbours``
-    only."""
+    on OOPAO's 8 m loop (300 modes, 2.5x the tutorial's winds, the 4,500 steady frames of a 5,000-frame record) its
+    held-out error was 7.4x the integrator's replayed residual, the band k = 1 at 5 frames of history 0.46x
+    (``benchmarks/oopao_loop.py``, ``benchmarks/results/oopao_w2.5*.json``). Empty: ``neighbours`` only."""
     gain_candidates: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 1.0)
     """Gains g of the predictive update ``v <- (1 - g) v + g p_hat`` tried on the bench (g = 1: the command is the
     prediction). Below 1 it damps the POL loop where the pyramid's optical gain is far from 1, which biases the
