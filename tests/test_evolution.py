@@ -179,3 +179,30 @@ def test_the_integrator_follows_a_step_to_worse_seeing():
     assert np.mean(rms["step"][late] ** 2) == pytest.approx(np.mean(rms["half"][late] ** 2), rel=0.05)
     rise = np.mean(rms["step"][late] ** 2) / np.mean(rms["step"][100:200] ** 2)
     assert rise > 0.8 * 2 ** (5 / 3), rise
+
+
+def test_the_reference_holds_through_a_step_the_pyramid_cannot_follow():
+    """The instantaneous reference through a step from r0 to r0 / 6 in 1 ms on ``tiny``: rounds started from the
+    last frame's command lost the frame at the step and walked away (measured: 70 million nm^2 after 200 frames,
+    against the mirror's fit of 19,000); the reference starts a lost frame again from the fit, so it stays within
+    the pyramid's reach of the fit (measured 1.1-1.6x before and after), and where it held (no step, or r0 / 3)
+    it is the same, to the bit, as with rounds from the last frame alone."""
+    from po4ao.sim import make_loop
+
+    r0 = load_config("tiny").atmosphere.r0_m
+    for factor, restarts in ((6.0, True), (3.0, False)):
+        loop = make_loop(load_config("tiny", overrides=["evolution.series_times_s=[0.1, 0.101]",
+                                                        f"evolution.series_r0_m=[{r0}, {r0 / factor}]"]))
+        ref = loop.instantaneous()
+        ref.reset(seed=3)
+        power, fit = [], []
+        for _ in range(300):
+            ref.step(loop.command)
+            power.append(loop.diagnostics()["residual_rms_nm"] ** 2)
+            turb = loop.bench.turbulence_opd()
+            fit.append(loop.bench.rms_nm(turb - loop.bench.dm.opd(loop._controlled_fit(turb))) ** 2)
+        after = slice(150, 300)
+        ratio = np.mean(power[after]) / np.mean(fit[after])
+        assert 1.0 < ratio < 2.0, (factor, ratio)
+        assert (loop.reference_restarts > 0) is restarts, (factor, loop.reference_restarts)
+        assert loop.facts()["reference_restarts"] == loop.reference_restarts

@@ -4,7 +4,6 @@
 
 from po4ao.sim.loop import (
     NM,
-    InstantaneousLoop,
     NonFiniteCommand,
     SimEnv,
     SimulatedLoop,
@@ -13,6 +12,7 @@ from po4ao.sim.loop import (
     make_loop,
     needs_modulated_reconstructor,
 )
+from po4ao.sim.reference import InstantaneousLoop
 
 __all__ = ["NM", "InstantaneousLoop", "NonFiniteCommand", "SimEnv", "SimulatedLoop", "loop_model", "make_env",
            "make_loop", "needs_modulated_reconstructor"]

@@ -23,8 +23,14 @@ from po4ao.loop import ActuatorGrid, LoopModel
 from po4ao.run.gym import LoopEnv
 from po4ao.sim.calibration import Calibration, get_bootstrap_reconstructor, get_calibration
 from po4ao.sim.optics import Bench, ScienceCamera
+from po4ao.sim.reference import InstantaneousLoop
 
 NM = 1e-9
+REFERENCE_LOST = 2.0
+"""The instantaneous reference has lost a frame when its residual power is above this many times that of the
+mirror's least-squares fit of the frame's turbulence in the controlled modes (plus 1 nm^2): it starts that frame's
+rounds again from the fit (:meth:`SimulatedLoop.step_instantaneous`). Where it holds, its residual sits at 1.1-1.6x
+the fit's (the aliasing and the filtered modes): measured on tiny at r0 and at r0 / 6."""
 
 
 def loop_model(cfg: Config, calibration: Calibration, grid_shape: tuple[int, int],
@@ -63,6 +69,8 @@ class SimulatedLoop:
         self._modulated = False
         self._t0 = 0
         """Frames that passed before frame 0 (the ``modulated`` bootstrap's): the turbulence's clock starts there."""
+        self.reference_restarts = 0
+        """Frames where the instantaneous reference lost the frame and started again from the fit (this run)."""
         self._v = np.zeros(bench.n_actuators)
         """The mirror's command (m)."""
         self._sent: np.ndarray | None = None
@@ -106,6 +114,7 @@ class SimulatedLoop:
         self._t0 = 0
         self._modulated = False
         self._sent = None
+        self.reference_restarts = 0
         if self.cfg.loop.bootstrap == "modulated":
             self._modulated_bootstrap()
         else:
@@ -149,7 +158,11 @@ class SimulatedLoop:
         modes, i.e. a loop that was already closed when the run begins."""
         if self.cfg.loop.bootstrap == "none":
             return np.zeros(self.bench.n_actuators)
-        fit = self.bench.fit(self.bench.turbulence_opd()).astype(np.float64)
+        return self._controlled_fit(self.bench.turbulence_opd())
+
+    def _controlled_fit(self, opd: np.ndarray) -> np.ndarray:
+        """The command (m) of the mirror's least-squares fit of ``opd`` in the controlled modes (the truth)."""
+        fit = self.bench.fit(opd).astype(np.float64)
         k = self.calibration.controlled_modes
         return k @ (k.T @ (self.calibration.gram @ fit))
 
@@ -210,7 +223,8 @@ class SimulatedLoop:
                 "field_radius_lambda_over_d": sci.field_radius_lambda_over_d if sci else None,
                 "bootstrap": self.cfg.loop.bootstrap,
                 # the true residual the last ``modulated`` bootstrap left before frame 0 (None for the other starts)
-                "bootstrap_residual_rms_nm": self.bootstrap_residual_rms_nm}
+                "bootstrap_residual_rms_nm": self.bootstrap_residual_rms_nm,
+                "reference_restarts": self.reference_restarts}
 
     # -- simulator only -----------------------------------------------------------------------------------
     def optical_gains(self, amplitude_m: float) -> np.ndarray:
@@ -253,50 +267,33 @@ class SimulatedLoop:
         """The 'no noise, no temporal error' reference frame: advance the turbulence, then correct *this* frame
         with the noiseless sensor, ``iterations`` rounds of ``v <- v + C w(residual)`` on the same frozen turbulence
         (1 for the ideal sensor, where one round is the exact projection; 3 for the pyramid). Limited by fitting
-        error, and for the pyramid also by aliasing and the filtered modes. Returns the noiseless signals."""
+        error, and for the pyramid also by aliasing and the filtered modes. A frame the rounds lost (residual power
+        above ``REFERENCE_LOST`` times the fit's) is closed again from the mirror's fit of the turbulence, kept if it
+        leaves less (:attr:`reference_restarts` counts them). Returns the noiseless signals."""
         if iterations is None:
             iterations = 1 if self.bench.wfs.linear else 3
         self._t += 1
         self.bench.evolve_until((self._t0 + self._t) / self.cfg.loop.frame_rate_hz)
         turb = self.bench.turbulence_opd()
-        for _ in range(iterations):
-            res = turb - self.bench.dm.opd(self._v)
-            self._v = self._v + self._rec @ self.bench.measure(res, None)
-        self._residual = turb - self.bench.dm.opd(self._v)
+
+        def closed(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            for _ in range(iterations):
+                v = v + self._rec @ self.bench.measure(turb - self.bench.dm.opd(v), None)
+            return v, turb - self.bench.dm.opd(v)
+
+        self._v, self._residual = closed(self._v)
+        # a jump of the turbulence (a step of r0) can throw the pyramid out of its range, and rounds started from
+        # the last frame's command then walk away for good (measured on tiny, r0 / 6: to 10^4 times the fit);
+        # a reference that lost the frame starts again from the truth's fit, as an operator closes a lost loop
+        fitted = self._controlled_fit(turb)
+        floor = self.bench.rms_nm(turb - self.bench.dm.opd(fitted)) ** 2
+        if self.bench.rms_nm(self._residual) ** 2 > REFERENCE_LOST * floor + 1.0:
+            v, residual = closed(fitted)
+            if self.bench.rms_nm(residual) < self.bench.rms_nm(self._residual):
+                self._v, self._residual = v, residual
+                self.reference_restarts += 1
         self._sent = None
         return self._measure(None)
-
-
-class InstantaneousLoop:
-    """The paper's 'no noise, no temporal error' reference as a loop: each :meth:`step` ignores the command it is
-    sent and corrects the frame with the noiseless sensor (:meth:`SimulatedLoop.step_instantaneous`). Only a
-    simulator can: it reads the truth. Its frames are the simulator's (the same turbulence, the same diagnostics)."""
-
-    replayable = True
-
-    def __init__(self, sim: SimulatedLoop) -> None:
-        self.sim = sim
-        self.model = sim.model
-
-    @property
-    def command(self) -> np.ndarray:
-        return self.sim.command
-
-    @property
-    def science(self) -> ScienceCamera | None:
-        return self.sim.science
-
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        return self.sim.reset(seed=seed)
-
-    def step(self, command: np.ndarray) -> np.ndarray:
-        return self.sim.step_instantaneous()
-
-    def diagnostics(self, science: bool = False) -> dict[str, Any]:
-        return self.sim.diagnostics(science)
-
-    def facts(self) -> dict[str, Any]:
-        return self.sim.facts()
 
 
 class NonFiniteCommand(UserError, ValueError):
