@@ -9,14 +9,20 @@ the next, as in OOPAO's own closed loop). Nothing of our simulator is used: what
 :class:`po4ao.LoopModel` built here and the loop's signals; the true residual (the residual OPD's RMS over the pupil)
 is for the report only.
 
-Each controller runs the same evaluation from the same seed (turbulence and photon noise): the integrator at the
-gain ``po4ao.gain_search`` picks, the EOF ``po4ao.tune_eof`` tunes (its history, regulariser and predictive gain on
-the loop's own records), under its supervisor, and, with ``--po4ao EPISODES``, PO4AO trained on the loop.
+Each controller runs the same evaluation from the same seed: the integrator at the gain ``po4ao.gain_search``
+picks, the EOF ``po4ao.tune_eof`` tunes (its history, regulariser and predictive gain on the loop's own records),
+under its supervisor, and, with ``--po4ao EPISODES``, PO4AO trained on the loop. The seed gives the same phase
+screens to every controller, but the same photon noise only while their commands agree: OOPAO draws it from
+numpy's Poisson sampler, which consumes a number of random numbers that depends on the flux, so two loops that
+differ in the last bit of one command draw different noise (of the same statistics) from then on. ``--floor``
+measures, on the evaluation's phase screens, what no controller removes.
 
 Install (OOPAO's dependencies are not the project's; its own environment, the project's lock plus OOPAO):
     make oopao-venv
     .venv-oopao/bin/python benchmarks/oopao_loop.py --winds 1 --out oopao.json
     .venv-oopao/bin/python benchmarks/oopao_loop.py --winds 2.5 --gain 0.968 --pol-check 3000   # the EOF's POL
+    .venv-oopao/bin/python benchmarks/oopao_loop.py --winds 2.5 --floor    # what no controller removes (truth)
+    .venv-oopao/bin/python benchmarks/oopao_loop.py --winds 1 --gain 0.805 --no-eof --po4ao 25   # PO4AO alone
 """
 
 from __future__ import annotations
@@ -50,7 +56,8 @@ def quiet():
 
 
 class OOPAOLoop:
-    """OOPAO's loop as a :class:`po4ao.AOLoop`, replayable (a seed gives the phase screens and the photon noise)."""
+    """OOPAO's loop as a :class:`po4ao.AOLoop`, replayable (a seed gives the phase screens, and the photon noise
+    while the commands are the same)."""
 
     replayable = True
 
@@ -173,6 +180,33 @@ def pol_check(loop: OOPAOLoop, gain: float, frames: int, seed: int, skip: int = 
             "optical_gain_quartiles": [float(q) for q in np.percentile(optical_gain, [25, 50, 75])]}
 
 
+def floor(loop: OOPAOLoop, frames: int, seed: int, skip: int) -> dict[str, Any]:
+    """What no controller of this loop can remove, on the evaluation's realisation (truth only, for the report): the
+    residual OPD's power after the least-squares fit of the atmosphere by the mirror in the controlled modes (the
+    delay-free, noiseless reference), by every actuator (the fitting error), and by the controlled modes' fit of two
+    frames before (a noiseless sensor with the loop's delay and no prediction: the temporal error of the delay)."""
+    m = loop.model
+    pupil = loop.tel.pupil.ravel().astype(bool)
+    influence = np.asarray(loop.dm.modes)[pupil]
+    shapes = influence @ np.asarray(m.modal_basis)[:, :m.n_controlled]
+    fit_modes, fit_all = np.linalg.pinv(shapes), np.linalg.pinv(influence)
+    loop.reset(seed)
+    keys = ("reference", "fitting_all_actuators", "delayed_two_frames")
+    acc = {k: [] for k in keys}
+    past: list[np.ndarray] = []
+    for t in range(frames):
+        loop.atm.update()
+        opd = np.asarray(loop.atm.OPD, dtype=float).ravel()[pupil]
+        c = fit_modes @ opd
+        past = [*past[-2:], c]  # c_{t-2}, c_{t-1}, c_t
+        if t < skip:
+            continue
+        lagged = past[0]
+        for k, r in zip(keys, (opd - shapes @ c, opd - influence @ (fit_all @ opd), opd - shapes @ lagged)):
+            acc[k].append(float(np.var(r)) * 1e18)
+    return {f"{k}_power_nm2": float(np.mean(v)) for k, v in acc.items()} | {"frames": frames, "skip": skip}
+
+
 def summary(rec: Any, frames_from: int) -> dict[str, float]:
     r = np.asarray(rec.residual_rms_nm[frames_from:], dtype=float)
     o = np.asarray(rec.observed_power[frames_from:], dtype=float)
@@ -188,11 +222,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip", type=int, default=500, help="first evaluation frames left out of the means")
     ap.add_argument("--record", type=int, default=5000, help="tune_eof's integrator record")
     ap.add_argument("--po4ao", type=int, default=0, help="PO4AO's training episodes (0: not run)")
+    ap.add_argument("--no-eof", action="store_true", help="leave the EOF out (its figures from an earlier run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--probe", action="store_true", help="build the loop, time 200 frames and stop")
     ap.add_argument("--gain", type=float, help="the integrator's gain (default: po4ao.gain_search's)")
     ap.add_argument("--pol-check", type=int, default=0, metavar="FRAMES",
                     help="check the EOF's pseudo-open loop against the truth over FRAMES frames and stop")
+    ap.add_argument("--no-photon-noise", action="store_true",
+                    help="the pyramid's camera without photon noise (OOPAO's Poisson draws consume a number of "
+                         "random numbers that depends on the flux, so two loops whose commands differ in the last "
+                         "bit see different noise from that frame on; without it they stay the same)")
+    ap.add_argument("--floor", action="store_true",
+                    help="measure what no controller can remove on the evaluation's realisation (truth) and stop")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
 
@@ -203,9 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     loop = OOPAOLoop(a.winds, a.modes)
     built_s = time.perf_counter() - t0
+    loop.wfs.cam.photonNoise = not a.no_photon_noise
     out: dict[str, Any] = {"command": " ".join(sys.argv), "loop": loop.facts(), "winds_factor": a.winds,
-                           "built_s": built_s, "evaluation_seed": 10_000 + a.seed, "frames": a.frames,
-                           "skip": a.skip, "results": {}}
+                           "built_s": built_s, "photon_noise": not a.no_photon_noise,
+                           "evaluation_seed": 10_000 + a.seed, "frames": a.frames, "skip": a.skip, "results": {}}
     print(json.dumps(out["loop"]), f"built in {built_s:.0f} s", flush=True)
 
     def save() -> None:
@@ -214,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
             tmp.write_text(json.dumps(out, indent=1, default=str))
             tmp.replace(a.out)
 
+    if a.floor:
+        t = time.perf_counter()
+        out["floor"] = floor(loop, a.frames, 10_000 + a.seed, a.skip) | {"s": time.perf_counter() - t}
+        print(json.dumps(out["floor"]), flush=True)
+        save()
+        return 0
     if a.probe:
         loop.reset(0)
         t = time.perf_counter()
@@ -251,12 +299,13 @@ def main(argv: list[str] | None = None) -> int:
 
     evaluate("integrator", po4ao.IntegratorController(loop.model, gain))
 
-    t = time.perf_counter()
-    law, info = po4ao.tune_eof(loop, gain, po4ao.EOFConfig(), seed=a.seed, record_frames=a.record)
-    out["eof_tuning"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str, bool, list, dict))}
-    out["eof_tuning"]["s"] = time.perf_counter() - t
-    print("eof chosen", info.get("chosen"), flush=True)
-    evaluate("eof", po4ao.LoopController(loop.model, law))
+    if not a.no_eof:
+        t = time.perf_counter()
+        law, info = po4ao.tune_eof(loop, gain, po4ao.EOFConfig(), seed=a.seed, record_frames=a.record)
+        out["eof_tuning"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str, bool, list, dict))}
+        out["eof_tuning"]["s"] = time.perf_counter() - t
+        print("eof chosen", info.get("chosen"), flush=True)
+        evaluate("eof", po4ao.LoopController(loop.model, law))
 
     if a.po4ao:
         # the warm-up's exploration noise in the loop's unit: 40 nm per actuator, our benches' default, in metres
