@@ -187,7 +187,10 @@ def floor(loop: OOPAOLoop, frames: int, seed: int, skip: int) -> dict[str, Any]:
     frames before (a noiseless sensor with the loop's delay and no prediction: the temporal error of the delay)."""
     m = loop.model
     pupil = loop.tel.pupil.ravel().astype(bool)
+    # piston-free, as the loop's residual (np.std over the pupil): the fits minimise that variance, and a command's
+    # residual power is then exactly the reference's plus its error in the controlled modes (orthogonal parts)
     influence = np.asarray(loop.dm.modes)[pupil]
+    influence = influence - influence.mean(axis=0)
     shapes = influence @ np.asarray(m.modal_basis)[:, :m.n_controlled]
     fit_modes, fit_all = np.linalg.pinv(shapes), np.linalg.pinv(influence)
     loop.reset(seed)
@@ -197,6 +200,7 @@ def floor(loop: OOPAOLoop, frames: int, seed: int, skip: int) -> dict[str, Any]:
     for t in range(frames):
         loop.atm.update()
         opd = np.asarray(loop.atm.OPD, dtype=float).ravel()[pupil]
+        opd = opd - opd.mean()
         c = fit_modes @ opd
         past = [*past[-2:], c]  # c_{t-2}, c_{t-1}, c_t
         if t < skip:

@@ -185,12 +185,12 @@ def test_the_reference_holds_through_a_step_the_pyramid_cannot_follow():
     """The instantaneous reference through a step from r0 to r0 / 6 in 1 ms on ``tiny``: rounds started from the
     last frame's command lost the frame at the step and walked away (measured: 70 million nm^2 after 200 frames,
     against the mirror's fit of 19,000); the reference starts a lost frame again from the fit, so it stays within
-    the pyramid's reach of the fit (measured 1.1-1.6x before and after), and where it held (no step, or r0 / 3)
-    it is the same, to the bit, as with rounds from the last frame alone."""
+    the pyramid's reach of the fit (measured 1.1-1.6x before and after); where it holds (no step, or r0 / 3) no
+    frame restarts, so it is the same, to the bit, as with rounds from the last frame alone."""
     from po4ao.sim import make_loop
 
     r0 = load_config("tiny").atmosphere.r0_m
-    for factor, restarts in ((6.0, True), (3.0, False)):
+    for factor, restarts in ((6.0, True), (3.0, False), (1.0, False)):  # 1: the same r0 after the "step"
         loop = make_loop(load_config("tiny", overrides=["evolution.series_times_s=[0.1, 0.101]",
                                                         f"evolution.series_r0_m=[{r0}, {r0 / factor}]"]))
         ref = loop.instantaneous()

@@ -268,7 +268,7 @@ class SimulatedLoop:
         with the noiseless sensor, ``iterations`` rounds of ``v <- v + C w(residual)`` on the same frozen turbulence
         (1 for the ideal sensor, where one round is the exact projection; 3 for the pyramid). Limited by fitting
         error, and for the pyramid also by aliasing and the filtered modes. A frame the rounds lost (residual power
-        above ``REFERENCE_LOST`` times the fit's) is closed again from the mirror's fit of the turbulence, kept if it
+        above ``REFERENCE_LOST`` times the fit's, plus 1 nm^2) is closed again from the mirror's fit of the turbulence, kept if it
         leaves less (:attr:`reference_restarts` counts them). Returns the noiseless signals."""
         if iterations is None:
             iterations = 1 if self.bench.wfs.linear else 3
