@@ -268,8 +268,8 @@ class SimulatedLoop:
         with the noiseless sensor, ``iterations`` rounds of ``v <- v + C w(residual)`` on the same frozen turbulence
         (1 for the ideal sensor, where one round is the exact projection; 3 for the pyramid). Limited by fitting
         error, and for the pyramid also by aliasing and the filtered modes. A frame the rounds lost (residual power
-        above ``REFERENCE_LOST`` times the fit's, plus 1 nm^2) is closed again from the mirror's fit of the turbulence, kept if it
-        leaves less (:attr:`reference_restarts` counts them). Returns the noiseless signals."""
+        above ``REFERENCE_LOST`` times the fit's, plus 1 nm^2) is closed again from the mirror's fit of the
+        turbulence, kept if it leaves less (:attr:`reference_restarts` counts them). Returns the noiseless signals."""
         if iterations is None:
             iterations = 1 if self.bench.wfs.linear else 3
         self._t += 1
@@ -283,13 +283,15 @@ class SimulatedLoop:
 
         self._v, self._residual = closed(self._v)
         # a jump of the turbulence (a step of r0) can throw the pyramid out of its range, and rounds started from
-        # the last frame's command then walk away for good (measured on tiny, r0 / 6: to 10^4 times the fit);
-        # a reference that lost the frame starts again from the truth's fit, as an operator closes a lost loop
+        # the last frame's command then walk away for good (tiny at r0 / 6: about 10^3 times the fit on average,
+        # benchmarks/reference_restarts.py); a reference that lost the frame starts again from the truth's fit, as
+        # an operator closes a lost loop
         fitted = self._controlled_fit(turb)
         floor = self.bench.rms_nm(turb - self.bench.dm.opd(fitted)) ** 2
-        if self.bench.rms_nm(self._residual) ** 2 > REFERENCE_LOST * floor + 1.0:
+        power = self.bench.rms_nm(self._residual) ** 2
+        if power > REFERENCE_LOST * floor + 1.0:
             v, residual = closed(fitted)
-            if self.bench.rms_nm(residual) < self.bench.rms_nm(self._residual):
+            if self.bench.rms_nm(residual) ** 2 < power:
                 self._v, self._residual = v, residual
                 self.reference_restarts += 1
         self._sent = None
