@@ -85,6 +85,35 @@ def test_pyramid_linearity(tiny_env):
             assert np.abs(others).max() < 0.05 * amp
 
 
+def test_a_modulated_pyramid_reads_a_tilt_out_to_its_modulation_radius():
+    """Geometric optics for a modulated pyramid: a tilt of a lambda/D moves the modulation circle (radius r) off the
+    apex, and the tip signal is (2 / pi) arcsin(a / r), flat beyond a = r. In units of the small-signal slope it
+    saturates at r pi / 2; from a = 4 to 7 lambda/D it is flat at r = 3 and grows 1.69x at r = 5. The sweep is
+    sampled densely here (32 positions, 0.6-1 lambda/D apart): too few positions read a smaller range
+    (benchmarks/modulation_sampling.py)."""
+    amps = np.array([0.5, 4.0, 7.0])
+    read = {}
+    for r in (3.0, 5.0):
+        cfg = load_config("tiny", overrides=[f"wfs.modulation_lambda_over_d={r:g}", "wfs.modulation_steps=32"])
+        bench = Bench(cfg, with_science=False)
+        x = np.asarray(bench.pupil.grid.x)
+        tip = cfg.wfs.wavelength_m * x / cfg.telescope.diameter_m  # 1 lambda/D
+
+        def signal(a: float, bench: Bench = bench, tip: np.ndarray = tip) -> np.ndarray:
+            return bench.measure(a * tip, None)
+
+        small = signal(0.05) - signal(-0.05)
+        unit = small / np.linalg.norm(small)
+        flat = signal(0.0)
+        slope = np.linalg.norm(small) / 0.1
+        read[r] = np.array([unit @ (signal(a) - flat) for a in amps]) / slope  # lambda/D of tilt, as read
+    assert read[3.0][0] == pytest.approx(0.5, rel=0.05)  # linear at small tilt
+    assert read[3.0][2] == pytest.approx(3.0 * np.pi / 2, rel=0.05)  # saturated at r pi / 2
+    assert read[3.0][2] / read[3.0][1] == pytest.approx(1.0, abs=0.03)  # flat beyond the radius
+    theory = 1.0 / ((2 / np.pi) * np.arcsin(4.0 / 5.0))  # 7 lambda/D is past the radius: the signal's full 1
+    assert read[5.0][2] / read[5.0][1] == pytest.approx(theory, rel=0.05)
+
+
 def test_pyramid_photon_noise_scales_with_flux(tiny_cfg):
     """Signal noise RMS follows 1/sqrt(flux): 5 magnitudes = 100x flux = 10x noise."""
     import dataclasses

@@ -42,6 +42,12 @@ STEP_R0, STEP_WIND = 0.625, 1.5
 """The change of conditions: r0 to 0.625 of its value (the seeing 1.6x worse) and every wind 1.5x faster, in 1 ms."""
 STEP_AT = 0.4
 """The change falls this far into the evaluation (after its settling frames)."""
+DENSE = ("wfs.modulation_steps=48",)
+"""The coarse geometry's pyramid with its modulation sampled densely: 48 positions on its 3 lambda/D circle
+(0.39 lambda/D apart) instead of 20 (0.94 apart, OOPAO's default density). At 20 the simulated pyramid reads a tilt
+out to 3.2 lambda/D, against 4.1 for the converged sweep (``benchmarks/modulation_sampling.py``), and no loop it closes
+holds ``coarse8m_combined`` after the step (the integrator alone climbs to 329,000 nm^2 from about frame 580); at 48
+the integrator holds it (28,673 nm^2 over the evaluation, seed 0)."""
 
 
 def step_frame(cfg: Config) -> int:
@@ -70,6 +76,7 @@ def conditions(cfg: Config) -> list[Condition]:
                    Condition(f"{prefix}evolving", (*base, *EVOLVING)),
                    Condition(f"{prefix}step", (*base, *step(at))),
                    Condition(f"{prefix}combined", (*base, *VIBRATIONS, *EVOLVING, *step(at)))]
+    points.append(Condition("coarse8m_combined_dense", (*big, *DENSE, *VIBRATIONS, *EVOLVING, *step(coarse_cfg))))
     return points
 
 

@@ -42,7 +42,9 @@ _COARSE = ("telescope.diameter_m=8", "telescope.pupil_pixels=80", "wfs.subapertu
            "atmosphere.heights_m=[0,1000,5000,10000,12000]", "atmosphere.cn2_fractions=[0.45,0.1,0.1,0.25,0.1]",
            "atmosphere.wind_directions_deg=[0,45,90,180,270]", "wfs.magnitude=8", "wfs.photons_per_frame_0mag=3.6e8")
 """An 8 m telescope with a 21x21 mirror at 0.4 m pitch, a 20x20 pyramid (3 lambda/D, 20 steps), five layers, 8 mag:
-a loop unlike our presets, where the wind moves the turbulence 1/40 to 1/20 of a pitch a frame."""
+a loop unlike our presets, where the wind moves the turbulence 1/40 to 1/20 of a pitch a frame. (20 positions on the
+modulation circle, about 1 lambda/D apart as OOPAO's default, read a tilt out to 3.2 lambda/D where the converged
+sweep reads 4.1: ``benchmarks/modulation_sampling.py``; the disturbance grid's ``coarse8m_combined_dense`` runs 48.)"""
 COARSE_WINDS = (10.0, 12.0, 11.0, 15.0, 20.0)
 
 
