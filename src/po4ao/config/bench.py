@@ -148,11 +148,12 @@ class WFSConfig:
     """Modulation radius (lambda/D at the WFS wavelength); 0 = non-modulated."""
     modulation_steps: int = bounded(12, low=1, high=256)
     """Tip-tilt positions per modulation cycle, evenly on its circle (a real modulator sweeps it within the frame).
-    Too few make another sensor: more sensitive, with a smaller range. Measured (benchmarks/modulation_sampling.py),
-    the tip reading saturates at 4.1 lambda/D of tilt at 3 lambda/D and 48 positions (0.4 lambda/D apart), 3.2 at
-    20 (OOPAO's default density, about 1 lambda/D apart), 2.3 at 12; at 2 lambda/D, 2.5-2.7 at 32 or more and 1.3
-    at 8 (``small``'s, whose small-signal slope is 1.8x the converged one's). Converged from about 0.4 lambda/D apart; each position costs one
-    propagation."""
+    Too few (1 lambda/D apart or more) make another sensor: more sensitive, with a smaller range. Measured
+    (benchmarks/modulation_sampling.py) on the coarse 8 m pyramid at 3 lambda/D, the tip reading saturates at 4.1
+    lambda/D of tilt with 48 positions (0.4 lambda/D apart), 3.2 with 20 (OOPAO's default density, about 1 lambda/D
+    apart) and 2.3 with 12; on ``small`` and ``tiny`` at 2 lambda/D, at 2.5-2.7 with 32 or more and 1.3 with 8 (their
+    presets', with 1.8x the converged small-signal slope on ``small``). Converged from about 0.4 lambda/D apart; each
+    position costs one propagation."""
     focal_sampling: int = bounded(2, low=2, high=16)
     """Pixels per lambda/D on the pyramid's focal plane (its apex and facets); raised to what the detector's
     width needs (e.g. 3 for pupil images 1.5 diameters apart)."""
