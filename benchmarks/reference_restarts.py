@@ -57,8 +57,7 @@ def run(preset: str, overrides: list[str], frames: int, seed: int) -> dict[str, 
     for _ in range(frames):
         ref.step(loop.command)
         power.append(loop.diagnostics()["residual_rms_nm"] ** 2)
-        turb = loop.bench.turbulence_opd()
-        fit.append(loop.bench.rms_nm(turb - loop.bench.dm.opd(loop._controlled_fit(turb))) ** 2)
+        fit.append(loop.fit_floor_nm2())
     skip = min(loop.cfg.eval.settle_frames, frames // 2)
     return {"power_nm2": float(np.mean(power[skip:])), "fit_power_nm2": float(np.mean(fit[skip:])),
             "last_100_power_nm2": float(np.mean(power[-100:])), "restarts": loop.reference_restarts,

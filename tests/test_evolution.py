@@ -199,8 +199,7 @@ def test_the_reference_holds_through_a_step_the_pyramid_cannot_follow():
         for _ in range(300):
             ref.step(loop.command)
             power.append(loop.diagnostics()["residual_rms_nm"] ** 2)
-            turb = loop.bench.turbulence_opd()
-            fit.append(loop.bench.rms_nm(turb - loop.bench.dm.opd(loop._controlled_fit(turb))) ** 2)
+            fit.append(loop.fit_floor_nm2())
         after = slice(150, 300)
         ratio = np.mean(power[after]) / np.mean(fit[after])
         assert 1.0 < ratio < 2.0, (factor, ratio)

@@ -166,6 +166,12 @@ class SimulatedLoop:
         k = self.calibration.controlled_modes
         return k @ (k.T @ (self.calibration.gram @ fit))
 
+    def _fit_and_floor(self, turb: np.ndarray) -> tuple[np.ndarray, float]:
+        """The controlled modes' fit of ``turb`` (its command, m) and the residual power it leaves (nm^2): the
+        delay-free, noiseless floor of the frame."""
+        fitted = self._controlled_fit(turb)
+        return fitted, self.bench.rms_nm(turb - self.bench.dm.opd(fitted)) ** 2
+
     def _modulated_bootstrap(self) -> None:
         """Close the loop from a flat mirror with the modulated pyramid and its own reconstructor: an integrator at
         ``loop.bootstrap_gain`` for ``loop.bootstrap_frames`` frames, with the loop's delay, leak, stroke and photon
@@ -242,6 +248,11 @@ class SimulatedLoop:
             out[i] = float((plus - minus) @ dual[:, i]) / (2 * amplitude_m)
         return out
 
+    def fit_floor_nm2(self) -> float:
+        """The residual power (nm^2) the mirror's least-squares fit of this frame's turbulence in the controlled
+        modes leaves: what the instantaneous reference's restarts are judged against. For reports only."""
+        return self._fit_and_floor(self.bench.turbulence_opd())[1]
+
     def noiseless_observation(self) -> np.ndarray:
         """This frame's observation (nm, over the active actuators) as a noiseless sensor would give it: for
         diagnostics such as the noise floor, never for a controller."""
@@ -286,8 +297,7 @@ class SimulatedLoop:
         # the last frame's command then walk away for good (tiny at r0 / 6: about 10^3 times the fit on average,
         # benchmarks/reference_restarts.py); a reference that lost the frame starts again from the truth's fit, as
         # an operator closes a lost loop
-        fitted = self._controlled_fit(turb)
-        floor = self.bench.rms_nm(turb - self.bench.dm.opd(fitted)) ** 2
+        fitted, floor = self._fit_and_floor(turb)
         power = self.bench.rms_nm(self._residual) ** 2
         if power > REFERENCE_LOST * floor + 1.0:
             v, residual = closed(fitted)
