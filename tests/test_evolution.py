@@ -142,6 +142,41 @@ def test_the_walk_is_seeded_apart_from_the_screens():
     assert np.std(scales) > 0.01  # r0 did walk
 
 
+def test_repeated_conditions_start_again_while_the_screens_flow_on():
+    """``evolution.repeat_s``: every ``P`` frames the series' clock returns to its first knot and the walks to 0, so
+    each stretch of ``P`` frames is a run from the configured conditions (the walk's ``E[x_k^2] = s^2 (1 - a^(2k))``
+    at ``k`` frames into a stretch, over many stretches of one run); the screens do not restart: on the bench, a step
+    in r0 undone at the restart leaves the plain bench's own screens, frame for frame."""
+    from po4ao.sim import make_loop
+
+    tau, period, k = 0.05, 40, 25
+    ev = evolution(f"evolution.time_scale_s={tau}", "evolution.r0_log_spread=0.5", f"evolution.repeat_s={period / RATE}")
+    at_k, at_start = [], []
+    for _ in range(2000):
+        for j in range(period):
+            ev.advance()
+            if j == k - 1:
+                at_k.append(ev.state[0])
+        at_start.append(ev.state[0])
+    assert at_start == [0.0] * len(at_start)  # every stretch starts at the configured conditions
+    a = ou_coefficient(1 / RATE, tau)
+    assert np.var(at_k) == pytest.approx(0.25 * (1 - a ** (2 * k)), rel=0.1)
+    assert np.var(at_k) < 0.8 * 0.25  # without the restarts it would be stationary (0.25)
+
+    r0 = load_config("tiny").atmosphere.r0_m
+    step = ["evolution.series_times_s=[0.02, 0.021]", f"evolution.series_r0_m=[{r0}, {r0 / 2}]"]
+    repeated = make_loop(load_config("tiny", overrides=[*step, "evolution.repeat_s=0.05"]))
+    plain = make_loop(load_config("tiny"))
+    for loop in (repeated, plain):
+        loop.reset(seed=4)
+    for t in range(1, 131):
+        for loop in (repeated, plain):
+            loop.bench.evolve_until(t / RATE)
+        scale = 2 ** (5 / 6) if 21 <= t % 50 else 1.0  # after the step, until the stretch ends (frames 50, 100)
+        assert np.allclose(repeated.bench.turbulence_opd(), scale * plain.bench.turbulence_opd(),
+                           rtol=1e-9, atol=1e-18), t
+
+
 @pytest.mark.parametrize(("overrides", "message"), [
     (["evolution.r0_log_spread=0.2"], "evolution.r0_log_spread: a spread needs evolution.time_scale_s > 0 s"),
     (["evolution.time_scale_s=1", "evolution.r0_log_spread=2"], "evolution.r0_log_spread: must be in [0, 1]"),
@@ -152,6 +187,10 @@ def test_the_walk_is_seeded_apart_from_the_screens():
     (["evolution.series_r0_m=[0.1]"], "evolution.series_r0_m: needs one value per knot"),
     (["evolution.series_times_s=[0]", "evolution.series_wind_speed_scale=[-1]"],
      "evolution.series_wind_speed_scale: must be in [0, 50]"),
+    (["evolution.repeat_s=1"], "evolution.repeat_s: nothing to repeat"),
+    (["evolution.series_times_s=[0.5, 0.6]", "evolution.series_r0_m=[0.1, 0.2]", "evolution.repeat_s=0.6"],
+     "evolution.repeat_s: must exceed the series' last knot"),
+    (["evolution.time_scale_s=1", "evolution.repeat_s=-1"], "evolution.repeat_s: must be 0 or in"),
 ])
 def test_a_wrong_evolution_is_refused_by_name(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):

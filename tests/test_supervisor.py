@@ -597,3 +597,31 @@ def test_no_version_takes_over_a_loop_whose_command_was_just_late(tiny_env, tiny
     _, obs = rollout(tiny_env.loop, sup, 5, obs)
     starts = [f for f, e in sup.events if e.startswith("probation")]
     assert sup.driving == "probation" and starts == [late + sup_cfg.ema_frames + 1], (starts, late)
+
+
+def test_after_a_change_a_probation_is_judged_on_the_integrators_frames_of_now():
+    """A level primed from training belongs to its conditions. Here the conditions worsen 3x while the policy (the
+    integrator's own action) drives: it trips on the residual power, the integrator drives the hold-off, and once it
+    has driven ``probation_frames`` of it, that is the level (3, not the primed 1), so the policy, no worse than the
+    integrator, passes its probation. Judged against the primed level it would fail (3x it), again and again."""
+    cfg = SupervisorConfig(reference_frames=300, probation_frames=100, holdoff_frames=150, recover_lost=False)
+    sup = Supervisor(_BadPolicy(0.5, "drift", start=10**9), Integrator(0.5), cfg, stroke=1e9)
+    sup.reset(command=np.zeros(4))
+    sup.primed_level = 1.0
+    sup.offer(1)
+
+    def frames(n, power):
+        for k in range(n):  # alternating signs: the integrator's command stays bounded
+            sup.act(np.full(4, (-1) ** k * math.sqrt(power / 4), np.float32))
+
+    frames(700, 1.0)
+    assert sup.driving == "accepted" and not sup.trips and sup.reference == 1.0
+    frames(100, 3.0)
+    assert [t.reason for t in sup.trips] == ["residual power"] and sup.driving == "fallback"
+    tripped = sup.trips[0].frame  # the integrator's action in that frame; it drives from the next
+    frames(tripped + cfg.probation_frames - sup.frame, 3.0)
+    assert sup.reference == 1.0  # fewer than probation_frames of its own: still the primed level
+    frames(1, 3.0)
+    assert sup.reference == pytest.approx(3.0)  # the integrator's frames of now
+    frames(cfg.holdoff_frames + cfg.probation_frames + 10, 3.0)
+    assert sup.driving == "accepted" and len(sup.trips) == 1, sup.events

@@ -73,6 +73,11 @@ class EvolutionConfig:
     """Every layer's wind speed at each knot, as a multiple of its ``atmosphere.wind_speeds_mps``; empty: 1."""
     series_wind_direction_offset_deg: tuple[float, ...] = ()
     """Every layer's wind direction at each knot, as an offset from its ``atmosphere.wind_directions_deg``; empty: 0."""
+    repeat_s: float = bounded(0.0, low=1e-3, high=1e5, unit=" s", or_zero=True)
+    """The conditions start again every this many seconds (0: never): the series from its first knot, the walks from
+    0, the screens flowing on. A long run then meets what a run of this length meets, again and again (a
+    training meets the evaluation's change of conditions each time from the configured ones), instead of wandering
+    ever further from where every run starts. Longer than the series' last knot."""
 
     SERIES: ClassVar[tuple[str, ...]] = ("series_r0_m", "series_wind_speed_scale", "series_wind_direction_offset_deg")
 
@@ -97,6 +102,10 @@ class EvolutionConfig:
                "evolution.series_wind_direction_offset_deg", "must be in [-360, 360] degrees")
         _check(not times or any(getattr(self, name) for name in self.SERIES), "evolution.series_times_s",
                "knots without a series: give series_r0_m, series_wind_speed_scale or series_wind_direction_offset_deg")
+        _check(self.repeat_s == 0 or self.active, "evolution.repeat_s",
+               "nothing to repeat: give a random walk (evolution.time_scale_s and a spread) or a series")
+        _check(self.repeat_s == 0 or not times or self.repeat_s > times[-1], "evolution.repeat_s",
+               f"must exceed the series' last knot ({times[-1] if times else 0:g} s), got {self.repeat_s:g} s")
 
     @property
     def active(self) -> bool:

@@ -154,7 +154,8 @@ class SupervisorConfig:
     """Arm the supervisor (off: the policy drives unchecked once offered, as in the paper)."""
     reference_frames: int = bounded(300, low=1, high=10**7)
     """Integrator level: mean observed residual power (in the loop model's inner product) over the last this many
-    frames the plain integrator drove."""
+    frames the plain integrator drove (a run's own frames count once there are ``probation_frames`` of them; until
+    then a level primed from training, if any)."""
     ema_frames: int = bounded(20, low=1, high=10**7)
     """Time constant (frames) of the running residual power compared with the integrator level."""
     trip_ratio: float = bounded(2.0, low=1, high=1e6, low_open=True)

@@ -50,6 +50,16 @@ holds ``coarse8m_combined`` after the step (the integrator alone climbs to 329,0
 the integrator holds it (28,673 nm^2 over the evaluation, seed 0)."""
 
 
+def repeat(cfg: Config) -> tuple[str, ...]:
+    """The conditions started again every evaluation's length (its settling and evaluated frames), rounded up to
+    whole episodes: a training run of many episodes then meets, again and again, the conditions the evaluation meets
+    (its change included, each time from the configured conditions) instead of one change early in its warm-up and
+    walks wandering ever further from the evaluation's. The evaluation itself is shorter than one stretch."""
+    T = cfg.po4ao.episode_frames
+    frames = -(-(cfg.eval.settle_frames + cfg.eval.frames) // T) * T
+    return (f"evolution.repeat_s={frames / cfg.loop.frame_rate_hz:g}",)
+
+
 def step_frame(cfg: Config) -> int:
     """The run's frame of the change: the evaluation's settling frames plus ``STEP_AT`` of its frames (training runs
     meet it at the same time from their start, early in the warm-up)."""
@@ -76,7 +86,14 @@ def conditions(cfg: Config) -> list[Condition]:
                    Condition(f"{prefix}evolving", (*base, *EVOLVING)),
                    Condition(f"{prefix}step", (*base, *step(at))),
                    Condition(f"{prefix}combined", (*base, *VIBRATIONS, *EVOLVING, *step(at)))]
-    points.append(Condition("coarse8m_combined_dense", (*big, *DENSE, *VIBRATIONS, *EVOLVING, *step(coarse_cfg))))
+    dense = (*big, *DENSE, *VIBRATIONS, *EVOLVING, *step(coarse_cfg))
+    points.append(Condition("coarse8m_combined_dense", dense))
+    # the coarse points whose conditions change, with the conditions started again every evaluation's length
+    # (``combined`` swept densely, the others as they were measured)
+    again = repeat(coarse_cfg)
+    points += [Condition("coarse8m_evolving_repeated", (*big, *EVOLVING, *again)),
+               Condition("coarse8m_step_repeated", (*big, *step(coarse_cfg), *again)),
+               Condition("coarse8m_combined_repeated", (*dense, *again))]
     return points
 
 

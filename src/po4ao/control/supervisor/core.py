@@ -191,8 +191,15 @@ class Supervisor:
     # -- state --------------------------------------------------------------------------------------
     @property
     def reference(self) -> float | None:
-        """The integrator's mean observed power (unit^2, :attr:`power`), or None while it is not measured yet."""
-        ready = self._since_reset >= 2 * self.cfg.reference_frames and len(self._refs) == self.cfg.reference_frames
+        """The integrator's mean observed power (unit^2, :attr:`power`), or None while it is not measured yet.
+
+        The run's own measurement counts once it holds ``probation_frames`` frames (as many as a probation is judged
+        on), up to ``reference_frames``; until then the primed level, if any. A primed level is measured elsewhere
+        (in training, over all its conditions): after a change of conditions, a policy on probation is judged
+        against the integrator's frames of now, not against a level of other conditions."""
+        cfg = self.cfg
+        own = len(self._refs) >= min(cfg.reference_frames, cfg.probation_frames)
+        ready = self._since_reset >= 2 * cfg.reference_frames and own
         return self._refs.mean() if ready else self.primed_level
 
     @property

@@ -9,7 +9,8 @@ stationary spread ``s``, sampled exactly at the frame interval ``dt``,
 so that ``E[x_k^2] = s^2 (1 - a^(2k))`` and, once stationary, ``corr(x_k, x_{k+n}) = a^n``. The walks are
 ``ln(r0 / r0_series)``, every layer's ``ln(v / v_series)`` and every layer's direction offset (degrees), each drawn
 from its own stream of the run's seed (the screens' draws are not touched: with the walk's spreads at 0 the bench is
-the frozen-flow bench, frame for frame).
+the frozen-flow bench, frame for frame). With ``repeat_s`` the conditions start again every ``repeat_s``: the series'
+clock returns to 0 and the walks to 0 (their draws go on), while the screens flow on.
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ class Evolution:
                                   np.full(self.n_layers, cfg.wind_direction_spread_deg)])
         self._drive = spreads * np.sqrt(1 - self._a * self._a)
         """Each walk's step: its stationary spread times ``sqrt(1 - a^2)``."""
+        self._period = round(cfg.repeat_s * self.rate_hz)
+        """Frames between the conditions' restarts (0: none)."""
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
@@ -60,7 +63,9 @@ class Evolution:
     def advance(self) -> None:
         """The next frame's walks."""
         self.frame += 1
-        if self.cfg.time_scale_s > 0:
+        if self._period and self.frame % self._period == 0:
+            self.state = np.zeros_like(self.state)  # the conditions start again
+        elif self.cfg.time_scale_s > 0:
             self.state = self._a * self.state + self._drive * self._rng.standard_normal(self.state.size)
 
     def evolve_until(self, t: float) -> None:
@@ -71,7 +76,8 @@ class Evolution:
 
     @property
     def time_s(self) -> float:
-        return self.frame / self.rate_hz
+        """The series' clock: the time since the run's start, or since the conditions last started again."""
+        return (self.frame % self._period if self._period else self.frame) / self.rate_hz
 
     def r0_m(self) -> float:
         """r0 now (m, at the atmosphere's ``r0_wavelength_m``)."""
