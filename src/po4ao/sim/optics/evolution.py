@@ -49,8 +49,8 @@ class Evolution:
                                   np.full(self.n_layers, cfg.wind_direction_spread_deg)])
         self._drive = spreads * np.sqrt(1 - self._a * self._a)
         """Each walk's step: its stationary spread times ``sqrt(1 - a^2)``."""
-        self._period = round(cfg.repeat_s * self.rate_hz)
-        """Frames between the conditions' restarts (0: none)."""
+        self._period = max(1, round(cfg.repeat_s * self.rate_hz)) if cfg.repeat_s > 0 else 0
+        """Frames between the conditions' restarts (0: none; a repeat shorter than a frame is every frame)."""
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
