@@ -34,16 +34,20 @@ version is offered).
 
 Its parts:
 
-* :mod:`.core`: who drives, the checks, the hand-over (offer, probation, acceptance, trips, hold-off).
+* :mod:`.core`: the supervisor's frame: the checks applied, the trip's restore, the loop judged and recovered.
+* :mod:`.handover`: who drives (offer, probation, acceptance, trips, hold-off), and what a primary implements.
+* :mod:`.checks`: the checks of a proposed action, and the command's usual size.
 * :mod:`.memory`: the commands sent, the last good one, the integrator's usual motion (the restore on a trip).
 * :mod:`.watch`: the loop judged while the fallback drives: lost, and recovered.
 * :mod:`.build`: :func:`supervise`, a learned controller under watch on a loop (PO4AO's agent, or a numpy step).
 """
 
 from po4ao.control.supervisor.build import SupervisedLaw, image_power, supervise
-from po4ao.control.supervisor.core import ACCEPTED, FALLBACK, PROBATION, Supervisable, Supervisor, Trip
+from po4ao.control.supervisor.core import Supervisor
+from po4ao.control.supervisor.handover import ACCEPTED, FALLBACK, PROBATION, HandOver, Supervisable, Trip
 from po4ao.control.supervisor.memory import CommandMemory
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch, command_coefficients
 
-__all__ = ["ACCEPTED", "FALLBACK", "LOOK_EVERY", "PROBATION", "CommandLooks", "CommandMemory", "PowerWatch",
-           "Supervisable", "SupervisedLaw", "Supervisor", "Trip", "command_coefficients", "image_power", "supervise"]
+__all__ = ["ACCEPTED", "FALLBACK", "LOOK_EVERY", "PROBATION", "CommandLooks", "CommandMemory", "HandOver",
+           "PowerWatch", "Supervisable", "SupervisedLaw", "Supervisor", "Trip", "command_coefficients",
+           "image_power", "supervise"]

@@ -10,7 +10,8 @@ import numpy as np
 
 from po4ao.config import SupervisorConfig
 from po4ao.control.integrator import Integrator
-from po4ao.control.supervisor.core import Supervisable, Supervisor
+from po4ao.control.supervisor.core import Supervisor
+from po4ao.control.supervisor.handover import Supervisable
 from po4ao.control.supervisor.watch import command_coefficients
 from po4ao.loop import LoopModel
 from po4ao.loop.grid import Gather

@@ -1,63 +1,21 @@
-"""The supervisor itself: who drives, the checks, the hand-over, the trips (see the package's docstring)."""
+"""The supervisor's frame: the checks applied, a trip's restore, the loop judged and recovered (see the package's
+docstring; who drives is :mod:`.handover`'s, the checks themselves :mod:`.checks`')."""
 
 from __future__ import annotations
 
 from array import array
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from po4ao.config import SupervisorConfig
 from po4ao.control.base import Controller
 from po4ao.control.integrator import Integrator
+from po4ao.control.supervisor.checks import ActionChecks
+from po4ao.control.supervisor.handover import FALLBACK, PROBATION, HandOver, Supervisable, Trip
 from po4ao.control.supervisor.memory import CommandMemory, MeanWindow
 from po4ao.control.supervisor.watch import LOOK_EVERY, CommandLooks, PowerWatch
-from po4ao.loop.command import all_finite, square_sum
-
-
-class Supervisable(Protocol):
-    """What the supervisor needs from a learned controller (PO4AO's agent implements it)."""
-
-    name: str
-    version: int
-
-    def reset(self) -> None: ...
-
-    def propose(self, obs: np.ndarray) -> np.ndarray:
-        """The action for ``o_t``; the observation enters the history, the action does not (yet)."""
-
-    def commit(self, action: np.ndarray) -> None:
-        """The action actually applied after :meth:`propose` (the proposal, or the fallback's)."""
-
-    def observe(self, obs: np.ndarray, action: np.ndarray) -> None:
-        """A frame another controller drove (history only)."""
-
-    def load(self, snapshot: Any) -> None:
-        """Load a new policy version."""
-
-    # optional: ``ready`` (bool), False while the primary cannot drive yet after a reset (no probation starts);
-    # ``conditions_changed()``, called when the supervisor measures the integrator's level anew because the loop
-    # holds above it (the data of the conditions before are stale: the EOF forgets its rolling buffer)
-
-
-@dataclass(frozen=True)
-class Trip:
-    """One hand-back to the integrator."""
-
-    frame: int
-    reason: str
-    version: int
-    mode: str
-    """``probation`` or ``accepted``: what the primary was doing when it tripped."""
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-FALLBACK, PROBATION, ACCEPTED = "fallback", "probation", "accepted"
-"""Who drives: the fallback, or the primary on probation or accepted. A recovery is a fallback frame."""
 
 
 class Supervisor:
@@ -96,6 +54,8 @@ class Supervisor:
         self.memory = CommandMemory(cfg, leak, stroke, delay_frames)
         self.power_watch = PowerWatch(cfg, stroke)
         self.looks = CommandLooks(cfg, command_coefficients)
+        self.checks = ActionChecks(cfg, stroke, leak, self.power)
+        """The checks of a proposed action, and the command's usual size (:mod:`.checks`)."""
         self.restores = 0
         """Trips on which the mirror was put back on the last good command."""
         self.recoveries = 0
@@ -106,28 +66,21 @@ class Supervisor:
         """True while a recapture wants the sensor's recapture mode; whoever steps the loop passes it on
         (:func:`po4ao.run.rollout.rollout` calls ``env.set_modulated``)."""
         self.fallback_clean = True
-        self.trips: list[Trip] = []
         self.events: list[tuple[int, str]] = []
         """(frame, text) of every change of driver, for the log."""
+        self.hand = HandOver(cfg, self.events)
+        """Who drives, the versions offered and failed, the trips (:mod:`.handover`)."""
         self.fallback_frames = array("B")
         """Per frame since construction (one byte each): 1 where the fallback drove."""
         self.lost_flags = array("B")
         """Per frame since construction: True where the fallback drove a loop above the integrator's level (or the
         mirror at its stroke), or a recovery was under way."""
         self.frame = 0
-        self.accepted_once = False
         self._refs = MeanWindow(cfg.reference_frames)
-        self._cmd_refs = MeanWindow(cfg.reference_frames)
-        self._offered: int | None = None
-        self._failed: int | None = None
-        self._trip_count = 0
-        self._holdoff_until = 0
         self.primed_level: float | None = None
         """An integrator level (unit^2) measured earlier, used until this run has measured its own."""
         self.initial_command: np.ndarray | None = None
         """The command image at a reset without one (None: unknown, and the command checks are off)."""
-        self._scratch: np.ndarray = np.zeros(0)
-        self._leaked: np.ndarray = np.zeros(0)
         self._fallback_out: np.ndarray = np.zeros(0, np.float32)
         self.reset()
 
@@ -137,7 +90,7 @@ class Supervisor:
         mirror's (default :attr:`initial_command`)."""
         self.primary.reset()
         self.fallback.reset()
-        self.mode = FALLBACK
+        self.hand.reset()
         self.memory.reset(command if command is not None else self.initial_command)
         self._hold = 0
         """Frames left whose measurement is of a command the last restore or flattening undid: the fallback holds."""
@@ -156,12 +109,10 @@ class Supervisor:
         """The last frame (since the reset) the loop reported a late command at (:meth:`amend_applied`)."""
         self.modulation_request = False
         self._refs.clear()
-        self._cmd_refs.clear()
+        self.checks.clear()
         self.looks.clear()
         self.power_watch.reset()
         self._since_reset = 0
-        self._ema = 0.0
-        self._prob_sum, self._prob_n = 0.0, 0
 
     def sync_command(self, command: np.ndarray) -> None:
         """The mirror's command was changed outside the loop (an offload, a disturbance test): track this one
@@ -176,17 +127,14 @@ class Supervisor:
     def integrator_window(self, frames: int) -> None:
         """The plain integrator drives the next ``frames`` frames whatever the primary's standing (no trip), and
         its level is measured on them; then the primary comes back through probation."""
-        self.mode = FALLBACK
+        self.hand.mode = FALLBACK
         self._window_left = int(frames)
         self.events.append((self.frame, f"integrator window of {frames} frames: its level is measured anew"))
 
     def offer(self, snapshot: Any) -> None:
         """A policy version that passed its check: load it; it goes on probation at the next chance."""
         self.primary.load(snapshot)
-        self._offered = self.primary.version
-        self._trip_count = 0
-        if self.mode != FALLBACK:
-            self._start_probation(self.mode)
+        self.hand.offer(self.primary.version, self.frame, self.reference)
 
     # -- state --------------------------------------------------------------------------------------
     @property
@@ -203,38 +151,43 @@ class Supervisor:
         return self._refs.mean() if ready else self.primed_level
 
     @property
+    def mode(self) -> str:
+        """Who drives: ``fallback``, ``probation`` or ``accepted`` (:data:`FALLBACK`, ...)."""
+        return self.hand.mode
+
+    @property
     def driving(self) -> str:
-        return self.mode
+        return self.hand.mode
+
+    @property
+    def trips(self) -> list[Trip]:
+        """Every hand-back to the integrator, in order."""
+        return self.hand.trips
+
+    @property
+    def accepted_once(self) -> bool:
+        """The hand-over was earned once: a version that trips is given back after its hold-off."""
+        return self.hand.accepted_once
+
+    @accepted_once.setter
+    def accepted_once(self, value: bool) -> None:
+        self.hand.accepted_once = bool(value)
 
     @property
     def recovering(self) -> bool:
         return self._recapture_left > 0 or self._hold > 0 or self._since_reset < self._settle_until
 
-    def _start_probation(self, previous: str) -> None:
-        self.mode = PROBATION
-        self._prob_sum, self._prob_n = 0.0, 0
-        self._ema = self.reference or 0.0
-        self.events.append((self.frame, f"probation of policy v{self.primary.version} (from {previous})"))
-
     def _may_drive(self) -> bool:
-        if self.reference is None or self._offered is None or self.recovering or self._window_left > 0:
+        if self.reference is None or self.recovering or self._window_left > 0:
             return False
         if not getattr(self.primary, "ready", True):
             return False  # a primary that is not ready to drive after a reset (the EOF's history, its bootstrap)
         if self._since_reset - self._late_frame <= self.cfg.ema_frames:
             return False  # a command was late a moment ago: the loop is in a transient, not the policy's to judge
-        if self._failed != self._offered:
-            return True  # a version that has not failed yet
-        return self.accepted_once and self.frame >= self._holdoff_until
+        return self.hand.may_try(self.frame)
 
     def _trip(self, reason: str) -> None:
-        v = self.primary.version
-        self.trips.append(Trip(self.frame, reason, v, self.mode))
-        self.events.append((self.frame, f"trip ({reason}) of policy v{v}: integrator drives"))
-        self._failed = v
-        self._trip_count += 1
-        self._holdoff_until = self.frame + self.cfg.holdoff_frames * 2 ** (self._trip_count - 1)
-        self.mode = FALLBACK
+        self.hand.trip(self.frame, reason, self.primary.version)
         self.power_watch.reset()
 
     # -- the loop -----------------------------------------------------------------------------------
@@ -256,29 +209,6 @@ class Supervisor:
             amend(increment)
         self._late_frame = self._since_reset  # a disturbed loop: no version takes it over for ema_frames
 
-    def _check(self, obs_power: float, action: np.ndarray, ref: float) -> str | None:
-        cfg = self.cfg
-        if not all_finite(action):
-            return "non-finite action"
-        if not cfg.enabled:
-            return None
-        if obs_power > cfg.spike_ratio * ref:
-            return "residual spike"
-        if self._ema > cfg.trip_ratio * ref:
-            return "residual power"
-        if self.power(action) > cfg.action_ratio**2 * ref:
-            return "action size"
-        command = self.memory.command
-        if command is not None:
-            nxt = self._scratch_for(command)
-            np.copyto(nxt, action)  # (float64 first: a ufunc on mixed types would allocate a buffer to cast in)
-            nxt += np.multiply(command, self.leak, out=self._leaked)
-            if max(float(nxt.max()), -float(nxt.min())) > cfg.stroke_fraction * self.stroke:
-                return "stroke"
-            if self._cmd_refs and square_sum(nxt, nxt) > cfg.command_ratio**2 * self._cmd_refs.mean():
-                return "command size"
-        return None
-
     def _fallback_act(self, obs: np.ndarray) -> np.ndarray:
         """The fallback's increment; the plain integrator's into the supervisor's own image (the returned increment
         is valid until the next frame: whoever keeps it copies it)."""
@@ -287,12 +217,6 @@ class Supervisor:
         if self._fallback_out.shape != obs.shape:
             self._fallback_out = np.zeros(obs.shape, np.float32)
         return self.fallback.act(obs, out=self._fallback_out)
-
-    def _scratch_for(self, like: np.ndarray) -> np.ndarray:
-        """A float64 image of ``like``'s shape for the frame's sums (kept: a frame allocates none)."""
-        if self._scratch.shape != like.shape:
-            self._scratch, self._leaked = np.zeros(like.shape), np.zeros(like.shape)
-        return self._scratch
 
     def _closed(self) -> bool:
         """The loop has been closed long enough after a reset for its command to be the integrator's usual one."""
@@ -319,16 +243,17 @@ class Supervisor:
         p = self.power(obs)
         mem = self.memory
         mem.vouch(p, self.reference, self._since_reset)
-        if self.mode == FALLBACK and self._may_drive():
-            self._start_probation(FALLBACK)
+        hand = self.hand
+        if hand.mode == FALLBACK and self._may_drive():
+            hand.start_probation(self.primary.version, self.frame, FALLBACK, self.reference)
         action = None
         by_fallback, restored, lost = True, False, False
-        if self.mode != FALLBACK:
+        if hand.mode != FALLBACK:
             ref = self.reference
             assert ref is not None  # probation starts only with a reference
-            self._ema += (min(p, self.cfg.spike_ratio * ref) - self._ema) / self.cfg.ema_frames
+            hand.track(p, ref)
             proposal = self.primary.propose(obs)
-            reason = self._check(p, proposal, ref)
+            reason = self.checks.refuse(p, proposal, hand.ema, ref, mem.command)
             if reason is not None:
                 self._trip(reason)
                 fb = self._fallback_act(obs)
@@ -347,8 +272,8 @@ class Supervisor:
                 action = proposal
                 by_fallback = False
                 self._primary_frame = self._since_reset
-                if self.mode == PROBATION:
-                    self._probation_step(p, ref)
+                if hand.mode == PROBATION and not hand.probation_step(p, ref, self.frame, self.primary.version):
+                    self.power_watch.reset()  # as at any trip
         if action is None and self._hold > 0:
             # this measurement is of a command the restore undid: acting on it would undo the walk-off twice
             self._hold -= 1
@@ -373,7 +298,7 @@ class Supervisor:
         if mem.command is not None and by_fallback and not lost:
             usual = self.looks.run == 0 and self.power_watch.run == 0 and not self.recovering
             if self.fallback_clean and usual and self._since_reset >= self.cfg.reference_frames:
-                self._cmd_refs.append(square_sum(mem.command, self._scratch_for(mem.command)))
+                self.checks.keep_command(mem.command)
             # this frame's look at the command (the clip aside, the same), once the loop has closed after a reset,
             # and not in the first lost_frames after the primary drove: the loop it left may be lost already
             settled = self._since_reset - self._primary_frame > self.cfg.lost_frames
@@ -418,9 +343,7 @@ class Supervisor:
         """The loop above the level ``ref`` is one the integrator holds, not a lost one (:mod:`.watch`): its power
         steady and within ``HELD_RATIO`` of the level, no actuator at the stroke, the command at most
         ``command_ratio`` times its usual RMS."""
-        if not self._cmd_refs or not self.power_watch.steady(ref):
-            return False
-        return square_sum(command, self._scratch_for(command)) <= self.cfg.command_ratio**2 * self._cmd_refs.mean()
+        return self.power_watch.steady(ref) and self.checks.usual_command(command)
 
     def _level_anew(self, why: str) -> None:
         """The level is what is wrong (the conditions changed since it was measured), not the loop: measure it anew
@@ -478,20 +401,6 @@ class Supervisor:
         self._since_reset += 1
         self.frame += 1
         return action
-
-    def _probation_step(self, power: float, ref: float) -> None:
-        self._prob_sum += power
-        self._prob_n += 1
-        if self._prob_n < self.cfg.probation_frames:
-            return
-        ratio = self._prob_sum / self._prob_n / ref
-        if self.cfg.enabled and ratio > self.cfg.probation_ratio:
-            self._trip(f"probation ({ratio:.2f}x the integrator's power)")
-            return
-        self.mode = ACCEPTED
-        self.accepted_once = True
-        self._trip_count = 0
-        self.events.append((self.frame, f"policy v{self.primary.version} accepted ({ratio:.2f}x the integrator's power)"))
 
     def summary(self) -> dict[str, Any]:
         return {"trips": [t.to_dict() for t in self.trips], "fallback_frames": int(np.sum(self.fallback_frames)),
