@@ -42,10 +42,11 @@ from po4ao.control.po4ao.controller import deployed_supervisor
 from po4ao.experiments.pretrain import pretrain_command
 from po4ao.experiments.train import run_training
 from po4ao.infra.threads import apply_threads
+from po4ao.run.aot import read_aot, write_aot
 from po4ao.run.frames import run_loop
 from po4ao.run.recording import TelemetryRecorder
 from po4ao.run.rollout import evaluate, summarise
-from po4ao.run.telemetry import LoopTelemetry, read_aot, write_aot
+from po4ao.run.telemetry import LoopTelemetry
 from po4ao.sim import make_env
 from po4ao.tuning import gain_search
 

@@ -209,8 +209,8 @@ def aot_file(tmp_path_factory):
     from test_foreign_loop import _model as foreign_model
 
     from po4ao.control.controllers import IntegratorController
+    from po4ao.run.aot import write_aot
     from po4ao.run.recording import record_telemetry
-    from po4ao.run.telemetry import write_aot
 
     loop = ForeignLoop(noise=0.005)
     model = loop.model = foreign_model(loop)
@@ -221,7 +221,8 @@ def aot_file(tmp_path_factory):
 @pytest.mark.parametrize("key, value", [("PO4SEED", "1E999"), ("PO4SEED", "1.5"), ("PO4SEED", "T"),
                                         ("PO4SEED", "(1.0, 2.0)"), ("PO4SEED", "'seven'")])
 def test_an_aot_header_number_that_is_not_one_is_named(aot_file, tmp_path, key, value):
-    from po4ao.run.telemetry import TelemetryError, read_aot
+    from po4ao.run.aot import read_aot
+    from po4ao.run.telemetry import TelemetryError
 
     raw = aot_file.read_bytes()
     path = tmp_path / "bad.fits"
@@ -233,7 +234,8 @@ def test_an_aot_header_number_that_is_not_one_is_named(aot_file, tmp_path, key, 
 
 
 def test_an_aot_image_that_declares_a_billion_frames_is_refused_before_reading(aot_file, tmp_path):
-    from po4ao.run.telemetry import TelemetryError, read_aot
+    from po4ao.run.aot import read_aot
+    from po4ao.run.telemetry import TelemetryError
 
     raw = aot_file.read_bytes()
     hdu = raw.index(b"NAXIS3  = ") // 2880 * 2880  # the first 3-d image (the measurements)
@@ -278,8 +280,8 @@ def test_an_unwritable_telemetry_file_is_refused_before_serving(read_only_dir, t
 def test_a_recording_too_short_for_one_episode_is_one_line(tiny_env, tmp_path):
     pytest.importorskip("aotpy")
     from po4ao.control.controllers import IntegratorController
+    from po4ao.run.aot import write_aot
     from po4ao.run.recording import record_telemetry
-    from po4ao.run.telemetry import write_aot
 
     loop = tiny_env.loop
     path = write_aot(record_telemetry(loop, IntegratorController(loop.model, 0.5), 12, seed=3), tmp_path / "s.fits")
@@ -296,7 +298,7 @@ def test_a_telemetry_write_that_fails_at_the_end_keeps_the_run(tiny_cfg, tmp_pat
 
     from po4ao.infra.io import WriteError
     from po4ao.rtc import ServeSettings, session
-    from po4ao.run import telemetry as tel_module
+    from po4ao.run import aot as tel_module
 
     class _Record:
         def arrays(self):

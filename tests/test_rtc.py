@@ -107,7 +107,7 @@ def test_lock_step_served_loop_is_the_in_process_loop(tmp_path):
     np.testing.assert_array_equal(bench["residual_rms_nm"], np.array(truth))
     assert truth[-1] < 0.7 * truth[5]  # and the loop closed
 
-    from po4ao.run.telemetry import read_aot  # the run as an AOT file: each frame's signals and the command they got
+    from po4ao.run.aot import read_aot  # the run as an AOT file: each frame's signals and the command they got
 
     tel = read_aot(aot)
     assert tel.frames == frames and tel.controller == "served" and tel.atmosphere is not None

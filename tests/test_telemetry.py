@@ -1,4 +1,4 @@
-"""Telemetry in the AOT standard (po4ao.run.telemetry, po4ao.run.recording) and pretraining from it (po4ao.experiments.pretrain):
+"""Telemetry in the AOT standard (po4ao.run.telemetry, po4ao.run.aot, po4ao.run.recording) and pretraining from it (po4ao.experiments.pretrain):
 the exact round trip and its standard fields, refused files named in one line, the data set's conventions (a live
 training and its own telemetry make the same episodes), the dynamics fitted off-policy from integrator telemetry
 (held-out loss), another loop's telemetry refused, and the checkpoint ``train --resume`` continues."""
@@ -22,9 +22,10 @@ from po4ao.control.po4ao.controller import PO4AOController
 from po4ao.control.po4ao.state import TrainingState
 from po4ao.experiments.pretrain import TelemetryMismatch, dynamics_error, pretrain, pretrain_command, telemetry_episodes
 from po4ao.loop import LoopModel
+from po4ao.run.aot import read_aot, write_aot
 from po4ao.run.frames import run_loop
 from po4ao.run.recording import TelemetryRecorder, record_telemetry
-from po4ao.run.telemetry import LoopTelemetry, TelemetryError, read_aot, write_aot
+from po4ao.run.telemetry import LoopTelemetry, TelemetryError
 
 GAIN = 0.6
 

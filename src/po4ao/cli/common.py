@@ -138,7 +138,7 @@ def write_summary(path: Path, summary: dict) -> None:
 
 def need_aotpy() -> None:
     """``--telemetry``: the aot extra is installed (checked before any work)."""
-    from po4ao.run.telemetry import EXTRA
+    from po4ao.run.aot import EXTRA
 
     try:
         import aotpy  # noqa: F401

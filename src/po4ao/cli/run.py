@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         write_summary(tmp / "summary.json", summary)
         run_figures(tmp)
         if aot is not None:
-            from po4ao.run.telemetry import write_aot
+            from po4ao.run.aot import write_aot
 
             write_aot(rec.telemetry(args.controller, gain if args.controller == "integrator" else None), aot)
     print(f"{args.controller} on {cfg.preset}: residual {summary['residual_rms_nm']:.1f} nm RMS, "

@@ -1,7 +1,7 @@
 """Pretraining PO4AO from recorded telemetry: the dynamics learned off-policy, before the loop is ever driven.
 
 The paper's dynamics model is fitted on whatever data the loop produced; a bench that already has telemetry of its
-integrator (an AOT file: :mod:`po4ao.run.telemetry`) can hand it over in place of part of the warm-up. The telemetry is
+integrator (an AOT file: :mod:`po4ao.run.aot`) can hand it over in place of part of the warm-up. The telemetry is
 turned into the data set's episodes in exactly the conventions of a live training
 (:class:`~po4ao.control.po4ao.algorithm.PO4AOTraining`):
 
@@ -38,7 +38,8 @@ from po4ao.control.po4ao.state import TrainingState
 from po4ao.errors import UserError
 from po4ao.infra.io import atomic_write_text, check_output_dir
 from po4ao.loop import LoopModel
-from po4ao.run.telemetry import LoopTelemetry, read_aot
+from po4ao.run.aot import read_aot
+from po4ao.run.telemetry import LoopTelemetry
 
 
 class TelemetryMismatch(UserError, ValueError):

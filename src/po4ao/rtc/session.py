@@ -87,7 +87,7 @@ def serve_bench(cfg: Any, cache_dir: str | None, prefix: str, settings: ServeSet
 
     attempt(out / "bench_telemetry.npz", lambda: save_npz(out / "bench_telemetry.npz", rec.arrays()))
     if telemetry is not None:
-        from po4ao.run.telemetry import write_aot
+        from po4ao.run.aot import write_aot
 
         # the controller is the other process's
         attempt(telemetry, lambda: write_aot(loop.telemetry(controller="served"), telemetry))
