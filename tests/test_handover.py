@@ -10,7 +10,9 @@ def _probation(hand, version, frame, power, ref=1.0):
     hand.start_probation(version, frame, FALLBACK, ref)
     for i in range(hand.cfg.probation_frames):
         hand.track(power, ref)
-        if not hand.probation_step(power, ref, frame + i, version):
+        failed = hand.probation_step(power, ref, frame + i, version)
+        if failed is not None:
+            hand.trip(frame + i, failed, version)  # as the supervisor does
             return frame + i + 1
     return frame + hand.cfg.probation_frames
 

@@ -272,8 +272,10 @@ class Supervisor:
                 action = proposal
                 by_fallback = False
                 self._primary_frame = self._since_reset
-                if hand.mode == PROBATION and not hand.probation_step(p, ref, self.frame, self.primary.version):
-                    self.power_watch.reset()  # as at any trip
+                if hand.mode == PROBATION:
+                    failed = hand.probation_step(p, ref, self.frame, self.primary.version)
+                    if failed is not None:
+                        self._trip(failed)
         if action is None and self._hold > 0:
             # this measurement is of a command the restore undid: acting on it would undo the walk-off twice
             self._hold -= 1

@@ -129,19 +129,18 @@ class HandOver:
         self.holdoff_until = frame + self.cfg.holdoff_frames * 2 ** (self.trip_count - 1)
         self.mode = FALLBACK
 
-    def probation_step(self, power: float, ref: float, frame: int, version: int) -> bool:
+    def probation_step(self, power: float, ref: float, frame: int, version: int) -> str | None:
         """A probation frame of observed ``power`` against the integrator's level ``ref``; at the last, the version
-        is accepted or trips. False where it tripped (the caller resets what a trip resets)."""
+        is accepted, or the reason it failed is returned (the caller trips it, as on any other reason)."""
         self._prob_sum += power
         self._prob_n += 1
         if self._prob_n < self.cfg.probation_frames:
-            return True
+            return None
         ratio = self._prob_sum / self._prob_n / ref
         if self.cfg.enabled and ratio > self.cfg.probation_ratio:
-            self.trip(frame, f"probation ({ratio:.2f}x the integrator's power)", version)
-            return False
+            return f"probation ({ratio:.2f}x the integrator's power)"
         self.mode = ACCEPTED
         self.accepted_once = True
         self.trip_count = 0
         self.events.append((frame, f"policy v{version} accepted ({ratio:.2f}x the integrator's power)"))
-        return True
+        return None
