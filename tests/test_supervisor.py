@@ -423,19 +423,22 @@ def test_a_lost_loop_under_the_fallback_is_flattened_and_closed_again(saturable_
 
 @pytest.mark.e2e
 def test_a_stroke_trip_leaves_the_mirror_where_the_integrator_holds_it(saturable_tiny):
-    """A policy drives the command to the stroke (only the stroke check is armed). The trip puts the mirror back on
-    the last good command while that is fresh, or flattens it and closes the loop again (never on an old command the
-    integrator once left); either way the loop is back at the integrator's level."""
+    """A policy drives the command to the stroke (only the stroke check is armed). The refused command never reaches
+    the mirror. While a fresh good command vouches for the mirror's own, the integrator takes that over bumpless; had
+    the mirror walked off from the good command, it is put back on it; with nothing fresh to vouch for it, the mirror
+    is flattened and the loop closed again (never left on a state nobody knows the integrator holds). Each way the
+    loop is back at the integrator's level."""
     env = saturable_tiny
     loose = {"trip_ratio": 1e3, "spike_ratio": 1e4, "action_ratio": 1e3, "command_ratio": 1e3, "stroke_fraction": 1.0}
-    for restore_frames in (10, 0):
-        r, sup, level = _supervised(env, _Saturate(env.to_grid(_mix(env)), 100.0), 400, restore_frames=restore_frames,
+    # at these winds the integrator's own command moves as much in 3 frames as a push of 100 nm a frame: those
+    # pushes are usual moves and their commands are vouched for; pushes of 150 nm are not. Without restores
+    # (``restore_frames`` 0) no chain of usual moves is kept, and nothing vouches for the mirror.
+    for push, restore_frames, restores, recoveries in ((100.0, 10, 0, 0), (150.0, 10, 1, 0), (150.0, 0, 0, 1)):
+        r, sup, level = _supervised(env, _Saturate(env.to_grid(_mix(env)), push), 400, restore_frames=restore_frames,
                                     **loose)
         assert sup.trips and sup.trips[0].reason == "stroke", sup.trips
-        # at these winds the integrator's own command moves as much in 3 frames as the push did: the pushed commands
-        # are vouched for, no restore applies, and the mirror is flattened
-        assert sup.restores + sup.recoveries == 1 and (restore_frames > 0 or sup.recoveries == 1)
-        assert r[-100:].mean() < 1.2 * level, (restore_frames, r[-100:].mean(), level)
+        assert (sup.restores, sup.recoveries) == (restores, recoveries), (push, restore_frames, sup.events)
+        assert r[-100:].mean() < 1.2 * level, (push, restore_frames, r[-100:].mean(), level)
 
 
 @pytest.mark.e2e

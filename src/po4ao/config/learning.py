@@ -170,10 +170,11 @@ class SupervisorConfig:
     command_ratio: float = bounded(2.0, low=1, high=1e6, low_open=True)
     """Trip when the command's RMS exceeds this multiple of its RMS while the integrator drove. This catches
     a command walking off in a direction the sensor sees poorly (a pyramid's optical gain collapses at large
-    residuals, so the observed power alone can stay low while the true residual grows). A stroke trip (a mirror
-    near saturation is not a state the integrator is known to hold) puts the mirror back on the last good command
-    if there is a fresh one (``restore_frames``), else flattens it and closes the loop again; every other trip hands
-    over bumpless, unless the mirror is restored."""
+    residuals, so the observed power alone can stay low while the true residual grows). A stroke trip puts the
+    mirror back on the last good command if there is a fresh one it has walked off from (``restore_frames``), hands
+    over bumpless if a fresh good command vouches for the mirror's own, else flattens the mirror and closes the loop
+    again (a mirror walked towards its stroke is not a state the integrator is known to hold); every other trip
+    hands over bumpless, unless the mirror is restored."""
     probation_frames: int = bounded(100, low=1, high=10**7)
     """A newly offered policy drives this many frames on probation before it is accepted."""
     probation_ratio: float = bounded(1.05, low=MIN_SHARE, high=1e6)

@@ -26,8 +26,10 @@ Hand-over: the primary drives only after it is *offered* a policy version that h
 then on probation for ``probation_frames``: it is accepted if its mean residual power is at most ``probation_ratio``
 times the integrator level. A trip hands the loop back in the same frame and is logged with its reason. When the
 command is known, a trip also puts the mirror back on the last *good* command (:mod:`.memory`) if that is at most
-``restore_frames`` old and the mirror has walked off from it; a stroke trip without such a command flattens the
-mirror and closes the loop again (a saturated mirror is a state the integrator is not known to hold). Before any
+``restore_frames`` old and the mirror has walked off from it. A stroke trip refuses a command that never reaches
+the mirror: where a fresh good command vouches for the mirror's own (it has not walked off from it), the integrator
+takes that over bumpless; where nothing vouches for it, the supervisor flattens the mirror and closes the loop again
+(a mirror walked towards its stroke is a state the integrator is not known to hold). Before any
 version has been accepted, only a new version can try again; after the hand-over has been earned once, the loaded
 version is given back after a hold-off that doubles with every further trip of that version (or earlier, when a new
 version is offered).

@@ -176,6 +176,14 @@ class CommandMemory:
             return None
         return float(np.sqrt(walked / usual))
 
+    def vouched(self, now: int) -> bool:
+        """Whether a fresh good command vouches for the mirror's present one: restores on (``restore_frames`` 0
+        keeps no chain of usual moves, so any command measured at the level would count as good), the good command
+        fresh, and the mirror not walked off from it."""
+        if self.command is None or not self.cfg.restore_frames or not self.fresh(now):
+            return False
+        return self.walked_off(now - 1, self.command) is None
+
     def restore_target(self, now: int) -> tuple[np.ndarray, str] | None:
         """The last good command (a copy) and the event's text, if it is fresh and the mirror has walked off from it."""
         if self.command is None or not self.fresh(now):
