@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, write_json
 
 from po4ao.config import Config, ThreadsConfig, changed_config, load_config
-from po4ao.experiments.disturbances import STEP_AT, conditions
+from po4ao.experiments.disturbances import conditions, step_frame
 from po4ao.experiments.registry import Setup, build
 from po4ao.infra.threads import apply_threads
 from po4ao.run.rollout import BLOCK, evaluate, summarise
@@ -73,7 +73,8 @@ def main() -> None:
     cfg = point_config(args.point, args.extra)
     loop = make_loop(cfg)
     changes = bool(cfg.evolution.series_times_s)
-    at = round(STEP_AT * cfg.eval.frames) if changes else cfg.eval.frames  # evaluated frames before the change
+    # evaluated frames before the change, as the grid's report counts them
+    at = step_frame(cfg) - cfg.eval.settle_frames if changes else cfg.eval.frames
     runs = []
     for seed in args.seeds:
         eval_seed = seed + cfg.eval.seed_offset

@@ -264,8 +264,7 @@ class Supervisor:
                     fb, restored = (target[0] - self.leak * mem.command).astype(np.float32), True
                     self._hold = self.delay - 1
                 elif reason == "stroke" and mem.command is not None and not mem.vouched(self._since_reset):
-                    # nothing vouches for the mirror's command: a state nobody knows the integrator holds. (The
-                    # refused command never reached the mirror: one that is vouched for, the integrator takes over.)
+                    # the refused command never reached the mirror; a mirror nothing vouches for is not known to hold
                     fb, lost = self._start_recovery("a command at the stroke"), True
                 self.primary.commit(fb)
                 action = fb
